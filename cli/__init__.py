@@ -1,0 +1,1 @@
+"""The `silkjax` command line: the one layer with side effects."""

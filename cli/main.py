@@ -1,0 +1,238 @@
+"""The `silkjax` command.
+
+Every command imports JAX and the kernels lazily, inside the command, so ``silkjax --help``
+answers at once. Errors in users' data end the command with one sentence naming the file and
+what to fix, and a non-zero exit status (2 for usage, 1 for data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit status 1."""
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+
+
+def _bands(text: str) -> list[str]:
+    b = [x.strip() for x in text.split(",") if x.strip()]
+    if not b:
+        raise argparse.ArgumentTypeError("expected comma-separated band names, e.g. open.R,open.G")
+    return b
+
+
+def _check_out(path: str, force: bool) -> None:
+    if os.path.exists(path) and not force:
+        raise CLIError(f"{path}: already exists; pass --force to overwrite it")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise CLIError(f"{path}: folder {parent} does not exist")
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    _check_out(args.out, args.force)
+    import jax.numpy as jnp
+
+    from cli import report
+    from silkjax import spectral
+    from silkjax.io.calibration import save_calibration
+    from silkjax.io.spectra import match_patches, read_responses_csv, read_spectra
+
+    resp = read_responses_csv(args.responses, args.bands)
+    ref = read_spectra(args.reference)
+    names, C, R = match_patches(resp, ref)
+    noise = None
+    if args.noise_std is not None:
+        if len(args.noise_std) not in (1, len(resp.bands)):
+            raise CLIError(
+                f"--noise-std: give one value or {len(resp.bands)} (one per band), got "
+                f"{len(args.noise_std)}"
+            )
+        noise = jnp.asarray(args.noise_std)
+    cal = spectral.calibrate(
+        jnp.asarray(C),
+        jnp.asarray(R),
+        noise_std=noise,
+        n_basis=args.n_basis,
+        ridge=args.ridge,
+        degree=args.degree,
+        bands=resp.bands,
+    )
+    save_calibration(args.out, cal, force=args.force)
+    print(f"calibrated {len(names)} patches, {len(resp.bands)} bands ({', '.join(resp.bands)})")
+    print(report.calibration_table(cal))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_spectra(args: argparse.Namespace) -> int:
+    _check_out(args.out, args.force)
+    import numpy as np
+
+    from silkjax import spectral
+    from silkjax.colorimetry import WAVELENGTHS
+    from silkjax.io.calibration import load_calibration
+    from silkjax.io.images import read_image, write_exr
+    from silkjax.io.spectra import read_responses_csv, write_spectra_csv
+
+    cal = load_calibration(args.calibration)
+    if args.responses:
+        resp = read_responses_csv(args.responses, cal.bands)
+        S = np.asarray(spectral.estimate(cal, resp.values.astype(np.float32)))
+        write_spectra_csv(args.out, resp.names, S, force=args.force)
+        print(f"estimated {len(resp.names)} spectra -> {args.out}")
+        return 0
+    if not args.open:
+        raise CLIError("give --responses CSV, or --open IMAGE (and --comb IMAGE for six bands)")
+    shots = [("open", args.open)] + ([("comb", args.comb)] if args.comb else [])
+    imgs = []
+    for _shot, path in shots:
+        img = read_image(path, colorspace=args.colorspace)
+        if img.shape[2] < 3:
+            raise CLIError(f"{path}: expected an RGB image, got {img.shape[2]} channel(s)")
+        imgs.append(img[:, :, :3])
+    if len(imgs) == 2 and imgs[0].shape != imgs[1].shape:
+        raise CLIError(
+            f"{args.comb}: size {imgs[1].shape[:2]} differs from {args.open} {imgs[0].shape[:2]}"
+        )
+    bands = tuple(f"{s}.{c}" for s, _ in shots for c in "RGB")
+    if bands != tuple(cal.bands):
+        raise CLIError(
+            f"{args.calibration}: calibrated for bands {list(cal.bands)}, the images give "
+            f"{list(bands)}" + ("; add --comb" if len(cal.bands) == 6 and not args.comb else "")
+        )
+    stack = np.concatenate(imgs, axis=2)
+    if not np.all(np.isfinite(stack)):
+        bad = np.argwhere(~np.all(np.isfinite(stack), axis=2))
+        raise CLIError(
+            f"non-finite pixels in the input images, first at (row, col) {tuple(bad[0])}"
+        )
+    H = stack.shape[0]
+    out = np.empty(stack.shape[:2] + (61,), np.float32)
+    step = max(1, (1 << 20) // stack.shape[1])  # about a megapixel per call: bounded memory
+    for y in range(0, H, step):
+        out[y : y + step] = np.asarray(spectral.estimate(cal, stack[y : y + step]))
+    names = [f"S{int(w)}" for w in WAVELENGTHS]
+    write_exr(
+        args.out, out, names, metadata={"silkjax:wavelengths_nm": "400:700:5"}, force=args.force
+    )
+    print(f"estimated {out.shape[0]}x{out.shape[1]} pixels x 61 wavelengths -> {args.out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from cli import demo
+
+    return demo.run(args.out, force=args.force, camera=args.camera, shot=args.noise)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        __version__ = version("silkjax")
+    except PackageNotFoundError:
+        __version__ = "unknown"
+    p = argparse.ArgumentParser(
+        prog="silkjax",
+        description="Measure and reproduce the appearance of silk: spectral calibration of a "
+        "two-shot six-band camera, reflection-model fitting, photometric stereo.",
+    )
+    p.add_argument("--version", action="version", version=f"silkjax {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    c = sub.add_parser("calibrate", help="calibrate spectral estimation on a colour chart")
+    c.add_argument(
+        "--responses", required=True, help="chart responses CSV: patch, then one column per band"
+    )
+    c.add_argument(
+        "--reference", required=True, help="reference spectra: CSV (wavelength_nm, …) or CGATS"
+    )
+    c.add_argument(
+        "--bands", type=_bands, help="expected bands, comma-separated (default: the CSV's columns)"
+    )
+    c.add_argument(
+        "--noise-std",
+        type=_floats,
+        help="per-pixel noise std to regularise for: one value or one per band",
+    )
+    c.add_argument("--n-basis", type=int, help="PCA basis size (default: leave-one-out choice)")
+    c.add_argument("--ridge", type=float, help="ridge strength (default: leave-one-out choice)")
+    c.add_argument(
+        "--degree", type=int, choices=(1, 2), help="feature order (default: leave-one-out choice)"
+    )
+    c.add_argument("--out", required=True, help="calibration JSON to write")
+    c.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    c.set_defaults(func=cmd_calibrate)
+
+    s = sub.add_parser("spectra", help="estimate reflectance spectra with a calibration")
+    s.add_argument("--calibration", required=True, help="calibration JSON from `silkjax calibrate`")
+    s.add_argument("--responses", help="patch responses CSV -> spectra CSV")
+    s.add_argument("--open", help="open-shot RGB image (EXR, 16-bit TIFF, PNG)")
+    s.add_argument("--comb", help="comb-filter-shot RGB image")
+    s.add_argument(
+        "--colorspace",
+        choices=("auto", "linear", "srgb"),
+        default="auto",
+        help="how to read integer images (auto: 8-bit is sRGB, 16-bit linear)",
+    )
+    s.add_argument(
+        "--out", required=True, help="spectra CSV (patches) or multichannel EXR (images)"
+    )
+    s.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    s.set_defaults(func=cmd_spectra)
+
+    d = sub.add_parser(
+        "demo", help="simulate the two-shot camera on reference charts and compare 3 vs 6 bands"
+    )
+    d.add_argument(
+        "out", nargs="?", default="silkjax-demo", help="output folder (default: ./silkjax-demo)"
+    )
+    d.add_argument(
+        "--camera",
+        default="nikon5100",
+        help="simulated camera: nikon5100, sigma_sdmerill, canon5dmk2",
+    )
+    d.add_argument(
+        "--noise", type=float, default=0.005, help="shot noise relative to white (default 0.005)"
+    )
+    d.add_argument("--force", action="store_true", help="write into an existing output folder")
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as e:
+        print(f"silkjax {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except FileExistsError as e:
+        print(f"silkjax {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except ValueError as e:  # DataError and kernel argument errors name the file or argument
+        print(f"silkjax {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"silkjax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

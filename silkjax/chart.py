@@ -1,0 +1,135 @@
+"""Colour-chart patch extraction from an image (pure NumPy; no I/O).
+
+Given the chart's four outer corners and its rows × cols layout, every patch's central part is
+sampled through the perspective map (a homography from the unit square to the corners), robustly
+averaged (pixels further than `clip_sigma` robust standard deviations from the median in any
+channel are rejected: dust, specks, glare), and its pixel spread is kept as the noise estimate
+that :func:`silkjax.spectral.calibrate` takes as ``noise_std``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["PatchStats", "extract_patches", "homography"]
+
+
+@dataclass(frozen=True)
+class PatchStats:
+    """Per-patch statistics, patches in row-major order from the first corner.
+
+    `means` and `stds` ``(rows·cols, C)``; `counts` pixels kept and `rejected` pixels dropped
+    ``(rows·cols,)``."""
+
+    means: np.ndarray
+    stds: np.ndarray
+    counts: np.ndarray
+    rejected: np.ndarray
+
+    @property
+    def noise_std(self) -> np.ndarray:
+        """Per-band pixel noise: the median over patches of the patch standard deviations ``(C,)``."""
+        return np.median(self.stds, axis=0)
+
+
+def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The 3×3 projective map taking the 4 points `src` ``(4, 2)`` to `dst` ``(4, 2)``."""
+    A, b = [], []
+    for (x, y), (u, v) in zip(np.asarray(src, float), np.asarray(dst, float)):
+        A.append([x, y, 1, 0, 0, 0, -u * x, -u * y])
+        A.append([0, 0, 0, x, y, 1, -v * x, -v * y])
+        b += [u, v]
+    h = np.linalg.solve(np.asarray(A), np.asarray(b))
+    return np.append(h, 1.0).reshape(3, 3)
+
+
+def extract_patches(
+    image: np.ndarray,
+    corners: np.ndarray,
+    rows: int,
+    cols: int,
+    *,
+    fraction: float = 0.5,
+    clip_sigma: float = 3.0,
+    min_pixels: int = 4,
+) -> PatchStats:
+    """Robust mean and spread of each patch of a chart.
+
+    **Arguments:**
+
+    - `image`: linear image ``(H, W, C)``.
+    - `corners`: the chart's outer corners as pixel coordinates ``(x, y)`` (x right, y down, pixel
+      centres at integers), in the order top-left, top-right, bottom-right, bottom-left of the
+      patch grid (i.e. patch 0 is at the first corner, rows run towards the fourth).
+    - `rows`, `cols`: the patch grid (4 × 6 for a ColorChecker Classic).
+    - `fraction`: linear fraction of each patch cell sampled around its centre (borders and the
+      gaps between patches are avoided).
+    - `clip_sigma`: rejection threshold in robust (MAD) standard deviations.
+    - `min_pixels`: a patch with fewer usable pixels raises ``ValueError``.
+
+    **Returns:** :class:`PatchStats`.
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.ndim != 3:
+        raise ValueError(f"extract_patches: `image` must be (H, W, C), got {img.shape}")
+    c = np.asarray(corners, float)
+    if c.shape != (4, 2):
+        raise ValueError(f"extract_patches: `corners` must have shape (4, 2), got {c.shape}")
+    if not 0 < fraction <= 1:
+        raise ValueError(f"extract_patches: `fraction` must be in (0, 1], got {fraction}")
+    H, W, C = img.shape
+    inside = (c[:, 0] >= -0.5) & (c[:, 0] <= W - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= H - 0.5)
+    if not inside.all():
+        raise ValueError(
+            f"extract_patches: corners {c[~inside].tolist()} lie outside the {W}×{H} image"
+        )
+    unit = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    Hinv = homography(c, unit)
+    x0, y0 = np.floor(c.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(c.max(axis=0)).astype(int)
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, W - 1), min(y1, H - 1)
+    ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
+    p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0)
+    q = Hinv @ p
+    u, v = q[0] / q[2], q[1] / q[2]
+    cu, cv = u * cols, v * rows
+    col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
+    half = fraction / 2
+    central = (
+        (np.abs(cu - col - 0.5) <= half)
+        & (np.abs(cv - row - 0.5) <= half)
+        & (col >= 0)
+        & (col < cols)
+        & (row >= 0)
+        & (row < rows)
+    )
+    pix = img[ys.ravel(), xs.ravel()]
+    patch = np.where(central, row * cols + col, -1)
+    n = rows * cols
+    means, stds = np.zeros((n, C)), np.zeros((n, C))
+    counts, rejected = np.zeros(n, int), np.zeros(n, int)
+    for k in range(n):
+        vals = pix[patch == k]
+        if len(vals) < min_pixels:
+            raise ValueError(
+                f"extract_patches: patch {k} (row {k // cols}, column {k % cols}) covers "
+                f"{len(vals)} pixels, fewer than {min_pixels}: check the corners and rows×cols"
+            )
+        keep = np.ones(len(vals), bool)
+        for _ in range(3):
+            med = np.median(vals[keep], axis=0)
+            mad = 1.4826 * np.median(np.abs(vals[keep] - med), axis=0)
+            scale = np.maximum(mad, 1e-6 * np.maximum(np.abs(med), 1e-3))
+            new = np.all(np.abs(vals - med) <= clip_sigma * scale, axis=1)
+            if new.sum() < min_pixels or np.array_equal(new, keep):
+                break
+            keep = new
+        kept = vals[keep]
+        means[k], stds[k] = kept.mean(axis=0), kept.std(axis=0, ddof=1) if len(kept) > 1 else 0.0
+        counts[k], rejected[k] = len(kept), len(vals) - len(kept)
+    return PatchStats(means, stds, counts, rejected)

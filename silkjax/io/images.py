@@ -1,0 +1,180 @@
+"""Image reading and writing through OpenImageIO (EXR, TIFF, PNG, TGA …).
+
+Pixel values come back as float32 ``(H, W, C)``, top row first:
+
+- float formats (EXR, float TIFF) as stored;
+- 16-bit integer images scaled to [0, 1] and taken as linear (raw-derived captures);
+- 8-bit images taken as sRGB-encoded and linearised, unless ``colorspace="linear"``.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from silkjax.io.errors import DataError
+
+__all__ = ["ImageInfo", "image_info", "read_image", "write_image", "write_exr"]
+
+
+class ImageInfo:
+    """Size, channels and storage format of an image file."""
+
+    def __init__(self, path: str, width: int, height: int, channels: tuple[str, ...], fmt: str):
+        self.path, self.width, self.height, self.channels, self.format = (
+            path,
+            width,
+            height,
+            channels,
+            fmt,
+        )
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.height, self.width, len(self.channels))
+
+    def __repr__(self) -> str:
+        return (
+            f"ImageInfo({self.path!r}, {self.width}x{self.height}, {self.channels}, {self.format})"
+        )
+
+
+def _open(path: str):
+    import OpenImageIO as oiio
+
+    if not os.path.exists(path):
+        raise DataError(path, "image file not found")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise DataError(path, f"cannot open image: {oiio.geterror() or 'unknown format'}")
+    return inp
+
+
+def image_info(path: str | os.PathLike) -> ImageInfo:
+    """Read an image's header only: size, channel names and pixel format."""
+    path = os.fspath(path)
+    inp = _open(path)
+    try:
+        spec = inp.spec()
+        return ImageInfo(path, spec.width, spec.height, tuple(spec.channelnames), str(spec.format))
+    finally:
+        inp.close()
+
+
+def _srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def read_image(
+    path: str | os.PathLike,
+    *,
+    colorspace: str = "auto",
+    rows: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """Read an image as linear float32 ``(H, W, C)``.
+
+    **Arguments:**
+
+    - `path`: the image file.
+    - `colorspace`: ``"auto"`` (8-bit → sRGB-decoded, others linear), ``"linear"`` or ``"srgb"``.
+    - `rows`: ``(y_begin, y_end)`` to read a band of scanlines only (large captures).
+    """
+    import OpenImageIO as oiio
+
+    if colorspace not in ("auto", "linear", "srgb"):
+        raise ValueError(
+            f"read_image: `colorspace` must be 'auto', 'linear' or 'srgb', got {colorspace!r}"
+        )
+    path = os.fspath(path)
+    inp = _open(path)
+    try:
+        spec = inp.spec()
+        eight_bit = spec.format == oiio.UINT8
+        if rows is None:
+            px = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        else:
+            y0, y1 = rows
+            if not 0 <= y0 < y1 <= spec.height:
+                raise DataError(path, f"rows {rows} outside the image's 0..{spec.height}")
+            px = inp.read_scanlines(
+                0, 0, spec.y + y0, spec.y + y1, 0, 0, spec.nchannels, oiio.FLOAT
+            )
+        if px is None:
+            raise DataError(path, f"cannot read pixels: {inp.geterror()}")
+    finally:
+        inp.close()
+    px = np.asarray(px, dtype=np.float32).reshape(-1, spec.width, spec.nchannels)
+    if colorspace == "srgb" or (colorspace == "auto" and eight_bit):
+        px = _srgb_to_linear(px)
+    return px
+
+
+def _write(
+    path: str, pixels: np.ndarray, channel_names, metadata: dict | None, fmt: str, force: bool
+) -> None:
+    import OpenImageIO as oiio
+
+    if os.path.exists(path) and not force:
+        raise FileExistsError(f"{path}: exists; pass force=True (--force) to overwrite it")
+    a = np.asarray(pixels)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.ndim != 3:
+        raise ValueError(f"write_image: pixels must be (H, W) or (H, W, C), got {a.shape}")
+    h, w, c = a.shape
+    typ = {"half": oiio.HALF, "float": oiio.FLOAT, "uint8": oiio.UINT8, "uint16": oiio.UINT16}[fmt]
+    spec = oiio.ImageSpec(w, h, c, typ)
+    if channel_names is not None:
+        if len(channel_names) != c:
+            raise ValueError(f"write_image: {len(channel_names)} channel names for {c} channels")
+        spec.channelnames = tuple(channel_names)
+    for k, v in (metadata or {}).items():
+        spec.attribute(k, str(v))
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{os.getpid()}{ext}"
+    out = oiio.ImageOutput.create(tmp)
+    if out is None or not out.open(tmp, spec):
+        raise OSError(f"{path}: cannot write image: {oiio.geterror()}")
+    if fmt in ("uint8", "uint16"):
+        scale = 255.0 if fmt == "uint8" else 65535.0
+        data = np.clip(np.round(a * scale), 0, scale).astype(
+            np.uint8 if fmt == "uint8" else np.uint16
+        )
+    else:
+        data = np.ascontiguousarray(a, dtype=np.float32)
+    ok = out.write_image(data)
+    out.close()
+    if not ok:
+        os.unlink(tmp)
+        raise OSError(f"{path}: cannot write image: {oiio.geterror()}")
+    os.replace(tmp, path)
+
+
+def write_exr(
+    path: str | os.PathLike,
+    pixels: np.ndarray,
+    channel_names: tuple[str, ...] | list[str] | None = None,
+    *,
+    metadata: dict | None = None,
+    half: bool = False,
+    force: bool = False,
+) -> None:
+    """Write a multichannel float EXR atomically (temporary file, then rename). Refuses to
+    overwrite an existing file unless `force`."""
+    _write(os.fspath(path), pixels, channel_names, metadata, "half" if half else "float", force)
+
+
+def write_image(
+    path: str | os.PathLike,
+    pixels: np.ndarray,
+    *,
+    bits: int = 8,
+    metadata: dict | None = None,
+    force: bool = False,
+) -> None:
+    """Write display-referred values in [0, 1] as an 8- or 16-bit integer image (PNG, TIFF):
+    values are stored as given (encode to sRGB first for display images)."""
+    if bits not in (8, 16):
+        raise ValueError(f"write_image: `bits` must be 8 or 16, got {bits}")
+    _write(os.fspath(path), pixels, None, metadata, "uint8" if bits == 8 else "uint16", force)
