@@ -83,7 +83,7 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     from silkjax import spectral
     from silkjax.colorimetry import WAVELENGTHS
     from silkjax.io.calibration import load_calibration
-    from silkjax.io.images import read_image, write_exr
+    from silkjax.io.images import image_info, read_image, write_exr
     from silkjax.io.spectra import read_responses_csv, write_spectra_csv
 
     cal = load_calibration(args.calibration)
@@ -98,10 +98,11 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     shots = [("open", args.open)] + ([("comb", args.comb)] if args.comb else [])
     imgs = []
     for _shot, path in shots:
-        img = read_image(path, colorspace=args.colorspace)
-        if img.shape[2] < 3:
-            raise CLIError(f"{path}: expected an RGB image, got {img.shape[2]} channel(s)")
-        imgs.append(img[:, :, :3])
+        info = image_info(path)
+        if len(info.channels) < 3:
+            raise CLIError(f"{path}: expected an RGB image, got channels {list(info.channels)}")
+        rgb = ("R", "G", "B") if {"R", "G", "B"} <= set(info.channels) else info.channels[:3]
+        imgs.append(read_image(path, colorspace=args.colorspace, channels=rgb))
     if len(imgs) == 2 and imgs[0].shape != imgs[1].shape:
         raise CLIError(
             f"{args.comb}: size {imgs[1].shape[:2]} differs from {args.open} {imgs[0].shape[:2]}"

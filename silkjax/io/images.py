@@ -71,8 +71,12 @@ def read_image(
     *,
     colorspace: str = "auto",
     rows: tuple[int, int] | None = None,
+    channels: tuple[str, ...] | list[str] | None = None,
 ) -> np.ndarray:
     """Read an image as linear float32 ``(H, W, C)``.
+
+    EXR files store channels sorted by name, whatever order they were written in: pass
+    `channels` to get them back in a given order (a missing name is a :class:`DataError`).
 
     **Arguments:**
 
@@ -105,6 +109,12 @@ def read_image(
     finally:
         inp.close()
     px = np.asarray(px, dtype=np.float32).reshape(-1, spec.width, spec.nchannels)
+    if channels is not None:
+        names = list(spec.channelnames)
+        missing = [c for c in channels if c not in names]
+        if missing:
+            raise DataError(path, f"channels {missing} not in the image (it has {names})")
+        px = px[:, :, [names.index(c) for c in channels]]
     if colorspace == "srgb" or (colorspace == "auto" and eight_bit):
         px = _srgb_to_linear(px)
     return px
