@@ -1,0 +1,114 @@
+"""Spectral estimation throughput: silkjax.spectral.estimate vs plain NumPy, same run.
+
+A 4096×4096 six-band image (random reflectance factors) is turned into 61-sample spectra, in
+chunks of 2^20 pixels written into one preallocated (H·W, 61) float32 array (what `silkjax spectra`
+does), with the default calibration of the demo (rawtoaces chart, Nikon D5100 + comb filter).
+Prints a table; writes benchmarks/results/spectral.json.
+
+    ./dev bench spectral [--size 4096] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+
+def numpy_estimate(mtx: np.ndarray, mean: np.ndarray, pairs, c: np.ndarray, out: np.ndarray) -> None:
+    B = c.shape[1]
+    np.matmul(c, mtx[:B], out=out)
+    out += mtx[B] + mean
+    if pairs is not None:
+        i, j = pairs
+        out += (c[:, i] * c[:, j]) @ mtx[B + 1 :]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=4096)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--chunk", type=int, default=1 << 20)
+    args = ap.parse_args()
+
+    import itertools
+
+    import jax
+    import jax.numpy as jnp
+
+    from silkjax import camera, datasets, spectral
+
+    q = datasets.camera_sensitivities("nikon5100")
+    A = camera.system_matrix(q, datasets.illuminant("D65"), jnp.stack([jnp.ones(61), camera.comb_filter()]))
+    _, train = datasets.rawtoaces_training()
+    c_train = camera.responses(train, A)
+    cal = spectral.calibrate(c_train, train, noise_std=0.005 * jnp.sqrt(jnp.mean(c_train, axis=0)))
+    B = cal.n_bands
+    P = args.size * args.size
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.02, 0.95, (P, B)).astype(np.float32)
+    out = np.empty((P, 61), np.float32)
+    chunk = args.chunk
+
+    t0 = time.perf_counter()
+    spectral.estimate(cal, img[:chunk]).block_until_ready()
+    compile_s = time.perf_counter() - t0
+
+    def run_jax():
+        for s in range(0, P, chunk):
+            out[s : s + chunk] = np.asarray(spectral.estimate(cal, img[s : s + chunk]))
+
+    mtx = np.asarray(cal.weights @ cal.basis.T, np.float32)
+    mean = np.asarray(cal.mean, np.float32)
+    pairs = None
+    if cal.degree == 2:
+        idx = list(itertools.combinations_with_replacement(range(B), 2))
+        pairs = (np.array([a for a, _ in idx]), np.array([b for _, b in idx]))
+    ref = np.empty((chunk, 61), np.float32)
+
+    def run_numpy():
+        for s in range(0, P, chunk):
+            numpy_estimate(mtx, mean, pairs, img[s : s + chunk], ref)
+            out[s : s + chunk] = ref
+
+    timings = {}
+    for name, fn in (("silkjax (jit, XLA:CPU)", run_jax), ("numpy", run_numpy)):
+        best = float("inf")
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t)
+        timings[name] = best
+    # both paths give the same numbers
+    s0 = np.asarray(spectral.estimate(cal, img[:4096]))
+    numpy_estimate(mtx, mean, pairs, img[:4096], ref[:4096])
+    max_diff = float(np.max(np.abs(s0 - ref[:4096])))
+
+    base = timings["numpy"]
+    print(f"spectral estimation, {args.size}x{args.size} px x {B} bands -> 61 wavelengths, "
+          f"degree {cal.degree}, {cal.n_basis} basis vectors, {jax.devices()[0].platform}")
+    print(f"{'path':<24}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}")
+    for name, t in timings.items():
+        print(f"{name:<24}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}")
+    print(f"compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}")
+    res = {
+        "benchmark": "spectral_estimate",
+        "pixels": P, "bands": B, "degree": cal.degree, "n_basis": cal.n_basis, "chunk": chunk,
+        "seconds": timings, "mpx_per_s": {k: P / v / 1e6 for k, v in timings.items()},
+        "ratio_vs_numpy": {k: base / v for k, v in timings.items()},
+        "compile_s": compile_s, "max_abs_diff": max_diff,
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "device": str(jax.devices()[0])},
+    }
+    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
+    path = os.path.join(os.path.dirname(__file__), "results", "spectral.json")
+    with open(path, "w") as f:
+        json.dump(res, f, indent=2)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
