@@ -11,8 +11,10 @@ comb of period 105 nm and phase 445 nm, sharpness 2, transmitting 2–95 %. Its 
 550, 655 nm) fall on the blue, green and red peaks of typical Bayer sensitivities and its stop
 bands (≈ 497 and ≈ 602 nm) on their overlaps, so the comb shot splits each colour channel into the
 "inner" part of its band while the open shot keeps the whole band: the two shots carry
-complementary information. It was chosen on the rawtoaces training set by leave-one-out error
-(see ``benchmarks/comb_design.py``), never on the test charts.
+complementary information. It was designed from the sensitivities' layout, not fitted to a test
+chart. A coarse grid over period, phase and sharpness scored by leave-one-out on the rawtoaces
+training set finds combs with lower noise-free error (e.g. period 95 nm, phase 471 nm) whose
+open/comb differences amplify pixel noise more, giving worse CIEDE2000 at 0.5 % shot noise.
 """
 
 from __future__ import annotations
