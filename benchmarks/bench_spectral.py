@@ -19,7 +19,9 @@ import time
 import numpy as np
 
 
-def numpy_estimate(mtx: np.ndarray, mean: np.ndarray, pairs, c: np.ndarray, out: np.ndarray) -> None:
+def numpy_estimate(
+    mtx: np.ndarray, mean: np.ndarray, pairs, c: np.ndarray, out: np.ndarray
+) -> None:
     B = c.shape[1]
     np.matmul(c, mtx[:B], out=out)
     out += mtx[B] + mean
@@ -43,7 +45,9 @@ def main() -> None:
     from silkjax import camera, datasets, spectral
 
     q = datasets.camera_sensitivities("nikon5100")
-    A = camera.system_matrix(q, datasets.illuminant("D65"), jnp.stack([jnp.ones(61), camera.comb_filter()]))
+    A = camera.system_matrix(
+        q, datasets.illuminant("D65"), jnp.stack([jnp.ones(61), camera.comb_filter()])
+    )
     _, train = datasets.rawtoaces_training()
     c_train = camera.responses(train, A)
     cal = spectral.calibrate(c_train, train, noise_std=0.005 * jnp.sqrt(jnp.mean(c_train, axis=0)))
@@ -89,19 +93,31 @@ def main() -> None:
     max_diff = float(np.max(np.abs(s0 - ref[:4096])))
 
     base = timings["numpy"]
-    print(f"spectral estimation, {args.size}x{args.size} px x {B} bands -> 61 wavelengths, "
-          f"degree {cal.degree}, {cal.n_basis} basis vectors, {jax.devices()[0].platform}")
+    print(
+        f"spectral estimation, {args.size}x{args.size} px x {B} bands -> 61 wavelengths, "
+        f"degree {cal.degree}, {cal.n_basis} basis vectors, {jax.devices()[0].platform}"
+    )
     print(f"{'path':<24}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}")
     for name, t in timings.items():
         print(f"{name:<24}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}")
     print(f"compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}")
     res = {
         "benchmark": "spectral_estimate",
-        "pixels": P, "bands": B, "degree": cal.degree, "n_basis": cal.n_basis, "chunk": chunk,
-        "seconds": timings, "mpx_per_s": {k: P / v / 1e6 for k, v in timings.items()},
+        "pixels": P,
+        "bands": B,
+        "degree": cal.degree,
+        "n_basis": cal.n_basis,
+        "chunk": chunk,
+        "seconds": timings,
+        "mpx_per_s": {k: P / v / 1e6 for k, v in timings.items()},
         "ratio_vs_numpy": {k: base / v for k, v in timings.items()},
-        "compile_s": compile_s, "max_abs_diff": max_diff,
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "device": str(jax.devices()[0])},
+        "compile_s": compile_s,
+        "max_abs_diff": max_diff,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "device": str(jax.devices()[0]),
+        },
     }
     os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
     path = os.path.join(os.path.dirname(__file__), "results", "spectral.json")
