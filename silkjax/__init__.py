@@ -5,6 +5,7 @@ Pure-functional JAX kernels and the data model. Submodules:
 - :mod:`silkjax.colorimetry` — wavelength grid, spectra → XYZ → Lab, CIEDE2000, sRGB.
 - :mod:`silkjax.camera` — the two-shot six-band camera model (comb filter, responses, noise).
 - :mod:`silkjax.spectral` — sensitivity-free spectral calibration and estimation.
+- :mod:`silkjax.photometric` — photometric-stereo normals, lights from a mirrored ball, height.
 - :mod:`silkjax.chart` — colour-chart patch extraction.
 - :mod:`silkjax.datasets` — reference tables from colour-science on silkjax's grid.
 - :mod:`silkjax.io` — the I/O edge (readers, writers); kernels never import it.
@@ -14,6 +15,6 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from silkjax import camera, chart, colorimetry, datasets, spectral  # noqa: E402
+from silkjax import camera, chart, colorimetry, datasets, photometric, spectral  # noqa: E402
 
-__all__ = ["__version__", "camera", "chart", "colorimetry", "datasets", "spectral"]
+__all__ = ["__version__", "camera", "chart", "colorimetry", "datasets", "photometric", "spectral"]

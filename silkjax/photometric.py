@@ -22,6 +22,7 @@ __all__ = [
     "normals",
     "lights_from_ball",
     "fit_circle",
+    "relative_intensities",
     "height_from_normals",
     "angular_error",
 ]
@@ -64,12 +65,13 @@ def _solve3(G: Array, r: Array) -> tuple[Array, Array]:
 
 def _robust_weights(y: Array, low: float, high: float) -> Array:
     """Per pixel, weight 0 on the darkest `low` and brightest `high` fraction of the K
-    observations (shadows and highlights), 1 on the rest. ``y (P, K)``."""
+    observations (shadows and highlights), 1 on the rest. ``y (P, K)``. One sort per pixel; ties
+    with the cut values are kept."""
     K = y.shape[-1]
-    ranks = jnp.argsort(jnp.argsort(y, axis=-1), axis=-1)
     lo = int(np.floor(low * K))
     hi = K - int(np.floor(high * K))
-    return ((ranks >= lo) & (ranks < hi)).astype(y.dtype)
+    s = jnp.sort(y, axis=-1)
+    return ((y >= s[:, lo : lo + 1]) & (y <= s[:, hi - 1 : hi])).astype(y.dtype)
 
 
 @eqx.filter_jit
@@ -266,6 +268,32 @@ def lights_from_ball(images: ArrayLike, mask: ArrayLike) -> np.ndarray:
         L = 2.0 * n.dot(v) * n - v
         out[i] = L / np.linalg.norm(L)
     return out
+
+
+def relative_intensities(
+    images: ArrayLike, mask: ArrayLike, lights: ArrayLike, normal: ArrayLike = (0.0, 0.0, 1.0)
+) -> np.ndarray:
+    """Relative light intensities from images of a flat matte (Lambertian) reference.
+
+    For a matte target of normal `normal` the mean brightness over `mask` in image ``k`` is
+    ``ρ · e_k · (n · l_k)``; dividing by ``n · l_k`` leaves the intensity ``e_k`` up to the
+    common albedo. **Arguments:** `images` ``(K, H, W)`` or ``(K, H, W, C)`` linear; `mask`
+    ``(H, W)``; `lights` ``(K, 3)``; `normal` of the reference ``(3,)``.
+
+    **Returns:** intensities ``(K,)`` or ``(K, C)``, scaled to a mean of 1 (divide each image by
+    its row before photometric stereo).
+    """
+    imgs = np.asarray(images, np.float64)
+    m = np.asarray(mask, bool)
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    cos = np.asarray(lights, float) @ n
+    if np.any(cos <= 0.05):
+        raise ValueError(
+            f"relative_intensities: lights {np.flatnonzero(cos <= 0.05).tolist()} graze or miss the reference (n·l <= 0.05)"
+        )
+    mean = imgs[:, m].mean(axis=1)  # (K,) or (K, C)
+    e = mean / (cos if mean.ndim == 1 else cos[:, None])
+    return e / e.mean(axis=0)
 
 
 def height_from_normals(normal_map: ArrayLike, mask: ArrayLike | None = None) -> Array:

@@ -256,3 +256,17 @@ def test_ps_folder_errors(tmp_path):
     write_image(d / "b.png", np.zeros((5, 4, 3)), bits=8)
     with pytest.raises(DataError, match=r"b\.png: image is 4x5x3, the first image a\.png is 4x4x3"):
         read_ps_folder(d)
+
+
+def test_relative_intensities_from_matte_reference():
+    rng = np.random.default_rng(6)
+    L = _lights(6, rng)
+    e = rng.uniform(0.5, 2.0, 6)
+    mask = np.zeros((20, 20), bool)
+    mask[5:15, 5:15] = True
+    imgs = 0.4 * e[:, None, None] * L[:, 2][:, None, None] * np.ones((6, 20, 20))
+    imgs += rng.normal(0, 1e-4, imgs.shape)
+    est = ps.relative_intensities(imgs, mask, L)
+    np.testing.assert_allclose(est, e / e.mean(), rtol=1e-3)
+    with pytest.raises(ValueError, match=r"lights \[0\] graze or miss"):
+        ps.relative_intensities(imgs, mask, np.vstack([[1.0, 0, 0], L[1:]]))
