@@ -12,12 +12,10 @@ out) divided by the measured copy bandwidth of this machine. Writes benchmarks/r
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
 
 import numpy as np
+from _results import write_results
 
 
 def best_of(fn, repeat):
@@ -105,16 +103,8 @@ def main() -> None:
         "bytes_moved": moved,
         "copy_bandwidth_Bps": bandwidth,
         "compile_s": compile_s,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "device": str(jax.devices()[0]),
-        },
     }
-    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
-    path = os.path.join(os.path.dirname(__file__), "results", "ps.json")
-    with open(path, "w") as f:
-        json.dump(res, f, indent=2)
+    path = write_results("ps", res)
     print(f"wrote {path}")
 
 

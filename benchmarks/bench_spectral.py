@@ -11,12 +11,10 @@ Prints a table; writes benchmarks/results/spectral.json.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
 
 import numpy as np
+from _results import write_results
 
 
 def numpy_estimate(
@@ -113,16 +111,8 @@ def main() -> None:
         "ratio_vs_numpy": {k: base / v for k, v in timings.items()},
         "compile_s": compile_s,
         "max_abs_diff": max_diff,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "device": str(jax.devices()[0]),
-        },
     }
-    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
-    path = os.path.join(os.path.dirname(__file__), "results", "spectral.json")
-    with open(path, "w") as f:
-        json.dump(res, f, indent=2)
+    path = write_results("spectral", res)
     print(f"wrote {path}")
 
 

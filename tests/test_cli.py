@@ -16,6 +16,11 @@ from silkjax.io.spectra import read_spectra_csv, write_responses_csv, write_spec
 BANDS = camera.band_names()
 
 
+def silk(*args) -> int:
+    """Run the real `silkjax` command in-process on string-able arguments."""
+    return main([str(a) for a in args])
+
+
 @pytest.fixture(scope="module")
 def chart_files(tmp_path_factory):
     """Simulated two-shot responses of the 190 rawtoaces patches and their spectra."""
@@ -35,20 +40,18 @@ def chart_files(tmp_path_factory):
 def calibration(chart_files):
     d, _ = chart_files
     out = d / "cal.json"
-    rc = main(
-        [
-            "calibrate",
-            "--responses",
-            str(d / "responses.csv"),
-            "--reference",
-            str(d / "reference.csv"),
-            "--bands",
-            ",".join(BANDS),
-            "--noise-std",
-            "0.003",
-            "--out",
-            str(out),
-        ]
+    rc = silk(
+        "calibrate",
+        "--responses",
+        d / "responses.csv",
+        "--reference",
+        d / "reference.csv",
+        "--bands",
+        ",".join(BANDS),
+        "--noise-std",
+        "0.003",
+        "--out",
+        out,
     )
     assert rc == 0
     return out
@@ -59,16 +62,14 @@ def test_calibrate_writes_versioned_json_and_prints_table(calibration, capsys, c
     assert doc["schema"] == "silkjax.calibration/1" and doc["bands"] == list(BANDS)
     assert 0 < doc["loo"]["rmse"] < 0.04
     d, _ = chart_files
-    rc = main(
-        [
-            "calibrate",
-            "--responses",
-            str(d / "responses.csv"),
-            "--reference",
-            str(d / "reference.csv"),
-            "--out",
-            str(calibration),
-        ]
+    rc = silk(
+        "calibrate",
+        "--responses",
+        d / "responses.csv",
+        "--reference",
+        d / "reference.csv",
+        "--out",
+        calibration,
     )
     assert rc == 1
     assert "already exists; pass --force" in capsys.readouterr().err
@@ -79,16 +80,14 @@ def test_spectra_from_patch_csv(calibration, chart_files, tmp_path):
     names, cc = datasets.colorchecker()
     write_responses_csv(tmp_path / "cc.csv", names, np.asarray(camera.responses(cc, A)), BANDS)
     assert (
-        main(
-            [
-                "spectra",
-                "--calibration",
-                str(calibration),
-                "--responses",
-                str(tmp_path / "cc.csv"),
-                "--out",
-                str(tmp_path / "est.csv"),
-            ]
+        silk(
+            "spectra",
+            "--calibration",
+            calibration,
+            "--responses",
+            tmp_path / "cc.csv",
+            "--out",
+            tmp_path / "est.csv",
         )
         == 0
     )
@@ -105,18 +104,16 @@ def test_spectra_from_open_and_comb_images(calibration, chart_files, tmp_path):
     write_exr(tmp_path / "comb.exr", img[..., 3:], ["R", "G", "B"])
     out = tmp_path / "spectra.exr"
     assert (
-        main(
-            [
-                "spectra",
-                "--calibration",
-                str(calibration),
-                "--open",
-                str(tmp_path / "open.exr"),
-                "--comb",
-                str(tmp_path / "comb.exr"),
-                "--out",
-                str(out),
-            ]
+        silk(
+            "spectra",
+            "--calibration",
+            calibration,
+            "--open",
+            tmp_path / "open.exr",
+            "--comb",
+            tmp_path / "comb.exr",
+            "--out",
+            out,
         )
         == 0
     )
@@ -133,16 +130,14 @@ def test_spectra_from_open_and_comb_images(calibration, chart_files, tmp_path):
 def test_spectra_errors(calibration, tmp_path, capsys):
     write_exr(tmp_path / "open.exr", np.full((4, 4, 3), 0.5, np.float32), ["R", "G", "B"])
     assert (
-        main(
-            [
-                "spectra",
-                "--calibration",
-                str(calibration),
-                "--open",
-                str(tmp_path / "open.exr"),
-                "--out",
-                str(tmp_path / "s.exr"),
-            ]
+        silk(
+            "spectra",
+            "--calibration",
+            calibration,
+            "--open",
+            tmp_path / "open.exr",
+            "--out",
+            tmp_path / "s.exr",
         )
         == 1
     )
@@ -152,18 +147,16 @@ def test_spectra_errors(calibration, tmp_path, capsys):
     nan[2, 1, 0] = np.nan
     write_exr(tmp_path / "comb.exr", nan, ["R", "G", "B"])
     assert (
-        main(
-            [
-                "spectra",
-                "--calibration",
-                str(calibration),
-                "--open",
-                str(tmp_path / "open.exr"),
-                "--comb",
-                str(tmp_path / "comb.exr"),
-                "--out",
-                str(tmp_path / "s.exr"),
-            ]
+        silk(
+            "spectra",
+            "--calibration",
+            calibration,
+            "--open",
+            tmp_path / "open.exr",
+            "--comb",
+            tmp_path / "comb.exr",
+            "--out",
+            tmp_path / "s.exr",
         )
         == 1
     )
@@ -174,16 +167,14 @@ def test_spectra_errors(calibration, tmp_path, capsys):
     assert not (tmp_path / "s.exr").exists()
     (tmp_path / "cal.json").write_text('{"schema": "silkjax.calibration/0"}')
     assert (
-        main(
-            [
-                "spectra",
-                "--calibration",
-                str(tmp_path / "cal.json"),
-                "--open",
-                str(tmp_path / "open.exr"),
-                "--out",
-                str(tmp_path / "s.exr"),
-            ]
+        silk(
+            "spectra",
+            "--calibration",
+            tmp_path / "cal.json",
+            "--open",
+            tmp_path / "open.exr",
+            "--out",
+            tmp_path / "s.exr",
         )
         == 1
     )
