@@ -54,7 +54,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     img = rng.uniform(0.02, 0.95, (P, B)).astype(np.float32)
     out = np.empty((P, 61), np.float32)
-    chunk = args.chunk
+    chunk = min(args.chunk, P)
 
     t0 = time.perf_counter()
     spectral.estimate(cal, img[:chunk]).block_until_ready()
@@ -74,8 +74,9 @@ def main() -> None:
 
     def run_numpy():
         for s in range(0, P, chunk):
-            numpy_estimate(mtx, mean, pairs, img[s : s + chunk], ref)
-            out[s : s + chunk] = ref
+            part = img[s : s + chunk]
+            numpy_estimate(mtx, mean, pairs, part, ref[: len(part)])
+            out[s : s + chunk] = ref[: len(part)]
 
     timings = {}
     for name, fn in (("silkjax (jit, XLA:CPU)", run_jax), ("numpy", run_numpy)):
