@@ -113,14 +113,11 @@ def plot(result: dict, path: str) -> None:
 def run(
     out_dir: str, *, force: bool = False, camera: str = "nikon5100", shot: float = 0.005
 ) -> int:
-    from cli.main import CLIError
+    from cli.main import check_out_dir
     from cli.report import table
     from silkjax.io.calibration import save_calibration
 
-    if os.path.exists(out_dir) and os.listdir(out_dir) and not force:
-        raise CLIError(
-            f"{out_dir}: folder exists and is not empty; pass --force or choose another folder"
-        )
+    check_out_dir(out_dir, force)
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
     print(

@@ -40,6 +40,15 @@ def _check_out(path: str, force: bool) -> None:
         raise CLIError(f"{path}: folder {parent} does not exist")
 
 
+def check_out_dir(path: str, force: bool) -> None:
+    """An output folder must be new or empty unless --force: a run never mixes its files with
+    another run's."""
+    if os.path.exists(path) and os.listdir(path) and not force:
+        raise CLIError(
+            f"{path}: folder exists and is not empty; pass --force or choose another folder"
+        )
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     _check_out(args.out, args.force)
     import jax.numpy as jnp
@@ -133,10 +142,7 @@ def cmd_spectra(args: argparse.Namespace) -> int:
 
 
 def cmd_normals(args: argparse.Namespace) -> int:
-    if os.path.exists(args.out) and os.listdir(args.out) and not args.force:
-        raise CLIError(
-            f"{args.out}: folder exists and is not empty; pass --force or choose another folder"
-        )
+    check_out_dir(args.out, args.force)
     import time
 
     import jax.numpy as jnp

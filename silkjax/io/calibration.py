@@ -17,7 +17,7 @@ import os
 import numpy as np
 
 from silkjax.colorimetry import WAVELENGTHS
-from silkjax.io.errors import DataError
+from silkjax.io.errors import DataError, refuse_overwrite
 
 SCHEMA = "silkjax.calibration/1"
 
@@ -33,8 +33,7 @@ def save_calibration(path: str | os.PathLike, cal, *, force: bool = False) -> No
     from silkjax import __version__
 
     path = os.fspath(path)
-    if os.path.exists(path) and not force:
-        raise FileExistsError(f"{path}: exists; pass --force to overwrite it")
+    refuse_overwrite(path, force)
     doc = {
         "schema": SCHEMA,
         "bands": list(cal.bands),

@@ -16,3 +16,10 @@ class DataError(ValueError):
         self.line = line
         self.detail = message
         super().__init__(f"{where}: {message}" if where else message)
+
+
+def refuse_overwrite(path: str, force: bool) -> None:
+    """Raise ``FileExistsError`` if `path` exists and `force` is false: outputs never silently
+    replace a user's file."""
+    if os.path.exists(path) and not force:
+        raise FileExistsError(f"{path}: exists; pass force=True (--force) to overwrite it")

@@ -13,7 +13,7 @@ import os
 
 import numpy as np
 
-from silkjax.io.errors import DataError
+from silkjax.io.errors import DataError, refuse_overwrite
 
 __all__ = ["ImageInfo", "image_info", "read_image", "write_image", "write_exr"]
 
@@ -125,8 +125,7 @@ def _write(
 ) -> None:
     import OpenImageIO as oiio
 
-    if os.path.exists(path) and not force:
-        raise FileExistsError(f"{path}: exists; pass force=True (--force) to overwrite it")
+    refuse_overwrite(path, force)
     a = np.asarray(pixels)
     if a.ndim == 2:
         a = a[:, :, None]

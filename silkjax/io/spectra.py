@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from silkjax.colorimetry import WAVELENGTHS
-from silkjax.io.errors import DataError
+from silkjax.io.errors import DataError, refuse_overwrite
 
 __all__ = [
     "SpectraTable",
@@ -328,15 +328,10 @@ def match_patches(
     return responses.names, responses.values, reference.values[order]
 
 
-def _refuse_overwrite(path: str, force: bool) -> None:
-    if os.path.exists(path) and not force:
-        raise FileExistsError(f"{path}: exists; pass force=True (--force) to overwrite it")
-
-
 def write_spectra_csv(path: str | os.PathLike, names, spectra, *, force: bool = False) -> None:
     """Write spectra ``(M, 61)`` as a spectra CSV (the layout :func:`read_spectra_csv` reads)."""
     path = os.fspath(path)
-    _refuse_overwrite(path, force)
+    refuse_overwrite(path, force)
     spectra = np.asarray(spectra, float)
     tmp = path + ".tmp"
     with open(tmp, "w", newline="") as f:
@@ -352,7 +347,7 @@ def write_responses_csv(
 ) -> None:
     """Write chart responses ``(M, B)`` (the layout :func:`read_responses_csv` reads)."""
     path = os.fspath(path)
-    _refuse_overwrite(path, force)
+    refuse_overwrite(path, force)
     responses = np.asarray(responses, float)
     tmp = path + ".tmp"
     with open(tmp, "w", newline="") as f:
