@@ -332,6 +332,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    from cli.xla import tune_xla
+
+    tune_xla()  # before the command imports JAX
     try:
         return int(args.func(args) or 0)
     except CLIError as e:

@@ -11,6 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from cli.xla import tune_xla
+
+tune_xla()  # the suite runs with the CLI's XLA settings (set before any test imports JAX)
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("SILKJAX_DATA", REPO.parent / "shared" / "data"))
 

@@ -4,7 +4,7 @@ import sys
 
 def test_import_silkjax_is_light():
     code = (
-        "import sys, silkjax, silkjax.spectral, silkjax.io;"
+        "import sys, silkjax, silkjax.spectral, silkjax.fit, silkjax.synthetic, silkjax.io;"
         "bad = [m for m in ('serial', 'moderngl', 'cli', 'matplotlib', 'OpenImageIO') if m in sys.modules];"
         "print(','.join(bad))"
     )

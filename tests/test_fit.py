@@ -1,0 +1,230 @@
+"""The per-pixel Torrance–Sparrow fit: recovery on synthetic ground truth, degenerate pixels,
+the batched kernel against optimistix pixel by pixel, chunking, sharding, bad input."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from silkjax import fit
+from silkjax import synthetic as syn
+
+J = 32
+LIGHTS, VIEWS = syn.configurations(J)
+
+
+def _rel(a, b):
+    return np.abs(a - b) / np.abs(b)
+
+
+def assert_same_fit(a, b, max_z=0.5, where=slice(None)):
+    """Two fits of the same data agree: no parameter moved by more than `max_z` of its standard
+    error, and the typical pixel agrees to float32 rounding. (Pixels whose highlight barely
+    shows have flat cost valleys: rounding differences between two compiled programs move their
+    stopping point within the valley, by a fraction of the standard error.)"""
+    for f in ("diffuse", "specular", "roughness"):
+        pa, pb = getattr(a, f)[where], getattr(b, f)[where]
+        z = np.abs(pa - pb) / getattr(a, f + "_std")[where]
+        assert z.max() <= max_z, (f, z.max())
+        assert np.median(_rel(pa, pb)) <= 1e-5, (f, np.median(_rel(pa, pb)))
+
+
+@pytest.fixture(scope="module")
+def recovery():
+    """10^5 pixels, 6 bands, 1 % noise, plus degenerate pixels at known places."""
+    P, B = 100_000, 6
+    truth = syn.draw_truth(P, B, seed=3)
+    N = np.tile([0.0, 0.0, 1.0], (P, 1))
+    y = syn.observations(truth, LIGHTS, VIEWS, N, noise=0.01, seed=4)
+    bad = {
+        "shadowed": np.arange(0, 40),  # normal facing away from every light
+        "saturated": np.arange(40, 80),  # every observation at the saturation level
+        "zero": np.arange(80, 120),  # no signal at all
+        "nan": np.arange(120, 160),  # non-finite data
+        "clipped": np.arange(160, 400),  # highlight clipped by the sensor (partly saturated)
+    }
+    N[bad["shadowed"]] = [0.0, 0.0, -1.0]
+    y[bad["saturated"]] = 2.0
+    y[bad["zero"]] = 0.0
+    y[bad["nan"]] = np.nan
+    c = y[bad["clipped"]]  # the sensor saturates on each pixel's brightest observations
+    c[c >= 0.8 * c.max(axis=(1, 2), keepdims=True)] = 1.5
+    y[bad["clipped"]] = c
+    seen = []
+    res = fit.fit_torrance_sparrow(
+        y, LIGHTS, VIEWS, N, saturation=1.5, progress=lambda d, t: seen.append((d, t))
+    )
+    return truth, res, bad, seen, P
+
+
+def test_recovery_at_one_percent_noise(recovery):
+    truth, r, bad, _, P = recovery
+    ok = np.ones(P, bool)
+    ok[:400] = False
+    assert np.median(_rel(r.diffuse[ok], truth.diffuse[ok])) <= 0.01
+    assert np.median(_rel(r.specular[ok], truth.specular[ok])) <= 0.03
+    assert np.median(_rel(r.roughness[ok], truth.roughness[ok])) <= 0.03
+    assert r.converged[ok].mean() >= 0.99
+    # the standard errors are honest: about 68 % of the errors lie within one of them
+    z = np.abs(r.roughness[ok] - truth.roughness[ok]) / r.roughness_std[ok]
+    assert 0.55 <= np.mean(z <= 1.0) <= 0.8, np.mean(z <= 1.0)
+
+
+def test_degenerate_pixels_are_finite_and_flagged(recovery):
+    truth, r, bad, seen, P = recovery
+    for f in (
+        "diffuse",
+        "specular",
+        "roughness",
+        "refractive_index",
+        "diffuse_std",
+        "specular_std",
+        "roughness_std",
+        "rms",
+    ):
+        assert np.all(np.isfinite(getattr(r, f))), f
+    for name in ("shadowed", "saturated", "nan"):
+        idx = bad[name]
+        assert np.all(r.result[idx] == fit.RESULTS.too_few_observations), name
+        assert not r.converged[idx].any() and np.all(r.diffuse[idx] == 0)
+    zero = bad["zero"]
+    assert np.all(r.diffuse[zero] < 1e-4) and np.all(r.specular[zero] < 1e-4)
+    assert np.all(r.result[zero] == fit.RESULTS.no_highlight)
+    # a clipped highlight drops those observations and the fit still recovers the pixel
+    c = bad["clipped"]
+    assert np.all(r.num_used[c] < J * 6)
+    assert np.median(_rel(r.roughness[c], truth.roughness[c])) <= 0.05
+    assert "add configurations" in fit.RESULTS.message(fit.RESULTS.too_few_observations)
+    assert seen[-1] == (P, P) and len(seen) == -(-P // 16384)
+
+
+@pytest.fixture(scope="module")
+def small():
+    P, B = 512, 3
+    truth = syn.draw_truth(P, B, seed=5)
+    N = syn.tilted_normals(P, 0.1, seed=6)
+    y = syn.observations(truth, LIGHTS, VIEWS, N, noise=0.01, seed=7)
+    return truth, y, N
+
+
+@pytest.mark.parametrize("specular", ["shared", "per_band"])
+def test_batched_matches_optimistix_pixel_by_pixel(small, specular):
+    truth, y, N = small
+    a = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, specular=specular)
+    b = fit.fit_torrance_sparrow(
+        y, LIGHTS, VIEWS, N, specular=specular, method="optimistix", max_steps=200
+    )
+    both = a.converged & b.converged & (a.result == 0) & (b.result == 0)
+    assert both.mean() >= 0.95
+    for f in ("diffuse", "specular", "roughness"):
+        pa, pb, sd = getattr(a, f)[both], getattr(b, f)[both], getattr(a, f + "_std")[both]
+        # the two stopping rules agree to a small fraction of each parameter's standard error
+        z = np.abs(pa - pb) / sd
+        assert np.percentile(z, 99) <= 0.5 and np.median(z) <= 0.02, (f, np.percentile(z, 99))
+        assert z.max() <= 1.0, (f, z.max())
+
+
+def test_per_band_specular_recovers_coloured_sheen():
+    P, B = 512, 3
+    truth = syn.draw_truth(P, B, per_band=True, seed=8)
+    N = syn.tilted_normals(P, 0.1, seed=6)
+    y = syn.observations(truth, LIGHTS, VIEWS, N, noise=0.01, seed=9)
+    r = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, specular="per_band")
+    assert r.specular.shape == (P, B)
+    assert np.median(_rel(r.specular, truth.specular)) <= 0.03
+    assert np.median(_rel(r.roughness, truth.roughness)) <= 0.03
+    # the neutral model cannot fit a coloured highlight: its residual is larger
+    shared = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N)
+    assert np.median(shared.rms) > 1.5 * np.median(r.rms)
+
+
+def test_refractive_index_can_be_fitted(small):
+    _, y, N = small
+    P = len(y)
+    truth = syn.draw_truth(P, 3, refractive_index=1.8, seed=5)
+    y = syn.observations(truth, LIGHTS, VIEWS, N, noise=0.002, seed=7)
+    r = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, fit_refractive_index=True)
+    assert abs(np.median(r.refractive_index) - 1.8) <= 0.05
+    assert np.all(r.refractive_index_std > 0) and np.all(np.isfinite(r.refractive_index_std))
+    fixed = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N)  # wrong n = 1.55 fits worse
+    assert np.median(fixed.rms) > np.median(r.rms)
+
+
+def test_chunks_padding_single_compile_and_float64(small):
+    truth, y, N = small
+    whole = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, chunk_size=512)
+    before = fit.fit_chunk._cache_size()
+    parts = fit.fit_torrance_sparrow(y[:300], LIGHTS, VIEWS, N[:300], chunk_size=128)
+    parts2 = fit.fit_torrance_sparrow(y[:200], LIGHTS, VIEWS, N[:200], chunk_size=128)
+    assert fit.fit_chunk._cache_size() == before + 1  # 300 and 200 pixels: one (128-pixel) program
+    assert_same_fit(parts, whole, where=slice(0, 300))
+    assert_same_fit(parts2, whole, where=slice(0, 200))
+    with jax.enable_x64(True):
+        r64 = fit.fit_torrance_sparrow(y.astype(np.float64)[:128], LIGHTS, VIEWS, N[:128])
+    assert r64.diffuse.dtype == np.float64
+    np.testing.assert_allclose(r64.diffuse, whole.diffuse[:128], rtol=2e-3)
+    assert np.median(_rel(r64.roughness, whole.roughness[:128])) < 1e-3
+
+
+def test_memmap_streams_and_per_pixel_directions(small, tmp_path):
+    truth, y, N = small
+    mm = np.lib.format.open_memmap(tmp_path / "y.npy", "w+", np.float32, y.shape)
+    mm[:] = y
+    mm.flush()
+    ro = np.load(tmp_path / "y.npy", mmap_mode="r")
+    Lp = np.broadcast_to(LIGHTS, (len(y), J, 3))
+    Vp = np.broadcast_to(VIEWS, (len(y), J, 3))
+    a = fit.fit_torrance_sparrow(ro, Lp, Vp, N, chunk_size=128)
+    b = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, chunk_size=128)
+    assert_same_fit(a, b)
+
+
+SHARDED = r"""
+import numpy as np, jax
+from silkjax import fit, synthetic as syn
+assert len(jax.devices()) == 4
+L, V = syn.configurations(32)
+t = syn.draw_truth(1000, 2, seed=1)
+N = syn.tilted_normals(1000, 0.1, seed=2)
+y = syn.observations(t, L, V, N, seed=3)
+a = fit.fit_torrance_sparrow(y, L, V, N, chunk_size=256)
+b = fit.fit_torrance_sparrow(y, L, V, N, chunk_size=256, devices=jax.devices()[:1])
+assert_same_fit(a, b)
+assert (a.result == b.result).mean() >= 0.99
+print("ok")
+"""
+
+
+def test_sharded_over_four_host_devices_gives_single_device_answer():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    ).strip()
+    import inspect
+
+    code = inspect.getsource(_rel) + inspect.getsource(assert_same_fit) + SHARDED
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-3000:]
+
+
+def test_bad_input_raises_clear_errors(small):
+    _, y, N = small
+    with pytest.raises(ValueError, match=r"`lights` must have shape \(32, 3\)"):
+        fit.fit_torrance_sparrow(y, LIGHTS[:5], VIEWS, N)
+    with pytest.raises(ValueError, match=r"`intensities` must have shape \(P, J, B\)"):
+        fit.fit_torrance_sparrow(y[..., 0], LIGHTS, VIEWS, N)
+    with pytest.raises(ValueError, match=r"`normals`\[7\] has length 2"):
+        N2 = N.copy()
+        N2[7] *= 2
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N2)
+    with pytest.raises(ValueError, match="`distribution` must be one of"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, distribution="phong")
+    with pytest.raises(ValueError, match="`specular` must be"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, specular="coloured")
+    with pytest.raises(ValueError, match="`refractive_index` must be > 1"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, refractive_index=0.9)
