@@ -456,36 +456,36 @@ def _lm_batched(x0: Array, data: _Data, active: Array, dof: Array, opts: FitOpti
     less than ``ftol · σ²`` (σ² = cost/dof, the residual variance): the parameters then sit within
     a small fraction of their standard errors of the optimum.
 
-    All pixels iterate together until fewer than 1/32 of them are still running; those are then
-    gathered into a buffer of P/32 and finish there, so a few slow pixels do not hold up the
-    whole chunk. A pixel's iterates do not depend on which other pixels share its batch.
+    Slow pixels do not hold up the chunk: all pixels iterate together until at most a quarter
+    are still running; those are gathered into a buffer a quarter the size and go on there, and
+    so on (P, P/4, P/16, ...). A pixel's iterates do not depend on which pixels share its batch.
     """
     P = x0.shape[0]
     lam = jnp.full((P,), 1e-3, x0.dtype)
     steps = jnp.zeros((P,), jnp.int32)
-    cap = max(P // 32, 1)
-    x, lam, steps, stop, conv = _lm_loop(x0, lam, steps, ~active, data, dof, opts, cap)
-    conv = conv | ~active
-    if cap == P:
-        return x, steps, conv
-
-    def round_cond(state):
-        return ~jnp.all(state[3])
-
-    def round_body(state):
-        x, lam, steps, stop, conv = state
+    stop = ~active
+    conv = jnp.zeros_like(stop)
+    x = x0
+    sizes = [P]
+    while sizes[-1] // 4 >= 256:
+        sizes.append(sizes[-1] // 4)
+    for level, cap in enumerate(sizes):
+        until = sizes[level + 1] if level + 1 < len(sizes) else 0
+        if level == 0:
+            x, lam, steps, stop, c = _lm_loop(x, lam, steps, stop, data, dof, opts, until)
+            conv = c
+            continue
         (idx,) = jnp.nonzero(~stop, size=cap, fill_value=P)
         real = idx < P
         g = jnp.minimum(idx, P - 1)
         sub = jax.tree_util.tree_map(lambda a: a[g], data)
-        xs, ls, ss, st, cs = _lm_loop(x[g], lam[g], steps[g], stop[g] | ~real, sub, dof[g], opts, 0)
+        xs, ls, ss, st, cs = _lm_loop(
+            x[g], lam[g], steps[g], stop[g] | ~real, sub, dof[g], opts, until
+        )
         put = lambda a, v: a.at[idx].set(v, mode="drop")
-        return put(x, xs), put(lam, ls), put(steps, ss), put(stop, st | ~real), put(conv, cs)
-
-    x, lam, steps, stop, conv = jax.lax.while_loop(
-        round_cond, round_body, (x, lam, steps, stop, conv)
-    )
-    return x, steps, conv
+        x, lam, steps = put(x, xs), put(lam, ls), put(steps, ss)
+        stop, conv = put(stop, st | ~real), put(conv, cs | conv[g])
+    return x, steps, conv | ~active
 
 
 def _residual_one(x: Array, args) -> Array:

@@ -1,0 +1,322 @@
+"""Torrance–Sparrow fit throughput and accuracy: silkjax against what a user would otherwise use.
+
+Same synthetic data (J configurations, B = 1 band, 1 % noise, truths d ∈ [0.05, 0.9],
+β ∈ [0.01, 1], μ ∈ [0.05, 0.5], flat normals), same log-parameter residual, same relative step
+tolerance (1e-4), float32 (SciPy runs in float64, as it does), all 2 CPU cores:
+
+  (a) SciPy ``least_squares(method="lm")`` with an analytic Jacobian, in a per-pixel loop;
+  (b) jaxopt ``LevenbergMarquardt`` vmapped;
+  (c) plain vmapped optimistix ``LevenbergMarquardt``, without silkjax's start point;
+  (d) silkjax ``fit_torrance_sparrow`` (variable-projection start + pixel-batched LM).
+
+Baselines (a)-(c) start every pixel at d = 0.5, β = 0.3, μ = 0.2, as a user without a start
+strategy would. Reported: pixel fits per second after compile (best of `--repeat`), compile
+time apart, the fraction converged, and the median relative errors against the truth.
+Then a scaling table of silkjax over P and J, and with ``--memory N`` a streamed N×N-pixel,
+32-configuration, 6-band fit from a memmap on disk with its peak RSS.
+
+    ./dev bench fit [--pixels 100000] [--repeat 3] [--memory 4096]
+
+Writes benchmarks/results/fit.json.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from cli.xla import tune_xla  # noqa: E402
+
+tune_xla()
+
+import argparse  # noqa: E402
+import resource  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from _results import write_results  # noqa: E402
+
+X0 = np.log([0.5, 0.3, 0.2])  # baselines' start: d, β, μ
+
+
+def problem(P, J, B=1, seed=0):
+    from silkjax import synthetic as syn
+
+    L, V = syn.configurations(J)
+    truth = syn.draw_truth(P, B, seed=seed)
+    N = np.tile([0.0, 0.0, 1.0], (P, 1))
+    y = syn.observations(truth, L, V, N, noise=0.01, seed=seed + 1)
+    return L, V, N, y, truth
+
+
+def geometry_terms(L, V, N, y):
+    """The parameter-free per-observation terms every method gets precomputed: cos θi,
+    F·G/cos θr and φ² (Gaussian D), plus weights (0 at grazing)."""
+    import jax.numpy as jnp
+
+    from silkjax import fit
+
+    d, _ = fit.prepare(
+        jnp.asarray(y), L.astype(np.float32), V.astype(np.float32), N.astype(np.float32),
+        None, 1.55, np.inf, 0.05, "gaussian",
+    )  # fmt: skip
+    return [np.asarray(a) for a in (d.y[..., 0], d.w[..., 0], d.ci, d.t, d.s)]
+
+
+def accuracy(d, b, mu, truth, ok):
+    rel = lambda a, t: float(np.median(np.abs(a - t) / t))
+    return {
+        "converged": float(np.mean(ok)),
+        "median_rel_err_d": rel(d, truth.diffuse[:, 0]),
+        "median_rel_err_beta": rel(b, truth.specular),
+        "median_rel_err_mu": rel(mu, truth.roughness),
+    }
+
+
+def run_scipy(terms, truth, n):
+    from scipy.optimize import least_squares
+
+    y, w, ci, t, s = (a[:n].astype(np.float64) for a in terms)
+    out = np.empty((n, 3))
+    ok = np.empty(n, bool)
+    t0 = time.perf_counter()
+    for p in range(n):
+        sw = np.sqrt(w[p])
+
+        def res(x, p=p, sw=sw):
+            D = np.exp(-t[p] / np.exp(2 * x[2]))
+            return sw * (np.exp(x[0]) * ci[p] + np.exp(x[1]) * s[p] * D - y[p])
+
+        def jac(x, p=p, sw=sw):
+            m2 = np.exp(2 * x[2])
+            D = np.exp(-t[p] / m2)
+            q = s[p] * D
+            return np.stack(
+                [sw * np.exp(x[0]) * ci[p], sw * np.exp(x[1]) * q, sw * np.exp(x[1]) * q * 2 * t[p] / m2],
+                axis=1,
+            )  # fmt: skip
+
+        r = least_squares(res, X0, jac=jac, method="lm", xtol=1e-4, ftol=1e-8, gtol=1e-8)
+        out[p], ok[p] = r.x, r.success
+    dt = time.perf_counter() - t0
+    e = np.exp(out)
+    sub = type(truth)(truth.diffuse[:n], truth.specular[:n], truth.roughness[:n], truth.refractive_index[:n])  # fmt: skip
+    return n / dt, 0.0, accuracy(e[:, 0], e[:, 1], e[:, 2], sub, ok)
+
+
+def residual_fn():
+    import jax.numpy as jnp
+
+    def res(x, y, w, ci, t, s):
+        D = jnp.exp(-t / jnp.exp(2 * x[2]))
+        return jnp.sqrt(w) * (jnp.exp(x[0]) * ci + jnp.exp(x[1]) * s * D - y)
+
+    return res
+
+
+def timed(fn, args, repeat):
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return out, best, max(first - best, 0.0)
+
+
+def run_jaxopt(terms, truth, n, repeat):
+    import jax
+    import jax.numpy as jnp
+    import jaxopt
+
+    res = residual_fn()
+    lm = jaxopt.LevenbergMarquardt(
+        res, maxiter=50, stop_criterion="madsen-nielsen", xtol=1e-4, gtol=1e-8, tol=1e-8,
+        solver="cholesky", implicit_diff=False,
+    )  # fmt: skip
+
+    @jax.jit
+    def go(*a):
+        def one(*a):
+            r = lm.run(jnp.asarray(X0, jnp.float32), *a)
+            return r.params, r.state.iter_num < 50
+
+        return jax.vmap(one)(*a)
+
+    args = [jnp.asarray(a[:n]) for a in terms]
+    (x, ok), best, comp = timed(go, args, repeat)
+    e = np.exp(np.asarray(x))
+    sub = _sub(truth, n)
+    return n / best, comp, accuracy(e[:, 0], e[:, 1], e[:, 2], sub, np.asarray(ok))
+
+
+def _sub(truth, n):
+    return type(truth)(truth.diffuse[:n], truth.specular[:n], truth.roughness[:n], truth.refractive_index[:n])  # fmt: skip
+
+
+def run_optimistix(terms, truth, n, repeat):
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    res = residual_fn()
+    solver = optx.LevenbergMarquardt(rtol=1e-4, atol=1e-8)
+
+    @jax.jit
+    def go(*a):
+        def one(*a):
+            sol = optx.least_squares(
+                lambda x, a: res(x, *a), solver, jnp.asarray(X0, jnp.float32), a,
+                max_steps=50, throw=False,
+            )  # fmt: skip
+            return sol.value, sol.result == optx.RESULTS.successful
+
+        return jax.vmap(one)(*a)
+
+    args = [jnp.asarray(a[:n]) for a in terms]
+    (x, ok), best, comp = timed(go, args, repeat)
+    e = np.exp(np.asarray(x))
+    return n / best, comp, accuracy(e[:, 0], e[:, 1], e[:, 2], _sub(truth, n), np.asarray(ok))
+
+
+def run_silkjax(L, V, N, y, truth, repeat, **kw):
+    from silkjax import fit
+
+    chunk = kw.pop("chunk_size", 16384)
+    t0 = time.perf_counter()
+    fit.fit_torrance_sparrow(y[:chunk], L, V, N[:chunk], chunk_size=chunk, **kw)
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        r = fit.fit_torrance_sparrow(y, L, V, N, chunk_size=chunk, **kw)
+        best = min(best, time.perf_counter() - t0)
+    per_chunk = best * min(chunk, len(y)) / len(y)
+    return (
+        len(y) / best,
+        max(first - per_chunk, 0.0),
+        accuracy(r.diffuse[:, 0], r.specular, r.roughness, truth, r.converged),
+    )
+
+
+def memory_run(size, J=32, B=6):
+    """Stream a size×size×J×B fit from a memmap; returns (seconds, peak RSS GiB, fits/s)."""
+    from silkjax import fit
+    from silkjax import synthetic as syn
+
+    P = size * size
+    L, V = syn.configurations(J)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "y.npy")
+        mm = np.lib.format.open_memmap(path, "w+", np.float32, (P, J, B))
+        step = 1 << 18
+        truth_mu = np.empty(P, np.float32)
+        for lo in range(0, P, step):  # write the capture in slices: never all in memory
+            hi = min(lo + step, P)
+            t = syn.draw_truth(hi - lo, B, seed=lo)
+            truth_mu[lo:hi] = t.roughness
+            mm[lo:hi] = syn.observations(
+                t, L, V, np.tile([0.0, 0.0, 1.0], (hi - lo, 1)), seed=lo + 1
+            )
+        mm.flush()
+        del mm
+        y = np.load(path, mmap_mode="r")
+        normals = np.lib.format.open_memmap(os.path.join(tmp, "n.npy"), "w+", np.float32, (P, 3))
+        normals[:] = [0.0, 0.0, 1.0]
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        t0 = time.perf_counter()
+        done = [0]
+
+        def progress(d, total):
+            if d - done[0] >= total // 10 or d == total:
+                done[0] = d
+                print(f"  memory run: {d}/{total} pixels", flush=True)
+
+        r = fit.fit_torrance_sparrow(y, L, V, normals, progress=progress)
+        dt = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+        err = float(np.median(np.abs(r.roughness - truth_mu) / truth_mu))
+    return {"pixels": P, "seconds": dt, "fits_per_s": P / dt, "peak_rss_gib": rss,
+            "rss_before_fit_gib": rss0, "median_rel_err_mu": err}  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pixels", type=int, default=100_000)
+    ap.add_argument("--scipy-pixels", type=int, default=2000)
+    ap.add_argument("--baseline-pixels", type=int, default=20_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--memory", type=int, default=0, help="also run an N×N streamed fit")
+    ap.add_argument("--no-scaling", action="store_true")
+    args = ap.parse_args()
+
+    import jax
+
+    J = 32
+    L, V, N, y, truth = problem(args.pixels, J)
+    terms = geometry_terms(L, V, N, y)
+    rows = {}
+    rows["(a) scipy least_squares lm loop"] = run_scipy(terms, truth, args.scipy_pixels)
+    nb = min(args.baseline_pixels, args.pixels)
+    rows["(b) jaxopt LM vmapped"] = run_jaxopt(terms, truth, nb, args.repeat)
+    rows["(c) optimistix LM vmapped"] = run_optimistix(terms, truth, nb, args.repeat)
+    rows["(d) silkjax fit_torrance_sparrow"] = run_silkjax(L, V, N, y, truth, args.repeat)
+
+    print(f"\nJ = {J}, B = 1, float32, {os.cpu_count()} CPUs, {jax.devices()[0]}")
+    print(f"{'method':36s} {'fits/s':>10s} {'compile s':>9s} {'conv':>6s} {'d err':>7s} {'β err':>7s} {'μ err':>7s}")  # fmt: skip
+    for name, (rate, comp, acc) in rows.items():
+        print(
+            f"{name:36s} {rate:10.0f} {comp:9.2f} {acc['converged']:6.3f} "
+            f"{acc['median_rel_err_d']:7.4f} {acc['median_rel_err_beta']:7.4f} {acc['median_rel_err_mu']:7.4f}"
+        )
+    ours = rows["(d) silkjax fit_torrance_sparrow"][0]
+    best_jax = max(rows["(b) jaxopt LM vmapped"][0], rows["(c) optimistix LM vmapped"][0])
+    ratios = {
+        "vs_scipy": ours / rows["(a) scipy least_squares lm loop"][0],
+        "vs_best_other_jax": ours / best_jax,
+    }
+    print(f"silkjax / scipy loop: {ratios['vs_scipy']:.0f}x;  silkjax / best other JAX: {ratios['vs_best_other_jax']:.1f}x")  # fmt: skip
+
+    scaling = []
+    if not args.no_scaling:
+        print(f"\nsilkjax scaling (B = 1, float32)\n{'P':>8s} {'J':>4s} {'fits/s':>10s} {'conv':>6s} {'μ err':>7s}")  # fmt: skip
+        for P, Jn in [(10_000, 32), (100_000, 32), (1_000_000, 32), (100_000, 16), (100_000, 64)]:
+            L2, V2, N2, y2, t2 = problem(P, Jn, seed=10)
+            rate, comp, acc = run_silkjax(L2, V2, N2, y2, t2, 1 if P >= 10**6 else args.repeat)
+            scaling.append({"P": P, "J": Jn, "fits_per_s": rate, "compile_s": comp, **acc})
+            print(f"{P:8d} {Jn:4d} {rate:10.0f} {acc['converged']:6.3f} {acc['median_rel_err_mu']:7.4f}")  # fmt: skip
+        L6, V6, N6, y6, t6 = problem(100_000, 32, B=6, seed=20)
+        rate, comp, acc = run_silkjax(L6, V6, N6, y6, t6, args.repeat)
+        print(f"B = 6 (shared β): {rate:.0f} fits/s")
+        scaling.append({"P": 100_000, "J": 32, "B": 6, "fits_per_s": rate})
+
+    memory = None
+    if args.memory:
+        print(f"\nstreamed {args.memory}x{args.memory} x 32 x 6 fit from a memmap ...")
+        memory = memory_run(args.memory)
+        print(f"  {memory['seconds']:.0f} s, {memory['fits_per_s']:.0f} fits/s, peak RSS {memory['peak_rss_gib']:.2f} GiB")  # fmt: skip
+
+    path = write_results(
+        "fit",
+        {
+            "J": J,
+            "B": 1,
+            "dtype": "float32",
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "methods": {k: {"fits_per_s": r, "compile_s": c, **a} for k, (r, c, a) in rows.items()},
+            "ratios": ratios,
+            "scaling": scaling,
+            "memory": memory,
+        },
+    )
+    print(f"\nwrote {path}")
+
+
+if __name__ == "__main__":
+    main()
