@@ -13,9 +13,11 @@ Baselines (a)-(c) start every pixel at d = 0.5, β = 0.3, μ = 0.2, as a user wi
 strategy would. Reported: pixel fits per second after compile (best of `--repeat`), compile
 time apart, the fraction converged, and the median relative errors against the truth.
 Then a scaling table of silkjax over P and J, and with ``--memory N`` a streamed N×N-pixel,
-32-configuration, 6-band fit from a memmap on disk with its peak RSS.
+32-configuration, 6-band fit read from disk chunk by chunk (``silkjax.io.arrays.NpyRows``) in a
+process of its own, with that process's peak RSS (``--memory-only`` runs just this part and
+writes fit_memory.json).
 
-    ./dev bench fit [--pixels 100000] [--repeat 3] [--memory 4096]
+    ./dev bench fit [--pixels 100000] [--repeat 3] [--memory 4096] [--memory-only]
 
 Writes benchmarks/results/fit.json.
 """
@@ -205,45 +207,68 @@ def run_silkjax(L, V, N, y, truth, repeat, **kw):
     )
 
 
-def memory_run(size, J=32, B=6):
-    """Stream a size×size×J×B fit from a memmap; returns (seconds, peak RSS GiB, fits/s)."""
-    from silkjax import fit
+def memory_generate(path, size, J=32, B=6):
+    """Write a size×size×J×B capture (and its true μ) to ``path``, slice by slice."""
     from silkjax import synthetic as syn
 
     P = size * size
     L, V = syn.configurations(J)
+    mm = np.lib.format.open_memmap(path + "/y.npy", "w+", np.float32, (P, J, B))
+    mu = np.lib.format.open_memmap(path + "/mu.npy", "w+", np.float32, (P,))
+    step = 1 << 18
+    for lo in range(0, P, step):
+        hi = min(lo + step, P)
+        t = syn.draw_truth(hi - lo, B, seed=lo)
+        mu[lo:hi] = t.roughness
+        flat = np.tile([0.0, 0.0, 1.0], (hi - lo, 1))
+        mm[lo:hi] = syn.observations(t, L, V, flat, seed=lo + 1)
+    mm.flush()
+    mu.flush()
+    np.save(path + "/n.npy", np.tile(np.float32([0.0, 0.0, 1.0]), (P, 1)))
+
+
+def memory_fit(path, J=32):
+    """Fit the capture at ``path`` reading it chunk by chunk (NpyRows); print one JSON line."""
+    import json
+
+    from silkjax import fit
+    from silkjax import synthetic as syn
+    from silkjax.io.arrays import NpyRows
+
+    L, V = syn.configurations(J)
+    y, normals = NpyRows(path + "/y.npy"), NpyRows(path + "/n.npy")
+    P = y.shape[0]
+    done = [0]
+
+    def progress(d, total):
+        if d - done[0] >= total // 10 or d == total:
+            done[0] = d
+            print(f"  memory run: {d}/{total} pixels", file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    r = fit.fit_torrance_sparrow(y, L, V, normals, progress=progress)
+    dt = time.perf_counter() - t0
+    mu = np.load(path + "/mu.npy", mmap_mode="r")
+    err = float(np.median(np.abs(r.roughness - mu) / mu))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    out = {"pixels": P, "seconds": dt, "fits_per_s": P / dt, "peak_rss_gib": rss,
+           "converged": float(r.converged.mean()), "median_rel_err_mu": err}  # fmt: skip
+    print(json.dumps(out))
+
+
+def memory_run(size):
+    """Generate in one child process, fit in another; the fit's peak RSS is its own."""
+    import json
+    import subprocess
+
+    me = os.path.abspath(__file__)
     with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "y.npy")
-        mm = np.lib.format.open_memmap(path, "w+", np.float32, (P, J, B))
-        step = 1 << 18
-        truth_mu = np.empty(P, np.float32)
-        for lo in range(0, P, step):  # write the capture in slices: never all in memory
-            hi = min(lo + step, P)
-            t = syn.draw_truth(hi - lo, B, seed=lo)
-            truth_mu[lo:hi] = t.roughness
-            mm[lo:hi] = syn.observations(
-                t, L, V, np.tile([0.0, 0.0, 1.0], (hi - lo, 1)), seed=lo + 1
-            )
-        mm.flush()
-        del mm
-        y = np.load(path, mmap_mode="r")
-        normals = np.lib.format.open_memmap(os.path.join(tmp, "n.npy"), "w+", np.float32, (P, 3))
-        normals[:] = [0.0, 0.0, 1.0]
-        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-        t0 = time.perf_counter()
-        done = [0]
-
-        def progress(d, total):
-            if d - done[0] >= total // 10 or d == total:
-                done[0] = d
-                print(f"  memory run: {d}/{total} pixels", flush=True)
-
-        r = fit.fit_torrance_sparrow(y, L, V, normals, progress=progress)
-        dt = time.perf_counter() - t0
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-        err = float(np.median(np.abs(r.roughness - truth_mu) / truth_mu))
-    return {"pixels": P, "seconds": dt, "fits_per_s": P / dt, "peak_rss_gib": rss,
-            "rss_before_fit_gib": rss0, "median_rel_err_mu": err}  # fmt: skip
+        subprocess.run([sys.executable, me, "--_generate", tmp, "--memory", str(size)], check=True)
+        out = subprocess.run(
+            [sys.executable, me, "--_fit", tmp], check=True, capture_output=True, text=True
+        )
+        sys.stderr.write(out.stderr[-2000:])
+        return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -254,7 +279,19 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--memory", type=int, default=0, help="also run an N×N streamed fit")
     ap.add_argument("--no-scaling", action="store_true")
+    ap.add_argument("--memory-only", action="store_true")
+    ap.add_argument("--_generate", help=argparse.SUPPRESS)
+    ap.add_argument("--_fit", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args._generate:
+        return memory_generate(args._generate, args.memory)
+    if args._fit:
+        return memory_fit(args._fit)
+    if args.memory_only:
+        m = memory_run(args.memory or 4096)
+        print(f"  {m['seconds']:.0f} s, {m['fits_per_s']:.0f} fits/s, peak RSS {m['peak_rss_gib']:.2f} GiB")  # fmt: skip
+        write_results("fit_memory", m)
+        return
 
     import jax
 

@@ -50,6 +50,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from silkjax._linalg import adjugate_sym3
 from silkjax.geometry import geometry as _geometry
 from silkjax.reflectance import (
     DISTRIBUTIONS,
@@ -177,15 +178,8 @@ def _inv_sym(M: list[list[Array]]) -> tuple[list[list[Array]], Array]:
         ok = det > 1e-12 * jnp.maximum(a * d, tiny)
         s = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
         return [[d * s, -b * s], [-b * s, a * s]], ok
-    a, b, c = M[0][0], M[0][1], M[0][2]
-    d, e, f = M[1][1], M[1][2], M[2][2]
-    A = d * f - e * e
-    Bc = c * e - b * f
-    C = b * e - c * d
-    E = a * f - c * c
-    F = b * c - a * e
-    I = a * d - b * b
-    det = a * A + b * Bc + c * C
+    a, d, f = M[0][0], M[1][1], M[2][2]
+    (A, Bc, C, E, F, I), det = adjugate_sym3(a, M[0][1], M[0][2], d, M[1][2], f)
     ok = det > 1e-12 * jnp.maximum(a * d * f, tiny)
     s = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
     return [[A * s, Bc * s, C * s], [Bc * s, E * s, F * s], [C * s, F * s, I * s]], ok
@@ -478,11 +472,11 @@ def _lm_batched(x0: Array, data: _Data, active: Array, dof: Array, opts: FitOpti
         (idx,) = jnp.nonzero(~stop, size=cap, fill_value=P)
         real = idx < P
         g = jnp.minimum(idx, P - 1)
-        sub = jax.tree_util.tree_map(lambda a: a[g], data)
+        sub = jax.tree_util.tree_map(lambda a, g=g: a[g], data)
         xs, ls, ss, st, cs = _lm_loop(
             x[g], lam[g], steps[g], stop[g] | ~real, sub, dof[g], opts, until
         )
-        put = lambda a, v: a.at[idx].set(v, mode="drop")
+        put = lambda a, v, idx=idx: a.at[idx].set(v, mode="drop")
         x, lam, steps = put(x, xs), put(lam, ls), put(steps, ss)
         stop, conv = put(stop, st | ~real), put(conv, cs | conv[g])
     return x, steps, conv | ~active

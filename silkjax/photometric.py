@@ -17,6 +17,8 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from silkjax._linalg import adjugate_sym3
+
 __all__ = [
     "PSResult",
     "normals",
@@ -47,15 +49,9 @@ class PSResult(eqx.Module):
 def _solve3(G: Array, r: Array) -> tuple[Array, Array]:
     """Closed-form solve of batched symmetric 3×3 systems ``G x = r`` (``G (..., 3, 3)``,
     ``r (..., 3)``) by the adjugate; returns ``(x, det)``."""
-    a, b, c = G[..., 0, 0], G[..., 0, 1], G[..., 0, 2]
-    d, e, f = G[..., 1, 1], G[..., 1, 2], G[..., 2, 2]
-    A = d * f - e * e
-    Bc = c * e - b * f
-    C = b * e - c * d
-    E = a * f - c * c
-    F = b * c - a * e
-    I = a * d - b * b
-    det = a * A + b * Bc + c * C
+    (A, Bc, C, E, F, I), det = adjugate_sym3(
+        G[..., 0, 0], G[..., 0, 1], G[..., 0, 2], G[..., 1, 1], G[..., 1, 2], G[..., 2, 2]
+    )
     safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
     x0 = (A * r[..., 0] + Bc * r[..., 1] + C * r[..., 2]) / safe
     x1 = (Bc * r[..., 0] + E * r[..., 1] + F * r[..., 2]) / safe

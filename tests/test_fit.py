@@ -11,6 +11,8 @@ import pytest
 
 from silkjax import fit
 from silkjax import synthetic as syn
+from silkjax.io import DataError
+from silkjax.io.arrays import NpyRows
 
 J = 32
 LIGHTS, VIEWS = syn.configurations(J)
@@ -180,6 +182,13 @@ def test_memmap_streams_and_per_pixel_directions(small, tmp_path):
     a = fit.fit_torrance_sparrow(ro, Lp, Vp, N, chunk_size=128)
     b = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, chunk_size=128)
     assert_same_fit(a, b)
+    rows = NpyRows(tmp_path / "y.npy")  # reads chunks with pread: RSS stays one chunk
+    assert rows.shape == y.shape and np.array_equal(rows[500:600], y[500:])
+    c = fit.fit_torrance_sparrow(rows, LIGHTS, VIEWS, N, chunk_size=128)
+    np.testing.assert_array_equal(c.roughness, b.roughness)
+    (tmp_path / "bad.npy").write_bytes(b"not an array")
+    with pytest.raises(DataError, match="bad.npy.*not a readable .npy file"):
+        NpyRows(tmp_path / "bad.npy")
 
 
 SHARDED = r"""
