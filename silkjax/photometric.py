@@ -27,6 +27,7 @@ __all__ = [
     "relative_intensities",
     "height_from_normals",
     "angular_error",
+    "specular_free",
 ]
 
 
@@ -323,3 +324,35 @@ def height_from_normals(normal_map: ArrayLike, mask: ArrayLike | None = None) ->
         mk = jnp.asarray(mask, bool)
         z = jnp.where(mk, z - jnp.sum(jnp.where(mk, z, 0)) / jnp.maximum(jnp.sum(mk), 1), 0.0)
     return z
+
+
+def specular_free(observations: ArrayLike, source: ArrayLike | None = None) -> tuple[Array, Array]:
+    """Specular-free shading of colour observations by the SUV colour-space projection.
+
+    Under the dichromatic model an observation is ``y = a·c + s·e``: diffuse shading ``a`` times
+    the surface colour ``c`` plus a specular part ``s`` of the illuminant's colour ``e``. The
+    component of ``y`` orthogonal to ``e`` holds no specular reflection, and its length
+    ``‖y − (y·ê)ê‖ = a·‖c⊥‖`` is Lambertian shading with albedo ``‖c⊥‖``: photometric stereo on
+    it gives normals unbiased by highlights (silk's highlights otherwise tilt them by tens of
+    degrees). It needs a coloured surface: the returned `chroma` says how well it is
+    conditioned (0 for a grey pixel, where it carries no signal).
+
+    **Arguments:** `observations` ``(..., K, C)`` per light (``C ≥ 2`` bands, linear; after
+    white normalisation the illuminant's colour is ``(1, …, 1)``); `source` the illuminant colour
+    ``(C,)`` in the same bands (default all ones).
+
+    **Returns:** ``(shading (..., K), chroma (...))`` with chroma the ratio of the summed
+    orthogonal to the summed total observation lengths.
+
+    *Reference:* S. P. Mallick, T. Zickler, D. J. Kriegman, P. N. Belhumeur, "Beyond Lambert:
+    reconstructing specular surfaces using color", CVPR 2005.
+    """
+    y = jnp.asarray(observations)
+    C = y.shape[-1]
+    e = jnp.ones(C, y.dtype) if source is None else jnp.asarray(source, y.dtype)
+    e = e / jnp.linalg.norm(e)
+    perp = y - (y @ e)[..., None] * e
+    shading = jnp.linalg.norm(perp, axis=-1)
+    total = jnp.sum(jnp.linalg.norm(y, axis=-1), axis=-1)
+    chroma = jnp.sum(shading, axis=-1) / jnp.where(total > 0, total, 1.0)
+    return shading, chroma

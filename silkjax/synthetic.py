@@ -145,3 +145,295 @@ def observations(
     if saturation is not None:
         y = np.minimum(y, saturation)
     return y.astype(dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# The woven silk sample and its capture through the two-shot camera (DESIGN.md §7).
+
+WEAVES = ("satin", "twill")
+"""Weaves of :func:`woven_sample`: a 5-end warp-faced satin (move 2) and a 3/1 twill."""
+
+DEFAULT_DYES = ("TCS4 (CIE 2017)", "TCS24 (CIE 2017)")
+"""Warp and weft dyes: two measured reflectances of the CIE 2017 colour evaluation samples (a
+crimson and a gold, a classic silk damask pair). They are not ColorChecker patches, so the chart
+calibration never saw them."""
+
+
+class WovenSample(eqx.Module):
+    """Ground truth of a woven silk sample, image-shaped ``(H, W)`` (rows down, columns right;
+    normals with x right, y up, z out of the sample).
+
+    - `thread` ``(H, W)`` int8: 0 where a warp thread (running down the image) is on top, 1 for
+      the weft (running across).
+    - `alpha` ``(H, W)``: diffuse weight; the diffuse spectral reflectance is
+      ``alpha · dyes[thread]``.
+    - `specular` β, `roughness` μ (Gaussian, radians) ``(H, W)``; `refractive_index` ``(H, W)``.
+    - `normals` ``(H, W, 3)`` unit vectors.
+    - `dyes` ``(2, 61)`` warp and weft reflectance spectra; `dye_names` their names (static).
+    """
+
+    thread: np.ndarray
+    alpha: np.ndarray
+    specular: np.ndarray
+    roughness: np.ndarray
+    refractive_index: np.ndarray
+    normals: np.ndarray
+    dyes: np.ndarray
+    dye_names: tuple[str, ...] = eqx.field(static=True, default=("warp", "weft"))
+
+    def diffuse_spectra(self, rows: slice = slice(None)) -> np.ndarray:
+        """Diffuse spectral reflectance ``alpha · dyes[thread]``, ``(h, W, 61)`` for `rows`."""
+        return self.alpha[rows, :, None] * np.asarray(self.dyes)[self.thread[rows]]
+
+    def diffuse_bands(self, system: np.ndarray) -> np.ndarray:
+        """White-normalised band diffuse values ``d_b = α c_b(dye)`` ``(H, W, B)`` for a camera
+        `system` matrix ``(B, 61)`` (:func:`silkjax.camera.system_matrix`)."""
+        a = np.asarray(system, np.float64)
+        dye_bands = np.asarray(self.dyes, np.float64) @ (a / a.sum(axis=1, keepdims=True)).T
+        return self.alpha[..., None] * dye_bands[self.thread]
+
+
+def _smooth_field(rng: np.random.Generator, H: int, W: int, cells: int) -> np.ndarray:
+    """A smooth random field in [-1, 1] (bilinear upsampling of a coarse uniform grid)."""
+    gy, gx = cells + 2, max(2, int(round(cells * W / H))) + 2
+    g = rng.uniform(-1, 1, (gy, gx))
+    y = np.linspace(0.5, gy - 1.5, H)
+    x = np.linspace(0.5, gx - 1.5, W)
+    y0, x0 = np.floor(y).astype(int), np.floor(x).astype(int)
+    fy, fx = (y - y0)[:, None], (x - x0)[None, :]
+    return (
+        g[y0][:, x0] * (1 - fy) * (1 - fx)
+        + g[y0][:, x0 + 1] * (1 - fy) * fx
+        + g[y0 + 1][:, x0] * fy * (1 - fx)
+        + g[y0 + 1][:, x0 + 1] * fy * fx
+    )
+
+
+def weave_pattern(weave: str, warp_index: np.ndarray, weft_index: np.ndarray) -> np.ndarray:
+    """True where the warp thread is on top at (warp i, weft j) crossings of `weave`."""
+    if weave == "satin":  # 5-end satin, move 2: the weft shows once per repeat
+        return (warp_index - 2 * weft_index) % 5 != 0
+    if weave == "twill":  # 3/1 twill: warp over three, under one, stepping by one per pick
+        return (warp_index - weft_index) % 4 != 0
+    raise ValueError(f"weave_pattern: `weave` must be one of {WEAVES}, got {weave!r}")
+
+
+def woven_sample(
+    height: int,
+    width: int,
+    *,
+    weave: str = "satin",
+    pitch: float = 8.0,
+    dyes: np.ndarray | None = None,
+    dye_names: tuple[str, str] = DEFAULT_DYES,
+    warp: tuple[float, float] = (12.0, 0.2),
+    weft: tuple[float, float] = (6.0, 0.32),
+    refractive_index: float = 1.55,
+    max_tilt: float = 0.55,
+    bend: float = 0.35,
+    seed: int = 0,
+) -> WovenSample:
+    """A woven silk sample with thread-shaped normals and spatially varying α, β, μ.
+
+    Warp threads run down the image, weft threads across, `pitch` pixels apart; `weave` sets
+    which is on top at each crossing (:func:`weave_pattern`). On top, a thread's normal tilts
+    across it by up to `max_tilt` radians (a round thread) and along it by up to `bend` radians
+    where it dives under the crossing thread at the end of a float. The diffuse weight α is
+    lower at the threads' flanks (0.7 at the edge, 1 on the crown) and varies ±5 % from thread to
+    thread. β and μ are the `warp` and `weft` ``(β, μ)`` pairs (the warp a glossy filament
+    silk, the weft a softer spun one), modulated ±20 % (β) and ±15 % (μ) by smooth random fields.
+
+    **Arguments:** `height`, `width` in pixels; `dyes` ``(2, 61)`` reflectances of warp and weft
+    (default: :data:`DEFAULT_DYES` from colour-science); `seed` fixes everything random.
+
+    **Returns:** :class:`WovenSample`.
+    """
+    from silkjax import datasets
+
+    if height < 8 or width < 8:
+        raise ValueError(f"woven_sample: need at least 8x8 pixels, got {height}x{width}")
+    if pitch < 3:
+        raise ValueError(f"woven_sample: `pitch` must be >= 3 pixels, got {pitch}")
+    if dyes is None:
+        names, spectra = datasets.cie2017_samples()
+        try:
+            dyes = np.stack([spectra[names.index(n)] for n in dye_names])
+        except ValueError:
+            raise ValueError(
+                f"woven_sample: dyes {dye_names} not among the CIE 2017 samples"
+            ) from None
+    dyes = np.asarray(dyes, np.float64)
+    if dyes.shape != (2, 61):
+        raise ValueError(f"woven_sample: `dyes` must have shape (2, 61), got {dyes.shape}")
+    rng = np.random.default_rng(seed)
+    yc = (np.arange(height) + 0.5) / pitch
+    xc = (np.arange(width) + 0.5) / pitch
+    wi = np.floor(xc).astype(int)[None, :]  # warp thread index (columns)
+    pj = np.floor(yc).astype(int)[:, None]  # weft thread index (rows)
+    u = (2 * (xc - np.floor(xc)) - 1)[None, :] * np.ones((height, 1))  # across the warp
+    v = (2 * (yc - np.floor(yc)) - 1)[:, None] * np.ones((1, width))  # across the weft
+    up = weave_pattern(weave, wi, pj)
+    thread = np.where(up, 0, 1).astype(np.int8)
+    # along-thread neighbours: is the same thread on top in the previous/next cell?
+    warp_prev = weave_pattern(weave, wi, pj - 1)
+    warp_next = weave_pattern(weave, wi, pj + 1)
+    weft_prev = ~weave_pattern(weave, wi - 1, pj)
+    weft_next = ~weave_pattern(weave, wi + 1, pj)
+    ramp = lambda s: np.clip((s - 0.3) / 0.7, 0.0, 1.0) ** 1.5
+    # warp on top: across = x (u), along = image down = −y (v grows downwards)
+    across = np.where(up, u, v)
+    along = np.where(up, v, u)
+    nxt = np.where(up, warp_next, weft_next)
+    prv = np.where(up, warp_prev, weft_prev)
+    t_along = bend * (np.where(nxt, 0.0, ramp(along)) - np.where(prv, 0.0, ramp(-along)))
+    t_across = max_tilt * across
+    # tilt vector in image axes (x right, rows down), then to normal axes (y up)
+    tx = np.where(up, t_across, t_along)
+    trow = np.where(up, t_along, t_across)
+    gx, gy = np.tan(tx), -np.tan(trow)
+    n = np.stack([gx, gy, np.ones_like(gx)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    per_thread = rng.uniform(-0.05, 0.05, (2, max(wi.max(), pj.max()) + 2))
+    alpha = (0.7 + 0.3 * (1 - across**2)) * (1 + np.where(up, per_thread[0][wi], per_thread[1][pj]))
+    fb = _smooth_field(rng, height, width, 4)
+    fm = _smooth_field(rng, height, width, 4)
+    beta = np.where(up, warp[0], weft[0]) * (1 + 0.2 * fb)
+    mu = np.where(up, warp[1], weft[1]) * (1 + 0.15 * fm)
+    return WovenSample(
+        thread=thread,
+        alpha=alpha.astype(np.float64),
+        specular=beta,
+        roughness=mu,
+        refractive_index=np.full((height, width), float(refractive_index)),
+        normals=n,
+        dyes=dyes,
+        dye_names=tuple(dye_names),
+    )
+
+
+def render_bands(
+    sample: WovenSample,
+    diffuse_bands: np.ndarray,
+    light: np.ndarray,
+    view: np.ndarray,
+    *,
+    distribution: str = "gaussian",
+) -> np.ndarray:
+    """White-normalised band values ``(H, W, B)`` of the sample lit from `light` and seen from
+    `view` (unit vectors ``(3,)``, distant light and camera), with `diffuse_bands` ``(H, W, B)``
+    from :meth:`WovenSample.diffuse_bands`. The highlight is neutral (same β in every band)."""
+    g = geometry(jnp.asarray(sample.normals), jnp.asarray(light), jnp.asarray(view))
+    rho = band_reflectance(
+        g,
+        jnp.asarray(diffuse_bands),
+        jnp.asarray(sample.specular)[..., None],
+        jnp.asarray(sample.roughness),
+        jnp.asarray(sample.refractive_index),
+        distribution=distribution,
+    )
+    return np.asarray(rho, np.float64)
+
+
+def mirror_ball(
+    height: int,
+    width: int,
+    light: np.ndarray,
+    *,
+    radius: float | None = None,
+    source_radius: float = 0.03,
+    peak: float = 4.0,
+    floor: float = 0.03,
+) -> tuple[np.ndarray, np.ndarray]:
+    """An image of a mirrored ball under a small distant light, seen from ``+z`` (orthographic).
+
+    The ball (radius `radius` px, default 0.4·min(H, W), centred) reflects the light where its
+    normal bisects `light` and the view: the highlight is a Gaussian spot of angular radius
+    `source_radius` (radians) and height `peak` (saturates the sensor, as real ones do) on a dim
+    `floor` reflection of the room.
+
+    **Returns:** ``(image (H, W), mask (H, W) bool)``.
+    """
+    r = radius or 0.4 * min(height, width)
+    cy, cx = (height - 1) / 2, (width - 1) / 2
+    ys, xs = np.mgrid[0:height, 0:width]
+    nx, ny = (xs - cx) / r, -(ys - cy) / r
+    s = nx * nx + ny * ny
+    mask = s <= 1.0
+    nz = np.sqrt(np.clip(1 - s, 0, 1))
+    # reflection of the view v = +z about n: R = 2 nz n − v
+    R = np.stack([2 * nz * nx, 2 * nz * ny, 2 * nz * nz - 1], axis=-1)
+    cosang = np.clip(R @ np.asarray(light, float), -1, 1)
+    ang = np.arccos(cosang)
+    img = np.where(mask, floor + peak * np.exp(-((ang / source_radius) ** 2)), 0.01)
+    return img, mask
+
+
+def chart_image(
+    height: int,
+    width: int,
+    patch_bands: np.ndarray,
+    rows: int,
+    cols: int,
+    *,
+    background: float = 0.05,
+    gap: float = 0.15,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A matte colour chart: `patch_bands` ``(rows·cols, B)`` (white-normalised, row-major)
+    drawn as square-ish patches on a grey `background`, filling the central 80 % × 70 % of the
+    frame, with gaps of `gap` of a cell between patches.
+
+    **Returns:** ``(image (H, W, B), corners (4, 2))`` with the grid's outer corners ``(x, y)``
+    top-left, top-right, bottom-right, bottom-left (the convention of
+    :func:`silkjax.chart.extract_patches`).
+    """
+    pb = np.asarray(patch_bands, np.float64)
+    B = pb.shape[1]
+    x0, x1 = 0.1 * width, 0.9 * width
+    y0, y1 = 0.15 * height, 0.85 * height
+    ys, xs = np.mgrid[0:height, 0:width]
+    cu = (xs + 0.5 - x0) / (x1 - x0) * cols
+    cv = (ys + 0.5 - y0) / (y1 - y0) * rows
+    col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
+    inside = (
+        (col >= 0)
+        & (col < cols)
+        & (row >= 0)
+        & (row < rows)
+        & (np.abs(cu - col - 0.5) <= 0.5 - gap / 2)
+        & (np.abs(cv - row - 0.5) <= 0.5 - gap / 2)
+    )
+    img = np.full((height, width, B), background)
+    k = np.clip(row, 0, rows - 1) * cols + np.clip(col, 0, cols - 1)
+    img[inside] = pb[k[inside]]
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]) - 0.5
+    return img, corners
+
+
+def highlight_observed(
+    normals: np.ndarray,
+    roughness: np.ndarray,
+    lights: np.ndarray,
+    views: np.ndarray,
+    *,
+    usable: np.ndarray | None = None,
+    grazing: float = 0.05,
+    level: float = 0.5,
+) -> np.ndarray:
+    """Pixels whose specular peak was sampled: some usable configuration sees the Gaussian
+    facet distribution at ``D ≥ level`` (``φ ≤ μ √(ln 1/level)``) with light and view above
+    `grazing`. The criterion behind "β and μ recovered on pixels whose highlights were observed".
+
+    **Arguments:** `normals` ``(P, 3)``; `roughness` ``(P,)``; `lights`, `views` ``(J, 3)``;
+    `usable` optional ``(P, J)`` bool (e.g. not saturated).
+
+    **Returns:** ``(P,)`` bool.
+    """
+    g = geometry(
+        jnp.asarray(normals)[:, None, :], jnp.asarray(lights)[None], jnp.asarray(views)[None]
+    )
+    phi = np.asarray(g.phi)
+    ok = np.array(g.lit(grazing))
+    if usable is not None:
+        ok &= np.asarray(usable, bool)
+    lim = np.asarray(roughness)[:, None] * np.sqrt(np.log(1.0 / level))
+    return np.any(ok & (phi <= lim), axis=1)

@@ -15,7 +15,7 @@ import numpy as np
 
 from silkjax.io.errors import DataError, refuse_overwrite
 
-__all__ = ["ImageInfo", "image_info", "read_image", "write_image", "write_exr"]
+__all__ = ["ImageInfo", "RowWriter", "image_info", "read_image", "write_image", "write_exr"]
 
 
 class ImageInfo:
@@ -187,3 +187,83 @@ def write_image(
     if bits not in (8, 16):
         raise ValueError(f"write_image: `bits` must be 8 or 16, got {bits}")
     _write(os.fspath(path), pixels, None, metadata, "uint8" if bits == 8 else "uint16", force)
+
+
+class RowWriter:
+    """Write a float EXR band of rows at a time, so maps larger than memory can be written.
+
+    The file appears atomically at :meth:`close` (a temporary file is renamed); rows must be
+    written top to bottom and cover the image exactly. Use as a context manager; on an exception
+    the temporary file is removed and nothing is left at `path`.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        width: int,
+        height: int,
+        channel_names: tuple[str, ...] | list[str],
+        *,
+        metadata: dict | None = None,
+        half: bool = False,
+        force: bool = False,
+    ):
+        import OpenImageIO as oiio
+
+        self.path = os.fspath(path)
+        refuse_overwrite(self.path, force)
+        self.width, self.height, self.channels = width, height, len(channel_names)
+        spec = oiio.ImageSpec(width, height, self.channels, oiio.HALF if half else oiio.FLOAT)
+        spec.channelnames = tuple(channel_names)
+        for k, v in (metadata or {}).items():
+            spec.attribute(k, str(v))
+        root, ext = os.path.splitext(self.path)
+        self._tmp = f"{root}.tmp{os.getpid()}{ext}"
+        self._out = oiio.ImageOutput.create(self._tmp)
+        if self._out is None or not self._out.open(self._tmp, spec):
+            raise OSError(f"{self.path}: cannot write image: {oiio.geterror()}")
+        self._next = 0
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        """Append rows ``(h, W)`` or ``(h, W, C)`` below those already written."""
+        a = np.asarray(rows, np.float32)
+        if a.ndim == 2:
+            a = a[:, :, None]
+        if a.shape[1:] != (self.width, self.channels) or self._next + a.shape[0] > self.height:
+            raise ValueError(
+                f"RowWriter({self.path}): rows of shape {a.shape} do not fit a "
+                f"{self.width}x{self.height}x{self.channels} image at row {self._next}"
+            )
+        y1 = self._next + a.shape[0]
+        if not self._out.write_scanlines(self._next, y1, 0, np.ascontiguousarray(a)):
+            raise OSError(f"{self.path}: cannot write rows: {self._out.geterror()}")
+        self._next = y1
+
+    def close(self) -> None:
+        """Finish the file and move it into place (all rows must have been written)."""
+        if self._out is None:
+            return
+        done = self._next == self.height
+        self._out.close()
+        self._out = None
+        if not done:
+            os.unlink(self._tmp)
+            raise ValueError(f"RowWriter({self.path}): {self._next} of {self.height} rows written")
+        os.replace(self._tmp, self.path)
+
+    def abort(self) -> None:
+        """Drop the temporary file."""
+        if self._out is not None:
+            self._out.close()
+            self._out = None
+        if os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+
+    def __enter__(self) -> RowWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -1,0 +1,550 @@
+"""Outputs of `silkjax fit`: the maps (streamed from the fitted tiles), PNG previews, a rendered
+sRGB preview, the summary and ``report.html`` with its figures."""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+import os
+
+import numpy as np
+
+from silkjax.io.images import RowWriter, write_image
+
+NORMAL_AXES = "x right, y up, z out of the sample (towards a camera on its normal)"
+PREVIEW_MAX = 1024
+RESULT_NAMES = ("successful", "max_steps_reached", "too_few_observations", "no_highlight")
+
+
+def _map_files(cap, cal, settings) -> dict[str, tuple[tuple[str, ...], str]]:
+    """Each output map: channel names and what it holds."""
+    B = len(cap.bands)
+    beta = ("beta",) if settings.specular == "shared" else tuple(f"beta.{b}" for b in cap.bands)
+    files = {
+        "diffuse.exr": (
+            tuple(f"c{i}" for i in range(cal.n_basis)),
+            "diffuse spectral reflectance alpha*S as coefficients of the basis in basis.csv: "
+            "S(lambda) = mean + sum_i c_i basis_i",
+        ),
+        "diffuse_bands.exr": (
+            tuple(cap.bands),
+            "fitted diffuse band values d_b (reflectance factors)",
+        ),
+        "alpha.exr": (
+            ("alpha",),
+            "diffuse weight: CIE Y of alpha*S under the dataset's illuminant",
+        ),
+        "beta.exr": (beta, "specular weight beta"),
+        "mu.exr": (("mu",), f"roughness mu ({settings.distribution} facet distribution)"),
+        "n.exr": (("n",), "refractive index (fitted or the dataset's fixed value)"),
+        "normals.exr": (("N.x", "N.y", "N.z"), f"unit normals, {NORMAL_AXES}"),
+        "rms.exr": (("rms",), "RMS residual of the fit (reflectance factor)"),
+        "valid.exr": (("valid", "result"), "valid 1/0; result code of silkjax.fit.RESULTS"),
+        "std.exr": (
+            tuple(f"diffuse.{b}" for b in cap.bands)
+            + tuple(f"std.{c}" for c in beta)
+            + ("mu", "n"),
+            "standard errors of the fitted parameters",
+        ),
+    }
+    if settings.full_spectra:
+        from silkjax.colorimetry import WAVELENGTHS
+
+        files["spectra.exr"] = (
+            tuple(f"S{int(w)}" for w in WAVELENGTHS),
+            "diffuse spectral reflectance alpha*S at 400..700 nm, 5 nm",
+        )
+    del B
+    return files
+
+
+def _tile_channels(name: str, t: dict, cal) -> np.ndarray:
+    P = t["alpha"].shape[0]
+    col = lambda a: np.asarray(a, np.float32).reshape(P, -1)
+    if name == "diffuse.exr":
+        return col(t["coefficients"])
+    if name == "diffuse_bands.exr":
+        return col(t["diffuse"])
+    if name == "spectra.exr":
+        c = col(t["coefficients"])
+        return np.asarray(cal.mean, np.float32) + c @ np.asarray(cal.basis, np.float32).T
+    if name == "valid.exr":
+        return np.concatenate([col(t["valid"]), col(t["result"])], axis=1)
+    if name == "std.exr":
+        big = np.finfo(np.float32).max
+        parts = [col(t["diffuse_std"]), col(t["beta_std"]), col(t["mu_std"]), col(t["n_std"])]
+        return np.minimum(np.concatenate(parts, axis=1), big)
+    key = {
+        "alpha.exr": "alpha",
+        "beta.exr": "beta",
+        "mu.exr": "mu",
+        "n.exr": "n",
+        "normals.exr": "normals",
+        "rms.exr": "rms",
+    }[name]
+    return col(t[key])
+
+
+def write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, progress) -> dict:
+    """Stream the tiles into the EXR maps; returns decimated previews and statistics."""
+    H, W = cap.height, cap.width
+    step = max(1, math.ceil(max(H, W) / PREVIEW_MAX))
+    files = _map_files(cap, cal, settings)
+    meta = {"silkjax:normal_axes": NORMAL_AXES, "silkjax:dataset": cap.name}
+    writers = {
+        n: RowWriter(
+            os.path.join(out, n), W, H, ch, metadata={**meta, "silkjax:content": desc}, force=True
+        )
+        for n, (ch, desc) in files.items()
+    }
+    prev: dict[str, list] = {
+        k: []
+        for k in (
+            "alpha",
+            "beta",
+            "mu",
+            "n",
+            "normals",
+            "rms",
+            "valid",
+            "result",
+            "coefficients",
+            "diffuse",
+        )
+    }
+    rng = np.random.default_rng(0)
+    samples = {k: [] for k in ("rms", "beta", "mu", "alpha")}
+    counts = np.zeros(len(RESULT_NAMES), np.int64)
+    n_valid = n_ps_invalid = 0
+    obs = {}
+    try:
+        with progress.bar(n_tiles, "write maps", "tile") as bar:
+            for i in range(n_tiles):
+                y0 = i * tile_rows
+                h = min(tile_rows, H - y0)
+                with np.load(os.path.join(tiles_dir, f"tile_{i:05d}.npz")) as z:
+                    t = {k: z[k] for k in z.files}
+                for name, wr in writers.items():
+                    wr.write_rows(_tile_channels(name, t, cal).reshape(h, W, -1))
+                rows = [r for r in range(h) if (y0 + r) % step == 0]
+                for k in prev:
+                    a = t[k].reshape((h, W) + t[k].shape[1:])
+                    prev[k].append(a[rows, ::step])
+                v = t["valid"].astype(bool)
+                n_valid += int(v.sum())
+                n_ps_invalid += int((~t["ps_valid"].astype(bool)).sum())
+                counts += np.bincount(t["result"].astype(int), minlength=len(RESULT_NAMES))[
+                    : len(RESULT_NAMES)
+                ]
+                keep = np.flatnonzero(v)
+                if keep.size > 20000:
+                    keep = rng.choice(keep, 20000, replace=False)
+                for k in samples:
+                    a = t[k] if k != "beta" or t[k].ndim == 1 else t[k].mean(axis=1)
+                    samples[k].append(a[keep])
+                for k in t:
+                    if k.startswith("obs") and k.endswith("_y"):
+                        j = int(k[3:-2])
+                        obs[j] = {"y": t[k], "w": t[f"obs{j}_w"]}
+                bar.update(1)
+        for wr in writers.values():
+            wr.close()
+    except BaseException:
+        for wr in writers.values():
+            wr.abort()
+        raise
+    _write_basis(os.path.join(out, "basis.csv"), cal)
+    with open(os.path.join(out, "maps.json"), "w") as f:
+        json.dump(
+            {
+                "schema": "silkjax.maps/1",
+                "width": W,
+                "height": H,
+                "bands": list(cap.bands),
+                "distribution": settings.distribution,
+                "specular": settings.specular,
+                "illuminant": cap.illuminant,
+                "normal_axes": NORMAL_AXES,
+                "maps": {n: {"channels": list(ch), "content": d} for n, (ch, d) in files.items()},
+                "basis": "basis.csv (wavelength_nm, mean, basis vectors)",
+                "calibration": "calibration.json",
+            },
+            f,
+            indent=1,
+        )
+    P = {k: np.concatenate(v, axis=0) for k, v in prev.items()}
+    return {
+        "preview": P,
+        "step": step,
+        "samples": {k: np.concatenate(v) if v else np.zeros(0) for k, v in samples.items()},
+        "counts": counts,
+        "valid": n_valid,
+        "ps_invalid": n_ps_invalid,
+        "pixels": H * W,
+        "obs": obs,
+        "files": list(files),
+    }
+
+
+def _write_basis(path: str, cal) -> None:
+    from silkjax.colorimetry import WAVELENGTHS
+
+    mean = np.asarray(cal.mean)
+    basis = np.asarray(cal.basis)
+    with open(path, "w") as f:
+        f.write("wavelength_nm,mean," + ",".join(f"basis{i}" for i in range(basis.shape[1])) + "\n")
+        for k, wl in enumerate(WAVELENGTHS):
+            f.write(f"{wl:g},{mean[k]:.8g}," + ",".join(f"{x:.8g}" for x in basis[k]) + "\n")
+
+
+def summarise(cap, maps, lights, reg, timings, settings) -> dict:
+    s = maps["samples"]
+    med = lambda a: float(np.median(a)) if a.size else float("nan")
+    from silkjax.fit import RESULTS
+
+    return {
+        "schema": "silkjax.fit-summary/1",
+        "dataset": cap.root,
+        "sample": cap.name,
+        "size": [cap.height, cap.width],
+        "views": len(cap.sample_geometries()),
+        "bands": list(cap.bands),
+        "settings": {k: v for k, v in vars(settings).items()}
+        if hasattr(settings, "__dict__")
+        else {},
+        "pixels": maps["pixels"],
+        "valid_pixels": maps["valid"],
+        "valid_fraction": maps["valid"] / maps["pixels"],
+        "normals_not_valid": maps["ps_invalid"],
+        "results": {name: int(c) for name, c in zip(RESULT_NAMES, maps["counts"])},
+        "result_messages": {name: RESULTS.message(i) for i, name in enumerate(RESULT_NAMES)},
+        "median": {
+            "alpha": med(s["alpha"]),
+            "beta": med(s["beta"]),
+            "mu": med(s["mu"]),
+            "rms": med(s["rms"]),
+        },
+        "lights": {
+            "source": lights["source"],
+            "deviation_from_nominal_deg": lights["deviation_deg"],
+        },
+        "registration": {
+            "median_shift_px": np.asarray(reg["median"]).tolist(),
+            "aligned": settings.align,
+        },
+        "outputs": maps["files"]
+        + ["basis.csv", "maps.json", "calibration.json", "report.html", "previews/"],
+    }
+
+
+def summary_table(summary: dict) -> str:
+    from cli.report import table
+
+    rows = [
+        ["pixels", f"{summary['pixels']}"],
+        ["valid", f"{summary['valid_pixels']} ({100 * summary['valid_fraction']:.1f} %)"],
+    ]
+    for k, v in summary["results"].items():
+        rows.append([f"result: {k}", str(v)])
+    m = summary["median"]
+    rows += [
+        ["median alpha", f"{m['alpha']:.3f}"],
+        ["median beta", f"{m['beta']:.3f}"],
+        ["median mu", f"{m['mu']:.3f}"],
+        ["median RMS residual", f"{m['rms']:.4f}"],
+        ["lights", summary["lights"]["source"]],
+    ]
+    for k, v in summary.get("timings_s", {}).items():
+        rows.append([f"time: {k}", f"{v:.1f} s"])
+    return table(["fit", "value"], rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# previews and report
+
+
+def _srgb_of(xyz, white_xyz):
+    from silkjax.colorimetry import xyz_to_srgb
+
+    return np.asarray(xyz_to_srgb(np.asarray(xyz, np.float32), np.asarray(white_xyz, np.float32)))
+
+
+def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
+    from silkjax.colorimetry import spectra_to_xyz
+
+    S = np.asarray(cal.mean) + np.asarray(coefficients) @ np.asarray(cal.basis).T
+    return np.asarray(spectra_to_xyz(S.astype(np.float32), illuminant, cmfs))
+
+
+def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.0)) -> np.ndarray:
+    """sRGB render of the fitted maps (eq. 1 under the dataset's illuminant, adapted to D65):
+    ``XYZ = cosθi · XYZ(αS) + β F D G / cosθr · XYZ(white)``."""
+    import jax.numpy as jnp
+
+    from silkjax import datasets
+    from silkjax.colorimetry import white_xyz
+    from silkjax.geometry import geometry
+    from silkjax.reflectance import band_reflectance
+
+    E, cm = cap.illuminant_spectrum, datasets.cmfs()
+    dxyz = diffuse_xyz(P["coefficients"], cal, E, cm)
+    wxyz = np.asarray(white_xyz(E, cm))
+    dirv = lambda a: np.array(
+        [
+            math.sin(math.radians(a[0])) * math.cos(math.radians(a[1])),
+            math.sin(math.radians(a[0])) * math.sin(math.radians(a[1])),
+            math.cos(math.radians(a[0])),
+        ]
+    )
+    g = geometry(jnp.asarray(P["normals"]), jnp.asarray(dirv(light)), jnp.asarray(dirv(view)))
+    beta = P["beta"] if P["beta"].ndim == 2 else P["beta"]
+    spec = np.asarray(
+        band_reflectance(
+            g,
+            jnp.zeros(P["alpha"].shape + (1,)),
+            jnp.asarray(beta)[..., None] if beta.ndim == 2 else jnp.asarray(beta)[..., None],
+            jnp.asarray(P["mu"]),
+            jnp.asarray(P["n"]),
+            distribution=settings.distribution,
+        )
+    )[..., 0]
+    cos_i = np.clip(np.asarray(g.cos_i), 0, None)
+    xyz = cos_i[..., None] * dxyz + spec[..., None] * wxyz
+    return _srgb_of(xyz, wxyz)
+
+
+def _cmap(a, name="viridis", lo=None, hi=None):
+    import matplotlib
+
+    lo = np.nanpercentile(a, 1) if lo is None else lo
+    hi = np.nanpercentile(a, 99) if hi is None else hi
+    x = np.clip((a - lo) / max(hi - lo, 1e-12), 0, 1)
+    return matplotlib.colormaps[name](x)[..., :3]
+
+
+def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
+    from silkjax import datasets
+    from silkjax.colorimetry import white_xyz
+
+    d = os.path.join(out, "previews")
+    os.makedirs(d, exist_ok=True)
+    E, cm = cap.illuminant_spectrum, datasets.cmfs()
+    wxyz = np.asarray(white_xyz(E, cm))
+    codes = np.array([[0.2, 0.7, 0.3], [0.95, 0.6, 0.1], [0.8, 0.1, 0.1], [0.3, 0.5, 0.9]])
+    beta = P["beta"] if P["beta"].ndim == 2 else P["beta"]
+    beta = beta.mean(axis=-1) if beta.ndim == 3 else beta
+    imgs = {
+        "render.png": render_preview(P, cal, cap, settings),
+        "diffuse_srgb.png": _srgb_of(diffuse_xyz(P["coefficients"], cal, E, cm), wxyz),
+        "alpha.png": np.repeat(np.clip(P["alpha"], 0, 1)[..., None], 3, axis=2),
+        "beta.png": _cmap(beta),
+        "mu.png": _cmap(P["mu"]),
+        "normals.png": (P["normals"] + 1) / 2,
+        "rms.png": _cmap(P["rms"], "magma"),
+        "valid.png": codes[np.clip(P["result"].astype(int), 0, 3)]
+        * np.where(P["valid"].astype(bool), 1.0, 0.45)[..., None],
+    }
+    paths = {}
+    for name, img in imgs.items():
+        p = os.path.join(d, name)
+        write_image(p, np.clip(img, 0, 1), bits=8, force=True)
+        paths[name] = p
+    return paths
+
+
+def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
+    """Observed band values of sample pixels against the facet angle, with the fitted model
+    (the source paper's Fig. 6b)."""
+    import jax.numpy as jnp
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from silkjax.geometry import geometry
+    from silkjax.reflectance import band_reflectance
+
+    P, step = maps["preview"], maps["step"]
+    picks = sorted(maps["obs"])
+    if not picks:
+        return False
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), sharey=False)
+    for ax, i in zip(axes.ravel(), picks):
+        yy, xx = ctx["sample_pixels"][i]
+        py, px = yy // step, xx // step
+        # parameters at the preview pixel nearest to the picked one
+        py, px = min(py, P["alpha"].shape[0] - 1), min(px, P["alpha"].shape[1] - 1)
+        o = maps["obs"][i]
+        N = P["normals"][py, px]
+        g = geometry(jnp.asarray(N)[None], jnp.asarray(ctx["L"]), jnp.asarray(ctx["V"]))
+        beta = np.atleast_1d(P["beta"][py, px])
+        model = np.asarray(
+            band_reflectance(
+                g,
+                jnp.asarray(P["diffuse"][py, px])[None],
+                jnp.asarray(beta)[None] if beta.size > 1 else jnp.asarray(beta)[None, :],
+                jnp.asarray(P["mu"][py, px]),
+                jnp.asarray(P["n"][py, px]),
+                distribution=settings.distribution,
+            )
+        )
+        phi = np.degrees(np.asarray(g.phi))
+        order = np.argsort(phi)
+        for b, color in zip(
+            range(o["y"].shape[1]),
+            ["tab:red", "tab:green", "tab:blue", "salmon", "lightgreen", "lightblue"],
+        ):
+            used = o["w"][:, b] > 0
+            ax.plot(phi[order], model[order, b], "_", color=color, ms=9, mew=1.5)
+            ax.plot(phi[used], o["y"][used, b], "o", ms=3, color=color)
+            ax.plot(phi[~used], o["y"][~used, b], "x", ms=4, color=color)
+        ax.set_title(f"pixel (row {yy}, col {xx})", fontsize=9)
+        ax.set_xlabel("facet angle φ (deg)")
+        ax.set_ylabel("reflectance factor")
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        "Observed band values (dots; crosses: saturated or dropped) and the fitted model (dashes), per view"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def _fig_chart(path, chart_info, cal) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from silkjax.colorimetry import WAVELENGTHS
+
+    if chart_info is None:
+        return False
+    n = len(chart_info["names"])
+    cols = 6
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(13, 2.0 * rows), sharex=True, sharey=True)
+    for k, ax in enumerate(np.atleast_1d(axes).ravel()):
+        if k >= n:
+            ax.set_axis_off()
+            continue
+        ax.plot(WAVELENGTHS, chart_info["reference"][k], "k-", lw=1.5)
+        ax.plot(WAVELENGTHS, chart_info["estimated"][k], "-", color="tab:blue", lw=1.2)
+        ax.set_title(chart_info["names"][k], fontsize=8)
+        ax.set_ylim(0, 1.05)
+    fig.suptitle(
+        "Chart patches: reference (black) and estimated from the camera (blue); fitted on these "
+        f"patches, leave-one-out mean dE00 {float(cal.loo_delta_e):.2f}"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def _fig_hist(path, maps) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = maps["samples"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, k, label in zip(axes, ("rms", "beta", "mu"), ("RMS residual", "β", "μ")):
+        a = s[k]
+        if a.size:
+            ax.hist(a, bins=60, color="tab:blue")
+        ax.set_xlabel(label)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("valid pixels")
+    fig.suptitle("Residuals and parameters over the valid pixels")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx) -> str:
+    from cli import plots
+    from cli.report import calibration_table
+    from silkjax.fit import RESULTS
+
+    settings = ctx.get("settings")
+    prev = write_previews(out, maps["preview"], cal, cap, ctx["settings_obj"])
+    figs = os.path.join(out, "previews")
+    P = maps["preview"]
+    plots.needle_map(
+        os.path.join(figs, "needle_map.png"),
+        P["normals"],
+        np.ones(P["alpha"].shape, bool),
+        title="needle map: fitted normals projected on the sample plane",
+    )
+    have_curves = _fig_fit_curves(
+        os.path.join(figs, "fit_curves.png"), maps, ctx, cap, ctx["settings_obj"]
+    )
+    have_chart = _fig_chart(os.path.join(figs, "chart_spectra.png"), chart_info, cal)
+    _fig_hist(os.path.join(figs, "histograms.png"), maps)
+    del settings, prev
+    esc = html.escape
+    rows = "".join(
+        f"<tr><td>{esc(k)}</td><td>{esc(str(v))}</td></tr>"
+        for k, v in [
+            ("sample", summary["sample"]),
+            ("size", f"{summary['size'][1]} x {summary['size'][0]} px"),
+            ("views", summary["views"]),
+            ("bands", ", ".join(summary["bands"])),
+            (
+                "valid pixels",
+                f"{summary['valid_pixels']} of {summary['pixels']} ({100 * summary['valid_fraction']:.1f} %)",
+            ),
+            (
+                "median alpha / beta / mu",
+                " / ".join(f"{summary['median'][k]:.3f}" for k in ("alpha", "beta", "mu")),
+            ),
+            ("median RMS residual", f"{summary['median']['rms']:.4f}"),
+            ("lights", summary["lights"]["source"]),
+            ("registration", summary.get("registration_note", "")),
+        ]
+    )
+    res = "".join(
+        f"<tr><td>{esc(n)}</td><td>{summary['results'][n]}</td><td>{esc(RESULTS.message(i))}</td></tr>"
+        for i, n in enumerate(RESULT_NAMES)
+    )
+    light_rows = "".join(
+        f"<tr><td>{k}</td><td>{d:.2f}</td></tr>" for k, d in enumerate(lights["deviation_deg"])
+    )
+    sat = sorted(scan["frames"].values(), key=lambda r: -r["saturated_fraction"])[:8]
+    sat_rows = "".join(
+        f"<tr><td>{esc(r['file'])}</td><td>{r['kind']}</td><td>{100 * r['saturated_fraction']:.2f} %</td></tr>"
+        for r in sat
+    )
+    img = lambda name, w=420: f'<img src="previews/{name}" width="{w}">'
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>silkjax fit: {esc(cap.name)}</title>
+<style>body{{font-family:sans-serif;max-width:1300px;margin:auto}} td,th{{padding:2px 10px}}
+table{{border-collapse:collapse}} tr:nth-child(even){{background:#f3f3f3}} img{{margin:4px}}</style></head><body>
+<h1>silkjax fit: {esc(cap.name)}</h1>
+<p>Dataset <code>{esc(cap.root)}</code>. Maps in this folder: {esc(", ".join(summary["outputs"]))}.</p>
+<h2>Summary</h2><table>{rows}</table>
+<h3>Result codes</h3><table><tr><th>code</th><th>pixels</th><th>meaning / what to do</th></tr>{res}</table>
+<h2>Renders</h2><p>{img("render.png")}{img("diffuse_srgb.png")}<br>Left: eq. 1 rendered with the fitted maps,
+light at 30°, camera on the normal, under {esc(cap.illuminant)} (sRGB). Right: the diffuse reflectance alone.</p>
+<h2>Fit curves of sample pixels (cf. the source paper's Fig. 6b)</h2>
+{img("fit_curves.png", 1100) if have_curves else "<p>no sample pixels</p>"}
+<h2>Spectral calibration (cf. Fig. 6a)</h2>
+<pre>{esc(calibration_table(cal))}</pre>
+{img("chart_spectra.png", 1100) if have_chart else "<p>calibration loaded from a file</p>"}
+<h2>Normals (cf. Fig. 7)</h2><p>{img("needle_map.png", 560)}{img("normals.png")}</p>
+<h2>Parameter maps</h2><p>{img("alpha.png", 300)}{img("beta.png", 300)}{img("mu.png", 300)}<br>
+α (grey), β and μ (viridis, 1st to 99th percentile)</p>
+<h2>Residuals and validity</h2><p>{img("histograms.png", 1100)}</p>
+<p>{img("rms.png", 360)}{img("valid.png", 360)}<br>RMS residual (magma); valid map: green successful,
+orange iteration limit, red too few observations, blue no highlight seen; dimmed = not valid.</p>
+<h2>Lights</h2><p>Source: {esc(lights["source"])}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th></tr>{light_rows}</table>
+<h2>Most saturated frames</h2><table><tr><th>file</th><th>kind</th><th>saturated pixels</th></tr>{sat_rows}</table>
+</body></html>"""
+    path = os.path.join(out, "report.html")
+    with open(path, "w") as f:
+        f.write(doc)
+    return path

@@ -1,0 +1,256 @@
+"""`silkjax fit` end to end on a small synthetic capture: recovery of the ground truth, the
+outputs, resuming a killed run, and bad datasets (each a clear error, no complete-looking output)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from cli.main import main
+from cli.pipeline import FitSettings, run_fit
+from cli.recovery import THRESHOLDS, recovery
+from silkjax.io.images import read_image, write_exr, write_image
+from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+SIZE = 64
+TILE_ROWS = 16  # 4 tiles: resuming is exercised
+SETTINGS = FitSettings(tile_rows=TILE_ROWS)
+
+
+def silk(*args) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("capture") / "satin"
+    write_synthetic_capture(d, SimulationOptions(SIZE, SIZE, views=32))
+    return d
+
+
+@pytest.fixture(scope="module")
+def fitted(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit") / "out"
+    lines = []
+    summary = run_fit(
+        str(dataset), str(out), settings=SETTINGS, show_progress=False, echo=lines.append
+    )
+    return out, summary, lines
+
+
+def test_recovers_the_ground_truth(dataset, fitted):
+    out, summary, _ = fitted
+    r = recovery(str(dataset), str(out))
+    # the issue's targets: dE00 <= 1.5 (D65), normals <= 2 deg, beta and mu <= 5 % (median, on
+    # pixels whose highlight was observed)
+    for k, limit in THRESHOLDS.items():
+        assert r[k] <= limit, (k, r[k])
+    assert r["valid_fraction"] > 0.98
+    assert r["highlight_observed_fraction"] > 0.5
+    assert summary["valid_pixels"] == round(r["valid_fraction"] * SIZE * SIZE)
+
+
+def test_outputs_are_complete_and_finite(fitted):
+    out, summary, lines = fitted
+    maps = json.loads((out / "maps.json").read_text())
+    assert maps["schema"] == "silkjax.maps/1"
+    for name, spec in maps["maps"].items():
+        img = read_image(out / name, channels=spec["channels"])
+        assert img.shape == (SIZE, SIZE, len(spec["channels"])), name
+        assert np.all(np.isfinite(img)), name
+    n = read_image(out / "normals.exr", channels=["N.x", "N.y", "N.z"])
+    np.testing.assert_allclose(np.linalg.norm(n, axis=2), 1.0, atol=1e-4)
+    assert json.loads((out / "calibration.json").read_text())["schema"] == "silkjax.calibration/1"
+    report = (out / "report.html").read_text()
+    for img in (
+        "render.png",
+        "fit_curves.png",
+        "chart_spectra.png",
+        "needle_map.png",
+        "histograms.png",
+        "valid.png",
+        "normals.png",
+    ):
+        assert f"previews/{img}" in report and (out / "previews" / img).is_file(), img
+    assert not (out / ".partial").exists()
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["pixels"] == SIZE * SIZE and set(doc["timings_s"]) >= {"scan", "fit", "calibrate"}
+    assert any("lights from the mirrored ball" in x for x in lines)
+    # the dataset was only read
+    assert doc["lights"]["source"] == "mirrored ball"
+
+
+def test_killed_run_resumes_from_finished_tiles(dataset, fitted, tmp_path, monkeypatch):
+    import cli.pipeline as pl
+
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        run_fit(
+            str(dataset),
+            str(out),
+            settings=SETTINGS,
+            show_progress=False,
+            echo=lambda *a: None,
+            stop_after_tiles=2,
+        )
+    tiles = sorted(os.listdir(out / ".partial" / "tiles"))
+    assert tiles == ["tile_00000.npz", "tile_00001.npz"]
+    assert not (out / "summary.json").exists() and not (out / "mu.exr").exists()
+    # other options make another run: refused without --force
+    with pytest.raises(
+        pl.PipelineError, match="unfinished fit of another dataset or with other options"
+    ):
+        run_fit(
+            str(dataset),
+            str(out),
+            settings=FitSettings(tile_rows=TILE_ROWS, max_steps=20),
+            show_progress=False,
+            echo=lambda *a: None,
+        )
+    saved: list[str] = []
+    real_save = pl._save_npz
+
+    def spy(path, **arrays):
+        saved.append(os.path.basename(path))
+        real_save(path, **arrays)
+
+    monkeypatch.setattr(pl, "_save_npz", spy)
+    lines: list[str] = []
+    run_fit(str(dataset), str(out), settings=SETTINGS, show_progress=False, echo=lines.append)
+    assert any("resuming: 2 of 4 tiles" in x for x in lines)
+    assert saved == ["tile_00002.npz", "tile_00003.npz"]  # finished tiles are not refitted
+    ref = fitted[0]
+    for name in ("mu.exr", "beta.exr", "normals.exr", "diffuse.exr", "valid.exr"):
+        np.testing.assert_array_equal(read_image(out / name), read_image(ref / name), err_msg=name)
+
+
+def test_refuses_finished_output_and_output_inside_dataset(dataset, fitted, capsys):
+    out = fitted[0]
+    assert silk("fit", dataset, "--out", out, "--quiet") == 1
+    assert "holds a finished fit; pass --force" in capsys.readouterr().err
+    assert silk("fit", dataset, "--out", dataset / "results", "--quiet") == 1
+    assert "inside the dataset" in capsys.readouterr().err
+    assert not (dataset / "results").exists()
+
+
+def test_cli_fit_prints_summary(dataset, tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert (
+        silk("fit", dataset, "--out", out, "--quiet", "--tile-rows", TILE_ROWS, "--full-spectra")
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "valid" in text and "median mu" in text and "report.html" in text
+    s = read_image(out / "spectra.exr")
+    assert s.shape == (SIZE, SIZE, 61)
+
+
+def test_comb_shift_is_measured_and_aligned(tmp_path):
+    from cli.pipeline import FrameReader, register, scan
+    from silkjax.io.capture import read_capture
+
+    d = tmp_path / "shifted"
+    write_synthetic_capture(d, SimulationOptions(SIZE, SIZE, views=6, comb_shift=(0.6, -0.4)))
+    cap = read_capture(d)
+    from cli.pipeline import Progress
+
+    sc = scan(cap, FrameReader(cap), Progress(False))
+    reg = register(cap, sc["crops"])
+    np.testing.assert_allclose(reg["median"], [0.6, -0.4], atol=0.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# bad datasets: a clear error naming the problem, exit status 1, no output that looks complete
+
+
+def _copy(dataset, tmp_path):
+    d = tmp_path / "bad"
+    shutil.copytree(dataset, d)
+    return d
+
+
+def _rows(d):
+    with open(d / "frames.csv", newline="") as f:
+        return list(csv.reader(f))
+
+
+def _write_rows(d, rows):
+    with open(d / "frames.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+def _first_sample(rows):
+    return next(i for i, r in enumerate(rows) if r[1] == "sample")
+
+
+def _fails(d, tmp_path, capsys, *needles):
+    out = tmp_path / "out"
+    assert silk("fit", d, "--out", out, "--quiet") == 1
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (out / "summary.json").exists() and not (out / "mu.exr").exists()
+    return err
+
+
+def test_missing_image(dataset, tmp_path, capsys):
+    d = _copy(dataset, tmp_path)
+    rows = _rows(d)
+    i = _first_sample(rows)
+    os.unlink(d / rows[i][0])
+    _fails(d, tmp_path, capsys, "frames.csv:", f"file '{rows[i][0]}' not found")
+
+
+def test_wrong_image_size(dataset, tmp_path, capsys):
+    d = _copy(dataset, tmp_path)
+    rows = _rows(d)
+    i = _first_sample(rows)
+    os.unlink(d / rows[i][0])
+    write_image(d / rows[i][0], np.zeros((SIZE, SIZE + 8, 3)), bits=16)
+    _fails(d, tmp_path, capsys, f"frames.csv:{i + 1}", f"is {SIZE + 8}x{SIZE}", "same size")
+
+
+def test_path_escaping_the_folder(dataset, tmp_path, capsys):
+    d = _copy(dataset, tmp_path)
+    rows = _rows(d)
+    i = _first_sample(rows)
+    shutil.copy(d / rows[i][0], tmp_path / "outside.tif")
+    rows[i][0] = "../outside.tif"
+    _write_rows(d, rows)
+    _fails(d, tmp_path, capsys, f"frames.csv:{i + 1}", "leads outside the dataset folder")
+
+
+def test_nan_pixels(dataset, tmp_path, capsys):
+    d = _copy(dataset, tmp_path)
+    rows = _rows(d)
+    i = _first_sample(rows) + 4
+    img = read_image(d / rows[i][0])
+    img[10, 20, 1] = np.nan
+    rows[i][0] = rows[i][0].replace(".tif", ".exr")
+    write_exr(d / rows[i][0], img, ["R", "G", "B"])
+    _write_rows(d, rows)
+    _fails(d, tmp_path, capsys, rows[i][0], f"line {i + 1}", "non-finite", "row 10, column 20")
+
+
+def test_all_saturated_frame(dataset, tmp_path, capsys):
+    d = _copy(dataset, tmp_path)
+    rows = _rows(d)
+    i = _first_sample(rows) + 2
+    os.unlink(d / rows[i][0])
+    write_image(d / rows[i][0], np.ones((SIZE, SIZE, 3)), bits=16)
+    _fails(d, tmp_path, capsys, rows[i][0], "saturated", "shorter exposure")
+
+
+def test_no_chart(dataset, tmp_path, capsys):
+    d = _copy(dataset, tmp_path)
+    text = (d / "capture.toml").read_text()
+    start = text.index("[chart]")
+    end = text.index("[ball]")
+    (d / "capture.toml").write_text(text[:start] + text[end:])
+    _fails(d, tmp_path, capsys, "capture.toml", "no [chart] table", "colour chart")
