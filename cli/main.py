@@ -298,16 +298,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from cli.recovery import recovery, recovery_table
 
     weaves = ("satin", "twill") if args.weave == "all" else (args.weave,)
+    cases = [(w, 6) for w in weaves] + [(weaves[0], 3)]  # plain RGB for comparison
     results = {}
-    for weave in weaves:
-        args.weave = weave
+    for weave, bands in cases:
+        args.weave, args.bands = weave, bands
         with tempfile.TemporaryDirectory() as tmp:
             ds, fd = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
             demo.simulate(ds, args, quiet=True)
             run_fit(ds, fd, settings=FitSettings(), show_progress=False, echo=lambda *a: None)
             r = recovery(ds, fd)
-        results[weave] = r
-        print(f"\n{weave}, {args.size[1]}x{args.size[0]} px, {args.views} views, seed {args.seed}:")
+        results[f"{weave}, {bands} bands"] = r
+        print(
+            f"\n{weave}, {bands} bands ({'two-shot camera' if bands == 6 else 'plain RGB, no comb shot'}), "
+            f"{args.size[1]}x{args.size[0]} px, {args.views} views, seed {args.seed}:"
+        )
         print(recovery_table(r))
     if args.json:
         with open(args.json, "w") as f:
@@ -364,6 +368,13 @@ def _simulation_options(p: argparse.ArgumentParser, size: str = "256") -> None:
         help="misregistration of the comb shot dy,dx in pixels",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--bands",
+        type=int,
+        choices=(3, 6),
+        default=6,
+        help="6 (open + comb shots, default) or 3 (plain RGB)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

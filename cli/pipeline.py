@@ -9,7 +9,7 @@ Stages (each with a progress bar; a summary table at the end):
 3. **calibrate** spectral estimation on the chart (dark-subtracted, white-normalised chart
    frames -> patch means -> :func:`silkjax.spectral.calibrate`), or load the given calibration;
 4. **lights** from the mirrored ball (or the nominal angles when there are no ball frames);
-5. **register** the comb shot on the open shot (phase correlation per view; ``--align`` applies
+5. **register** the comb shot on the open shot (upsampled cross-correlation per view; ``--align`` applies
    the median shift);
 6. **fit** tile by tile (bands of rows): dark/white/exposure correction, photometric-stereo normals,
    the Torrance–Sparrow fit, spectra from the fitted diffuse band values. Each finished tile is
@@ -106,6 +106,7 @@ class Progress:
             file=sys.stderr,
             leave=True,
             dynamic_ncols=True,
+            mininterval=0.1 if sys.stderr.isatty() else 2.0,
         )
 
 
@@ -243,8 +244,14 @@ class FrameReader:
         from silkjax import preprocess
 
         raw = self.raw(frame, y0, y1)
-        ok = np.asarray(preprocess.saturation_mask(raw, self.cap.saturation)) & (level > 0)
-        v = np.asarray(preprocess.normalise(raw, self.dark(frame, y0, y1), frame.exposure_s, level))
+        v, ok = preprocess.correct(
+            raw,
+            self.dark(frame, y0, y1),
+            np.float32(frame.exposure_s),
+            level,
+            np.float32(self.cap.saturation),
+        )
+        v, ok = np.asarray(v), np.asarray(ok)
         return v, ok
 
 
@@ -286,7 +293,7 @@ def scan(cap, reader: FrameReader, progress: Progress, band_rows: int = 256) -> 
                     a, b = max(y0, cy0), min(y1, cy0 + c)
                     if a < b:
                         crop[a - cy0 : b - cy0] = px[a - y0 : b - y0, cx0 : cx0 + c].mean(axis=2)
-            where = f"{os.path.join(os.path.basename(cap.root), f.file)} (frames.csv line {f.line})"
+            where = f"{f.path} (frames.csv line {f.line})"
             if bad:
                 raise PipelineError(
                     f"{where}: {bad} non-finite (NaN or inf) pixel(s), the first at row {first[0]}, "
@@ -416,7 +423,7 @@ def calibrate_lights(cap, reader: FrameReader) -> dict:
 
 
 def register(cap, crops: dict) -> dict:
-    """Shift of the comb shot relative to the open shot, per sample view (phase correlation)."""
+    """Shift of the comb shot relative to the open shot, per sample view (upsampled cross-correlation)."""
     import jax.numpy as jnp
 
     from silkjax import preprocess
@@ -426,7 +433,7 @@ def register(cap, crops: dict) -> dict:
     shifts = []
     for g in cap.sample_geometries():
         a, b = crops[g["open"].path], crops[g["comb"].path]
-        shifts.append(np.asarray(preprocess.phase_correlation(jnp.asarray(a), jnp.asarray(b))))
+        shifts.append(np.asarray(preprocess.estimate_shift(jnp.asarray(a), jnp.asarray(b))))
     s = np.asarray(shifts, np.float64)
     return {"shifts": s, "median": np.median(s, axis=0)}
 

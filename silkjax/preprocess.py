@@ -9,11 +9,19 @@ arrays (any leading shape, channels last) and work in float32 or float64.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-__all__ = ["white_level", "normalise", "saturation_mask", "phase_correlation", "translate"]
+__all__ = [
+    "white_level",
+    "normalise",
+    "saturation_mask",
+    "correct",
+    "estimate_shift",
+    "translate",
+]
 
 
 def white_level(
@@ -70,14 +78,29 @@ def saturation_mask(raw: ArrayLike, saturation: ArrayLike) -> Array:
     return jnp.isfinite(r) & (r < jnp.asarray(saturation, r.dtype))
 
 
-def phase_correlation(reference: ArrayLike, moving: ArrayLike, *, upsample: int = 20) -> Array:
-    """Sub-pixel translation of `moving` relative to `reference` by phase correlation.
+@jax.jit
+def correct(
+    raw: ArrayLike, dark: ArrayLike, exposure_s: ArrayLike, level: ArrayLike, saturation: ArrayLike
+) -> tuple[Array, Array]:
+    """:func:`normalise` and :func:`saturation_mask` in one compiled call (the per-frame step
+    of a capture's preprocessing); also marks pixels whose white level is not positive.
 
-    The normalised cross-power spectrum's inverse DFT peaks at the shift. The integer peak is
-    refined by evaluating that inverse DFT on a grid of ``1/upsample`` px around it (matrix-
-    multiply DFT, as in Guizar-Sicairos et al.), which is free of the bias of a parabola through
-    the integer samples. Each image is mean-subtracted and Hann-windowed, so borders do not
-    dominate.
+    **Returns:** ``(reflectance factors, usable)``, both of the shape of `raw`.
+    """
+    r = jnp.asarray(raw)
+    ok = saturation_mask(r, saturation) & (jnp.asarray(level, r.dtype) > 0)
+    return normalise(r, dark, exposure_s, level), ok
+
+
+def estimate_shift(reference: ArrayLike, moving: ArrayLike, *, upsample: int = 20) -> Array:
+    """Sub-pixel translation of `moving` relative to `reference` by upsampled cross-correlation.
+
+    The cross-correlation (inverse DFT of the cross-power spectrum) peaks at the shift. The
+    integer peak is refined by evaluating that inverse DFT on a grid of ``1/upsample`` px around
+    it (matrix-multiply DFT, Guizar-Sicairos et al.), free of the bias of a parabola through the
+    integer samples. The spectrum is not phase-normalised: low frequencies, where blur and
+    interpolation keep the phase linear, carry the weight. Each image is mean-subtracted and
+    Hann-windowed, so borders do not dominate.
 
     **Arguments:** two grey images ``(H, W)`` of the same size (e.g. the open and comb shots
     of one view, averaged over channels); `upsample` the refinement factor.
@@ -92,14 +115,13 @@ def phase_correlation(reference: ArrayLike, moving: ArrayLike, *, upsample: int 
     b = jnp.asarray(moving, a.dtype)
     if a.ndim != 2 or a.shape != b.shape:
         raise ValueError(
-            f"phase_correlation: expected two (H, W) images of one size, got {a.shape} and {b.shape}"
+            f"estimate_shift: expected two (H, W) images of one size, got {a.shape} and {b.shape}"
         )
     H, W = a.shape
     win = jnp.outer(jnp.hanning(H), jnp.hanning(W)).astype(a.dtype)
     fa = jnp.fft.fft2((a - a.mean()) * win)
     fb = jnp.fft.fft2((b - b.mean()) * win)
-    cross = fb * jnp.conj(fa)
-    R = cross / jnp.maximum(jnp.abs(cross), 1e-20)
+    R = fb * jnp.conj(fa)
     corr = jnp.real(jnp.fft.ifft2(R))
     k = jnp.argmax(corr)
     wrap = lambda p, n: jnp.where(p > n // 2, p - n, p)

@@ -150,18 +150,36 @@ def test_cli_fit_prints_summary(dataset, tmp_path, capsys):
     assert s.shape == (SIZE, SIZE, 61)
 
 
-def test_comb_shift_is_measured_and_aligned(tmp_path):
-    from cli.pipeline import FrameReader, register, scan
-    from silkjax.io.capture import read_capture
+@pytest.fixture(scope="module")
+def shifted(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shifted") / "ds"
+    write_synthetic_capture(d, SimulationOptions(SIZE, SIZE, views=32, comb_shift=(0.6, -0.4)))
+    return d
 
-    d = tmp_path / "shifted"
-    write_synthetic_capture(d, SimulationOptions(SIZE, SIZE, views=6, comb_shift=(0.6, -0.4)))
-    cap = read_capture(d)
-    from cli.pipeline import Progress
 
-    sc = scan(cap, FrameReader(cap), Progress(False))
-    reg = register(cap, sc["crops"])
-    np.testing.assert_allclose(reg["median"], [0.6, -0.4], atol=0.1)
+def test_comb_shift_is_measured_and_aligned(shifted, fitted, tmp_path):
+    out = tmp_path / "aligned"
+    lines: list[str] = []
+    s = run_fit(
+        str(shifted),
+        str(out),
+        settings=FitSettings(tile_rows=TILE_ROWS, align=True),
+        show_progress=False,
+        echo=lines.append,
+    )
+    np.testing.assert_allclose(s["registration"]["median_shift_px"], [0.6, -0.4], atol=0.1)
+    assert any("comb shot offset from open: dy=+0.6" in x and "aligned" in x for x in lines)
+    aligned = recovery(str(shifted), str(out))
+    # the misregistration costs colour accuracy at thread edges; --align gives it back
+    out2 = tmp_path / "not_aligned"
+    lines2: list[str] = []
+    run_fit(str(shifted), str(out2), settings=SETTINGS, show_progress=False, echo=lines2.append)
+    assert any("pass --align to correct it" in x for x in lines2)
+    raw = recovery(str(shifted), str(out2))
+    assert aligned["delta_e00_mean"] < 0.7 * raw["delta_e00_mean"], (aligned, raw)
+    assert aligned["mu_rel_err_median"] < raw["mu_rel_err_median"]
+    # (the simulation's thread edges are sharp, unblurred by a lens: resampling them twice keeps
+    # the aligned result above the unshifted capture's ~1.5)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -254,3 +272,39 @@ def test_no_chart(dataset, tmp_path, capsys):
     end = text.index("[ball]")
     (d / "capture.toml").write_text(text[:start] + text[end:])
     _fails(d, tmp_path, capsys, "capture.toml", "no [chart] table", "colour chart")
+
+
+def test_cli_simulate_writes_a_readable_dataset(tmp_path, capsys):
+    from silkjax.io.capture import read_capture
+
+    out = tmp_path / "sim"
+    assert (
+        silk(
+            "simulate",
+            out,
+            "--size",
+            "48x40",
+            "--views",
+            "4",
+            "--ps-lights",
+            "4",
+            "--weave",
+            "twill",
+        )
+        == 0
+    )
+    cap = read_capture(out)
+    assert (cap.width, cap.height) == (48, 40) and len(cap.sample_geometries()) == 4
+    assert (out / "truth" / "truth.exr").is_file()
+    assert silk("simulate", out, "--size", "32") == 1
+    assert "never overwritten" in capsys.readouterr().err
+
+
+def test_cli_demo_prints_recovery(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert silk("demo", out, "--size", "64", "--views", "32") == 0
+    text = capsys.readouterr().out
+    assert "recovery against the ground truth" in text and "NOT met" not in text
+    r = json.loads((out / "recovery.json").read_text())
+    assert all(r["passed"].values())
+    assert (out / "fit" / "report.html").is_file() and (out / "dataset" / "capture.toml").is_file()

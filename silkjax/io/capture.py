@@ -40,6 +40,16 @@ KINDS = ("sample", "dark", "white", "ball", "ps", "chart")
 SHOTS = ("open", "comb")
 COLUMNS = ("file", "kind", "shot", "theta_l", "phi_l", "theta_v", "phi_v", "exposure_s")
 CHANNELS = ("R", "G", "B")
+KEYS = {
+    "sample": ("name", "description"),
+    "camera": ("bands", "saturation", "model"),
+    "illuminant": ("name", "spectrum"),
+    "white": ("reflectance",),
+    "chart": ("reference", "responses", "calibration", "rows", "cols", "corners", "patches"),
+    "ball": ("mask",),
+    "geometry": ("refractive_index", "fit_refractive_index", "normals"),
+}
+"""The tables of ``capture.toml`` and their keys (anything else is reported as a likely typo)."""
 
 
 @dataclass(frozen=True)
@@ -221,6 +231,20 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         raise DataError(
             mpath, f"schema = {schema!r}: this silkjax reads {SCHEMA!r} (set schema at the top)"
         )
+    for table, value in doc.items():
+        if table == "schema":
+            continue
+        if table not in KEYS:
+            raise DataError(
+                mpath, f"unknown table or key {table!r}; the tables are {', '.join(KEYS)}"
+            )
+        if not isinstance(value, dict):
+            raise DataError(mpath, f"[{table}] must be a table")
+        for key in value:
+            if key not in KEYS[table]:
+                raise DataError(
+                    mpath, f"[{table}] {key}: unknown key; [{table}] takes {', '.join(KEYS[table])}"
+                )
     name = _get(doc, "sample", "name", mpath, str, default=os.path.basename(root))
 
     # camera

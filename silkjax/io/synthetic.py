@@ -47,8 +47,14 @@ class SimulationOptions:
         light_error_deg: float = 0.7,
         exposure_open: float = 0.02,
         white_level: float = 0.8,
+        bands: int = 6,
         seed: int = 0,
     ):
+        if bands not in (3, 6):
+            raise ValueError(
+                f"SimulationOptions: `bands` must be 3 (open shot only) or 6, got {bands}"
+            )
+        self.bands = bands
         self.height, self.width, self.weave, self.pitch = height, width, weave, pitch
         self.views, self.ps_lights, self.noise, self.read_noise = (
             views,
@@ -148,12 +154,13 @@ def write_synthetic_capture(
     frames: list[dict] = []
     plan: list[tuple] = []
     nan = math.nan
-    for shot in ("open", "comb"):
+    shots = ("open", "comb") if o.bands == 6 else ("open",)
+    for shot in shots:
         for i in range(2):
             plan.append(("dark", shot, (nan, nan, nan, nan), f"dark_{shot}_{i}"))
-    for shot in ("open", "comb"):
+    for shot in shots:
         plan.append(("white", shot, (0.0, 0.0, 0.0, 0.0), f"white_{shot}"))
-    for shot in ("open", "comb"):
+    for shot in shots:
         plan.append(("chart", shot, (45.0, 0.0, 0.0, 0.0), f"chart_{shot}"))
     K = o.ps_lights
     ps_nominal = []
@@ -172,7 +179,7 @@ def write_synthetic_capture(
     for j in range(o.views):
         a = _angles_deg(L[j]) + _angles_deg(V[j])
         views.append(a)
-        for shot in ("open", "comb"):
+        for shot in shots:
             plan.append(("sample", shot, a, f"view_{j:03d}_{shot}"))
 
     sample = synthetic.woven_sample(H, W, weave=o.weave, pitch=o.pitch, seed=o.seed)
@@ -230,9 +237,10 @@ def write_synthetic_capture(
             "name": f"synthetic {o.weave} silk ({sample.dye_names[0]} warp, {sample.dye_names[1]} weft)"
         },
         "camera": {
-            "bands": ["open.R", "open.G", "open.B", "comb.R", "comb.G", "comb.B"],
+            "bands": [f"{s}.{c}" for s in shots for c in "RGB"],
             "saturation": 0.98,
-            "model": f"simulated {o.camera} with silkjax's comb filter",
+            "model": f"simulated {o.camera}"
+            + (" with silkjax's comb filter" if o.bands == 6 else ""),
         },
         "illuminant": {"name": o.illuminant},
         "white": {"reflectance": 0.99},

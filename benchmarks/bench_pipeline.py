@@ -1,0 +1,142 @@
+"""`silkjax fit` end to end: wall time per stage and peak RSS on a synthetic capture.
+
+A synthetic woven-silk capture (default 1024×1024 pixels, 24 views × 2 shots = 48 sample frames,
+plus 12 photometric-stereo, 12 ball, 2 chart, 2 white and 4 dark frames, 16-bit TIFF) is written
+by one process; `silkjax fit` runs on it in a second process, whose peak RSS is reported. The
+baseline measured in the same run is the I/O floor: the *scan* stage reads every frame once,
+so ``total / scan`` says how many read passes the whole fit costs. Recovery of the ground truth
+is printed too (the numbers must stay within the dataset issue's targets at this size as well).
+
+    ./dev bench pipeline [--size 1024] [--views 24]
+
+Writes benchmarks/results/pipeline.json.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from cli.xla import tune_xla  # noqa: E402
+
+tune_xla()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+
+def child_generate(path: str, size: int, views: int) -> None:
+    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+    t = time.perf_counter()
+    s = write_synthetic_capture(path, SimulationOptions(size, size, views=views))
+    print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
+
+
+def child_fit(dataset: str, out: str) -> None:
+    from cli.pipeline import run_fit
+    from cli.recovery import recovery
+
+    s = run_fit(dataset, out, show_progress=False, echo=lambda *a: None)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    r = recovery(dataset, out)
+    print(
+        json.dumps(
+            {
+                "timings_s": s["timings_s"],
+                "total_s": s["total_s"],
+                "peak_rss_gib": rss,
+                "valid_fraction": s["valid_fraction"],
+                "recovery": r,
+            }
+        )
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--_generate", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--_fit", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args._generate:
+        child_generate(args._generate[0], args.size, args.views)
+        return 0
+    if args._fit:
+        child_fit(*args._fit)
+        return 0
+
+    me = os.path.abspath(__file__)
+    with tempfile.TemporaryDirectory() as tmp:
+        ds, out = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
+        gen = subprocess.run(
+            [
+                sys.executable,
+                me,
+                "--_generate",
+                ds,
+                "x",
+                "--size",
+                str(args.size),
+                "--views",
+                str(args.views),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        g = json.loads(gen.stdout.strip().splitlines()[-1])
+        size_gb = (
+            sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(ds) for f in fs) / 1e9
+        )
+        fit = subprocess.run(
+            [sys.executable, me, "--_fit", ds, out], check=True, capture_output=True, text=True
+        )
+        f = json.loads(fit.stdout.strip().splitlines()[-1])
+    t = f["timings_s"]
+    scan = t["scan"]
+    print(
+        f"{args.size}x{args.size} px, {args.views} views x 2 shots, {g['frames']} frames, "
+        f"{size_gb:.2f} GB on disk; simulated in {g['seconds']:.0f} s"
+    )
+    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8}")
+    for k, v in t.items():
+        print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
+    print(f"{'total':<12} {f['total_s']:8.1f} {f['total_s'] / scan:8.1f}")
+    print(f"peak RSS of the fit process: {f['peak_rss_gib']:.2f} GiB")
+    r = f["recovery"]
+    print(
+        f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
+        f"beta {100 * r['beta_rel_err_median']:.2f} %, mu {100 * r['mu_rel_err_median']:.2f} %"
+    )
+    sys.path.insert(0, os.path.dirname(me))
+    from _results import write_results
+
+    path = write_results(
+        "pipeline",
+        {
+            "size": args.size,
+            "views": args.views,
+            "frames": g["frames"],
+            "dataset_gb": size_gb,
+            "simulate_s": g["seconds"],
+            "timings_s": t,
+            "total_s": f["total_s"],
+            "total_over_scan": f["total_s"] / scan,
+            "peak_rss_gib": f["peak_rss_gib"],
+            "pixels_per_s_fit_stage": args.size**2 / t["fit"],
+            "recovery": r,
+        },
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
