@@ -198,6 +198,8 @@ class FrameReader:
 
         self.cap = cap
         self._darks: dict[tuple, np.ndarray] = {}
+        self._open: dict = {}
+        self._last: dict[str, int] = {}
         self._channels: dict[str, tuple[str, ...]] = {}
         for f in cap.frames:
             names = image_info(f.path).channels
@@ -206,9 +208,25 @@ class FrameReader:
             )
 
     def raw(self, frame, y0: int, y1: int) -> np.ndarray:
-        from silkjax.io.images import read_image
+        from silkjax.io.images import RowReader
 
-        return read_image(frame.path, rows=(y0, y1), channels=self._channels[frame.path])
+        rr = self._open.get(frame.path)
+        if rr is None or y0 < self._last.get(frame.path, 0):
+            # reading forward through an open file decodes each strip once; going back reopens
+            if rr is not None:
+                rr.close()
+            if len(self._open) >= 512:
+                for r in self._open.values():
+                    r.close()
+                self._open.clear()
+            rr = self._open[frame.path] = RowReader(frame.path, channels=self._channels[frame.path])
+        self._last[frame.path] = y1
+        return rr.read(y0, y1)
+
+    def close(self) -> None:
+        for r in self._open.values():
+            r.close()
+        self._open.clear()
 
     def dark(self, frame, y0: int, y1: int) -> np.ndarray:
         key = (frame.shot, round(frame.exposure_s, 9), y0, y1)
@@ -684,6 +702,7 @@ def run_fit(
             new += 1
             if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
                 raise KeyboardInterrupt
+    reader.close()
     t = stage("fit", t)
 
     maps = fit_report.write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, progress)

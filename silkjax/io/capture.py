@@ -462,6 +462,13 @@ def read_capture(folder: str | os.PathLike) -> Capture:
 
     # chart
     chart = _chart_spec(doc, root, mpath, fpath, by, shots)
+    if chart.corners is not None:
+        c = chart.corners
+        out = (c[:, 0] < -0.5) | (c[:, 0] > W - 0.5) | (c[:, 1] < -0.5) | (c[:, 1] > H - 0.5)
+        if out.any():
+            raise DataError(
+                mpath, f"[chart] corners {c[out].tolist()} lie outside the {W}x{H} frames"
+            )
 
     # photometric stereo and ball
     ps = by("ps")

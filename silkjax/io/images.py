@@ -15,7 +15,15 @@ import numpy as np
 
 from silkjax.io.errors import DataError, refuse_overwrite
 
-__all__ = ["ImageInfo", "RowWriter", "image_info", "read_image", "write_image", "write_exr"]
+__all__ = [
+    "ImageInfo",
+    "RowReader",
+    "RowWriter",
+    "image_info",
+    "read_image",
+    "write_image",
+    "write_exr",
+]
 
 
 class ImageInfo:
@@ -267,3 +275,62 @@ class RowWriter:
             self.close()
         else:
             self.abort()
+
+
+class RowReader:
+    """An image kept open for reading bands of rows in order (top to bottom), as a tiled or
+    streamed pass over a large capture does.
+
+    Opening a compressed TIFF and reading rows near its bottom decodes every strip above them;
+    keeping the file open and reading forward decodes each strip once. Values follow
+    :func:`read_image` (linear float32, 8-bit taken as sRGB unless ``colorspace="linear"``).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        channels: tuple[str, ...] | list[str] | None = None,
+        colorspace: str = "auto",
+    ):
+        import OpenImageIO as oiio
+
+        self.path = os.fspath(path)
+        self._inp = _open(self.path)
+        spec = self._inp.spec()
+        self.width, self.height, self._nch = spec.width, spec.height, spec.nchannels
+        self._y = spec.y
+        names = list(spec.channelnames)
+        if channels is None:
+            self._index = None
+        else:
+            missing = [c for c in channels if c not in names]
+            if missing:
+                raise DataError(self.path, f"channels {missing} not in the image (it has {names})")
+            self._index = [names.index(c) for c in channels]
+        self._srgb = colorspace == "srgb" or (colorspace == "auto" and spec.format == oiio.UINT8)
+
+    def read(self, y0: int, y1: int) -> np.ndarray:
+        """Rows ``y0:y1`` as float32 ``(y1 − y0, W, C)``."""
+        import OpenImageIO as oiio
+
+        if not 0 <= y0 < y1 <= self.height:
+            raise DataError(self.path, f"rows {(y0, y1)} outside the image's 0..{self.height}")
+        px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, 0, self._nch, oiio.FLOAT)
+        if px is None:
+            raise DataError(self.path, f"cannot read pixels: {self._inp.geterror()}")
+        px = np.asarray(px, dtype=np.float32).reshape(-1, self.width, self._nch)
+        if self._index is not None:
+            px = px[:, :, self._index]
+        return _srgb_to_linear(px) if self._srgb else px
+
+    def close(self) -> None:
+        if self._inp is not None:
+            self._inp.close()
+            self._inp = None
+
+    def __del__(self):  # pragma: no cover - interpreter shutdown order
+        try:
+            self.close()
+        except Exception:
+            pass
