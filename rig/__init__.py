@@ -1,5 +1,8 @@
-"""Thin hardware control for the goniometric rig (GRBL arms, cameras, capture sessions).
+"""Thin hardware control for the goniometric rig (DESIGN.md §6). No JAX at module level.
 
-Imports no JAX at module level. The drivers arrive with the rig issue; this package exists so the
-layout of DESIGN.md is in place.
+- :mod:`rig.grbl` — the GRBL 1.1 driver for the arms (pyserial).
+- :mod:`rig.sim` — a simulated GRBL controller on a pseudo-terminal, with fault injection.
+- :mod:`rig.camera` — the camera protocol, a gphoto2 backend and a simulated camera.
+- :mod:`rig.session` — capture plans executed into datasets, journalled and resumable.
+- :mod:`rig.plans` — an example plan for the simulated rig.
 """

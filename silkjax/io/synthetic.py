@@ -11,6 +11,7 @@ ground truth in ``truth/`` (which ``silkjax fit`` never reads).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -22,7 +23,7 @@ from silkjax.io.capture import write_capture
 from silkjax.io.images import write_exr, write_image
 from silkjax.io.spectra import write_spectra_csv
 
-__all__ = ["SimulationOptions", "write_synthetic_capture", "read_truth"]
+__all__ = ["SimulationOptions", "SyntheticScene", "write_synthetic_capture", "read_truth"]
 
 TRUTH_CHANNELS = ("alpha", "beta", "mu", "n", "N.x", "N.y", "N.z", "thread")
 
@@ -92,6 +93,195 @@ def _rotate_small(v: np.ndarray, rng: np.random.Generator, sigma_rad: float) -> 
     return out / np.linalg.norm(out)
 
 
+class SyntheticScene:
+    """The simulated camera and what it can be pointed at: the woven sample, a white
+    reference, a colour chart, a mirrored ball, or a capped lens (dark). Shared by
+    :func:`write_synthetic_capture` and the rig's simulated camera.
+
+    Frames are rendered in the sample's frame (rectified: the same pixel is the same point of the
+    sample in every frame). Noise is seeded by the frame's name, so the same frame renders the
+    same bytes whenever it is taken (a resumed capture equals an uninterrupted one).
+    """
+
+    def __init__(self, options: SimulationOptions | None = None):
+        import jax.numpy as jnp
+
+        from silkjax import camera as cam
+        from silkjax import datasets, synthetic
+
+        o = self.options = options or SimulationOptions()
+        H, W = o.height, o.width
+        rng = np.random.default_rng(o.seed + 1000)
+        q = datasets.camera_sensitivities(o.camera)
+        E = datasets.illuminant(o.illuminant)
+        self.system = np.asarray(
+            cam.system_matrix(q, E, np.stack([np.ones(61), np.asarray(cam.comb_filter())]))
+        )
+        rate = self.system.sum(axis=1).reshape(2, 3)
+        t_open = o.exposure_open
+        t_comb = float(f"{t_open * rate[0].max() / rate[1].max():.4g}")
+        self.exposure = {"open": t_open, "comb": t_comb}
+        # counts per second are proportional to each band's spectral weight (one light, one
+        # sensor gain); the open exposure makes a white at normal incidence fill `white_level`,
+        # the comb exposure is longer by the filter's loss
+        c = o.white_level / (rate[0].max() * t_open)
+        self.gain = {"open": c * rate[0], "comb": c * rate[1]}
+        yy, xx = np.mgrid[0:H, 0:W]
+        r2 = ((yy - (H - 1) / 2) ** 2 + (xx - (W - 1) / 2) ** 2) / (
+            ((H - 1) / 2) ** 2 + ((W - 1) / 2) ** 2
+        )
+        self.vignette = {"open": 1 - 0.25 * r2, "comb": 1 - 0.32 * r2}
+        self.fixed_pattern = rng.uniform(0, 1, (H, W, 3))
+        self.shots = ("open", "comb") if o.bands == 6 else ("open",)
+        self.sample = synthetic.woven_sample(H, W, weave=o.weave, pitch=o.pitch, seed=o.seed)
+        self.diffuse = self.sample.diffuse_bands(self.system)
+        self.chart_names, self.chart_spectra = datasets.colorchecker()
+        chart_bands = np.asarray(
+            cam.responses(jnp.asarray(self.chart_spectra), jnp.asarray(self.system))
+        )
+        self.chart_rho, self.chart_corners = synthetic.chart_image(H, W, chart_bands, 4, 6)
+        self.ball_radius = 0.4 * min(H, W)
+        _, self.ball_mask = synthetic.mirror_ball(
+            H, W, np.array([0.0, 0.0, 1.0]), radius=self.ball_radius
+        )
+
+    def _rng(self, key: str) -> np.random.Generator:
+        h = int.from_bytes(
+            hashlib.sha256(f"{self.options.seed}:{key}".encode()).digest()[:8], "little"
+        )
+        return np.random.default_rng(h)
+
+    def dark_level(self, t: float) -> np.ndarray:
+        return 0.004 + 0.003 * self.fixed_pattern + 0.05 * t
+
+    def _expose(self, rho, shot, key, shift=(0.0, 0.0)) -> np.ndarray:
+        import jax.numpy as jnp
+
+        from silkjax import preprocess
+
+        o = self.options
+        t = self.exposure[shot]
+        signal = t * self.gain[shot][None, None, :] * self.vignette[shot][..., None] * rho
+        if tuple(shift) != (0.0, 0.0):
+            signal = np.asarray(preprocess.translate(jnp.asarray(signal), jnp.asarray(shift)))
+        rng = self._rng(key)
+        sigma = np.sqrt(o.noise**2 * np.maximum(signal, 0) + o.read_noise**2)
+        raw = signal + self.dark_level(t) + sigma * rng.standard_normal(signal.shape)
+        return np.clip(raw, 0.0, 1.0)
+
+    def frame(
+        self,
+        target: str,
+        shot: str,
+        light: np.ndarray | None,
+        view: np.ndarray | None,
+        key: str,
+        *,
+        exposure_s: float | None = None,
+    ) -> np.ndarray:
+        """Raw values ``(H, W, 3)`` in [0, 1] of full scale.
+
+        **Arguments:** `target` ``"sample"``, ``"white"``, ``"chart"``, ``"ball"`` or
+        ``"dark"`` (``"ps"`` is the sample too); `shot` ``"open"``/``"comb"``; `light`,
+        `view` unit vectors in the sample frame; `key` names the frame (seeds its noise);
+        `exposure_s` must be the shot's exposure (:attr:`exposure`) if given.
+        """
+        from silkjax import synthetic
+
+        o = self.options
+        if exposure_s is not None and abs(exposure_s - self.exposure[shot]) > 1e-9:
+            raise ValueError(
+                f"SyntheticScene: the {shot} shot is simulated at {self.exposure[shot]} s, "
+                f"asked for {exposure_s} s"
+            )
+        sl = slice(0, 3) if shot == "open" else slice(3, 6)
+        H, W = o.height, o.width
+        if target == "dark":
+            rng = self._rng(key)
+            raw = self.dark_level(self.exposure[shot]) + o.read_noise * rng.standard_normal(
+                (H, W, 3)
+            )
+            return np.clip(raw, 0, 1)
+        cos_l = float(light[2])
+        if target == "white":
+            return self._expose(np.full((H, W, 3), 0.99 * cos_l), shot, key)
+        if target == "chart":
+            return self._expose(self.chart_rho[..., sl] * cos_l, shot, key)
+        if target == "ball":
+            img, _ = synthetic.mirror_ball(H, W, np.asarray(light), radius=self.ball_radius)
+            return self._expose(np.repeat(img[..., None], 3, axis=2), shot, key)
+        if target in ("sample", "ps"):
+            rho = synthetic.render_bands(
+                self.sample, self.diffuse[..., sl], np.asarray(light), np.asarray(view)
+            )
+            shift = o.comb_shift if shot == "comb" else (0.0, 0.0)
+            return self._expose(rho, shot, key, shift)
+        raise ValueError(f"SyntheticScene.frame: unknown target {target!r}")
+
+    def manifest(self) -> dict:
+        """The ``capture.toml`` tables of a capture of this scene."""
+        o, sample = self.options, self.sample
+        return {
+            "sample": {
+                "name": f"synthetic {o.weave} silk ({sample.dye_names[0]} warp, {sample.dye_names[1]} weft)"
+            },
+            "camera": {
+                "bands": [f"{s}.{c}" for s in self.shots for c in "RGB"],
+                "saturation": 0.98,
+                "model": f"simulated {o.camera}"
+                + (" with silkjax's comb filter" if o.bands == 6 else ""),
+            },
+            "illuminant": {"name": o.illuminant},
+            "white": {"reflectance": 0.99},
+            "chart": {
+                "reference": "chart_reference.csv",
+                "rows": 4,
+                "cols": 6,
+                "corners": [
+                    [round(float(x), 3), round(float(y), 3)] for x, y in self.chart_corners
+                ],
+                "patches": list(self.chart_names),
+            },
+            "ball": {"mask": "ball_mask.png"},
+            "geometry": {"refractive_index": 1.55, "normals": "photometric"},
+        }
+
+    def write_static_files(
+        self, out: str, *, ps_lights: np.ndarray | None = None, truth: bool = True
+    ) -> None:
+        """The ball mask, the chart's reference spectra and (`truth`) the ground truth."""
+        write_image(os.path.join(out, "ball_mask.png"), self.ball_mask.astype(np.float32), bits=8)
+        write_spectra_csv(
+            os.path.join(out, "chart_reference.csv"), self.chart_names, self.chart_spectra
+        )
+        if truth:
+            self.write_truth(out, ps_lights=ps_lights)
+
+    def write_truth(self, out: str, *, ps_lights: np.ndarray | None = None) -> None:
+        """The ground truth in ``out/truth/`` (which ``silkjax fit`` never reads)."""
+        sample = self.sample
+        os.makedirs(os.path.join(out, "truth"), exist_ok=True)
+        truth = np.concatenate(
+            [
+                np.stack(
+                    [sample.alpha, sample.specular, sample.roughness, sample.refractive_index], -1
+                ),
+                sample.normals,
+                sample.thread[..., None].astype(np.float64),
+            ],
+            axis=-1,
+        ).astype(np.float32)
+        write_exr(os.path.join(out, "truth", "truth.exr"), truth, TRUTH_CHANNELS)
+        write_spectra_csv(os.path.join(out, "truth", "dyes.csv"), ("warp", "weft"), sample.dyes)
+        if ps_lights is not None:
+            np.savetxt(
+                os.path.join(out, "truth", "ps_lights.txt"),
+                np.asarray(ps_lights),
+                fmt="%.8f",
+                header="true photometric-stereo light directions (x right, y up, z to camera)",
+            )
+
+
 def write_synthetic_capture(
     out: str | os.PathLike,
     options: SimulationOptions | None = None,
@@ -106,112 +296,51 @@ def write_synthetic_capture(
     **Returns:** a summary dict (frame counts, exposures, paths), also written to
     ``truth/simulation.json``.
     """
-    import jax.numpy as jnp
-
-    from silkjax import camera as cam
-    from silkjax import datasets, preprocess, synthetic
+    from silkjax import synthetic
 
     o = options or SimulationOptions()
     out = os.fspath(out)
     if os.path.exists(out) and os.listdir(out):
         raise FileExistsError(f"{out}: exists and is not empty; a dataset is never overwritten")
     os.makedirs(os.path.join(out, "images"), exist_ok=True)
-    os.makedirs(os.path.join(out, "truth"), exist_ok=True)
-    H, W = o.height, o.width
-    rng = np.random.default_rng(o.seed + 1000)
-
-    q = datasets.camera_sensitivities(o.camera)
-    E = datasets.illuminant(o.illuminant)
-    A = np.asarray(cam.system_matrix(q, E, np.stack([np.ones(61), np.asarray(cam.comb_filter())])))
-    rate = A.sum(axis=1).reshape(2, 3)
-    t_open = o.exposure_open
-    t_comb = float(f"{t_open * rate[0].max() / rate[1].max():.4g}")
-    exposure = {"open": t_open, "comb": t_comb}
-    # counts per second are proportional to each band's spectral weight (one light, one sensor
-    # gain); the open exposure makes a white at normal incidence fill `white_level`, the comb
-    # exposure is longer by the filter's loss
-    c = o.white_level / (rate[0].max() * t_open)
-    k = {"open": c * rate[0], "comb": c * rate[1]}
-    yy, xx = np.mgrid[0:H, 0:W]
-    r2 = ((yy - (H - 1) / 2) ** 2 + (xx - (W - 1) / 2) ** 2) / (
-        ((H - 1) / 2) ** 2 + ((W - 1) / 2) ** 2
-    )
-    vignette = {"open": 1 - 0.25 * r2, "comb": 1 - 0.32 * r2}
-    fixed_pattern = rng.uniform(0, 1, (H, W, 3))
-
-    def dark_level(t):
-        return 0.004 + 0.003 * fixed_pattern + 0.05 * t
-
-    def expose(rho: np.ndarray, shot: str, shift=(0.0, 0.0)) -> np.ndarray:
-        t = exposure[shot]
-        signal = t * k[shot][None, None, :] * vignette[shot][..., None] * rho
-        if shift != (0.0, 0.0):
-            signal = np.asarray(preprocess.translate(jnp.asarray(signal), jnp.asarray(shift)))
-        sigma = np.sqrt(o.noise**2 * np.maximum(signal, 0) + o.read_noise**2)
-        raw = signal + dark_level(t) + sigma * rng.standard_normal(signal.shape)
-        return np.clip(raw, 0.0, 1.0)
-
-    frames: list[dict] = []
-    plan: list[tuple] = []
+    scene = SyntheticScene(o)
+    rng = np.random.default_rng(o.seed + 2000)
+    exposure, shots = scene.exposure, scene.shots
     nan = math.nan
-    shots = ("open", "comb") if o.bands == 6 else ("open",)
+    plan: list[tuple] = []
     for shot in shots:
         for i in range(2):
-            plan.append(("dark", shot, (nan, nan, nan, nan), f"dark_{shot}_{i}"))
+            plan.append(("dark", shot, (nan, nan, nan, nan), f"dark_{shot}_{i}", None))
     for shot in shots:
-        plan.append(("white", shot, (0.0, 0.0, 0.0, 0.0), f"white_{shot}"))
+        plan.append(("white", shot, (0.0, 0.0, 0.0, 0.0), f"white_{shot}", None))
     for shot in shots:
-        plan.append(("chart", shot, (45.0, 0.0, 0.0, 0.0), f"chart_{shot}"))
+        plan.append(("chart", shot, (45.0, 0.0, 0.0, 0.0), f"chart_{shot}", None))
     K = o.ps_lights
-    ps_nominal = []
-    for i in range(K):
-        th = 35.0 if i % 2 == 0 else 55.0
-        ps_nominal.append((th, round(-180.0 + 360.0 * i / K, 2)))
+    ps_nominal = [
+        (35.0 if i % 2 == 0 else 55.0, round(-180.0 + 360.0 * i / K, 2)) for i in range(K)
+    ]
+    # the lights' true directions miss the nominal angles a little: the ball calibrates them
     ps_true = [
         _rotate_small(_direction(*a), rng, math.radians(o.light_error_deg)) for a in ps_nominal
     ]
     for i, (th, ph) in enumerate(ps_nominal):
-        plan.append(("ball", "open", (th, ph, 0.0, 0.0), f"ball_{i:02d}", i))
+        plan.append(("ball", "open", (th, ph, 0.0, 0.0), f"ball_{i:02d}", ps_true[i]))
     for i, (th, ph) in enumerate(ps_nominal):
-        plan.append(("ps", "open", (th, ph, 0.0, 0.0), f"ps_{i:02d}", i))
+        plan.append(("ps", "open", (th, ph, 0.0, 0.0), f"ps_{i:02d}", ps_true[i]))
     L, V = synthetic.configurations(o.views, seed=o.seed)
-    views = []
     for j in range(o.views):
         a = _angles_deg(L[j]) + _angles_deg(V[j])
-        views.append(a)
         for shot in shots:
-            plan.append(("sample", shot, a, f"view_{j:03d}_{shot}"))
-
-    sample = synthetic.woven_sample(H, W, weave=o.weave, pitch=o.pitch, seed=o.seed)
-    d6 = sample.diffuse_bands(A)
-    cc_names, cc = datasets.colorchecker()
-    chart_bands = np.asarray(cam.responses(jnp.asarray(cc), jnp.asarray(A)))
-    chart_rho, corners = synthetic.chart_image(H, W, chart_bands, 4, 6)
-    ball_radius = 0.4 * min(H, W)
-
-    for n, item in enumerate(plan):
-        kind, shot, (tl, pl, tv, pv), stem = item[:4]
-        sl = slice(0, 3) if shot == "open" else slice(3, 6)
-        if kind == "dark":
-            sigma = o.read_noise
-            raw = np.clip(dark_level(exposure[shot]) + sigma * rng.standard_normal((H, W, 3)), 0, 1)
-        elif kind == "white":
-            raw = expose(np.full((H, W, 3), 0.99 * math.cos(math.radians(tl))), shot)
-        elif kind == "chart":
-            raw = expose(chart_rho[..., sl] * math.cos(math.radians(tl)), shot)
-        elif kind == "ball":
-            img, mask = synthetic.mirror_ball(H, W, ps_true[item[4]], radius=ball_radius)
-            raw = expose(np.repeat(img[..., None], 3, axis=2), shot)
-        elif kind == "ps":
-            rho = synthetic.render_bands(
-                sample, d6[..., sl], ps_true[item[4]], np.array([0.0, 0.0, 1.0])
-            )
-            raw = expose(rho, shot)
-        else:
-            rho = synthetic.render_bands(
-                sample, d6[..., sl], _direction(tl, pl), _direction(tv, pv)
-            )
-            raw = expose(rho, shot, o.comb_shift if shot == "comb" else (0.0, 0.0))
+            plan.append(("sample", shot, a, f"view_{j:03d}_{shot}", None))
+    frames: list[dict] = []
+    for n, (kind, shot, (tl, pl, tv, pv), stem, true_light) in enumerate(plan):
+        light = (
+            true_light
+            if true_light is not None
+            else (None if kind == "dark" else _direction(tl, pl))
+        )
+        view = None if kind == "dark" else _direction(tv, pv)
+        raw = scene.frame(kind, shot, light, view, stem)
         rel = f"images/{stem}.tif"
         write_image(os.path.join(out, rel), raw, bits=16)
         frames.append(
@@ -228,62 +357,19 @@ def write_synthetic_capture(
         )
         if progress:
             progress(n + 1, len(plan))
-
-    _, mask = synthetic.mirror_ball(H, W, np.array([0.0, 0.0, 1.0]), radius=ball_radius)
-    write_image(os.path.join(out, "ball_mask.png"), mask.astype(np.float32), bits=8)
-    write_spectra_csv(os.path.join(out, "chart_reference.csv"), cc_names, cc)
-    manifest = {
-        "sample": {
-            "name": f"synthetic {o.weave} silk ({sample.dye_names[0]} warp, {sample.dye_names[1]} weft)"
-        },
-        "camera": {
-            "bands": [f"{s}.{c}" for s in shots for c in "RGB"],
-            "saturation": 0.98,
-            "model": f"simulated {o.camera}"
-            + (" with silkjax's comb filter" if o.bands == 6 else ""),
-        },
-        "illuminant": {"name": o.illuminant},
-        "white": {"reflectance": 0.99},
-        "chart": {
-            "reference": "chart_reference.csv",
-            "rows": 4,
-            "cols": 6,
-            "corners": [[round(float(x), 3), round(float(y), 3)] for x, y in corners],
-            "patches": list(cc_names),
-        },
-        "ball": {"mask": "ball_mask.png"},
-        "geometry": {"refractive_index": 1.55, "normals": "photometric"},
-    }
+    scene.write_static_files(out, ps_lights=np.asarray(ps_true))
     write_capture(
         out,
-        manifest,
+        scene.manifest(),
         frames,
         comment="Synthetic capture written by silkjax (silkjax simulate); ground truth in truth/.",
-    )
-    truth = np.concatenate(
-        [
-            np.stack(
-                [sample.alpha, sample.specular, sample.roughness, sample.refractive_index], -1
-            ),
-            sample.normals,
-            sample.thread[..., None].astype(np.float64),
-        ],
-        axis=-1,
-    ).astype(np.float32)
-    write_exr(os.path.join(out, "truth", "truth.exr"), truth, TRUTH_CHANNELS)
-    write_spectra_csv(os.path.join(out, "truth", "dyes.csv"), ("warp", "weft"), sample.dyes)
-    np.savetxt(
-        os.path.join(out, "truth", "ps_lights.txt"),
-        np.asarray(ps_true),
-        fmt="%.8f",
-        header="true photometric-stereo light directions (x right, y up, z to camera)",
     )
     summary = {
         "options": o.as_dict(),
         "frames": len(frames),
         "sample_views": o.views,
         "exposure_s": exposure,
-        "dyes": list(sample.dye_names),
+        "dyes": list(scene.sample.dye_names),
         "truth": {
             "maps": "truth/truth.exr",
             "channels": list(TRUTH_CHANNELS),

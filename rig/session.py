@@ -1,0 +1,538 @@
+"""Capture sessions: a plan (TOML) executed into a capture dataset (DESIGN.md §5, §6).
+
+The goniometer has a light arm and a camera arm turning in one vertical plane (signed angles
+from the sample normal, degrees) and a turntable under the sample; the comb filter is switched
+by a servo on the PWM output or by an axis. A frame's light and view directions in the sample
+frame follow from the arms and the turntable (:func:`arm_directions`).
+
+Each frame is written atomically (temporary file, fsync, rename) and then journalled
+(``capture-journal.jsonl``, one fsynced JSON line per frame). ``resume=True`` continues after a
+crash, a dropped link or an alarm without retaking journalled frames (a journalled frame whose
+file is missing or altered is retaken, and said so). ``frames.csv`` and ``capture.toml`` are
+written when the last frame is in: a dataset without them is unfinished.
+
+The plan format is documented in ``docs/capture-format.md`` ("Capture plans").
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+__all__ = [
+    "PLAN_SCHEMA",
+    "PlanError",
+    "SessionError",
+    "Plan",
+    "PlannedFrame",
+    "read_plan",
+    "arm_directions",
+    "frame_angles",
+    "Session",
+    "JOURNAL",
+]
+
+PLAN_SCHEMA = "silkjax.plan/1"
+JOURNAL = "capture-journal.jsonl"
+KINDS = ("dark", "white", "chart", "ball", "ps", "sample")
+COPIED = {
+    "chart": ("reference", "responses", "calibration"),
+    "ball": ("mask",),
+    "illuminant": ("spectrum",),
+}
+
+
+class PlanError(ValueError):
+    """A bad capture plan: the message names the file and the field."""
+
+
+class SessionError(RuntimeError):
+    """A capture stopped; the message says what happened and how far it got."""
+
+
+@dataclass(frozen=True)
+class PlannedFrame:
+    """One frame of the expanded plan."""
+
+    index: int
+    group: int
+    kind: str
+    shot: str
+    light_arm: float
+    camera_arm: float
+    turntable: float
+    exposure_s: float
+    file: str
+    prompt: str = ""
+
+
+@dataclass
+class Plan:
+    path: str
+    doc: dict
+    rig: dict
+    frames: list[PlannedFrame]
+    digest: str
+    manifest: dict = field(default_factory=dict)
+
+
+def arm_directions(light_arm: float, camera_arm: float, turntable: float):
+    """Light and view unit vectors (sample frame) for signed arm angles and a turntable angle
+    (degrees). The arms turn in the lab's x–z plane; the turntable turns the sample by
+    `turntable` about its normal, so the plane of incidence lies at azimuth −turntable in the
+    sample frame."""
+    import numpy as np
+
+    psi = math.radians(turntable)
+
+    def d(a):
+        a = math.radians(a)
+        return np.array([math.sin(a) * math.cos(psi), -math.sin(a) * math.sin(psi), math.cos(a)])
+
+    return d(light_arm), d(camera_arm)
+
+
+def _wrap(phi: float) -> float:
+    p = (phi + 180.0) % 360.0 - 180.0
+    return 180.0 if p == -180.0 else p
+
+
+def frame_angles(light_arm: float, camera_arm: float, turntable: float) -> tuple[float, ...]:
+    """``(theta_l, phi_l, theta_v, phi_v)`` in degrees (frames.csv's columns) of an arm pose."""
+
+    def one(a):
+        if abs(a) < 1e-9:
+            return 0.0, 0.0
+        return abs(a), _wrap(-turntable + (0.0 if a > 0 else 180.0))
+
+    return (*one(light_arm), *one(camera_arm))
+
+
+def _num_list(v, where: str, src: str) -> list[float]:
+    if isinstance(v, int | float) and not isinstance(v, bool):
+        return [float(v)]
+    if (
+        isinstance(v, list)
+        and v
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+    ):
+        return [float(x) for x in v]
+    raise PlanError(f"{src}: {where}: expected a number or a list of numbers, got {v!r}")
+
+
+def read_plan(path: str | os.PathLike) -> Plan:
+    """Read and validate a capture plan; expand it into frames (see the module docstring)."""
+    path = os.path.abspath(os.fspath(path))
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+        doc = tomllib.loads(raw.decode())
+    except FileNotFoundError:
+        raise PlanError(f"{path}: plan file not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise PlanError(f"{path}: not valid TOML: {e}") from None
+    if doc.get("schema") != PLAN_SCHEMA:
+        raise PlanError(
+            f"{path}: schema = {doc.get('schema')!r}: this silkjax reads {PLAN_SCHEMA!r}"
+        )
+    rig = dict(doc.get("rig", {}))
+    rig.setdefault("axes", "XYZ")
+    rig.setdefault("light_arm", "X")
+    rig.setdefault("camera_arm", "Y")
+    rig.setdefault("turntable", "Z")
+    rig.setdefault("filter", "servo")
+    rig.setdefault("filter_open", 0.0)
+    rig.setdefault("filter_comb", 1000.0)
+    rig.setdefault("min_separation", 8.0)
+    rig.setdefault("max_arm", 90.0)
+    rig.setdefault("home", True)
+    rig.setdefault("tolerance", 0.01)
+    rig.setdefault("reconnects", 0)
+    for k in ("light_arm", "camera_arm", "turntable"):
+        if rig[k] not in rig["axes"]:
+            raise PlanError(f"{path}: [rig] {k} = {rig[k]!r} is not among axes {rig['axes']!r}")
+    if rig["filter"] != "servo" and rig["filter"] not in rig["axes"]:
+        raise PlanError(
+            f"{path}: [rig] filter = {rig['filter']!r}: 'servo' or one of the axes {rig['axes']!r}"
+        )
+    cam = doc.get("camera", {})
+    bands = cam.get("bands")
+    if not isinstance(bands, list) or not bands:
+        raise PlanError(f"{path}: [camera] bands: required (e.g. ['open.R', ..., 'comb.B'])")
+    shots_all = tuple(s for s in ("open", "comb") if any(str(b).startswith(s + ".") for b in bands))
+    exposure = cam.get("exposure", {})
+    for s in shots_all:
+        if not isinstance(exposure.get(s), int | float) or exposure[s] <= 0:
+            raise PlanError(
+                f"{path}: [camera] exposure.{s}: a positive time in seconds is required"
+            )
+    groups = doc.get("frames")
+    if not isinstance(groups, list) or not groups:
+        raise PlanError(f"{path}: no [[frames]] groups")
+    frames: list[PlannedFrame] = []
+    counter: dict[str, int] = {}
+    for gi, g in enumerate(groups):
+        where = f"[[frames]] #{gi + 1}"
+        kind = g.get("kind")
+        if kind not in KINDS:
+            raise PlanError(f"{path}: {where}: kind = {kind!r}, expected one of {', '.join(KINDS)}")
+        shots = g.get("shots", list(shots_all) if kind not in ("ball", "ps") else ["open"])
+        for s in shots:
+            if s not in shots_all:
+                raise PlanError(
+                    f"{path}: {where}: shot {s!r} is not among the bands' shots {shots_all}"
+                )
+        if "positions" in g:
+            pos = g["positions"]
+            if not isinstance(pos, list) or not all(
+                isinstance(p, list) and len(p) == 3 for p in pos
+            ):
+                raise PlanError(
+                    f"{path}: {where}: positions = [[light_arm, camera_arm, turntable], ...]"
+                )
+            poses = [tuple(float(x) for x in p) for p in pos]
+        elif kind == "dark":
+            poses = [(0.0, 0.0, 0.0)] * int(g.get("count", 1))
+        else:
+            poses = list(
+                itertools.product(
+                    _num_list(g.get("light", 0.0), f"{where} light", path),
+                    _num_list(g.get("camera", 0.0), f"{where} camera", path),
+                    _num_list(g.get("turntable", 0.0), f"{where} turntable", path),
+                )
+            )
+        for p in poses:
+            la, ca, tt = p
+            if kind != "dark":
+                for name, a in (("light", la), ("camera", ca)):
+                    if abs(a) > rig["max_arm"]:
+                        raise PlanError(
+                            f"{path}: {where}: {name} arm at {a:g} deg beyond +-{rig['max_arm']:g}"
+                        )
+                if abs(la - ca) < rig["min_separation"]:
+                    raise PlanError(
+                        f"{path}: {where}: light arm {la:g} and camera arm {ca:g} deg are closer than "
+                        f"[rig] min_separation = {rig['min_separation']:g} deg (the arms would collide)"
+                    )
+            if kind == "ps" and abs(ca) > 1e-9:
+                raise PlanError(
+                    f"{path}: {where}: photometric-stereo frames need the camera arm at 0"
+                )
+            for s in shots:
+                n = counter.get(kind, 0)
+                counter[kind] = n + 1
+                frames.append(
+                    PlannedFrame(
+                        len(frames),
+                        gi,
+                        kind,
+                        s,
+                        la,
+                        ca,
+                        tt,
+                        float(exposure[s]),
+                        f"images/{kind}_{n:04d}_{s}.tif",
+                        str(g.get("prompt", "")),
+                    )
+                )
+    manifest = {
+        k: v
+        for k, v in doc.items()
+        if k in ("sample", "camera", "illuminant", "white", "chart", "ball", "geometry")
+    }
+    manifest["camera"] = {k: v for k, v in cam.items() if k != "exposure"}
+    return Plan(path, doc, rig, frames, hashlib.sha256(raw).hexdigest()[:32], manifest)
+
+
+def _fsync_write(path: str, text: str, mode: str = "w") -> None:
+    with open(path, mode) as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Session:
+    """Execute `plan` into the dataset folder `out` with a connected-on-demand
+    :class:`rig.grbl.Grbl` and a camera (see the module docstring).
+
+    **Arguments:** `grbl` (not yet opened); `camera` with ``capture(path, exposure_s=)``;
+    `prompt` called with a message when the operator must change the target (a real rig waits
+    for Enter; the simulation changes the target itself); `progress(done, total, eta_s)`.
+    """
+
+    def __init__(
+        self,
+        plan: Plan,
+        out: str,
+        grbl,
+        camera,
+        *,
+        prompt: Callable[[str, PlannedFrame], None] | None = None,
+        progress: Callable[[int, int, float | None], None] | None = None,
+        echo: Callable[[str], None] = print,
+    ):
+        self.plan, self.out, self.grbl, self.camera = plan, os.fspath(out), grbl, camera
+        self.prompt, self.progress, self.echo = prompt, progress, echo
+        self.current: PlannedFrame | None = None
+        self.position: dict[str, float] = {}
+        self.filter_state: str | None = None
+        self.taken = 0
+
+    # the simulated camera asks what it is looking at
+    def camera_state(self):
+        f = self.current
+        r = self.plan.rig
+        la = self.position.get(r["light_arm"], 0.0)
+        ca = self.position.get(r["camera_arm"], 0.0)
+        tt = self.position.get(r["turntable"], 0.0)
+        light, view = arm_directions(la, ca, tt)
+        target = "sample" if f.kind == "ps" else f.kind
+        return target, self.filter_state, light, view, f.file
+
+    def _journal(self) -> dict[int, dict]:
+        path = os.path.join(self.out, JOURNAL)
+        done: dict[int, dict] = {}
+        if not os.path.exists(path):
+            return done
+        with open(path) as f:
+            lines = f.read().splitlines()
+        if not lines:
+            return done
+        head = json.loads(lines[0])
+        if head.get("plan") != self.plan.digest:
+            raise SessionError(
+                f"{self.out}: was captured with another plan (journal {head.get('plan')}, this "
+                f"plan {self.plan.digest}); use a new folder"
+            )
+        for ln in lines[1:]:
+            try:
+                rec = json.loads(ln)
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash: that frame is retaken
+            done[int(rec["index"])] = rec
+        return done
+
+    def _prepare(self, resume: bool) -> dict[int, dict]:
+        out = self.out
+        if os.path.exists(out) and os.listdir(out):
+            if not resume:
+                raise SessionError(
+                    f"{out}: exists and is not empty; pass --resume to continue that capture or "
+                    "choose another folder"
+                )
+            if not os.path.exists(os.path.join(out, JOURNAL)):
+                raise SessionError(f"{out}: has no {JOURNAL}: not a capture to resume")
+        os.makedirs(os.path.join(out, "images"), exist_ok=True)
+        done = self._journal()
+        if not done and not os.path.exists(os.path.join(out, JOURNAL)):
+            _fsync_write(
+                os.path.join(out, JOURNAL),
+                json.dumps({"plan": self.plan.digest, "frames": len(self.plan.frames)}) + "\n",
+            )
+        for name in os.listdir(os.path.join(out, "images")):
+            if ".tmp" in name:
+                os.unlink(os.path.join(out, "images", name))  # a frame cut by a crash
+        retake = []
+        for i, rec in list(done.items()):
+            p = os.path.join(out, rec["file"])
+            if not os.path.isfile(p) or _sha256(p) != rec["sha256"]:
+                retake.append(rec["file"])
+                del done[i]
+        if retake:
+            self.echo(
+                f"retaking {len(retake)} journalled frame(s) whose file is missing or changed: {', '.join(retake[:5])}"
+            )
+        # files the plan refers to travel with the dataset
+        base = os.path.dirname(self.plan.path)
+        for table, keys in COPIED.items():
+            for k in keys:
+                rel = self.plan.manifest.get(table, {}).get(k)
+                if rel:
+                    src = os.path.join(base, rel)
+                    dst = os.path.join(out, rel)
+                    if not os.path.isfile(src):
+                        raise SessionError(
+                            f"{self.plan.path}: [{table}] {k} = {rel!r}: file not found next to the plan"
+                        )
+                    if not os.path.exists(dst):
+                        os.makedirs(os.path.dirname(dst) or out, exist_ok=True)
+                        shutil.copyfile(src, dst + ".tmp")
+                        os.replace(dst + ".tmp", dst)
+        return done
+
+    def _move(self, f: PlannedFrame) -> None:
+        r = self.plan.rig
+        targets = {r["turntable"]: f.turntable}
+        if f.kind != "dark":
+            targets[r["light_arm"]] = f.light_arm
+            targets[r["camera_arm"]] = f.camera_arm
+        want_filter = f.shot
+        if r["filter"] != "servo":
+            targets[r["filter"]] = float(
+                r["filter_comb"] if want_filter == "comb" else r["filter_open"]
+            )
+        elif want_filter != self.filter_state:
+            self.grbl.spindle(
+                float(r["filter_comb"] if want_filter == "comb" else r["filter_open"])
+            )
+        st = self.grbl.move_to(targets)
+        self.position = dict(zip(self.grbl.axes, st.mpos))
+        # the filter's state as the controller reports it, not as commanded
+        if r["filter"] == "servo":
+            try:
+                pwm = float(st.fields.get("FS", "0,0").split(",")[1])
+            except (IndexError, ValueError):
+                pwm = math.nan
+        else:
+            pwm = self.position.get(r["filter"], math.nan)
+        state = {float(r["filter_comb"]): "comb", float(r["filter_open"]): "open"}
+        got = next((v for k, v in state.items() if abs(pwm - k) < 1e-3 * max(1.0, abs(k))), None)
+        if got != want_filter:
+            raise SessionError(
+                f"the comb filter did not reach its {want_filter} position (controller reports "
+                f"{pwm:g}) before {f.file}"
+            )
+        self.filter_state = got
+
+    def run(self, *, resume: bool = False) -> dict:
+        """Capture every frame not yet journalled; returns a summary."""
+        from rig.grbl import GrblAlarm, GrblConnectionError, GrblError, GrblTimeout
+
+        done = self._prepare(resume)
+        frames = self.plan.frames
+        todo = [f for f in frames if f.index not in done]
+        if done:
+            self.echo(f"resuming: {len(done)} of {len(frames)} frames already captured")
+        jpath = os.path.join(self.out, JOURNAL)
+        t0 = time.monotonic()
+        reconnects = int(self.plan.rig["reconnects"])
+        if todo:
+            self.grbl.open(
+                home=bool(self.plan.rig["home"]),
+                settings={int(k): float(v) for k, v in self.plan.rig.get("settings", {}).items()},
+            )
+        last_group = None
+        try:
+            k = 0
+            while k < len(todo):
+                f = todo[k]
+                self.current = f
+                if f.group != last_group and self.prompt:
+                    self.prompt(f.prompt or f"{f.kind} frames next", f)
+                last_group = f.group
+                try:
+                    self._move(f)
+                    final = os.path.join(self.out, f.file)
+                    tmp = os.path.join(
+                        self.out, os.path.dirname(f.file), f".{os.path.basename(f.file)}.tmp.tif"
+                    )
+                    self.camera.capture(tmp, exposure_s=f.exposure_s)
+                    with open(tmp, "rb") as fh:
+                        os.fsync(fh.fileno())
+                    os.replace(tmp, final)
+                except GrblConnectionError as e:
+                    if reconnects > 0:
+                        reconnects -= 1
+                        self.echo(f"link lost at {f.file} ({e}); reconnecting and re-homing")
+                        self.grbl.reconnect(home=True)
+                        self.filter_state = None
+                        continue  # the frame is taken again from its move
+                    raise SessionError(
+                        f"link to the controller lost at frame {f.index + 1}/{len(frames)} ({f.file}): {e}. "
+                        f"{len(done)} frames are captured and journalled; run the same command with "
+                        "--resume to continue"
+                    ) from None
+                except (GrblAlarm, GrblError, GrblTimeout) as e:
+                    self.grbl.abort()
+                    raise SessionError(
+                        f"stopped at frame {f.index + 1}/{len(frames)} ({f.file}): {e}. {len(done)} "
+                        "frames are captured and journalled; fix the cause and run again with --resume"
+                    ) from None
+                rec = {
+                    "index": f.index,
+                    "file": f.file,
+                    "kind": f.kind,
+                    "shot": f.shot,
+                    "light_arm": f.light_arm,
+                    "camera_arm": f.camera_arm,
+                    "turntable": f.turntable,
+                    "position": self.position,
+                    "exposure_s": f.exposure_s,
+                    "sha256": _sha256(final),
+                    "time": time.time(),
+                }
+                _fsync_write(jpath, json.dumps(rec) + "\n", "a")
+                done[f.index] = rec
+                self.taken += 1
+                k += 1
+                if self.progress:
+                    rate = (time.monotonic() - t0) / max(self.taken, 1)
+                    self.progress(len(done), len(frames), rate * (len(frames) - len(done)))
+        except KeyboardInterrupt:
+            self.grbl.abort()
+            raise
+        finally:
+            self.grbl.close()
+        self._finish(done)
+        return {
+            "frames": len(frames),
+            "taken": self.taken,
+            "resumed": len(frames) - len(todo),
+            "seconds": time.monotonic() - t0,
+        }
+
+    def _finish(self, done: dict[int, dict]) -> None:
+        from silkjax.io.capture import write_capture
+
+        rows = []
+        for f in self.plan.frames:
+            rec = done[f.index]
+            r = self.plan.rig
+            pos = rec["position"]
+            if f.kind == "dark":
+                ang = (math.nan,) * 4
+            else:
+                ang = frame_angles(
+                    pos.get(r["light_arm"], f.light_arm),
+                    pos.get(r["camera_arm"], f.camera_arm),
+                    pos.get(r["turntable"], f.turntable),
+                )
+            ang = tuple(a if math.isnan(a) else round(a, 3) for a in ang)
+            rows.append(
+                dict(
+                    file=f.file,
+                    kind=f.kind,
+                    shot=f.shot,
+                    theta_l=ang[0],
+                    phi_l=ang[1],
+                    theta_v=ang[2],
+                    phi_v=ang[3],
+                    exposure_s=f.exposure_s,
+                )
+            )
+        for name in ("capture.toml", "frames.csv"):
+            p = os.path.join(self.out, name)
+            if os.path.exists(p):
+                os.unlink(p)  # ours, from an earlier finish of this same capture
+        write_capture(
+            self.out,
+            self.plan.manifest,
+            rows,
+            comment=f"Captured by silkjax capture from {os.path.basename(self.plan.path)} (plan {self.plan.digest}).",
+        )
