@@ -279,8 +279,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
-    import tomllib
-
     from tqdm import tqdm
 
     from rig.grbl import Grbl, GrblAlarm, GrblConnectionError, GrblError, GrblTimeout
@@ -378,11 +376,17 @@ def cmd_capture(args: argparse.Namespace) -> int:
         raise CLIError(f"{e}; nothing was lost: run again with --resume") from None
     except SessionError as e:
         raise CLIError(str(e)) from None
+    except KeyboardInterrupt:
+        print(
+            f"silkjax capture: interrupted; the frames taken are journalled in {args.out}: run "
+            "the same command with --resume to continue",
+            file=sys.stderr,
+        )
+        raise
     finally:
         bar.close()
         if sim is not None:
             sim.stop()
-    del tomllib
     if sim is not None and not os.path.exists(os.path.join(args.out, "truth")):
         scene.write_truth(args.out)
     print(

@@ -412,6 +412,7 @@ class Session:
 
     def run(self, *, resume: bool = False) -> dict:
         """Capture every frame not yet journalled; returns a summary."""
+        from rig.camera import CameraError
         from rig.grbl import GrblAlarm, GrblConnectionError, GrblError, GrblTimeout
 
         done = self._prepare(resume)
@@ -458,7 +459,7 @@ class Session:
                         f"{len(done)} frames are captured and journalled; run the same command with "
                         "--resume to continue"
                     ) from None
-                except (GrblAlarm, GrblError, GrblTimeout) as e:
+                except (GrblAlarm, GrblError, GrblTimeout, CameraError) as e:
                     self.grbl.abort()
                     raise SessionError(
                         f"stopped at frame {f.index + 1}/{len(frames)} ({f.file}): {e}. {len(done)} "

@@ -314,3 +314,48 @@ def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys):
     r = recovery(str(ds), str(fit))
     for k, limit in THRESHOLDS.items():
         assert r[k] <= limit, (k, r[k])
+
+
+def test_filter_on_an_axis_and_camera_failure(small_plan, tmp_path):
+    from rig.camera import CameraError, SimulatedCamera
+    from rig.session import Session, SessionError, read_plan
+    from silkjax.io.capture import read_capture
+    from silkjax.io.synthetic import SimulationOptions, SyntheticScene
+
+    text = open(small_plan).read()
+    text = text.replace('axes = "XYZ"', 'axes = "XYZA"').replace('filter = "servo"', 'filter = "A"')
+    text = text.replace("filter_comb = 1000", "filter_comb = 30")
+    p = tmp_path / "plan" / "plan.toml"
+    p.parent.mkdir()
+    for name in ("chart_reference.csv", "ball_mask.png"):
+        (p.parent / name).write_bytes(
+            open(os.path.join(os.path.dirname(small_plan), name), "rb").read()
+        )
+    p.write_text(text)
+    plan = read_plan(p)
+    scene = SyntheticScene(SimulationOptions(32, 32))
+
+    class Flaky(SimulatedCamera):
+        def capture(self, path, *, exposure_s):
+            if self.captures == 7:
+                raise CameraError("gphoto2 failed (exit 1): *** Error: I/O in progress ***")
+            super().capture(path, exposure_s=exposure_s)
+
+    out = str(tmp_path / "ds")
+    with SimulatedGrbl(axes="XYZA", speed_factor=50) as sim:
+        g = Grbl(sim.port, axes="XYZA", poll_interval=0.002, timeout=2.0)
+        s = Session(plan, out, g, None, echo=lambda m: None)
+        s.camera = Flaky(scene, s.camera_state)
+        with pytest.raises(SessionError, match="I/O in progress.*7 frames are captured"):
+            s.run()
+        assert sim.pos["A"] in (0.0, 30.0)
+    assert len(journal(out)) == 7
+    with SimulatedGrbl(axes="XYZA", speed_factor=50) as sim:
+        g = Grbl(sim.port, axes="XYZA", poll_interval=0.002, timeout=2.0)
+        s = Session(plan, out, g, None, echo=lambda m: None)
+        s.camera = SimulatedCamera(scene, s.camera_state)
+        s.run(resume=True)
+    cap = read_capture(out)
+    comb = [r for r in journal(out) if r["shot"] == "comb"]
+    assert comb and all(r["position"]["A"] == pytest.approx(30.0) for r in comb)
+    assert len(cap.frames) == len(plan.frames)
