@@ -397,6 +397,120 @@ def cmd_capture(args: argparse.Namespace) -> int:
     return 0
 
 
+def _direction_arg(text: str) -> tuple[float, float]:
+    v = _floats(text)
+    if len(v) != 2 or not 0 <= v[0] <= 90:
+        raise argparse.ArgumentTypeError(
+            f"expected theta,phi in degrees (theta from the normal, 0..90), got {text!r}"
+        )
+    return (v[0], v[1])
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    _check_out(args.out, args.force)
+    import math
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from silkjax import datasets, render
+    from silkjax.io.images import write_exr, write_image
+    from silkjax.io.maps import read_maps
+    from silkjax.io.spectra import read_spectra
+
+    m = read_maps(args.maps)
+    if os.path.isfile(args.illuminant):
+        t = read_spectra(args.illuminant)
+        if t.values.shape[0] != 1:
+            raise CLIError(
+                f"{args.illuminant}: expected one spectrum column, got {t.values.shape[0]}"
+            )
+        E = np.asarray(t.values[0], np.float64)
+    else:
+        try:
+            E = datasets.illuminant(args.illuminant)
+        except ValueError:
+            raise CLIError(
+                f"--illuminant {args.illuminant!r}: not a file and not one of "
+                f"{', '.join(datasets.illuminant_names())}"
+            ) from None
+    d = lambda a: np.array(
+        [
+            math.sin(math.radians(a[0])) * math.cos(math.radians(a[1])),
+            math.sin(math.radians(a[0])) * math.sin(math.radians(a[1])),
+            math.cos(math.radians(a[0])),
+        ]
+    )
+    L, V = d(args.light), d(args.view)
+    cm = datasets.cmfs()
+    linear = args.space == "linear" or args.out.lower().endswith(".exr")
+    space = "srgb" if args.space == "linear" else args.space
+    if args.gpu:
+        from silkjax.viewer import GPURenderer
+
+        g = GPURenderer(
+            m["coefficients"],
+            m["mean"],
+            m["basis"],
+            m["beta"],
+            m["mu"],
+            m["n"],
+            m["normals"],
+            distribution=m["distribution"],
+        )
+        img = g.render(L, V, E, cm, space=space, adaptation=args.adaptation, encode=not linear)
+    else:
+        maps = render.RenderMaps(
+            jnp.asarray(m["coefficients"]),
+            jnp.asarray(m["beta"]),
+            jnp.asarray(m["mu"]),
+            jnp.asarray(m["n"]),
+            jnp.asarray(m["normals"]),
+            jnp.asarray(m["mean"], jnp.float32),
+            jnp.asarray(m["basis"], jnp.float32),
+            distribution=m["distribution"],
+        )
+        img = np.asarray(
+            render.render(
+                maps,
+                L,
+                V,
+                jnp.asarray(E, jnp.float32),
+                jnp.asarray(cm, jnp.float32),
+                space=space,
+                adaptation=args.adaptation,
+                encode=not linear,
+            )
+        )
+    meta = {
+        "silkjax:illuminant": args.illuminant,
+        "silkjax:light_deg": f"{args.light}",
+        "silkjax:view_deg": f"{args.view}",
+        "silkjax:space": space,
+    }
+    if linear:
+        write_exr(
+            args.out,
+            img,
+            ["R", "G", "B"],
+            metadata={**meta, "silkjax:encoding": "linear"},
+            force=args.force,
+        )
+    else:
+        write_image(
+            args.out,
+            img,
+            bits=16 if args.out.lower().endswith((".tif", ".tiff")) else 8,
+            metadata=meta,
+            force=args.force,
+        )
+    print(
+        f"rendered {img.shape[1]}x{img.shape[0]} under {args.illuminant} ({space}, "
+        f"{'linear' if linear else 'encoded'}, {'GPU' if args.gpu else 'JAX reference'}) -> {args.out}"
+    )
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from cli import demo
 
@@ -651,6 +765,42 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--force", action="store_true", help="write into an existing output folder")
     _simulation_options(d, "512")
     d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("render", help="render fitted maps under a light, illuminant and display")
+    r.add_argument("maps", help="output folder of silkjax fit")
+    r.add_argument(
+        "--illuminant",
+        default="D65",
+        help="illuminant name (A, D50, D65, F2, F11, LED-B1, ...) or spectrum CSV",
+    )
+    r.add_argument(
+        "--light",
+        type=_direction_arg,
+        default=(30.0, 0.0),
+        help="light direction theta,phi in degrees (default 30,0)",
+    )
+    r.add_argument(
+        "--view",
+        type=_direction_arg,
+        default=(0.0, 0.0),
+        help="view direction theta,phi in degrees (default 0,0)",
+    )
+    r.add_argument(
+        "--space",
+        choices=("srgb", "display-p3", "linear"),
+        default="srgb",
+        help="display space (linear: linear sRGB EXR)",
+    )
+    r.add_argument(
+        "--adaptation",
+        choices=("cat02", "bradford"),
+        default="cat02",
+        help="chromatic adaptation to the display white",
+    )
+    r.add_argument("--gpu", action="store_true", help="render with the GPU (moderngl) renderer")
+    r.add_argument("--out", required=True, help="image to write (.png, .tif, or .exr for linear)")
+    r.add_argument("--force", action="store_true", help="overwrite --out")
+    r.set_defaults(func=cmd_render)
 
     cp = sub.add_parser(
         "capture",

@@ -26,3 +26,35 @@ def data_dir() -> Path:
             f"real data folder {DATA} not found (set SILKJAX_DATA to the shared data folder)"
         )
     return DATA
+
+
+SYNTHETIC_SIZE = 64
+SYNTHETIC_TILE_ROWS = 16
+
+
+@pytest.fixture(scope="session")
+def synthetic_capture(tmp_path_factory) -> Path:
+    """A 64x64 synthetic satin capture (32 views x 2 shots), shared by the pipeline and render
+    tests."""
+    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+    d = tmp_path_factory.mktemp("capture") / "satin"
+    write_synthetic_capture(d, SimulationOptions(SYNTHETIC_SIZE, SYNTHETIC_SIZE, views=32))
+    return d
+
+
+@pytest.fixture(scope="session")
+def synthetic_fit(synthetic_capture, tmp_path_factory):
+    """`silkjax fit` of :func:`synthetic_capture` in 4 tiles: (folder, summary, printed lines)."""
+    from cli.pipeline import FitSettings, run_fit
+
+    out = tmp_path_factory.mktemp("fit") / "out"
+    lines: list[str] = []
+    summary = run_fit(
+        str(synthetic_capture),
+        str(out),
+        settings=FitSettings(tile_rows=SYNTHETIC_TILE_ROWS),
+        show_progress=False,
+        echo=lines.append,
+    )
+    return out, summary, lines

@@ -27,20 +27,13 @@ def silk(*args) -> int:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    d = tmp_path_factory.mktemp("capture") / "satin"
-    write_synthetic_capture(d, SimulationOptions(SIZE, SIZE, views=32))
-    return d
+def dataset(synthetic_capture):
+    return synthetic_capture
 
 
 @pytest.fixture(scope="module")
-def fitted(dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("fit") / "out"
-    lines = []
-    summary = run_fit(
-        str(dataset), str(out), settings=SETTINGS, show_progress=False, echo=lines.append
-    )
-    return out, summary, lines
+def fitted(synthetic_fit):
+    return synthetic_fit
 
 
 def test_recovers_the_ground_truth(dataset, fitted):

@@ -285,13 +285,14 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         ill_name = ill_name or os.path.splitext(os.path.basename(p))[0]
     else:
         ill_name = ill_name or "D65"
-        if ill_name not in datasets.illuminant_names():
+        try:
+            spd = datasets.illuminant(ill_name)
+        except ValueError:
             raise DataError(
                 mpath,
                 f"[illuminant] name = {ill_name!r}: unknown; use one of "
                 f"{', '.join(datasets.illuminant_names())} or spectrum = 'file.csv'",
-            )
-        spd = datasets.illuminant(ill_name)
+            ) from None
 
     # white, geometry
     white_r = _get(doc, "white", "reflectance", mpath, float, default=0.99)

@@ -1,0 +1,179 @@
+"""The reference renderer (DESIGN.md §3, "Rendering"): fitted maps -> spectral radiance (eq. 1) ->
+CIE XYZ -> chromatic adaptation -> display RGB.
+
+``XYZ = Σ C(λ) x̄ȳz̄(λ) / Σ E(λ) ȳ(λ)``, so a perfect white diffuser lit at normal incidence has
+``Y = 1`` under any illuminant. The scene's white is then adapted to the display's (D65 for sRGB
+and Display P3) with CAT02 or Bradford, converted with the display's primaries and encoded with
+its transfer function (sRGB's for both).
+
+This module computes the spectral product per pixel (61 samples) as the reference. Because eq. 1
+is linear in S(λ) and E(λ), with S in a k-vector basis the integral collapses to a 3×(k+1)
+matrix per illuminant (:func:`basis_xyz`); the GPU renderer (:mod:`silkjax.viewer`) uses that,
+and a test pins the two together.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
+
+from silkjax.colorimetry import MATRIX_XYZ_TO_SRGB, chromatic_adaptation_matrix, srgb_encode
+from silkjax.geometry import geometry
+from silkjax.reflectance import spectral_radiance
+
+__all__ = [
+    "DISPLAYS",
+    "DISPLAY_WHITE",
+    "RenderMaps",
+    "basis_xyz",
+    "render_xyz",
+    "display_matrix",
+    "to_display",
+    "render",
+]
+
+# XYZ -> linear RGB, D65 white (the matrices colour-science uses for these spaces)
+DISPLAYS = {
+    "srgb": np.asarray(MATRIX_XYZ_TO_SRGB),
+    "display-p3": np.array(
+        [
+            [2.4934969119414268, -0.9313836179191245, -0.4027107844507171],
+            [-0.8294889695615748, 1.7626640603183463, 0.023624685841943605],
+            [0.035845830243784474, -0.07617238926804183, 0.9568845240076874],
+        ]
+    ),
+}
+"""XYZ to linear display RGB matrices (both with a D65 white and the sRGB transfer function)."""
+
+DISPLAY_WHITE = np.array([0.95045593, 1.0, 1.08905775])
+"""XYZ of the displays' D65 white point (x, y = 0.3127, 0.3290), Y = 1."""
+
+
+class RenderMaps(eqx.Module):
+    """Maps to render, image-shaped ``(H, W, ...)`` (rows down; normals x right, y up, z out).
+
+    - `diffuse`: the diffuse spectral reflectance α·S, as basis coefficients ``(H, W, N)`` with
+      `mean` ``(61,)`` and `basis` ``(61, N)``, or as spectra ``(H, W, 61)`` with `mean` and
+      `basis` None;
+    - `specular` β ``(H, W)``, `roughness` μ ``(H, W)``, `refractive_index` n ``(H, W)``;
+    - `normals` ``(H, W, 3)`` unit vectors;
+    - `distribution` (static): the facet distribution the maps were fitted with.
+    """
+
+    diffuse: Array
+    specular: Array
+    roughness: Array
+    refractive_index: Array
+    normals: Array
+    mean: Array | None = None
+    basis: Array | None = None
+    distribution: str = eqx.field(static=True, default="gaussian")
+
+    def spectra(self) -> Array:
+        """The diffuse spectral reflectance ``(H, W, 61)``."""
+        if self.basis is None:
+            return jnp.asarray(self.diffuse)
+        return jnp.asarray(self.mean) + jnp.asarray(self.diffuse) @ jnp.asarray(self.basis).T
+
+
+def basis_xyz(illuminant: ArrayLike, cmfs: ArrayLike, mean: ArrayLike, basis: ArrayLike) -> Array:
+    """The spectral integral collapsed for a basis: XYZ of the mean and of each basis vector
+    under `illuminant`, ``(3, N + 1)`` (column 0 the mean), normalised so that the illuminant
+    itself (a white diffuser) has ``Y = 1``. ``XYZ(α·S) = M @ [1, c]``."""
+    E = jnp.asarray(illuminant)
+    cm = jnp.asarray(cmfs, E.dtype)
+    w = E[:, None] * cm / jnp.sum(E * cm[:, 1])  # (61, 3)
+    vecs = jnp.concatenate(
+        [jnp.asarray(mean, E.dtype)[:, None], jnp.asarray(basis, E.dtype)], axis=1
+    )
+    return w.T @ vecs
+
+
+def render_xyz(
+    maps: RenderMaps, light: ArrayLike, view: ArrayLike, illuminant: ArrayLike, cmfs: ArrayLike
+) -> Array:
+    """CIE XYZ ``(H, W, 3)`` of eq. 1 for a distant light and viewer.
+
+    **Arguments:** `maps`; `light`, `view` unit vectors ``(3,)`` (sample frame, pointing away
+    from the surface); `illuminant` E(λ) ``(61,)``; `cmfs` ``(61, 3)``.
+
+    **Returns:** XYZ with the white diffuser at normal incidence at ``Y = 1``.
+    """
+    N = jnp.asarray(maps.normals)
+    dt = N.dtype
+    g = geometry(N, jnp.asarray(light, dt), jnp.asarray(view, dt))
+    E = jnp.asarray(illuminant, dt)
+    C = spectral_radiance(
+        g,
+        jnp.ones(N.shape[:-1], dt),
+        maps.spectra().astype(dt),
+        E,
+        jnp.asarray(maps.specular, dt),
+        jnp.asarray(maps.roughness, dt),
+        jnp.asarray(maps.refractive_index, dt),
+        distribution=maps.distribution,
+    )
+    cm = jnp.asarray(cmfs, dt)
+    return C @ cm / jnp.sum(E * cm[:, 1])
+
+
+def display_matrix(
+    scene_white: ArrayLike, *, space: str = "srgb", adaptation: str = "cat02"
+) -> Array:
+    """``(3, 3)`` matrix from scene XYZ to linear display RGB: adapt `scene_white` (XYZ,
+    ``Y = 1``) to the display's D65 white with `adaptation` (``"cat02"`` or ``"bradford"``),
+    then the display primaries (`space` ``"srgb"`` or ``"display-p3"``)."""
+    if space not in DISPLAYS:
+        raise ValueError(f"display_matrix: `space` must be one of {tuple(DISPLAYS)}, got {space!r}")
+    w = jnp.asarray(scene_white)
+    cat = chromatic_adaptation_matrix(w, jnp.asarray(DISPLAY_WHITE, w.dtype), transform=adaptation)
+    return jnp.asarray(DISPLAYS[space], w.dtype) @ cat
+
+
+def to_display(
+    xyz: ArrayLike,
+    scene_white: ArrayLike,
+    *,
+    space: str = "srgb",
+    adaptation: str = "cat02",
+    encode: bool = True,
+) -> Array:
+    """Scene XYZ ``(..., 3)`` to display RGB ``(..., 3)``: encoded and clipped to [0, 1] with
+    `encode`, else linear (unclipped, for a linear EXR)."""
+    x = jnp.asarray(xyz)
+    rgb = (
+        x @ display_matrix(jnp.asarray(scene_white, x.dtype), space=space, adaptation=adaptation).T
+    )
+    return srgb_encode(rgb) if encode else rgb
+
+
+@functools.partial(jax.jit, static_argnames=("space", "adaptation", "encode"))
+def render(
+    maps: RenderMaps,
+    light: ArrayLike,
+    view: ArrayLike,
+    illuminant: ArrayLike,
+    cmfs: ArrayLike,
+    *,
+    space: str = "srgb",
+    adaptation: str = "cat02",
+    encode: bool = True,
+) -> Array:
+    """Display RGB ``(H, W, 3)`` of the maps under `illuminant` (see :func:`render_xyz` and
+    :func:`to_display`); the scene white is the illuminant's."""
+    E = jnp.asarray(illuminant)
+    cm = jnp.asarray(cmfs, E.dtype)
+    white = E @ cm / jnp.sum(E * cm[:, 1])
+    return to_display(
+        render_xyz(maps, light, view, illuminant, cmfs),
+        white,
+        space=space,
+        adaptation=adaptation,
+        encode=encode,
+    )

@@ -1,0 +1,170 @@
+"""The reference renderer and the GPU renderer (DESIGN.md §3, "Rendering")."""
+
+from __future__ import annotations
+
+import colour
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from silkjax import datasets, render
+from silkjax.io.maps import read_maps
+
+E65 = datasets.illuminant("D65")
+CMFS = datasets.cmfs()
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def flat(spectra: np.ndarray, beta: float = 0.0) -> render.RenderMaps:
+    """Maps of flat patches ``(1, P, 61)`` seen and lit along the normal."""
+    P = spectra.shape[1]
+    return render.RenderMaps(
+        jnp.asarray(spectra, jnp.float32),
+        jnp.full((1, P), beta, jnp.float32),
+        jnp.full((1, P), 0.2, jnp.float32),
+        jnp.full((1, P), 1.55, jnp.float32),
+        jnp.tile(jnp.asarray(UP, jnp.float32), (1, P, 1)),
+    )
+
+
+@pytest.mark.parametrize("ill", ["D65", "A", "F11"])
+@pytest.mark.parametrize("space", ["srgb", "display-p3"])
+def test_white_diffuser_is_display_white(ill, space):
+    maps = flat(np.ones((1, 3, 61)))
+    rgb = np.asarray(render.render(maps, UP, UP, datasets.illuminant(ill), CMFS, space=space))
+    np.testing.assert_allclose(np.round(rgb * 255), 255, atol=1)  # (255, 255, 255) +- 1
+    xyz = np.asarray(render.render_xyz(maps, UP, UP, datasets.illuminant(ill), CMFS))
+    np.testing.assert_allclose(xyz[..., 1], 1.0, atol=1e-5)  # Y = 1 for the white diffuser
+
+
+def test_colorchecker_matches_colour_science():
+    names, cc = datasets.colorchecker()
+    ours = np.asarray(render.render(flat(cc[None]), UP, UP, E65, CMFS))[0]
+    shape = colour.SpectralShape(400, 700, 5)
+    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"].copy().align(shape)
+    illum = colour.SDS_ILLUMINANTS["D65"].copy().align(shape)
+    # colour-science's colour-managed path: the scene white (the perfect diffuser under D65 on
+    # this grid) adapted to sRGB's D65 white with CAT02, as silkjax does
+    white = colour.sd_to_XYZ(colour.sd_ones(shape), cmfs, illum, method="Integration") / 100
+    theirs = []
+    for s in cc:
+        sd = colour.SpectralDistribution(dict(zip(range(400, 701, 5), s)))
+        xyz = colour.sd_to_XYZ(sd, cmfs, illum, method="Integration") / 100
+        theirs.append(
+            colour.XYZ_to_sRGB(
+                xyz, illuminant=colour.XYZ_to_xy(white), chromatic_adaptation_transform="CAT02"
+            )
+        )
+    theirs = np.clip(np.asarray(theirs), 0, 1)
+    lab = lambda rgb: colour.XYZ_to_Lab(colour.sRGB_to_XYZ(rgb))
+    de = colour.delta_E(lab(ours), lab(theirs), method="CIE 2000")
+    inside = np.all((theirs > 0.001) & (theirs < 0.999), axis=1)  # in gamut: no clipping either way
+    assert inside.sum() >= 20
+    assert de[inside].max() < 0.1, dict(zip(np.asarray(names)[inside], de[inside]))
+
+
+def test_chromatic_adaptation_options_and_float64():
+    maps = flat(np.full((1, 2, 61), 0.5))
+    a = np.asarray(
+        render.render(maps, UP, UP, datasets.illuminant("A"), CMFS, adaptation="bradford")
+    )
+    b = np.asarray(render.render(maps, UP, UP, datasets.illuminant("A"), CMFS, adaptation="cat02"))
+    np.testing.assert_allclose(a, b, atol=1e-4)  # a grey stays grey under either transform
+    with jax.enable_x64(True):
+        m64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), flat(np.full((1, 2, 61), 0.5)))
+        assert render.render(m64, UP, UP, E65, CMFS).dtype == jnp.float64
+    with pytest.raises(ValueError, match="`space` must be one of"):
+        render.display_matrix(jnp.ones(3), space="rec2020")
+
+
+def test_highlight_adds_the_illuminant_colour():
+    maps = flat(np.full((1, 1, 61), 0.2), beta=5.0)
+    L = np.array([np.sin(0.3), 0.0, np.cos(0.3)])
+    V = np.array([-np.sin(0.3), 0.0, np.cos(0.3)])  # mirror direction
+    xyz = np.asarray(render.render_xyz(maps, L, V, E65, CMFS))[0, 0]
+    white = E65 @ CMFS / np.sum(E65 * CMFS[:, 1])
+    diffuse = 0.2 * np.cos(0.3) * white
+    extra = xyz - diffuse
+    np.testing.assert_allclose(extra / extra[1], white / white[1], rtol=1e-4)  # neutral sheen
+
+
+def _render_maps(m) -> render.RenderMaps:
+    return render.RenderMaps(
+        jnp.asarray(m["coefficients"]),
+        jnp.asarray(m["beta"]),
+        jnp.asarray(m["mu"]),
+        jnp.asarray(m["n"]),
+        jnp.asarray(m["normals"]),
+        jnp.asarray(m["mean"], jnp.float32),
+        jnp.asarray(m["basis"], jnp.float32),
+        distribution=m["distribution"],
+    )
+
+
+@pytest.mark.parametrize(
+    "light, ill, space", [((30, 0), "D65", "srgb"), ((50, 120), "A", "display-p3")]
+)
+def test_gpu_render_equals_the_reference_on_the_demo_maps(synthetic_fit, light, ill, space):
+    from silkjax.viewer import GPURenderer
+
+    m = read_maps(synthetic_fit[0])
+    t, p = np.radians(light)
+    L = np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+    E = datasets.illuminant(ill)
+    ref = np.asarray(render.render(_render_maps(m), L, UP, E, CMFS, space=space))
+    g = GPURenderer(
+        m["coefficients"], m["mean"], m["basis"], m["beta"], m["mu"], m["n"], m["normals"]
+    )
+    gpu = g.render(L, UP, E, CMFS, space=space)
+    g.release()
+    q = lambda x: np.round(np.clip(x, 0, 1) * 255)
+    diff = np.abs(q(gpu) - q(ref))
+    assert diff.mean(axis=(0, 1)).max() <= 1.0 and diff.max() <= 3, (
+        diff.mean(axis=(0, 1)),
+        diff.max(),
+    )
+    assert ref.std() > 0.02  # a real image, not a flat one
+
+
+def test_cli_render(synthetic_fit, tmp_path, capsys):
+    from cli.main import main
+    from silkjax.io.images import read_image
+
+    out = tmp_path / "r.png"
+    assert (
+        main(
+            [
+                "render",
+                str(synthetic_fit[0]),
+                "--illuminant",
+                "F11",
+                "--light",
+                "40,30",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    assert read_image(out).shape == (64, 64, 3)
+    exr = tmp_path / "r.exr"
+    assert (
+        main(["render", str(synthetic_fit[0]), "--gpu", "--space", "linear", "--out", str(exr)])
+        == 0
+    )
+    assert read_image(exr, channels=["R", "G", "B"]).shape == (64, 64, 3)
+    assert (
+        main(
+            [
+                "render",
+                str(synthetic_fit[0]),
+                "--illuminant",
+                "Z99",
+                "--out",
+                str(tmp_path / "x.png"),
+            ]
+        )
+        == 1
+    )
+    assert "not a file and not one of" in capsys.readouterr().err
