@@ -445,6 +445,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     cm = datasets.cmfs()
     linear = args.space == "linear" or args.out.lower().endswith(".exr")
     space = "srgb" if args.space == "linear" else args.space
+    if args.gpu and args.appearance != "none":
+        raise CLIError("--appearance runs in the JAX reference renderer; drop --gpu")
     if args.gpu:
         from silkjax.viewer import GPURenderer
 
@@ -796,6 +798,30 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("cat02", "bradford"),
         default="cat02",
         help="chromatic adaptation to the display white",
+    )
+    r.add_argument(
+        "--appearance",
+        choices=("none", "cam16", "ciecam02"),
+        default="none",
+        help="map the scene's viewing conditions to the display's through a colour appearance model",
+    )
+    r.add_argument(
+        "--scene-luminance",
+        type=float,
+        default=318.3,
+        help="scene adapting luminance, cd/m^2 (default 318.3: 1000 lx)",
+    )
+    r.add_argument(
+        "--display-luminance",
+        type=float,
+        default=64.0,
+        help="display adapting luminance, cd/m^2 (default 64)",
+    )
+    r.add_argument(
+        "--surround",
+        choices=("average", "dim", "dark"),
+        default="dim",
+        help="the display's surround (default dim)",
     )
     r.add_argument("--gpu", action="store_true", help="render with the GPU (moderngl) renderer")
     r.add_argument("--out", required=True, help="image to write (.png, .tif, or .exr for linear)")

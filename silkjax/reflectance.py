@@ -45,6 +45,8 @@ __all__ = [
     "specular_geometry",
     "band_reflectance",
     "spectral_radiance",
+    "smith_g1",
+    "SHADOWING",
 ]
 
 DISTRIBUTIONS = ("gaussian", "beckmann", "ggx")
@@ -132,10 +134,50 @@ def specular_geometry(
     return jnp.where(lit, F * g_over_cr * _dist_factor(geom.cos_nh, kind), 0.0)
 
 
-def _specular_lobe(geom: Geometry, roughness, refractive_index, kind) -> Array:
+SHADOWING = ("v-cavity", "smith")
+"""Shadowing-masking terms: the paper's V-cavity G (the fit's), or Smith's separable G for the
+normalised Beckmann and GGX distributions (what physically based renderers such as Mitsuba use;
+the two differ by up to about 1.5x near 75-80 deg at mu = 0.5)."""
+
+
+def smith_g1(cos_v: ArrayLike, cos_vh: ArrayLike, roughness: ArrayLike, kind: str) -> Array:
+    """Smith's masking of one direction ``v`` (``cos_v = N·v``, ``cos_vh = v·H``) for the
+    Beckmann (Walter et al.'s rational approximation, exact to about 0.35 %) or GGX (exact)
+    distribution of roughness α = μ; 0 where ``v`` sees the back of the facet."""
+    c = jnp.clip(jnp.asarray(cos_v), 1e-6, 1.0)
+    mu = jnp.asarray(roughness, c.dtype)
+    tan = jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0)) / c
+    if kind == "beckmann":
+        a = 1.0 / jnp.maximum(mu * tan, 1e-12)
+        g = jnp.where(
+            a >= 1.6, 1.0, (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a)
+        )
+    elif kind == "ggx":
+        g = 2.0 / (1.0 + jnp.sqrt(1.0 + (mu * tan) ** 2))
+    else:
+        raise ValueError(
+            f"smith_g1: Smith shadowing needs the normalised 'beckmann' or 'ggx' distribution, got {kind!r}"
+        )
+    return jnp.where((jnp.asarray(cos_vh) > 0) & (jnp.asarray(cos_v) > 0), g, 0.0)
+
+
+def _specular_lobe(
+    geom: Geometry, roughness, refractive_index, kind, shadowing="v-cavity"
+) -> Array:
     c = geom.cos_nh
     D, _ = _dist_eval(_dist_arg(c, kind), jnp.asarray(roughness, c.dtype), kind)
-    return specular_geometry(geom, refractive_index, kind) * D
+    if shadowing == "v-cavity":
+        return specular_geometry(geom, refractive_index, kind) * D
+    if shadowing != "smith":
+        raise ValueError(f"`shadowing` must be one of {SHADOWING}, got {shadowing!r}")
+    lit = geom.lit(0.0)
+    cr = jnp.where(lit, geom.cos_r, 1.0)
+    # L·H = V·H for the half vector
+    G = smith_g1(geom.cos_i, geom.cos_lh, roughness, kind) * smith_g1(
+        geom.cos_r, geom.cos_lh, roughness, kind
+    )
+    F = fresnel(geom.cos_lh, refractive_index)
+    return jnp.where(lit, F * G / cr * _dist_factor(c, kind) * D, 0.0)
 
 
 def band_reflectance(
@@ -181,12 +223,14 @@ def spectral_radiance(
     refractive_index: ArrayLike = 1.55,
     *,
     distribution: str = "gaussian",
+    shadowing: str = "v-cavity",
 ) -> Array:
     """Spectral radiance of eq. 1, ``α cosθi S(λ)E(λ) + β F D G / cosθr · E(λ)``.
 
     **Arguments:** `geom` with fields of shape ``S``; `alpha`, `specular` (β), `roughness` (μ),
     `refractive_index` broadcastable to ``S``; `reflectance` S(λ) broadcastable to ``S + (W,)``;
-    `illuminant` E(λ) ``(W,)`` (both on the same wavelength grid, nm).
+    `illuminant` E(λ) ``(W,)`` (both on the same wavelength grid, nm); `shadowing`
+    ``"v-cavity"`` (the paper's G) or ``"smith"`` (Beckmann/GGX only, see :data:`SHADOWING`).
 
     **Returns:** ``S + (W,)`` radiance in the illuminant's units (white diffuser at normal
     incidence gives ``E(λ)``).
@@ -197,6 +241,6 @@ def spectral_radiance(
     lit = geom.lit(0.0)
     a = jnp.asarray(alpha, S.dtype) * jnp.where(lit, geom.cos_i, 0.0)
     spec = jnp.asarray(specular, S.dtype) * _specular_lobe(
-        geom, roughness, refractive_index, distribution
+        geom, roughness, refractive_index, distribution, shadowing
     )
     return (a[..., None] * S + spec[..., None]) * E

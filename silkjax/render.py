@@ -63,7 +63,8 @@ class RenderMaps(eqx.Module):
       `basis` None;
     - `specular` β ``(H, W)``, `roughness` μ ``(H, W)``, `refractive_index` n ``(H, W)``;
     - `normals` ``(H, W, 3)`` unit vectors;
-    - `distribution` (static): the facet distribution the maps were fitted with.
+    - `distribution` (static): the facet distribution the maps were fitted with;
+    - `shadowing` (static): ``"v-cavity"`` (the paper's G, what the fit uses) or ``"smith"``.
     """
 
     diffuse: Array
@@ -74,6 +75,7 @@ class RenderMaps(eqx.Module):
     mean: Array | None = None
     basis: Array | None = None
     distribution: str = eqx.field(static=True, default="gaussian")
+    shadowing: str = eqx.field(static=True, default="v-cavity")
 
     def spectra(self) -> Array:
         """The diffuse spectral reflectance ``(H, W, 61)``."""
@@ -118,6 +120,7 @@ def render_xyz(
         jnp.asarray(maps.roughness, dt),
         jnp.asarray(maps.refractive_index, dt),
         distribution=maps.distribution,
+        shadowing=maps.shadowing,
     )
     cm = jnp.asarray(cmfs, dt)
     return C @ cm / jnp.sum(E * cm[:, 1])
@@ -143,17 +146,38 @@ def to_display(
     space: str = "srgb",
     adaptation: str = "cat02",
     encode: bool = True,
+    viewing: tuple | None = None,
+    appearance_model: str = "cam16",
 ) -> Array:
     """Scene XYZ ``(..., 3)`` to display RGB ``(..., 3)``: encoded and clipped to [0, 1] with
-    `encode`, else linear (unclipped, for a linear EXR)."""
+    `encode`, else linear (unclipped, for a linear EXR).
+
+    Without `viewing` the scene white is adapted to the display's with `adaptation` (a von
+    Kries transform). With ``viewing = (scene, display)``
+    (:class:`silkjax.appearance.Viewing` each) the colours are mapped through
+    `appearance_model` (``"cam16"`` or ``"ciecam02"``): what the scene looks like under the
+    scene's conditions (e.g. a bright gallery) is reproduced under the display's (a dim room).
+    """
     x = jnp.asarray(xyz)
-    rgb = (
-        x @ display_matrix(jnp.asarray(scene_white, x.dtype), space=space, adaptation=adaptation).T
-    )
+    w = jnp.asarray(scene_white, x.dtype)
+    if viewing is None:
+        rgb = x @ display_matrix(w, space=space, adaptation=adaptation).T
+    else:
+        from silkjax import appearance
+
+        if space not in DISPLAYS:
+            raise ValueError(f"to_display: `space` must be one of {tuple(DISPLAYS)}, got {space!r}")
+        scene, display = viewing
+        d = appearance.match(
+            x, w, scene, jnp.asarray(DISPLAY_WHITE, x.dtype), display, model=appearance_model
+        )
+        rgb = d @ jnp.asarray(DISPLAYS[space], x.dtype).T
     return srgb_encode(rgb) if encode else rgb
 
 
-@functools.partial(jax.jit, static_argnames=("space", "adaptation", "encode"))
+@functools.partial(
+    jax.jit, static_argnames=("space", "adaptation", "encode", "viewing", "appearance_model")
+)
 def render(
     maps: RenderMaps,
     light: ArrayLike,
@@ -164,6 +188,8 @@ def render(
     space: str = "srgb",
     adaptation: str = "cat02",
     encode: bool = True,
+    viewing: tuple | None = None,
+    appearance_model: str = "cam16",
 ) -> Array:
     """Display RGB ``(H, W, 3)`` of the maps under `illuminant` (see :func:`render_xyz` and
     :func:`to_display`); the scene white is the illuminant's."""
@@ -176,4 +202,6 @@ def render(
         space=space,
         adaptation=adaptation,
         encode=encode,
+        viewing=viewing,
+        appearance_model=appearance_model,
     )

@@ -168,3 +168,40 @@ def test_cli_render(synthetic_fit, tmp_path, capsys):
         == 1
     )
     assert "not a file and not one of" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("model", ["cam16", "ciecam02"])
+@pytest.mark.parametrize("surround", ["average", "dim", "dark"])
+def test_appearance_models_match_colour_science(model, surround):
+    from silkjax import appearance
+
+    names, cc = datasets.colorchecker()
+    w = E65 @ CMFS / np.sum(E65 * CMFS[:, 1])
+    xyz = cc @ (E65[:, None] * CMFS) / np.sum(E65 * CMFS[:, 1])
+    v = appearance.Viewing(318.31, 20.0, surround)
+    J, C, h = (np.asarray(a) for a in appearance.forward(jnp.asarray(xyz), w, v, model=model))
+    conds = (
+        colour.VIEWING_CONDITIONS_CAM16 if model == "cam16" else colour.VIEWING_CONDITIONS_CIECAM02
+    )
+    fn = colour.XYZ_to_CAM16 if model == "cam16" else colour.XYZ_to_CIECAM02
+    ref = fn(xyz * 100, w * 100, 318.31, 20.0, conds[surround.capitalize()])
+    np.testing.assert_allclose(J, ref.J, atol=1e-3)
+    np.testing.assert_allclose(C, ref.C, atol=1e-3)
+    chromatic = ref.C > 2  # hue is meaningless for the greys
+    np.testing.assert_allclose(h[chromatic], ref.h[chromatic], atol=1e-2)
+    back = np.asarray(appearance.inverse(J, C, h, w, v, model=model))
+    np.testing.assert_allclose(back, xyz, atol=1e-5)
+
+
+def test_viewing_conditions_change_the_rendering():
+    from silkjax import appearance
+
+    _, cc = datasets.colorchecker()
+    maps = flat(cc[None])
+    same = (appearance.Viewing(64, 20, "average"), appearance.Viewing(64, 20, "average"))
+    plain = np.asarray(render.render(maps, UP, UP, E65, CMFS, adaptation="cat02"))
+    matched = np.asarray(render.render(maps, UP, UP, E65, CMFS, viewing=same))
+    np.testing.assert_allclose(matched, plain, atol=2e-3)  # identical conditions: nothing to do
+    dim = (appearance.Viewing(1000, 20, "average"), appearance.Viewing(20, 20, "dim"))
+    shifted = np.asarray(render.render(maps, UP, UP, E65, CMFS, viewing=dim))
+    assert np.abs(shifted - plain).max() > 0.02  # a bright gallery shown in a dim room differs
