@@ -513,6 +513,14 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from cli import view
+
+    return view.run(
+        args.maps, width=args.width, frames=args.frames, screenshot=args.screenshot, keys=args.keys
+    )
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from cli import demo
 
@@ -827,6 +835,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="image to write (.png, .tif, or .exr for linear)")
     r.add_argument("--force", action="store_true", help="overwrite --out")
     r.set_defaults(func=cmd_render)
+
+    v = sub.add_parser("view", help="interactive real-time viewer of fitted maps (a window)")
+    v.add_argument("maps", help="output folder of silkjax fit")
+    v.add_argument("--width", type=int, help="window size in pixels (default: up to 1024)")
+    v.add_argument("--frames", type=int, help="quit after this many frames")
+    v.add_argument("--screenshot", help="with --frames: write the last frame to this PNG")
+    v.add_argument(
+        "--keys", default="", help="keys pressed at start, e.g. CI (cloth, next illuminant)"
+    )
+    v.set_defaults(func=cmd_view)
 
     cp = sub.add_parser(
         "capture",

@@ -205,3 +205,75 @@ def test_viewing_conditions_change_the_rendering():
     dim = (appearance.Viewing(1000, 20, "average"), appearance.Viewing(20, 20, "dim"))
     shifted = np.asarray(render.render(maps, UP, UP, E65, CMFS, viewing=dim))
     assert np.abs(shifted - plain).max() > 0.02  # a bright gallery shown in a dim room differs
+
+
+def test_cloth_mesh_render(synthetic_fit):
+    from silkjax import photometric
+    from silkjax.viewer import GPURenderer
+
+    m = read_maps(synthetic_fit[0])
+    h = np.asarray(photometric.height_from_normals(jnp.asarray(m["normals"])))
+    g = GPURenderer(
+        m["coefficients"],
+        m["mean"],
+        m["basis"],
+        m["beta"],
+        m["mu"],
+        m["n"],
+        m["normals"],
+        height=(h - h.min()) / 64,
+    )
+    V = np.array([0.0, -np.sin(0.6), np.cos(0.6)])
+    L = np.array([np.sin(0.7), 0.0, np.cos(0.7)])
+    flat_img = g.render_mesh(L, V, E65, CMFS, drape=0.0)
+    draped = g.render_mesh(L, V, E65, CMFS, drape=0.1, folds=2.0)
+    g.release()
+    for img in (flat_img, draped):
+        assert np.all(np.isfinite(img)) and 0.3 < (img.sum(axis=2) > 0).mean() < 1.0
+    assert np.abs(draped - flat_img).mean() > 0.01  # the folds change the shading
+
+
+def test_viewer_state():
+    from cli.view import ILLUMINANTS, SPACES, ViewerState
+
+    s = ViewerState()
+    s.drag(40, 20)
+    assert s.light == [pytest.approx(41.0), pytest.approx(20.0)]
+    s.drag(0, 1000)
+    assert s.light[0] == 85.0  # never below the horizon
+    s.drag(30, 0, right=True)
+    assert s.view[1] == pytest.approx(-75.0)
+    for k in "IISC+":
+        s.key(k)
+    assert ILLUMINANTS[s.illuminant] == ILLUMINANTS[2] and SPACES[s.space] == "display-p3"
+    assert s.cloth and s.drape == pytest.approx(0.08)
+    assert "fps" in s.title(30.0) and s.running
+    s.key("ESCAPE")
+    assert not s.running
+
+
+def test_viewer_window_under_a_virtual_display(synthetic_fit, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("xvfb-run") is None:
+        pytest.skip("xvfb-run not installed (./dev installs it when run as root)")
+    shot = tmp_path / "view.png"
+    code = (
+        "import sys; from cli.main import main; "
+        f"sys.exit(main(['view', {str(synthetic_fit[0])!r}, '--frames', '5', '--screenshot', "
+        f"{str(shot)!r}, '--keys', 'CI']))"
+    )
+    r = subprocess.run(
+        ["xvfb-run", "-a", "-s", "-screen 0 640x480x24", sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "5 frames" in r.stdout and "cloth" in r.stdout
+    from silkjax.io.images import read_image
+
+    img = read_image(shot, colorspace="linear")
+    assert img.shape[2] == 3 and img.max() > 0.05

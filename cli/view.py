@@ -1,0 +1,168 @@
+"""`silkjax view MAPS`: the interactive real-time viewer (GLFW window, moderngl renderer).
+
+Drag with the left button to move the light, with the right button to orbit the camera; keys:
+``I`` next illuminant, ``S`` next display space, ``C`` flat sample / draped cloth, ``+``/``-``
+drape amplitude, ``Q`` or Esc to quit. The window title shows the state and the frame rate.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+ILLUMINANTS = ("D65", "A", "D50", "F2", "F11", "LED-B3", "LED-V1")
+SPACES = ("srgb", "display-p3")
+
+
+@dataclass
+class ViewerState:
+    """What the viewer shows; changed by :meth:`drag` and :meth:`key` (no window needed)."""
+
+    light: list[float] = field(default_factory=lambda: [35.0, 0.0])  # theta, phi in degrees
+    view: list[float] = field(default_factory=lambda: [0.0, -90.0])
+    illuminant: int = 0
+    space: int = 0
+    cloth: bool = False
+    drape: float = 0.06
+    running: bool = True
+
+    def drag(self, dx: float, dy: float, *, right: bool = False) -> None:
+        """Mouse motion in pixels while a button is held."""
+        target = self.view if right else self.light
+        target[1] = (target[1] + 0.5 * dx + 180.0) % 360.0 - 180.0
+        target[0] = min(85.0, max(0.0, target[0] + 0.3 * dy))
+
+    def key(self, name: str) -> None:
+        name = name.upper()
+        if name == "I":
+            self.illuminant = (self.illuminant + 1) % len(ILLUMINANTS)
+        elif name == "S":
+            self.space = (self.space + 1) % len(SPACES)
+        elif name == "C":
+            self.cloth = not self.cloth
+        elif name in ("+", "="):
+            self.drape = min(0.3, self.drape + 0.02)
+        elif name == "-":
+            self.drape = max(0.0, self.drape - 0.02)
+        elif name in ("Q", "ESCAPE"):
+            self.running = False
+
+    @staticmethod
+    def direction(angles) -> tuple[float, float, float]:
+        t, p = math.radians(angles[0]), math.radians(angles[1])
+        return (math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t))
+
+    def title(self, fps: float) -> str:
+        mode = f"cloth (drape {self.drape:.2f})" if self.cloth else "flat"
+        return (
+            f"silkjax view - {ILLUMINANTS[self.illuminant]}, {SPACES[self.space]}, light "
+            f"{self.light[0]:.0f}/{self.light[1]:.0f} deg, {mode} - {fps:.1f} fps"
+        )
+
+
+def run(
+    maps_dir: str,
+    *,
+    width: int | None = None,
+    frames: int | None = None,
+    screenshot: str | None = None,
+    keys: str = "",
+) -> int:
+    """Open the viewer on a fit's maps. `frames` stops after that many frames, `screenshot`
+    then writes the last frame as a PNG, `keys` are pressed at start (e.g. ``"CI"``): for
+    recordings and automatic checks."""
+    import glfw
+    import jax.numpy as jnp
+    import moderngl
+    import numpy as np
+
+    from silkjax import datasets, photometric
+    from silkjax.io.maps import read_maps
+    from silkjax.viewer import GPURenderer
+
+    m = read_maps(maps_dir)
+    H, W = m["normals"].shape[:2]
+    scale = min(1.0, (width or 1024) / max(H, W))
+    ww, wh = max(64, int(W * scale)), max(64, int(H * scale))
+    if not glfw.init():
+        raise RuntimeError(
+            "silkjax view: cannot start GLFW (no display?); use silkjax render for images"
+        )
+    try:
+        glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
+        glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
+        glfw.window_hint(glfw.OPENGL_PROFILE, glfw.OPENGL_CORE_PROFILE)
+        window = glfw.create_window(ww, wh, "silkjax view", None, None)
+        if not window:
+            raise RuntimeError("silkjax view: cannot open a window with OpenGL 3.3")
+        glfw.make_context_current(window)
+        ctx = moderngl.create_context()
+        h = np.asarray(photometric.height_from_normals(jnp.asarray(m["normals"])))
+        h = (h - h.min()) / H
+        r = GPURenderer(
+            m["coefficients"],
+            m["mean"],
+            m["basis"],
+            m["beta"],
+            m["mu"],
+            m["n"],
+            m["normals"],
+            distribution=m["distribution"],
+            height=h,
+            ctx=ctx,
+        )
+        state = ViewerState()
+        for k in keys:
+            state.key(k)
+        cmfs = datasets.cmfs()
+        last = {"pos": None, "t": time.perf_counter(), "frames": 0, "fps": 0.0}
+
+        def on_key(win, key, scancode, action, mods):
+            if action == glfw.PRESS:
+                name = (
+                    "ESCAPE" if key == glfw.KEY_ESCAPE else (glfw.get_key_name(key, scancode) or "")
+                )
+                state.key(name)
+
+        def on_move(win, x, y):
+            left = glfw.get_mouse_button(win, glfw.MOUSE_BUTTON_LEFT) == glfw.PRESS
+            right = glfw.get_mouse_button(win, glfw.MOUSE_BUTTON_RIGHT) == glfw.PRESS
+            if last["pos"] is not None and (left or right):
+                state.drag(x - last["pos"][0], y - last["pos"][1], right=right and not left)
+            last["pos"] = (x, y)
+
+        glfw.set_key_callback(window, on_key)
+        glfw.set_cursor_pos_callback(window, on_move)
+        while state.running and not glfw.window_should_close(window):
+            E = datasets.illuminant(ILLUMINANTS[state.illuminant])
+            view = state.direction(state.view) if state.cloth else (0.0, 0.0, 1.0)
+            r.set_view(state.direction(state.light), view, E, cmfs, space=SPACES[state.space])
+            fw, fh = glfw.get_framebuffer_size(window)
+            ctx.screen.use()
+            ctx.screen.clear(0.0, 0.0, 0.0, 1.0)
+            if state.cloth:
+                r.draw_mesh(ctx.screen, size=(fw, fh), drape=state.drape, height_scale=0.5)
+            else:
+                r.draw(ctx.screen, size=(fw, fh))
+            if screenshot and frames is not None and last.get("total", 0) + 1 >= frames:
+                from silkjax.io.images import write_image
+
+                px = np.frombuffer(ctx.screen.read(components=3), np.uint8).reshape(fh, fw, 3)
+                write_image(screenshot, px[::-1] / 255.0, force=True)
+            glfw.swap_buffers(window)
+            glfw.poll_events()
+            last["frames"] += 1
+            last["total"] = last.get("total", 0) + 1
+            if frames is not None and last["total"] >= frames:
+                break
+            now = time.perf_counter()
+            if now - last["t"] > 0.5:
+                last["fps"] = last["frames"] / (now - last["t"])
+                last["t"], last["frames"] = now, 0
+                glfw.set_window_title(window, state.title(last["fps"]))
+        print(f"{last['total']} frames, last {state.title(last['fps'])}")
+        r.release()
+    finally:
+        glfw.terminate()
+    return 0
