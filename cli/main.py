@@ -450,28 +450,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     if args.gpu:
         from silkjax.viewer import GPURenderer
 
-        g = GPURenderer(
-            m["coefficients"],
-            m["mean"],
-            m["basis"],
-            m["beta"],
-            m["mu"],
-            m["n"],
-            m["normals"],
-            distribution=m["distribution"],
-        )
+        g = GPURenderer.from_maps(m)
         img = g.render(L, V, E, cm, space=space, adaptation=args.adaptation, encode=not linear)
     else:
-        maps = render.RenderMaps(
-            jnp.asarray(m["coefficients"]),
-            jnp.asarray(m["beta"]),
-            jnp.asarray(m["mu"]),
-            jnp.asarray(m["n"]),
-            jnp.asarray(m["normals"]),
-            jnp.asarray(m["mean"], jnp.float32),
-            jnp.asarray(m["basis"], jnp.float32),
-            distribution=m["distribution"],
-        )
+        maps = render.RenderMaps.from_maps(m)
         img = np.asarray(
             render.render(
                 maps,

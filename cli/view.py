@@ -100,18 +100,7 @@ def run(
         ctx = moderngl.create_context()
         h = np.asarray(photometric.height_from_normals(jnp.asarray(m["normals"])))
         h = (h - h.min()) / H
-        r = GPURenderer(
-            m["coefficients"],
-            m["mean"],
-            m["basis"],
-            m["beta"],
-            m["mu"],
-            m["n"],
-            m["normals"],
-            distribution=m["distribution"],
-            height=h,
-            ctx=ctx,
-        )
+        r = GPURenderer.from_maps(m, height=h, ctx=ctx)
         state = ViewerState()
         for k in keys:
             state.key(k)

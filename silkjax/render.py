@@ -77,6 +77,22 @@ class RenderMaps(eqx.Module):
     distribution: str = eqx.field(static=True, default="gaussian")
     shadowing: str = eqx.field(static=True, default="v-cavity")
 
+    @classmethod
+    def from_maps(cls, maps: dict, *, shadowing: str = "v-cavity") -> RenderMaps:
+        """From the dict of :func:`silkjax.io.maps.read_maps` (float32 arrays)."""
+        f = lambda k: jnp.asarray(maps[k], jnp.float32)  # noqa: E731
+        return cls(
+            f("coefficients"),
+            f("beta"),
+            f("mu"),
+            f("n"),
+            f("normals"),
+            f("mean"),
+            f("basis"),
+            distribution=maps["distribution"],
+            shadowing=shadowing,
+        )
+
     def spectra(self) -> Array:
         """The diffuse spectral reflectance ``(H, W, 61)``."""
         if self.basis is None:

@@ -241,6 +241,22 @@ class GPURenderer:
         )
         self._fbo = ctx.framebuffer(color_attachments=[ctx.texture((W, H), 4, dtype="f4")])
 
+    @classmethod
+    def from_maps(cls, maps: dict, **kw) -> GPURenderer:
+        """A renderer for the dict of :func:`silkjax.io.maps.read_maps` (keyword arguments such
+        as `height` and `ctx` pass through)."""
+        return cls(
+            maps["coefficients"],
+            maps["mean"],
+            maps["basis"],
+            maps["beta"],
+            maps["mu"],
+            maps["n"],
+            maps["normals"],
+            distribution=maps["distribution"],
+            **kw,
+        )
+
     def _texture(self, a: np.ndarray, *, linear: bool = False):
         import moderngl
 

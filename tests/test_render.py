@@ -90,16 +90,7 @@ def test_highlight_adds_the_illuminant_colour():
 
 
 def _render_maps(m) -> render.RenderMaps:
-    return render.RenderMaps(
-        jnp.asarray(m["coefficients"]),
-        jnp.asarray(m["beta"]),
-        jnp.asarray(m["mu"]),
-        jnp.asarray(m["n"]),
-        jnp.asarray(m["normals"]),
-        jnp.asarray(m["mean"], jnp.float32),
-        jnp.asarray(m["basis"], jnp.float32),
-        distribution=m["distribution"],
-    )
+    return render.RenderMaps.from_maps(m)
 
 
 @pytest.mark.parametrize(
@@ -113,9 +104,7 @@ def test_gpu_render_equals_the_reference_on_the_demo_maps(synthetic_fit, light, 
     L = np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
     E = datasets.illuminant(ill)
     ref = np.asarray(render.render(_render_maps(m), L, UP, E, CMFS, space=space))
-    g = GPURenderer(
-        m["coefficients"], m["mean"], m["basis"], m["beta"], m["mu"], m["n"], m["normals"]
-    )
+    g = GPURenderer.from_maps(m)
     gpu = g.render(L, UP, E, CMFS, space=space)
     g.release()
     q = lambda x: np.round(np.clip(x, 0, 1) * 255)
@@ -213,16 +202,7 @@ def test_cloth_mesh_render(synthetic_fit):
 
     m = read_maps(synthetic_fit[0])
     h = np.asarray(photometric.height_from_normals(jnp.asarray(m["normals"])))
-    g = GPURenderer(
-        m["coefficients"],
-        m["mean"],
-        m["basis"],
-        m["beta"],
-        m["mu"],
-        m["n"],
-        m["normals"],
-        height=(h - h.min()) / 64,
-    )
+    g = GPURenderer.from_maps(m, height=(h - h.min()) / 64)
     V = np.array([0.0, -np.sin(0.6), np.cos(0.6)])
     L = np.array([np.sin(0.7), 0.0, np.cos(0.7)])
     flat_img = g.render_mesh(L, V, E65, CMFS, drape=0.0)
