@@ -85,6 +85,7 @@ def main() -> int:
             g.draw()
             g.read()
         gpu_read = (time.perf_counter() - t) / 3
+        gl_renderer = g.ctx.info["GL_RENDERER"]
         g.release()
         rm = render.RenderMaps(
             jnp.asarray(coef),
@@ -117,11 +118,7 @@ def main() -> int:
             f"{1e3 * gpu_read:7.1f} ms)  JAX reference {1e3 * ref:8.1f} ms/frame  ({ref / gpu:5.1f}x)",
             flush=True,
         )
-    import moderngl
-
-    ctx = moderngl.create_standalone_context(backend="egl")
-    renderer = ctx.info["GL_RENDERER"]
-    ctx.release()
+    renderer = gl_renderer
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from _results import write_results
 

@@ -74,7 +74,6 @@ def run(
     recordings and automatic checks."""
     import glfw
     import jax.numpy as jnp
-    import moderngl
     import numpy as np
 
     from silkjax import datasets, photometric
@@ -97,10 +96,10 @@ def run(
         if not window:
             raise RuntimeError("silkjax view: cannot open a window with OpenGL 3.3")
         glfw.make_context_current(window)
-        ctx = moderngl.create_context()
         h = np.asarray(photometric.height_from_normals(jnp.asarray(m["normals"])))
         h = (h - h.min()) / H
-        r = GPURenderer.from_maps(m, height=h, ctx=ctx)
+        r = GPURenderer.from_maps(m, height=h, ctx="window")
+        ctx = r.ctx
         state = ViewerState()
         for k in keys:
             state.key(k)

@@ -194,7 +194,9 @@ class GPURenderer:
         self.height, self.width, self.n_basis = H, W, Nb
         self.mean = np.asarray(mean, np.float64)
         self.basis = np.asarray(basis, np.float64)
-        if ctx is None:
+        if ctx == "window":
+            ctx = moderngl.create_context()
+        elif ctx is None:
             try:
                 ctx = moderngl.create_standalone_context(backend="egl")
             except Exception:
@@ -266,6 +268,11 @@ class GPURenderer:
         t.filter = (f, f)
         t.repeat_x = t.repeat_y = False
         return t
+
+    @property
+    def screen(self):
+        """The window's default framebuffer (with ``ctx="window"``)."""
+        return self.ctx.screen
 
     def set_view(
         self,
