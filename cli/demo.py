@@ -30,6 +30,7 @@ def simulate(out: str, args, *, quiet: bool = False) -> dict:
         camera=args.camera,
         illuminant=args.illuminant,
         comb_shift=tuple(args.comb_shift),
+        bands=getattr(args, "bands", 6),
         seed=args.seed,
     )
     with tqdm(

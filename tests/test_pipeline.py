@@ -291,6 +291,13 @@ def test_cli_simulate_writes_a_readable_dataset(tmp_path, capsys):
     assert (out / "truth" / "truth.exr").is_file()
     assert silk("simulate", out, "--size", "32") == 1
     assert "never overwritten" in capsys.readouterr().err
+    rgb = tmp_path / "rgb"
+    assert (
+        silk("simulate", rgb, "--size", "32", "--views", "4", "--ps-lights", "4", "--bands", "3")
+        == 0
+    )
+    cap = read_capture(rgb)
+    assert cap.bands == ("open.R", "open.G", "open.B") and not cap.of("sample", "comb")
 
 
 def test_cli_demo_prints_recovery(tmp_path, capsys):
