@@ -270,3 +270,21 @@ def test_relative_intensities_from_matte_reference():
     np.testing.assert_allclose(est, e / e.mean(), rtol=1e-3)
     with pytest.raises(ValueError, match=r"lights \[0\] graze or miss"):
         ps.relative_intensities(imgs, mask, np.vstack([[1.0, 0, 0], L[1:]]))
+
+
+@pytest.mark.parametrize(
+    "folder, limit", [("DiLiGenT_ballPNG_16bit", 3.2), ("DiLiGenT_crop8bit_catPNG", 7.5)]
+)
+def test_fit_pipeline_normals_on_real_non_lambertian_objects(data_dir, folder, limit):
+    """`silkjax fit`'s default photometric stereo (SUV specular-free shading for coloured pixels,
+    robust grey elsewhere) on real objects it was not designed on: it must stay close to robust
+    grey PS (ball 2.3, cat 7.0 deg) where the colours are weak. Measured: ball 2.88, cat 7.08."""
+    from cli.pipeline import ps_normals
+
+    d = read_ps_folder(data_dir / "ps" / folder)
+    gt = _gt(data_dir / "ps" / folder)
+    m = d.mask & (np.linalg.norm(gt, axis=-1) > 0.5)
+    Y = d.images[:, m].transpose(1, 0, 2).astype(np.float32)
+    N, valid, _ = ps_normals(Y, np.ones(Y.shape[:2], np.float32), d.lights, "suv")
+    err = float(jnp.mean(ps.angular_error(jnp.asarray(N), gt[m])))
+    assert err <= limit, err
