@@ -250,18 +250,21 @@ class FrameReader:
 
         levels = []
         for w in self.cap.of("white", shot):
-            levels.append(
-                np.asarray(
-                    preprocess.white_level(
-                        self.raw(w, y0, y1),
-                        self.dark(w, y0, y1),
-                        w.exposure_s,
-                        math.cos(math.radians(w.theta_l)),
-                        self.cap.white_reflectance,
-                    )
+            raw = self.raw(w, y0, y1)
+            lv = np.asarray(
+                preprocess.white_level(
+                    raw,
+                    self.dark(w, y0, y1),
+                    w.exposure_s,
+                    math.cos(math.radians(w.theta_l)),
+                    self.cap.white_reflectance,
                 )
             )
-        return np.mean(levels, axis=0)
+            # a saturated white pixel (a hot pixel, a speck) gives no level: its pixels are
+            # masked in every frame rather than scaled wrongly
+            levels.append(np.where(raw >= self.cap.saturation, 0.0, lv))
+        lv = np.asarray(levels)
+        return np.where(np.all(lv > 0, axis=0), lv.mean(axis=0), 0.0)
 
     def corrected(
         self, frame, y0: int, y1: int, level: np.ndarray
@@ -325,10 +328,10 @@ def scan(cap, reader: FrameReader, progress: Progress, band_rows: int = 256) -> 
                     f"{where}: {bad} non-finite (NaN or inf) pixel(s), the first at row {first[0]}, "
                     f"column {first[1]}; re-export the frame (silkjax masks saturation itself)"
                 )
-            if f.kind == "white" and sat:
+            if f.kind == "white" and sat > 0.001 * max(total, 1):
                 raise PipelineError(
-                    f"{where}: the white reference is saturated at {sat} pixel(s); shoot it with "
-                    "a shorter exposure"
+                    f"{where}: the white reference is saturated at {sat} pixel(s) "
+                    f"({100 * sat / max(total, 1):.2f} %); shoot it with a shorter exposure"
                 )
             if total and sat >= 0.99 * total:
                 raise PipelineError(

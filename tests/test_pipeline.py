@@ -308,3 +308,27 @@ def test_cli_demo_prints_recovery(tmp_path, capsys):
     r = json.loads((out / "recovery.json").read_text())
     assert all(r["passed"].values())
     assert (out / "fit" / "report.html").is_file() and (out / "dataset" / "capture.toml").is_file()
+
+
+def test_a_few_saturated_white_pixels_are_masked_not_fatal(dataset, tmp_path, capsys):
+    from cli.pipeline import FrameReader
+    from silkjax.io.capture import read_capture
+
+    d = _copy(dataset, tmp_path)
+    rows = _rows(d)
+    i = next(k for k, r in enumerate(rows) if r[1] == "white" and r[2] == "open")
+    img = read_image(d / rows[i][0])
+    img[5, 7] = 1.0  # a hot pixel
+    os.unlink(d / rows[i][0])
+    write_image(d / rows[i][0], img, bits=16)
+    cap = read_capture(d)
+    reader = FrameReader(cap)
+    level = reader.white_level("open", 0, SIZE)
+    assert np.all(level[5, 7] == 0) and np.all(level[5, 8] > 0)
+    v, ok = reader.corrected(cap.of("sample", "open")[0], 0, SIZE, level)
+    assert not ok[5, 7].any() and ok[5, 8].all() and np.all(np.isfinite(v))
+    # many saturated white pixels are a bad white frame
+    img[:20] = 1.0
+    os.unlink(d / rows[i][0])
+    write_image(d / rows[i][0], img, bits=16)
+    _fails(d, tmp_path, capsys, rows[i][0], "white reference is saturated", "shorter exposure")
