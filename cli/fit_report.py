@@ -19,7 +19,6 @@ RESULT_NAMES = ("successful", "max_steps_reached", "too_few_observations", "no_h
 
 def _map_files(cap, cal, settings) -> dict[str, tuple[tuple[str, ...], str]]:
     """Each output map: channel names and what it holds."""
-    B = len(cap.bands)
     beta = ("beta",) if settings.specular == "shared" else tuple(f"beta.{b}" for b in cap.bands)
     files = {
         "diffuse.exr": (
@@ -55,7 +54,6 @@ def _map_files(cap, cal, settings) -> dict[str, tuple[tuple[str, ...], str]]:
             tuple(f"S{int(w)}" for w in WAVELENGTHS),
             "diffuse spectral reflectance alpha*S at 400..700 nm, 5 nm",
         )
-    del B
     return files
 
 
@@ -265,9 +263,9 @@ def summary_table(summary: dict) -> str:
 
 
 def _srgb_of(xyz, white_xyz):
-    from silkjax.colorimetry import xyz_to_srgb
+    from silkjax.render import to_display
 
-    return np.asarray(xyz_to_srgb(np.asarray(xyz, np.float32), np.asarray(white_xyz, np.float32)))
+    return np.asarray(to_display(np.asarray(xyz, np.float32), np.asarray(white_xyz, np.float32)))
 
 
 def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
@@ -278,40 +276,33 @@ def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
 
 
 def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.0)) -> np.ndarray:
-    """sRGB render of the fitted maps (eq. 1 under the dataset's illuminant, adapted to D65):
-    ``XYZ = cosθi · XYZ(αS) + β F D G / cosθr · XYZ(white)``."""
+    """sRGB render of the fitted maps with :func:`silkjax.render.render` (eq. 1 under the
+    dataset's illuminant, CAT02 to the display white); a per-band β renders as its band mean."""
     import jax.numpy as jnp
 
-    from silkjax import datasets
-    from silkjax.colorimetry import white_xyz
-    from silkjax.geometry import geometry
-    from silkjax.reflectance import band_reflectance
+    from silkjax import datasets, render
 
-    E, cm = cap.illuminant_spectrum, datasets.cmfs()
-    dxyz = diffuse_xyz(P["coefficients"], cal, E, cm)
-    wxyz = np.asarray(white_xyz(E, cm))
-    dirv = lambda a: np.array(
+    beta = P["beta"].mean(axis=-1) if P["beta"].ndim == 3 else P["beta"]
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    maps = render.RenderMaps(
+        f(P["coefficients"]),
+        f(beta),
+        f(P["mu"]),
+        f(P["n"]),
+        f(P["normals"]),
+        f(cal.mean),
+        f(cal.basis),
+        distribution=settings.distribution,
+    )
+    d = lambda a: np.array(  # noqa: E731
         [
             math.sin(math.radians(a[0])) * math.cos(math.radians(a[1])),
             math.sin(math.radians(a[0])) * math.sin(math.radians(a[1])),
             math.cos(math.radians(a[0])),
         ]
     )
-    g = geometry(jnp.asarray(P["normals"]), jnp.asarray(dirv(light)), jnp.asarray(dirv(view)))
-    beta = P["beta"] if P["beta"].ndim == 2 else P["beta"]
-    spec = np.asarray(
-        band_reflectance(
-            g,
-            jnp.zeros(P["alpha"].shape + (1,)),
-            jnp.asarray(beta)[..., None] if beta.ndim == 2 else jnp.asarray(beta)[..., None],
-            jnp.asarray(P["mu"]),
-            jnp.asarray(P["n"]),
-            distribution=settings.distribution,
-        )
-    )[..., 0]
-    cos_i = np.clip(np.asarray(g.cos_i), 0, None)
-    xyz = cos_i[..., None] * dxyz + spec[..., None] * wxyz
-    return _srgb_of(xyz, wxyz)
+    E = f(cap.illuminant_spectrum)
+    return np.asarray(render.render(maps, d(light), d(view), E, f(datasets.cmfs())))
 
 
 def _cmap(a, name="viridis", lo=None, hi=None):
@@ -471,8 +462,7 @@ def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ct
     from cli.report import calibration_table
     from silkjax.fit import RESULTS
 
-    settings = ctx.get("settings")
-    prev = write_previews(out, maps["preview"], cal, cap, ctx["settings_obj"])
+    write_previews(out, maps["preview"], cal, cap, ctx["settings_obj"])
     figs = os.path.join(out, "previews")
     P = maps["preview"]
     plots.needle_map(
@@ -486,7 +476,6 @@ def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ct
     )
     have_chart = _fig_chart(os.path.join(figs, "chart_spectra.png"), chart_info, cal)
     _fig_hist(os.path.join(figs, "histograms.png"), maps)
-    del settings, prev
     esc = html.escape
     rows = "".join(
         f"<tr><td>{esc(k)}</td><td>{esc(str(v))}</td></tr>"
