@@ -439,9 +439,12 @@ def calibrate_lights(cap, reader: FrameReader) -> dict:
             f"{cap.ball_mask}: the ball mask marks {int(m.sum())} pixels; it must mark the ball"
         )
     rows = np.flatnonzero(m.any(axis=1))
+    cols = np.flatnonzero(m.any(axis=0))
     y0, y1 = int(rows[0]), int(rows[-1]) + 1
-    imgs = np.stack([reader.raw(balls[f.light_angles], y0, y1).mean(axis=2) for f in ps])
-    L = photometric.lights_from_ball(imgs, m[y0:y1])
+    x0, x1 = max(0, int(cols[0]) - 2), min(m.shape[1], int(cols[-1]) + 3)
+    # only the ball's bounding box, in grey: bounded memory for large frames
+    imgs = np.stack([reader.raw(balls[f.light_angles], y0, y1)[:, x0:x1].mean(axis=2) for f in ps])
+    L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
     dev = np.degrees(np.arccos(np.clip(np.sum(L * nominal, axis=1), -1, 1)))
     return {
         "lights": L,
