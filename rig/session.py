@@ -363,6 +363,11 @@ class Session:
         for table, keys in COPIED.items():
             for k in keys:
                 rel = self.plan.manifest.get(table, {}).get(k)
+                if rel and (os.path.isabs(rel) or os.path.normpath(rel).startswith("..")):
+                    raise SessionError(
+                        f"{self.plan.path}: [{table}] {k} = {rel!r}: give a path relative to the "
+                        "plan's folder, inside it (it is copied to the same place in the dataset)"
+                    )
                 if rel:
                     src = os.path.join(base, rel)
                     dst = os.path.join(out, rel)
