@@ -223,7 +223,7 @@ def small_plan(tmp_path_factory):
     return write_example_plan(str(d), size=32, half_vectors=(-12, 12), turntable=(0, 90))
 
 
-def run_session(plan_path, out, *, drop_after=None, resume=False, alarm_plan=False):
+def run_session(plan_path, out, *, drop_after=None, resume=False, messages=None):
     from rig.camera import SimulatedCamera
     from rig.session import Session, read_plan
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene
@@ -234,7 +234,9 @@ def run_session(plan_path, out, *, drop_after=None, resume=False, alarm_plan=Fal
         if drop_after is not None:
             sim.drop_after_moves = drop_after
         g = Grbl(sim.port, poll_interval=0.002, timeout=2.0)
-        s = Session(plan, out, g, None, echo=lambda m: None)
+        s = Session(
+            plan, out, g, None, echo=(messages.append if messages is not None else lambda m: None)
+        )
         s.camera = SimulatedCamera(scene, s.camera_state)
         return s.run(resume=resume), s.camera.captures
 
@@ -359,3 +361,25 @@ def test_filter_on_an_axis_and_camera_failure(small_plan, tmp_path):
     comb = [r for r in journal(out) if r["shot"] == "comb"]
     assert comb and all(r["position"]["A"] == pytest.approx(30.0) for r in comb)
     assert len(cap.frames) == len(plan.frames)
+
+
+def test_automatic_reconnect_finishes_the_plan(small_plan, tmp_path):
+    from silkjax.io.capture import read_capture
+
+    p = tmp_path / "plan" / "plan.toml"
+    p.parent.mkdir()
+    for name in ("chart_reference.csv", "ball_mask.png"):
+        (p.parent / name).write_bytes(
+            open(os.path.join(os.path.dirname(small_plan), name), "rb").read()
+        )
+    p.write_text(
+        open(small_plan).read().replace("tolerance = 0.01", "tolerance = 0.01\nreconnects = 2")
+    )
+    out = str(tmp_path / "ds")
+    messages: list[str] = []
+    summary, taken = run_session(str(p), out, drop_after=15, messages=messages)
+    assert any("link lost" in m and "reconnecting" in m for m in messages)
+    assert taken == summary["frames"]  # one run: the link came back and nothing was lost
+    rec = journal(out)
+    assert sorted(r["index"] for r in rec) == list(range(summary["frames"]))
+    assert len(read_capture(out).frames) == summary["frames"]
