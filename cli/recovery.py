@@ -21,65 +21,85 @@ THRESHOLDS = {
 }
 
 
-def recovery(dataset: str, fit_dir: str) -> dict:
-    """Compare the maps in `fit_dir` with the ground truth in ``dataset/truth``."""
+def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
+    """Compare the maps in `fit_dir` with the ground truth in ``dataset/truth``, a band of
+    `band_rows` rows at a time (memory stays bounded for large captures)."""
     import jax.numpy as jnp
 
     from silkjax import photometric, spectral, synthetic
     from silkjax.geometry import geometry
     from silkjax.io.capture import read_capture
-    from silkjax.io.images import read_image
-    from silkjax.io.synthetic import read_truth
+    from silkjax.io.images import RowReader
+    from silkjax.io.spectra import read_spectra_csv
+    from silkjax.io.synthetic import TRUTH_CHANNELS
     from silkjax.reflectance import band_reflectance
 
-    truth = read_truth(dataset)
     cap = read_capture(dataset)
+    tdir = os.path.join(dataset, "truth")
+    dyes = read_spectra_csv(os.path.join(tdir, "dyes.csv")).values.astype(np.float32)
     basis = np.loadtxt(os.path.join(fit_dir, "basis.csv"), delimiter=",", skiprows=1)
-    mean, B = basis[:, 1], basis[:, 2:]
+    mean, B = basis[:, 1].astype(np.float32), basis[:, 2:].astype(np.float32)
     nb = B.shape[1]
-    coef = read_image(os.path.join(fit_dir, "diffuse.exr"), channels=[f"c{i}" for i in range(nb)])
-    S = mean + coef @ B.T
-    valid = read_image(os.path.join(fit_dir, "valid.exr"), channels=["valid"])[..., 0] > 0.5
-    N = read_image(os.path.join(fit_dir, "normals.exr"), channels=["N.x", "N.y", "N.z"])
-    beta = read_image(os.path.join(fit_dir, "beta.exr"))
-    beta = beta.mean(axis=2) if beta.shape[2] > 1 else beta[..., 0]
-    mu = read_image(os.path.join(fit_dir, "mu.exr"))[..., 0]
-
-    de = np.asarray(
-        spectral.delta_e00(jnp.asarray(S, jnp.float32), jnp.asarray(truth["diffuse"], jnp.float32))
-    )
-    nerr = np.asarray(photometric.angular_error(jnp.asarray(N), jnp.asarray(truth["normals"])))
+    rd = {
+        "truth": RowReader(os.path.join(tdir, "truth.exr"), channels=TRUTH_CHANNELS),
+        "coef": RowReader(
+            os.path.join(fit_dir, "diffuse.exr"), channels=[f"c{i}" for i in range(nb)]
+        ),
+        "valid": RowReader(os.path.join(fit_dir, "valid.exr"), channels=["valid"]),
+        "normals": RowReader(os.path.join(fit_dir, "normals.exr"), channels=["N.x", "N.y", "N.z"]),
+        "beta": RowReader(os.path.join(fit_dir, "beta.exr")),
+        "mu": RowReader(os.path.join(fit_dir, "mu.exr")),
+    }
     geoms = cap.sample_geometries()
-    d = lambda t, p: [
+    d = lambda t, p: [  # noqa: E731
         math.sin(math.radians(t)) * math.cos(math.radians(p)),
         math.sin(math.radians(t)) * math.sin(math.radians(p)),
         math.cos(math.radians(t)),
     ]
-    L = np.array([d(g["open"].theta_l, g["open"].phi_l) for g in geoms])
-    V = np.array([d(g["open"].theta_v, g["open"].phi_v) for g in geoms])
-    Pn = truth["normals"].reshape(-1, 3)
-    # usable = the true signal stays below saturation (white fills 0.8 of full scale)
-    g = geometry(jnp.asarray(Pn)[:, None], jnp.asarray(L)[None], jnp.asarray(V)[None])
-    spec = np.asarray(
-        band_reflectance(
-            g,
-            jnp.zeros((Pn.shape[0], 1, 1)),
-            jnp.asarray(truth["beta"].reshape(-1))[:, None, None],
-            jnp.asarray(truth["mu"].reshape(-1))[:, None],
-            1.55,
+    L = jnp.asarray([d(g["open"].theta_l, g["open"].phi_l) for g in geoms], jnp.float32)
+    V = jnp.asarray([d(g["open"].theta_v, g["open"].phi_v) for g in geoms], jnp.float32)
+    parts: dict[str, list] = {k: [] for k in ("de", "nerr", "rb", "rm", "valid", "seen")}
+    H = cap.height
+    for y0 in range(0, H, band_rows):
+        y1 = min(H, y0 + band_rows)
+        t = rd["truth"].read(y0, y1).reshape(-1, len(TRUTH_CHANNELS))
+        alpha, tb, tm = t[:, 0], t[:, 1], t[:, 2]
+        tn = t[:, 4:7]
+        true_S = alpha[:, None] * dyes[np.rint(t[:, 7]).astype(int)]
+        S = mean + rd["coef"].read(y0, y1).reshape(-1, nb) @ B.T
+        valid = rd["valid"].read(y0, y1).reshape(-1) > 0.5
+        N = rd["normals"].read(y0, y1).reshape(-1, 3)
+        beta = rd["beta"].read(y0, y1)
+        beta = beta.mean(axis=2).reshape(-1)
+        mu = rd["mu"].read(y0, y1).reshape(-1)
+        parts["de"].append(np.asarray(spectral.delta_e00(jnp.asarray(S), jnp.asarray(true_S))))
+        parts["nerr"].append(np.asarray(photometric.angular_error(jnp.asarray(N), jnp.asarray(tn))))
+        # usable = the true signal stays below saturation (white fills 0.8 of full scale)
+        g = geometry(jnp.asarray(tn)[:, None], L[None], V[None])
+        spec = np.asarray(
+            band_reflectance(
+                g,
+                jnp.zeros((tn.shape[0], 1, 1)),
+                jnp.asarray(tb)[:, None, None],
+                jnp.asarray(tm)[:, None],
+                1.55,
+            )
+        )[..., 0]
+        parts["seen"].append(
+            synthetic.highlight_observed(tn, tm, np.asarray(L), np.asarray(V), usable=spec < 1.0)
         )
-    )[..., 0]
-    usable = spec < 1.0
-    seen = synthetic.highlight_observed(Pn, truth["mu"].reshape(-1), L, V, usable=usable).reshape(
-        valid.shape
+        parts["rb"].append(np.abs(beta - tb) / tb)
+        parts["rm"].append(np.abs(mu - tm) / tm)
+        parts["valid"].append(valid)
+    for r in rd.values():
+        r.close()
+    de, nerr, rb, rm, v, seen = (
+        np.concatenate(parts[k]) for k in ("de", "nerr", "rb", "rm", "valid", "seen")
     )
-    sel = valid & seen
-    rb = np.abs(beta - truth["beta"]) / truth["beta"]
-    rm = np.abs(mu - truth["mu"]) / truth["mu"]
-    v = valid
+    sel = v & seen
     out = {
-        "pixels": int(valid.size),
-        "valid_fraction": float(valid.mean()),
+        "pixels": int(v.size),
+        "valid_fraction": float(v.mean()),
         "delta_e00_mean": float(de[v].mean()),
         "delta_e00_p95": float(np.percentile(de[v], 95)),
         "normal_error_mean_deg": float(nerr[v].mean()),
