@@ -14,6 +14,8 @@ from silkjax.io.images import RowWriter, write_image
 
 NORMAL_AXES = "x right, y up, z out of the sample (towards a camera on its normal)"
 PREVIEW_MAX = 1024
+SAMPLES_MAX = 1_000_000
+"""Valid pixels kept (a uniform sample over the tiles) for the summary medians and histograms."""
 RESULT_NAMES = ("successful", "max_steps_reached", "too_few_observations", "no_highlight")
 
 
@@ -136,8 +138,9 @@ def write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, progress)
                     : len(RESULT_NAMES)
                 ]
                 keep = np.flatnonzero(v)
-                if keep.size > 20000:
-                    keep = rng.choice(keep, 20000, replace=False)
+                limit = max(64, SAMPLES_MAX // n_tiles)  # bounded whatever the number of tiles
+                if keep.size > limit:
+                    keep = rng.choice(keep, limit, replace=False)
                 for k in samples:
                     a = t[k] if k != "beta" or t[k].ndim == 1 else t[k].mean(axis=1)
                     samples[k].append(a[keep])
