@@ -284,6 +284,7 @@ def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.
     import jax.numpy as jnp
 
     from silkjax import datasets, render
+    from silkjax.geometry import direction
 
     beta = P["beta"].mean(axis=-1) if P["beta"].ndim == 3 else P["beta"]
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
@@ -297,13 +298,7 @@ def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.
         f(cal.basis),
         distribution=settings.distribution,
     )
-    d = lambda a: np.array(  # noqa: E731
-        [
-            math.sin(math.radians(a[0])) * math.cos(math.radians(a[1])),
-            math.sin(math.radians(a[0])) * math.sin(math.radians(a[1])),
-            math.cos(math.radians(a[0])),
-        ]
-    )
+    d = lambda a: direction(*np.radians(a))  # noqa: E731
     E = f(cap.illuminant_spectrum)
     return np.asarray(render.render(maps, d(light), d(view), E, f(datasets.cmfs())))
 

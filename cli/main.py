@@ -301,7 +301,6 @@ def cmd_capture(args: argparse.Namespace) -> int:
     plan = read_plan(args.plan)
     sim = None
     if args.simulate:
-        from rig.camera import SimulatedCamera
         from rig.sim import SimulatedGrbl
         from silkjax.io.synthetic import SimulationOptions, SyntheticScene
 
@@ -344,32 +343,19 @@ def cmd_capture(args: argparse.Namespace) -> int:
             bar.clear()
             input(f"{message} (frame {frame.index + 1}: {frame.kind}), then press Enter ")
 
-    session = None
-    if sim is not None:
-        from rig.camera import SimulatedCamera
+    from rig.camera import Gphoto2Camera, SimulatedCamera
 
-        session = Session(
-            plan,
-            args.out,
-            grbl,
-            None,
-            prompt=prompt,
-            progress=progress,
-            echo=lambda m: print(m, file=sys.stderr),
-        )
-        session.camera = SimulatedCamera(scene, session.camera_state)
-    else:
-        from rig.camera import Gphoto2Camera
-
-        session = Session(
-            plan,
-            args.out,
-            grbl,
-            Gphoto2Camera(),
-            prompt=prompt,
-            progress=progress,
-            echo=lambda m: print(m, file=sys.stderr),
-        )
+    session = Session(
+        plan,
+        args.out,
+        grbl,
+        None,
+        prompt=prompt,
+        progress=progress,
+        echo=lambda m: print(m, file=sys.stderr),
+    )
+    # the simulated camera renders what the session's arms and filter make it see
+    session.camera = SimulatedCamera(scene, session.camera_state) if sim else Gphoto2Camera()
     try:
         summary = session.run(resume=args.resume)
     except (GrblConnectionError, GrblTimeout, GrblAlarm, GrblError) as e:
@@ -408,12 +394,12 @@ def _direction_arg(text: str) -> tuple[float, float]:
 
 def cmd_render(args: argparse.Namespace) -> int:
     _check_out(args.out, args.force)
-    import math
 
     import jax.numpy as jnp
     import numpy as np
 
     from silkjax import datasets, render
+    from silkjax.geometry import direction
     from silkjax.io.images import write_exr, write_image
     from silkjax.io.maps import read_maps
     from silkjax.io.spectra import read_spectra
@@ -434,14 +420,7 @@ def cmd_render(args: argparse.Namespace) -> int:
                 f"--illuminant {args.illuminant!r}: not a file and not one of "
                 f"{', '.join(datasets.illuminant_names())}"
             ) from None
-    d = lambda a: np.array(
-        [
-            math.sin(math.radians(a[0])) * math.cos(math.radians(a[1])),
-            math.sin(math.radians(a[0])) * math.sin(math.radians(a[1])),
-            math.cos(math.radians(a[0])),
-        ]
-    )
-    L, V = d(args.light), d(args.view)
+    L, V = (np.asarray(direction(*np.radians(a))) for a in (args.light, args.view))
     cm = datasets.cmfs()
     linear = args.space == "linear" or args.out.lower().endswith(".exr")
     space = "srgb" if args.space == "linear" else args.space

@@ -202,18 +202,10 @@ class FrameReader:
     mean over the white frames of ``(white − dark) / (t · cos θl · r_white)``."""
 
     def __init__(self, cap):
-        from silkjax.io.images import image_info
-
         self.cap = cap
         self._darks: dict[tuple, np.ndarray] = {}
         self._open: dict = {}
         self._last: dict[str, int] = {}
-        self._channels: dict[str, tuple[str, ...]] = {}
-        for f in cap.frames:
-            names = image_info(f.path).channels
-            self._channels[f.path] = (
-                ("R", "G", "B") if {"R", "G", "B"} <= set(names) else tuple(names[:3])
-            )
 
     def raw(self, frame, y0: int, y1: int) -> np.ndarray:
         from silkjax.io.images import RowReader
@@ -227,7 +219,9 @@ class FrameReader:
                 for r in self._open.values():
                     r.close()
                 self._open.clear()
-            rr = self._open[frame.path] = RowReader(frame.path, channels=self._channels[frame.path])
+            rr = self._open[frame.path] = RowReader(
+                frame.path, channels=self.cap.channels[frame.path]
+            )
         self._last[frame.path] = y1
         return rr.read(y0, y1)
 
@@ -351,7 +345,7 @@ def scan(cap, reader: FrameReader, progress: Progress, band_rows: int = 256) -> 
     return {"frames": stats, "crops": crops}
 
 
-def calibrate_chart(cap, reader: FrameReader, echo) -> tuple:
+def calibrate_chart(cap, reader: FrameReader) -> tuple:
     """The spectral calibration and what it was computed from (for the report)."""
     import jax.numpy as jnp
 
@@ -418,11 +412,14 @@ def calibrate_chart(cap, reader: FrameReader, echo) -> tuple:
 
 def calibrate_lights(cap, reader: FrameReader) -> dict:
     """Light directions of the photometric-stereo frames: from the mirrored ball, else nominal."""
-    from silkjax import photometric
+    from silkjax import geometry, photometric
     from silkjax.io.images import read_image
 
     ps = cap.of("ps", "open")
-    nominal = np.array([_direction(f.theta_l, f.phi_l) for f in ps])
+    nominal = np.asarray(
+        geometry.direction(np.radians([f.theta_l for f in ps]), np.radians([f.phi_l for f in ps])),
+        np.float64,
+    )
     balls = {f.light_angles: f for f in cap.of("ball", "open")}
     if not ps:
         return {"lights": nominal, "nominal": nominal, "source": "none", "deviation_deg": []}
@@ -468,11 +465,6 @@ def register(cap, crops: dict) -> dict:
         shifts.append(np.asarray(preprocess.estimate_shift(jnp.asarray(a), jnp.asarray(b))))
     s = np.asarray(shifts, np.float64)
     return {"shifts": s, "median": np.median(s, axis=0)}
-
-
-def _direction(theta_deg: float, phi_deg: float) -> np.ndarray:
-    t, p = math.radians(theta_deg), math.radians(phi_deg)
-    return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -645,7 +637,7 @@ def run_fit(
 
     os.makedirs(os.path.join(out, PARTIAL, "tiles"), exist_ok=True)
     tiles_dir = os.path.join(out, PARTIAL, "tiles")
-    cal, chart_info = calibrate_chart(cap, reader, echo)
+    cal, chart_info = calibrate_chart(cap, reader)
     save_calibration(os.path.join(out, "calibration.json"), cal, force=True)
     echo(
         f"spectral calibration: {cal.n_basis} basis vectors, LOO mean dE00 "
@@ -671,6 +663,7 @@ def run_fit(
         echo(reg_note)
     t = stage("register", t)
 
+    L, V = cap.sample_directions()
     tile_rows = settings.tile_rows or max(1, 16384 // W)
     tile_rows = min(tile_rows, H)
     n_tiles = math.ceil(H / tile_rows)
@@ -679,8 +672,8 @@ def run_fit(
         "tile_pixels": tile_rows * W,
         "shift": np.asarray(med, np.float32),
         "geometries": geoms,
-        "L": np.array([_direction(g["open"].theta_l, g["open"].phi_l) for g in geoms], np.float32),
-        "V": np.array([_direction(g["open"].theta_v, g["open"].phi_v) for g in geoms], np.float32),
+        "L": L,
+        "V": V,
         "lights": lights["lights"],
         "calibration": cal,
         "illuminant": jnp.asarray(cap.illuminant_spectrum, jnp.float32),

@@ -8,7 +8,6 @@ some unsaturated view sees the facet distribution at half its peak or more).
 
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
@@ -50,14 +49,7 @@ def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
         "beta": RowReader(os.path.join(fit_dir, "beta.exr")),
         "mu": RowReader(os.path.join(fit_dir, "mu.exr")),
     }
-    geoms = cap.sample_geometries()
-    d = lambda t, p: [  # noqa: E731
-        math.sin(math.radians(t)) * math.cos(math.radians(p)),
-        math.sin(math.radians(t)) * math.sin(math.radians(p)),
-        math.cos(math.radians(t)),
-    ]
-    L = jnp.asarray([d(g["open"].theta_l, g["open"].phi_l) for g in geoms], jnp.float32)
-    V = jnp.asarray([d(g["open"].theta_v, g["open"].phi_v) for g in geoms], jnp.float32)
+    L, V = (jnp.asarray(a) for a in cap.sample_directions())
     parts: dict[str, list] = {k: [] for k in ("de", "nerr", "rb", "rm", "valid", "seen")}
     H = cap.height
     for y0 in range(0, H, band_rows):

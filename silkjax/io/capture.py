@@ -114,6 +114,8 @@ class Capture:
     frames: tuple[Frame, ...]
     fingerprint: str
     manifest: dict = field(repr=False, default_factory=dict)
+    channels: dict = field(repr=False, default_factory=dict)
+    """Per image path, the channels to read in R, G, B order (from the headers)."""
 
     def of(self, kind: str, shot: str | None = None) -> list[Frame]:
         """Frames of one kind (and shot), in ``frames.csv`` order."""
@@ -127,6 +129,11 @@ class Capture:
             groups.setdefault(f.geometry_key, {})[f.shot] = f
         return list(groups.values())
 
+    def sample_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit light and view directions ``(J, 3)`` of :meth:`sample_geometries` (sample frame,
+        pointing away from the surface), float32."""
+        return directions(self.sample_geometries())
+
     def dark_for(self, frame: Frame) -> list[Frame]:
         """The dark frames matching `frame`'s shot and exposure."""
         return [
@@ -137,10 +144,19 @@ class Capture:
 
     def read_rows(self, frame: Frame, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of a frame as linear float32 ``(y1 − y0, W, 3)``, channels R, G, B."""
-        info = image_info(frame.path)
-        names = info.channels
-        ch = CHANNELS if set(CHANNELS) <= set(names) else tuple(names[:3])
-        return read_image(frame.path, rows=(y0, y1), channels=ch)
+        return read_image(frame.path, rows=(y0, y1), channels=self.channels[frame.path])
+
+
+def directions(geometries: list[dict[str, Frame]]) -> tuple[np.ndarray, np.ndarray]:
+    """Light and view unit vectors ``(J, 3)`` of views given as ``{shot: frame}`` (degrees in
+    the files, :func:`silkjax.geometry.direction` for the vectors)."""
+    from silkjax.geometry import direction
+
+    f = [next(iter(g.values())) for g in geometries]
+    ang = np.radians([[x.theta_l, x.phi_l, x.theta_v, x.phi_v] for x in f])
+    L = np.asarray(direction(ang[:, 0], ang[:, 1]), np.float32)
+    V = np.asarray(direction(ang[:, 2], ang[:, 3]), np.float32)
+    return L, V
 
 
 # ---------------------------------------------------------------------------------------------
@@ -391,8 +407,11 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     # images: one size, RGB
     W = H = None
     first = None
+    channels = {}
     for fr in frames:
         info = image_info(fr.path)
+        names = info.channels
+        channels[fr.path] = CHANNELS if set(CHANNELS) <= set(names) else tuple(names[:3])
         if len(info.channels) < 3:
             raise DataError(
                 fpath,
@@ -543,6 +562,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         frames=cap_frames,
         fingerprint=_fingerprint(paths),
         manifest=doc,
+        channels=channels,
     )
 
 
