@@ -1,0 +1,242 @@
+"""`silkjax fit`, `simulate`, `demo` and `bench`: the pipeline on capture datasets."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from cli.common import CLIError, check_out_dir, pair_arg, size_arg
+
+
+def _settings(args: argparse.Namespace):
+    from cli.pipeline import FitSettings
+
+    return FitSettings(
+        distribution=args.distribution,
+        specular=args.specular,
+        fit_refractive_index=args.fit_refractive_index,
+        align=args.align,
+        ps_method=args.ps_method,
+        max_steps=args.max_steps,
+        tile_rows=args.tile_rows,
+        full_spectra=args.full_spectra,
+    )
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from cli.fit_report import summary_table
+    from cli.pipeline import PARTIAL, run_fit
+
+    try:
+        summary = run_fit(
+            args.dataset,
+            args.out,
+            settings=_settings(args),
+            force=args.force,
+            show_progress=not args.quiet,
+        )
+    except KeyboardInterrupt:
+        if os.path.isdir(os.path.join(args.out, PARTIAL)):
+            print(
+                f"silkjax fit: interrupted; finished tiles are kept in {args.out}/{PARTIAL}: run "
+                "the same command again to resume",
+                file=sys.stderr,
+            )
+        raise
+    print()
+    print(summary_table(summary))
+    if summary.get("registration_note"):
+        print(summary["registration_note"])
+    print(f"\nwrote the maps, previews and report to {args.out} (open {args.out}/report.html)")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from cli import demo
+
+    if os.path.exists(args.out) and os.listdir(args.out):
+        raise CLIError(f"{args.out}: exists and is not empty; a dataset is never overwritten")
+    s = demo.simulate(args.out, args)
+    print(
+        f"wrote a synthetic {args.weave} capture: {s['frames']} frames "
+        f"({args.size[1]}x{args.size[0]} px, {args.views} views) to {args.out}; ground truth in "
+        f"{args.out}/truth"
+    )
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from cli import demo
+
+    return demo.run(args.out, args)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "spectral":
+        from cli import spectral_demo
+
+        check_out_dir(args.out, args.force)
+        return spectral_demo.run(args.out, force=args.force, camera=args.camera, shot=args.noise)
+    import json
+    import tempfile
+
+    from cli import demo
+    from cli.pipeline import FitSettings, run_fit
+    from cli.recovery import recovery, recovery_table
+
+    weaves = ("satin", "twill") if args.weave == "all" else (args.weave,)
+    cases = [(w, 6) for w in weaves] + [(weaves[0], 3)]  # plain RGB for comparison
+    results = {}
+    for weave, bands in cases:
+        args.weave, args.bands = weave, bands
+        with tempfile.TemporaryDirectory() as tmp:
+            ds, fd = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
+            demo.simulate(ds, args, quiet=True)
+            run_fit(ds, fd, settings=FitSettings(), show_progress=False, echo=lambda *a: None)
+            r = recovery(ds, fd)
+        results[f"{weave}, {bands} bands"] = r
+        print(
+            f"\n{weave}, {bands} bands ({'two-shot camera' if bands == 6 else 'plain RGB, no comb shot'}), "
+            f"{args.size[1]}x{args.size[0]} px, {args.views} views, seed {args.seed}:"
+        )
+        print(recovery_table(r))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+def simulation_options(p: argparse.ArgumentParser, size: str = "256") -> None:
+    p.add_argument(
+        "--size", type=size_arg, default=size_arg(size), help=f"N or WxH pixels (default {size})"
+    )
+    p.add_argument(
+        "--weave", choices=("satin", "twill"), default="satin", help="weave (default satin)"
+    )
+    p.add_argument(
+        "--views", type=int, default=32, help="goniometric views (default 32), 2 shots each"
+    )
+    p.add_argument(
+        "--ps-lights", type=int, default=12, help="photometric-stereo lights (default 12)"
+    )
+    p.add_argument(
+        "--noise", type=float, default=0.005, help="shot noise at full scale (default 0.005)"
+    )
+    p.add_argument(
+        "--camera", default="nikon5100", help="sensitivities: nikon5100, sigma_sdmerill, canon5dmk2"
+    )
+    p.add_argument("--illuminant", default="D65", help="light source (default D65)")
+    p.add_argument(
+        "--comb-shift",
+        type=pair_arg,
+        default=(0.0, 0.0),
+        help="misregistration of the comb shot dy,dx in pixels",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--bands",
+        type=int,
+        choices=(3, 6),
+        default=6,
+        help="6 (open + comb shots, default) or 3 (plain RGB)",
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's subcommands to the `silkjax` parser."""
+    f = sub.add_parser(
+        "fit",
+        help="spectra, normals and Torrance-Sparrow maps from a capture dataset",
+        description="Run the whole pipeline on a capture dataset (docs/capture-format.md): chart "
+        "calibration, spectra, lights from the ball, normals, the Torrance-Sparrow fit; writes EXR "
+        "maps, previews and report.html. A killed run resumes when the same command is run again.",
+    )
+    f.add_argument("dataset", help="capture dataset folder (capture.toml, frames.csv, images)")
+    f.add_argument("--out", required=True, help="output folder (never inside the dataset)")
+    f.add_argument(
+        "--force", action="store_true", help="overwrite a finished or foreign output folder"
+    )
+    f.add_argument(
+        "--distribution",
+        choices=("gaussian", "beckmann", "ggx"),
+        default="gaussian",
+        help="facet distribution (default: the paper's Gaussian)",
+    )
+    f.add_argument(
+        "--specular",
+        choices=("shared", "per_band"),
+        default="shared",
+        help="one neutral beta (default) or one per band",
+    )
+    g = f.add_mutually_exclusive_group()
+    g.add_argument(
+        "--fit-refractive-index",
+        dest="fit_refractive_index",
+        action="store_true",
+        default=None,
+        help="fit n per pixel",
+    )
+    g.add_argument(
+        "--fixed-refractive-index",
+        dest="fit_refractive_index",
+        action="store_false",
+        help="keep n fixed at the dataset's value",
+    )
+    f.add_argument(
+        "--align",
+        action="store_true",
+        help="translate the comb shots onto the open shots by the measured shift",
+    )
+    f.add_argument(
+        "--ps-method",
+        choices=("suv", "robust", "lstsq"),
+        default="suv",
+        help="photometric stereo: specular-free SUV (default), robust or plain grey",
+    )
+    f.add_argument(
+        "--max-steps", type=int, default=50, help="Levenberg-Marquardt iteration limit (default 50)"
+    )
+    f.add_argument("--tile-rows", type=int, help="rows per tile (default: about 16k pixels a tile)")
+    f.add_argument(
+        "--full-spectra", action="store_true", help="also write spectra.exr with 61 channels"
+    )
+    f.add_argument("--quiet", action="store_true", help="no progress bars")
+    f.set_defaults(func=cmd_fit)
+
+    sm = sub.add_parser(
+        "simulate", help="write a synthetic woven-silk capture dataset with its ground truth"
+    )
+    sm.add_argument("out", help="new dataset folder")
+    simulation_options(sm)
+    sm.set_defaults(func=cmd_simulate)
+
+    d = sub.add_parser(
+        "demo", help="simulate a woven silk capture, fit it, and print recovery of the ground truth"
+    )
+    d.add_argument(
+        "out", nargs="?", default="silkjax-demo", help="output folder (default: ./silkjax-demo)"
+    )
+    d.add_argument("--force", action="store_true", help="write into an existing output folder")
+    simulation_options(d, "512")
+    d.set_defaults(func=cmd_demo)
+
+
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    """Add this module's later subcommands to the `silkjax` parser."""
+    b = sub.add_parser(
+        "bench",
+        help="recovery of the synthetic sample's truth, or the 3- vs 6-band spectral comparison",
+    )
+    b.add_argument("what", choices=("recovery", "spectral"))
+    b.add_argument("--out", default="silkjax-bench-spectral", help="spectral: output folder")
+    b.add_argument("--force", action="store_true", help="spectral: write into an existing folder")
+    b.add_argument("--json", help="recovery: write the results to this JSON file")
+    simulation_options(b)
+    b.set_defaults(func=cmd_bench, weave="all")
+    for a_ in b._actions:
+        if a_.dest == "weave":
+            a_.choices = ("satin", "twill", "all")
+            a_.default = "all"
+            a_.help = "weave, or all (default)"

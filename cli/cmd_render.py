@@ -1,0 +1,171 @@
+"""`silkjax render` and `silkjax view`: the fitted maps rendered, offline or in a window."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from cli.common import CLIError, check_out, direction_arg
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    check_out(args.out, args.force)
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from silkjax import datasets, render
+    from silkjax.geometry import direction
+    from silkjax.io.images import write_exr, write_image
+    from silkjax.io.maps import read_maps
+    from silkjax.io.spectra import read_spectra
+
+    m = read_maps(args.maps)
+    if os.path.isfile(args.illuminant):
+        t = read_spectra(args.illuminant)
+        if t.values.shape[0] != 1:
+            raise CLIError(
+                f"{args.illuminant}: expected one spectrum column, got {t.values.shape[0]}"
+            )
+        E = np.asarray(t.values[0], np.float64)
+    else:
+        try:
+            E = datasets.illuminant(args.illuminant)
+        except ValueError:
+            raise CLIError(
+                f"--illuminant {args.illuminant!r}: not a file and not one of "
+                f"{', '.join(datasets.illuminant_names())}"
+            ) from None
+    L, V = (np.asarray(direction(*np.radians(a))) for a in (args.light, args.view))
+    cm = datasets.cmfs()
+    linear = args.space == "linear" or args.out.lower().endswith(".exr")
+    space = "srgb" if args.space == "linear" else args.space
+    if args.gpu and args.appearance != "none":
+        raise CLIError("--appearance runs in the JAX reference renderer; drop --gpu")
+    if args.gpu:
+        from silkjax.viewer import GPURenderer
+
+        g = GPURenderer.from_maps(m)
+        img = g.render(L, V, E, cm, space=space, adaptation=args.adaptation, encode=not linear)
+    else:
+        maps = render.RenderMaps.from_maps(m)
+        img = np.asarray(
+            render.render(
+                maps,
+                L,
+                V,
+                jnp.asarray(E, jnp.float32),
+                jnp.asarray(cm, jnp.float32),
+                space=space,
+                adaptation=args.adaptation,
+                encode=not linear,
+            )
+        )
+    meta = {
+        "silkjax:illuminant": args.illuminant,
+        "silkjax:light_deg": f"{args.light}",
+        "silkjax:view_deg": f"{args.view}",
+        "silkjax:space": space,
+    }
+    if linear:
+        write_exr(
+            args.out,
+            img,
+            ["R", "G", "B"],
+            metadata={**meta, "silkjax:encoding": "linear"},
+            force=args.force,
+        )
+    else:
+        write_image(
+            args.out,
+            img,
+            bits=16 if args.out.lower().endswith((".tif", ".tiff")) else 8,
+            metadata=meta,
+            force=args.force,
+        )
+    print(
+        f"rendered {img.shape[1]}x{img.shape[0]} under {args.illuminant} ({space}, "
+        f"{'linear' if linear else 'encoded'}, {'GPU' if args.gpu else 'JAX reference'}) -> {args.out}"
+    )
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from cli import view
+
+    return view.run(
+        args.maps, width=args.width, frames=args.frames, screenshot=args.screenshot, keys=args.keys
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's subcommands to the `silkjax` parser."""
+    r = sub.add_parser("render", help="render fitted maps under a light, illuminant and display")
+    r.add_argument("maps", help="output folder of silkjax fit")
+    r.add_argument(
+        "--illuminant",
+        default="D65",
+        help="illuminant name (A, D50, D65, F2, F11, LED-B1, ...) or spectrum CSV",
+    )
+    r.add_argument(
+        "--light",
+        type=direction_arg,
+        default=(30.0, 0.0),
+        help="light direction theta,phi in degrees (default 30,0)",
+    )
+    r.add_argument(
+        "--view",
+        type=direction_arg,
+        default=(0.0, 0.0),
+        help="view direction theta,phi in degrees (default 0,0)",
+    )
+    r.add_argument(
+        "--space",
+        choices=("srgb", "display-p3", "linear"),
+        default="srgb",
+        help="display space (linear: linear sRGB EXR)",
+    )
+    r.add_argument(
+        "--adaptation",
+        choices=("cat02", "bradford"),
+        default="cat02",
+        help="chromatic adaptation to the display white",
+    )
+    r.add_argument(
+        "--appearance",
+        choices=("none", "cam16", "ciecam02"),
+        default="none",
+        help="map the scene's viewing conditions to the display's through a colour appearance model",
+    )
+    r.add_argument(
+        "--scene-luminance",
+        type=float,
+        default=318.3,
+        help="scene adapting luminance, cd/m^2 (default 318.3: 1000 lx)",
+    )
+    r.add_argument(
+        "--display-luminance",
+        type=float,
+        default=64.0,
+        help="display adapting luminance, cd/m^2 (default 64)",
+    )
+    r.add_argument(
+        "--surround",
+        choices=("average", "dim", "dark"),
+        default="dim",
+        help="the display's surround (default dim)",
+    )
+    r.add_argument("--gpu", action="store_true", help="render with the GPU (moderngl) renderer")
+    r.add_argument("--out", required=True, help="image to write (.png, .tif, or .exr for linear)")
+    r.add_argument("--force", action="store_true", help="overwrite --out")
+    r.set_defaults(func=cmd_render)
+
+    v = sub.add_parser("view", help="interactive real-time viewer of fitted maps (a window)")
+    v.add_argument("maps", help="output folder of silkjax fit")
+    v.add_argument("--width", type=int, help="window size in pixels (default: up to 1024)")
+    v.add_argument("--frames", type=int, help="quit after this many frames")
+    v.add_argument("--screenshot", help="with --frames: write the last frame to this PNG")
+    v.add_argument(
+        "--keys", default="", help="keys pressed at start, e.g. CI (cloth, next illuminant)"
+    )
+    v.set_defaults(func=cmd_view)
