@@ -141,8 +141,5 @@ def test_beckmann_specular_term_matches_mitsuba(white_y, tl, pl, tv, pv, mu):
     np.testing.assert_allclose(got, ref, rtol=0.01)
 
 
-def test_smith_and_v_cavity_differ_at_grazing_angles():
-    L, V = direction(78, 0), direction(76, 180)
-    smith = ours(np.zeros(61), 1.0, 0.5, L, V, distribution="beckmann", shadowing="smith")[1]
-    vcav = ours(np.zeros(61), 1.0, 0.5, L, V, distribution="beckmann")[1]
-    assert 1.2 < max(smith, vcav) / min(smith, vcav) < 2.0
+# test_smith_and_v_cavity_differ_at_grazing_angles needs no Mitsuba: it is in
+# tests/test_reflectance_reference.py, with the per-term Mitsuba comparisons of the paper's default.
