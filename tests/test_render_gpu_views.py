@@ -1,0 +1,109 @@
+"""The GPU renderer (fragment shader) against the JAX reference renderer over views and lights
+that leave the normal (tilted, off-plane, grazing) and every distribution the shader implements
+(Gaussian, Beckmann, GGX; its one shadowing term, the V-cavity G the fit uses). The reference
+itself is pinned to an independent NumPy derivation in ``test_reflectance_reference.py``.
+
+The maps are small and synthetic: random tilted normals (up to 45°), a 3-vector spectral basis,
+spatially varying β, μ and n, so every pixel is a different configuration.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from silkjax import datasets, render
+
+H, W = 24, 32
+CMFS = datasets.cmfs()
+
+
+def d_vec(theta_deg, phi_deg):
+    t, p = np.radians(theta_deg), np.radians(phi_deg)
+    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+
+
+# (light, view) as (θ, φ) degrees: the view moves in every case but the first
+VIEWS = [
+    ((30, 0), (0, 0)),  # view along the normal
+    ((45, 0), (40, 180)),  # tilted view near the mirror direction: the highlight
+    ((35, 90), (50, 300)),  # off the plane of incidence
+    ((80, 0), (75, 180)),  # grazing light and view: V-cavity shadowing (G < 1)
+    ((60, 200), (78, 20)),  # grazing view
+    ((10, 0), (65, 90)),  # light near the normal, tilted view at right angles
+]
+ROUGHNESS = {"gaussian": (0.1, 0.5), "beckmann": (0.08, 0.5), "ggx": (0.05, 0.45)}
+
+
+def _maps(kind: str) -> dict:
+    rng = np.random.default_rng(3)
+    _, cc = datasets.colorchecker()
+    mean = cc.mean(axis=0)
+    u, s, vt = np.linalg.svd(cc - mean, full_matrices=False)
+    basis = vt[:3].T * s[:3] / np.sqrt(len(cc))  # (61, 3)
+    tilt = np.radians(rng.uniform(0, 45, (H, W)))
+    az = rng.uniform(-np.pi, np.pi, (H, W))
+    normals = np.stack(
+        [np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], axis=-1
+    )
+    lo, hi = ROUGHNESS[kind]
+    return {
+        "coefficients": rng.normal(0, 1, (H, W, 3)).astype(np.float32),
+        "mean": mean,
+        "basis": basis,
+        "beta": rng.uniform(0.2, 1.5, (H, W)).astype(np.float32),
+        "mu": rng.uniform(lo, hi, (H, W)).astype(np.float32),
+        "n": rng.uniform(1.4, 1.7, (H, W)).astype(np.float32),
+        "normals": normals.astype(np.float32),
+        "distribution": kind,
+    }
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "beckmann", "ggx"])
+def test_gpu_render_equals_the_reference_over_views_and_lights(kind):
+    from silkjax.viewer import GPURenderer
+
+    m = _maps(kind)
+    ref_maps = render.RenderMaps.from_maps(m)
+    no_spec = render.RenderMaps.from_maps({**m, "beta": np.zeros((H, W), np.float32)})
+    g = GPURenderer.from_maps(m)
+    try:
+        for (light, view), ill in zip(VIEWS, ["D65", "A", "F11", "D65", "A", "D65"]):
+            L, V = d_vec(*light), d_vec(*view)
+            E = datasets.illuminant(ill)
+            ref = np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False))
+            diffuse = np.asarray(render.render(no_spec, L, V, E, CMFS, encode=False))
+            gpu = g.render(L, V, E, CMFS, encode=False)
+            # linear RGB, float32 on both sides: 0.1 % of the value plus 1e-4 absolute (llvmpipe's
+            # exp/acos differ from XLA's by a few ulps; a wrong term is off by far more)
+            np.testing.assert_allclose(gpu, ref, rtol=1e-3, atol=1e-4, err_msg=f"{light} {view}")
+            # the specular lobe is visible in this view, so a shader bug in it cannot hide
+            spec = np.abs(ref - diffuse).max(axis=-1)
+            assert (spec > 0.01).mean() > 0.05, (light, view, (spec > 0.01).mean())
+            # and encoded, as displayed: at most 1 level of 255 anywhere
+            enc = g.render(L, V, E, CMFS, space="display-p3")
+            ref_enc = np.asarray(render.render(ref_maps, L, V, E, CMFS, space="display-p3"))
+            assert np.abs(np.round(enc * 255) - np.round(ref_enc * 255)).max() <= 1
+    finally:
+        g.release()
+
+
+def test_gpu_render_depends_on_the_view_as_the_reference_does():
+    """Moving the view by 30° changes the image (the lobe follows V) by the reference's amount."""
+    from silkjax.viewer import GPURenderer
+
+    m = _maps("gaussian")
+    ref_maps = render.RenderMaps.from_maps(m)
+    g = GPURenderer.from_maps(m)
+    E = datasets.illuminant("D65")
+    L = d_vec(40, 0)
+    try:
+        a, b = (g.render(L, d_vec(t, 180), E, CMFS, encode=False) for t in (10, 40))
+    finally:
+        g.release()
+    ra, rb = (
+        np.asarray(render.render(ref_maps, L, d_vec(t, 180), E, CMFS, encode=False))
+        for t in (10, 40)
+    )
+    np.testing.assert_allclose(b - a, rb - ra, rtol=1e-3, atol=2e-4)
+    assert np.abs(rb - ra).max() > 0.1
