@@ -225,8 +225,9 @@ class GPURenderer:
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
         self._vbo = ctx.buffer(quad.tobytes())
         self._vao = ctx.vertex_array(self.prog, [(self._vbo, "2f", "pos")])
-        # the cloth: a grid of at most 512 x 512 vertices over the maps
-        gw, gh = min(W, 512), min(H, 512)
+        # the cloth: a grid of 2 x 2 to 512 x 512 vertices over the maps (at least one quad, so
+        # maps one pixel high or wide render too)
+        gw, gh = max(2, min(W, 512)), max(2, min(H, 512))
         gx, gy = np.meshgrid(np.linspace(0, 1, gw), np.linspace(0, 1, gh))
         verts = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
         i = np.arange(gw * gh).reshape(gh, gw)

@@ -71,6 +71,8 @@ def test_chromatic_adaptation_options_and_float64():
     )
     b = np.asarray(render.render(maps, UP, UP, datasets.illuminant("A"), CMFS, adaptation="cat02"))
     np.testing.assert_allclose(a, b, atol=1e-4)  # a grey stays grey under either transform
+    # (coloured patches, where the transforms differ, are compared with colour-science's Bradford
+    # and CAT02 in tests/test_adaptation_reference.py)
     with jax.enable_x64(True):
         m64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), flat(np.full((1, 2, 61), 0.5)))
         assert render.render(m64, UP, UP, E65, CMFS).dtype == jnp.float64
@@ -191,9 +193,8 @@ def test_viewing_conditions_change_the_rendering():
     plain = np.asarray(render.render(maps, UP, UP, E65, CMFS, adaptation="cat02"))
     matched = np.asarray(render.render(maps, UP, UP, E65, CMFS, viewing=same))
     np.testing.assert_allclose(matched, plain, atol=2e-3)  # identical conditions: nothing to do
-    dim = (appearance.Viewing(1000, 20, "average"), appearance.Viewing(20, 20, "dim"))
-    shifted = np.asarray(render.render(maps, UP, UP, E65, CMFS, viewing=dim))
-    assert np.abs(shifted - plain).max() > 0.02  # a bright gallery shown in a dim room differs
+    # different conditions: compared with colour-science's CAM16/CIECAM02 forward and inverse
+    # models in tests/test_adaptation_reference.py
 
 
 def test_cloth_mesh_render(synthetic_fit):
@@ -210,7 +211,8 @@ def test_cloth_mesh_render(synthetic_fit):
     g.release()
     for img in (flat_img, draped):
         assert np.all(np.isfinite(img)) and 0.3 < (img.sum(axis=2) > 0).mean() < 1.0
-    assert np.abs(draped - flat_img).mean() > 0.01  # the folds change the shading
+    # the shading itself is compared with the reference renderer at the image centre in
+    # tests/test_render_gpu_views.py (flat and draped)
 
 
 def test_viewer_state():

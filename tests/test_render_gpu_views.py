@@ -107,3 +107,39 @@ def test_gpu_render_depends_on_the_view_as_the_reference_does():
     )
     np.testing.assert_allclose(b - a, rb - ra, rtol=1e-3, atol=2e-4)
     assert np.abs(rb - ra).max() > 0.1
+
+
+@pytest.mark.parametrize("drape", [0.0, 0.1])
+def test_cloth_mesh_centre_pixel_equals_the_reference(drape):
+    """The perspective cloth: the ray through the image centre meets the cloth at the origin,
+    where the view direction is exactly the camera's and (folds = 2) the drape tilts the normal
+    about y by the fold's slope. Uniform maps, so the centre 2 x 2 pixels equal
+    the JAX reference for that normal and view."""
+    from silkjax.viewer import GPURenderer
+
+    n = 32
+    m = {
+        "coefficients": np.full((n, n, 1), 0.4, np.float32),
+        "mean": np.full(61, 0.3),
+        "basis": np.linspace(0.0, 0.2, 61)[:, None],
+        "beta": np.full((n, n), 0.8, np.float32),
+        "mu": np.full((n, n), 0.3, np.float32),
+        "n": np.full((n, n), 1.55, np.float32),
+        "normals": np.tile(np.float32([0, 0, 1]), (n, n, 1)),
+        "distribution": "gaussian",
+    }
+    L, V = d_vec(35, 20), d_vec(30, 200)
+    E = datasets.illuminant("D65")
+    g = GPURenderer.from_maps(m)
+    try:
+        img = g.render_mesh(L, V, E, CMFS, encode=False, drape=drape, folds=2.0)
+    finally:
+        g.release()
+    # the centre pixels lie in the quad between the grid's vertices 15 and 16 of 32, at x = 0.5 ∓
+    # 1/62: both have the fold slope 4π·drape·cos(4π/62) (aspect 1), the interpolated normal too
+    slope = 4 * np.pi * drape * np.cos(4 * np.pi / (2 * (n - 1)))
+    N = np.array([-slope, 0.0, 1.0]) / np.hypot(slope, 1.0)
+    ref_maps = render.RenderMaps.from_maps({**m, "normals": np.tile(N, (n, n, 1))})
+    ref = np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False))[0, 0]
+    centre = img[n // 2 - 1 : n // 2 + 1, n // 2 - 1 : n // 2 + 1].reshape(-1, 3)
+    np.testing.assert_allclose(centre, np.broadcast_to(ref, centre.shape), rtol=2e-3, atol=2e-4)
