@@ -39,10 +39,10 @@ def child_generate(path: str, size: int, views: int) -> None:
 
 
 def child_fit(dataset: str, out: str) -> None:
-    from cli.pipeline import run_fit
-    from cli.recovery import recovery
+    from silkjax.pipeline import fit_capture
+    from silkjax.pipeline.recovery import recovery
 
-    s = run_fit(dataset, out, show_progress=False, echo=lambda *a: None)
+    s = fit_capture(dataset, out)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     r = recovery(dataset, out)
     print(

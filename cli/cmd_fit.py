@@ -9,8 +9,46 @@ import sys
 from cli.common import CLIError, check_out_dir, pair_arg, size_arg
 
 
+class TqdmProgress:
+    """A :data:`silkjax.pipeline.ProgressFn` drawing one tqdm bar per stage on stderr."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self.stage: str | None = None
+        self.bar = None
+
+    def __call__(self, stage: str, done: int, total: int, unit: str) -> None:
+        if not self.enabled:
+            return
+        if stage != self.stage or self.bar is None:
+            self.close()
+            from tqdm import tqdm
+
+            self.stage = stage
+            self.bar = tqdm(
+                total=total,
+                desc=f"{stage:<12}",
+                unit=unit,
+                unit_scale=unit == "px",
+                file=sys.stderr,
+                leave=True,
+                dynamic_ncols=True,
+                mininterval=0.1 if sys.stderr.isatty() else 2.0,
+            )
+        self.bar.total = total
+        self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.close()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.bar = None
+        self.stage = None
+
+
 def _settings(args: argparse.Namespace):
-    from cli.pipeline import FitSettings
+    from silkjax.pipeline import FitSettings
 
     return FitSettings(
         distribution=args.distribution,
@@ -25,18 +63,21 @@ def _settings(args: argparse.Namespace):
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from cli.fit_report import summary_table
-    from cli.pipeline import PARTIAL, run_fit
+    from silkjax.pipeline import PARTIAL, fit_capture
+    from silkjax.pipeline.tables import summary_table
 
+    bars = TqdmProgress(not args.quiet)
     try:
-        summary = run_fit(
+        summary = fit_capture(
             args.dataset,
             args.out,
-            settings=_settings(args),
+            _settings(args),
             force=args.force,
-            show_progress=not args.quiet,
+            progress=bars,
+            echo=print,
         )
     except KeyboardInterrupt:
+        bars.close()
         if os.path.isdir(os.path.join(args.out, PARTIAL)):
             print(
                 f"silkjax fit: interrupted; finished tiles are kept in {args.out}/{PARTIAL}: run "
@@ -82,8 +123,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     import tempfile
 
     from cli import demo
-    from cli.pipeline import FitSettings, run_fit
-    from cli.recovery import recovery, recovery_table
+    from silkjax.pipeline import FitSettings, fit_capture
+    from silkjax.pipeline.recovery import recovery, recovery_table
 
     weaves = ("satin", "twill") if args.weave == "all" else (args.weave,)
     cases = [(w, 6) for w in weaves] + [(weaves[0], 3)]  # plain RGB for comparison
@@ -93,7 +134,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             ds, fd = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
             demo.simulate(ds, args, quiet=True)
-            run_fit(ds, fd, settings=FitSettings(), show_progress=False, echo=lambda *a: None)
+            fit_capture(ds, fd, FitSettings())
             r = recovery(ds, fd)
         results[f"{weave}, {bands} bands"] = r
         print(

@@ -15,10 +15,10 @@ def cmd_normals(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from cli import plots
     from silkjax import photometric
     from silkjax.io.images import write_exr
     from silkjax.io.ps import read_ps_folder, write_normal_map
+    from silkjax.pipeline import plots
 
     t0 = time.perf_counter()
     data = read_ps_folder(args.images, lights=args.lights)

@@ -11,10 +11,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     check_out(args.out, args.force)
     import jax.numpy as jnp
 
-    from cli import report
     from silkjax import spectral
     from silkjax.io.calibration import save_calibration
     from silkjax.io.spectra import match_patches, read_responses_csv, read_spectra
+    from silkjax.pipeline import tables as report
 
     resp = read_responses_csv(args.responses, args.bands)
     ref = read_spectra(args.reference)

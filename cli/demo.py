@@ -46,10 +46,11 @@ def simulate(out: str, args, *, quiet: bool = False) -> dict:
 
 
 def run(out_dir: str, args) -> int:
-    from cli.fit_report import summary_table
-    from cli.main import check_out_dir
-    from cli.pipeline import FitSettings, run_fit
-    from cli.recovery import recovery, recovery_table
+    from cli.cmd_fit import TqdmProgress
+    from cli.common import check_out_dir
+    from silkjax.pipeline import FitSettings, fit_capture
+    from silkjax.pipeline.recovery import recovery, recovery_table
+    from silkjax.pipeline.tables import summary_table
 
     check_out_dir(out_dir, args.force)
     t0 = time.perf_counter()
@@ -69,7 +70,9 @@ def run(out_dir: str, args) -> int:
     sim = simulate(ds, args)
     t_sim = time.perf_counter() - t0
     print(f"wrote {sim['frames']} frames to {ds} ({t_sim:.0f} s)\n")
-    summary = run_fit(ds, fit_dir, settings=FitSettings(), force=True)
+    summary = fit_capture(
+        ds, fit_dir, FitSettings(), force=True, progress=TqdmProgress(), echo=print
+    )
     print()
     print(summary_table(summary))
     r = recovery(ds, fit_dir)

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from cli.xla import tune_xla
 
     tune_xla()  # before the command imports JAX
-    from cli.pipeline import PipelineError
+    from silkjax.pipeline.errors import PipelineError
 
     try:
         return int(args.func(args) or 0)

@@ -46,15 +46,11 @@ def synthetic_capture(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def synthetic_fit(synthetic_capture, tmp_path_factory):
     """`silkjax fit` of :func:`synthetic_capture` in 4 tiles: (folder, summary, printed lines)."""
-    from cli.pipeline import FitSettings, run_fit
+    from silkjax.pipeline import FitSettings, fit_capture
 
     out = tmp_path_factory.mktemp("fit") / "out"
     lines: list[str] = []
-    summary = run_fit(
-        str(synthetic_capture),
-        str(out),
-        settings=FitSettings(tile_rows=SYNTHETIC_TILE_ROWS),
-        show_progress=False,
-        echo=lines.append,
+    summary = fit_capture(
+        synthetic_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lines.append
     )
     return out, summary, lines

@@ -279,7 +279,7 @@ def test_fit_pipeline_normals_on_real_non_lambertian_objects(data_dir, folder, l
     """`silkjax fit`'s default photometric stereo (SUV specular-free shading for coloured pixels,
     robust grey elsewhere) on real objects it was not designed on: it must stay close to robust
     grey PS (ball 2.3, cat 7.0 deg) where the colours are weak. Measured: ball 2.88, cat 7.08."""
-    from cli.pipeline import ps_normals
+    from silkjax.pipeline import ps_normals
 
     d = read_ps_folder(data_dir / "ps" / folder)
     gt = _gt(data_dir / "ps" / folder)

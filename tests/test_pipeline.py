@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from cli.pipeline import FitSettings, run_fit
-from cli.recovery import THRESHOLDS, recovery
 from silkjax.io.images import read_image, write_exr, write_image
 from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+from silkjax.pipeline import FitSettings, PipelineError, fit_capture
+from silkjax.pipeline.recovery import THRESHOLDS, recovery
 
 SIZE = 64
 TILE_ROWS = 16  # 4 tiles: resuming is exercised
@@ -79,42 +79,29 @@ def test_outputs_are_complete_and_finite(fitted):
 
 
 def test_killed_run_resumes_from_finished_tiles(dataset, fitted, tmp_path, monkeypatch):
-    import cli.pipeline as pl
+    import silkjax.pipeline.state as pl
 
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
-        run_fit(
-            str(dataset),
-            str(out),
-            settings=SETTINGS,
-            show_progress=False,
-            echo=lambda *a: None,
-            stop_after_tiles=2,
-        )
+        fit_capture(dataset, out, SETTINGS, stop_after_tiles=2)
     tiles = sorted(os.listdir(out / ".partial" / "tiles"))
     assert tiles == ["tile_00000.npz", "tile_00001.npz"]
     assert not (out / "summary.json").exists() and not (out / "mu.exr").exists()
     # other options make another run: refused without --force
     with pytest.raises(
-        pl.PipelineError, match="unfinished fit of another dataset or with other options"
+        PipelineError, match="unfinished fit of another dataset or with other options"
     ):
-        run_fit(
-            str(dataset),
-            str(out),
-            settings=FitSettings(tile_rows=TILE_ROWS, max_steps=20),
-            show_progress=False,
-            echo=lambda *a: None,
-        )
+        fit_capture(dataset, out, FitSettings(tile_rows=TILE_ROWS, max_steps=20))
     saved: list[str] = []
-    real_save = pl._save_npz
+    real_save = pl.save_npz
 
     def spy(path, **arrays):
         saved.append(os.path.basename(path))
         real_save(path, **arrays)
 
-    monkeypatch.setattr(pl, "_save_npz", spy)
+    monkeypatch.setattr(pl, "save_npz", spy)
     lines: list[str] = []
-    run_fit(str(dataset), str(out), settings=SETTINGS, show_progress=False, echo=lines.append)
+    fit_capture(dataset, out, SETTINGS, echo=lines.append)
     assert any("resuming: 2 of 4 tiles" in x for x in lines)
     assert saved == ["tile_00002.npz", "tile_00003.npz"]  # finished tiles are not refitted
     ref = fitted[0]
@@ -153,20 +140,14 @@ def shifted(tmp_path_factory):
 def test_comb_shift_is_measured_and_aligned(shifted, fitted, tmp_path):
     out = tmp_path / "aligned"
     lines: list[str] = []
-    s = run_fit(
-        str(shifted),
-        str(out),
-        settings=FitSettings(tile_rows=TILE_ROWS, align=True),
-        show_progress=False,
-        echo=lines.append,
-    )
+    s = fit_capture(shifted, out, FitSettings(tile_rows=TILE_ROWS, align=True), echo=lines.append)
     np.testing.assert_allclose(s["registration"]["median_shift_px"], [0.6, -0.4], atol=0.1)
     assert any("comb shot offset from open: dy=+0.6" in x and "aligned" in x for x in lines)
     aligned = recovery(str(shifted), str(out))
     # the misregistration costs colour accuracy at thread edges; --align gives it back
     out2 = tmp_path / "not_aligned"
     lines2: list[str] = []
-    run_fit(str(shifted), str(out2), settings=SETTINGS, show_progress=False, echo=lines2.append)
+    fit_capture(shifted, out2, SETTINGS, echo=lines2.append)
     assert any("pass --align to correct it" in x for x in lines2)
     raw = recovery(str(shifted), str(out2))
     assert aligned["delta_e00_mean"] < 0.7 * raw["delta_e00_mean"], (aligned, raw)
@@ -311,8 +292,8 @@ def test_cli_demo_prints_recovery(tmp_path, capsys):
 
 
 def test_a_few_saturated_white_pixels_are_masked_not_fatal(dataset, tmp_path, capsys):
-    from cli.pipeline import FrameReader
     from silkjax.io.capture import read_capture
+    from silkjax.pipeline.frames import FrameReader
 
     d = _copy(dataset, tmp_path)
     rows = _rows(d)
@@ -332,3 +313,29 @@ def test_a_few_saturated_white_pixels_are_masked_not_fatal(dataset, tmp_path, ca
     os.unlink(d / rows[i][0])
     write_image(d / rows[i][0], img, bits=16)
     _fails(d, tmp_path, capsys, rows[i][0], "white reference is saturated", "shorter exposure")
+
+
+def test_fit_capture_from_python_reports_through_callbacks(dataset, fitted, tmp_path, capsys):
+    """The library entry point, without the command line: no printing of its own, progress
+    through the callback, the same maps as the command's run."""
+    from silkjax.pipeline import PARTIAL
+
+    calls: list[tuple[str, int, int, str]] = []
+    lines: list[str] = []
+    out = tmp_path / "lib"
+    summary = fit_capture(
+        dataset, out, SETTINGS, progress=lambda *a: calls.append(a), echo=lines.append
+    )
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == ""  # the library never prints
+    stages = [c[0] for c in calls]
+    for s in ("scan", "fit", "write maps"):
+        assert s in stages, stages
+        last = [c for c in calls if c[0] == s][-1]
+        assert last[1] == last[2], last  # every stage reports its end
+    assert any(c[0] == "fit" and c[3] == "px" and c[2] == SIZE * SIZE for c in calls)
+    assert any("spectral calibration" in x for x in lines)
+    assert summary["pixels"] == SIZE * SIZE and (out / "summary.json").is_file()
+    assert not (out / PARTIAL).exists()
+    for name in ("mu.exr", "beta.exr", "valid.exr"):
+        np.testing.assert_array_equal(read_image(out / name), read_image(fitted[0] / name))

@@ -302,7 +302,7 @@ def test_alarm_stops_with_a_consistent_journal(small_plan, tmp_path):
 
 def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys):
     from cli.main import main
-    from cli.recovery import THRESHOLDS, recovery
+    from silkjax.pipeline.recovery import THRESHOLDS, recovery
 
     plan_dir = tmp_path / "plan"
     assert main(["capture", "--example", str(plan_dir)]) == 0

@@ -107,7 +107,7 @@ def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
 
 
 def recovery_table(r: dict) -> str:
-    from cli.report import table
+    from silkjax.pipeline.tables import table
 
     rows = [
         [

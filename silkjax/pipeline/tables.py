@@ -1,4 +1,5 @@
-"""Plain-text tables for the CLI."""
+"""Plain-text tables: the fit summary, a spectral calibration's metrics (the command line prints
+them; the report embeds them)."""
 
 from __future__ import annotations
 
@@ -23,3 +24,24 @@ def calibration_table(cal) -> str:
         ["LOO mean dE00 (D65)", f"{float(cal.loo_delta_e):.3f}"],
     ]
     return table(["leave-one-out", "value"], rows)
+
+
+def summary_table(summary: dict) -> str:
+    """The summary of :func:`silkjax.pipeline.fit_capture` as a text table."""
+    rows = [
+        ["pixels", f"{summary['pixels']}"],
+        ["valid", f"{summary['valid_pixels']} ({100 * summary['valid_fraction']:.1f} %)"],
+    ]
+    for k, v in summary["results"].items():
+        rows.append([f"result: {k}", str(v)])
+    m = summary["median"]
+    rows += [
+        ["median alpha", f"{m['alpha']:.3f}"],
+        ["median beta", f"{m['beta']:.3f}"],
+        ["median mu", f"{m['mu']:.3f}"],
+        ["median RMS residual", f"{m['rms']:.4f}"],
+        ["lights", summary["lights"]["source"]],
+    ]
+    for k, v in summary.get("timings_s", {}).items():
+        rows.append([f"time: {k}", f"{v:.1f} s"])
+    return table(["fit", "value"], rows)

@@ -1,0 +1,41 @@
+"""Photometric-stereo normals of the fit stage."""
+
+from __future__ import annotations
+
+import numpy as np
+
+CHROMA_MIN = 0.2
+"""Below this chroma (see :func:`silkjax.photometric.specular_free`) a pixel is too grey for
+the specular-free projection and gets robust grey photometric stereo instead. Measured on the
+real DiLiGenT objects: below 0.2 the SUV shading is too noisy and loses to grey robust PS
+(ball, chroma 0.1-0.2: 7.4 against 2.6 deg; cat, mostly below 0.1: 17.6 against 6.6); at
+0.2-0.3 it wins slightly on the ball (2.22 against 2.33 deg). The synthetic silk dyes are at
+0.28-0.42, where it removes a 20 deg bias."""
+
+
+def ps_normals(Y: np.ndarray, Wt: np.ndarray, lights: np.ndarray, method: str):
+    """Normals from the photometric-stereo observations ``Y (P, K, 3)`` with usable mask
+    ``Wt (P, K)``. ``"suv"``: least squares on the specular-free SUV shading, refitted without
+    the lights in each pixel's attached shadow, and robust grey photometric stereo where a pixel
+    is too grey (:data:`CHROMA_MIN`); ``"robust"``/``"lstsq"``: on the grey signal."""
+    import jax.numpy as jnp
+
+    from silkjax import photometric
+
+    L = jnp.asarray(lights, jnp.float32)
+    grey = photometric.normals(
+        jnp.asarray(Y.mean(axis=2)),
+        L,
+        weights=jnp.asarray(Wt),
+        method="robust" if method == "suv" else method,
+    )
+    if method != "suv":
+        return np.asarray(grey.normals), np.asarray(grey.valid), np.asarray(grey.albedo)
+    shade, chroma = photometric.specular_free(jnp.asarray(Y))
+    suv = photometric.normals(shade, L, weights=jnp.asarray(Wt), method="lstsq")
+    # attached shadows: drop the lights below 5 deg above each pixel's first-pass horizon, refit
+    lit = (np.asarray(suv.normals) @ np.asarray(L).T) > np.sin(np.radians(5.0))
+    suv = photometric.normals(shade, L, weights=jnp.asarray(Wt * lit), method="lstsq")
+    use = np.asarray(chroma >= CHROMA_MIN) & np.asarray(suv.valid)
+    N = np.where(use[:, None], np.asarray(suv.normals), np.asarray(grey.normals))
+    return N.astype(np.float32), np.asarray(grey.valid) | use, np.asarray(grey.albedo)

@@ -1,0 +1,287 @@
+"""The report stage: PNG previews, a rendered sRGB preview, figures and ``report.html``.
+
+Figures are drawn with matplotlib (Agg backend), imported lazily.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+import os
+
+import numpy as np
+
+from silkjax.io.images import write_image
+from silkjax.pipeline.maps import RESULT_NAMES
+
+
+def _srgb_of(xyz, white_xyz):
+    from silkjax.render import to_display
+
+    return np.asarray(to_display(np.asarray(xyz, np.float32), np.asarray(white_xyz, np.float32)))
+
+
+def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
+    from silkjax.colorimetry import spectra_to_xyz
+
+    S = np.asarray(cal.mean) + np.asarray(coefficients) @ np.asarray(cal.basis).T
+    return np.asarray(spectra_to_xyz(S.astype(np.float32), illuminant, cmfs))
+
+
+def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.0)) -> np.ndarray:
+    """sRGB render of the fitted maps with :func:`silkjax.render.render` (eq. 1 under the
+    dataset's illuminant, CAT02 to the display white); a per-band β renders as its band mean."""
+    import jax.numpy as jnp
+
+    from silkjax import datasets, render
+    from silkjax.geometry import direction
+
+    beta = P["beta"].mean(axis=-1) if P["beta"].ndim == 3 else P["beta"]
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    maps = render.RenderMaps(
+        f(P["coefficients"]),
+        f(beta),
+        f(P["mu"]),
+        f(P["n"]),
+        f(P["normals"]),
+        f(cal.mean),
+        f(cal.basis),
+        distribution=settings.distribution,
+    )
+    d = lambda a: direction(*np.radians(a))  # noqa: E731
+    E = f(cap.illuminant_spectrum)
+    return np.asarray(render.render(maps, d(light), d(view), E, f(datasets.cmfs())))
+
+
+def _cmap(a, name="viridis", lo=None, hi=None):
+    import matplotlib
+
+    lo = np.nanpercentile(a, 1) if lo is None else lo
+    hi = np.nanpercentile(a, 99) if hi is None else hi
+    x = np.clip((a - lo) / max(hi - lo, 1e-12), 0, 1)
+    return matplotlib.colormaps[name](x)[..., :3]
+
+
+def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
+    from silkjax import datasets
+    from silkjax.colorimetry import white_xyz
+
+    d = os.path.join(out, "previews")
+    os.makedirs(d, exist_ok=True)
+    E, cm = cap.illuminant_spectrum, datasets.cmfs()
+    wxyz = np.asarray(white_xyz(E, cm))
+    codes = np.array([[0.2, 0.7, 0.3], [0.95, 0.6, 0.1], [0.8, 0.1, 0.1], [0.3, 0.5, 0.9]])
+    beta = P["beta"] if P["beta"].ndim == 2 else P["beta"]
+    beta = beta.mean(axis=-1) if beta.ndim == 3 else beta
+    imgs = {
+        "render.png": render_preview(P, cal, cap, settings),
+        "diffuse_srgb.png": _srgb_of(diffuse_xyz(P["coefficients"], cal, E, cm), wxyz),
+        "alpha.png": np.repeat(np.clip(P["alpha"], 0, 1)[..., None], 3, axis=2),
+        "beta.png": _cmap(beta),
+        "mu.png": _cmap(P["mu"]),
+        "normals.png": (P["normals"] + 1) / 2,
+        "rms.png": _cmap(P["rms"], "magma"),
+        "valid.png": codes[np.clip(P["result"].astype(int), 0, 3)]
+        * np.where(P["valid"].astype(bool), 1.0, 0.45)[..., None],
+    }
+    paths = {}
+    for name, img in imgs.items():
+        p = os.path.join(d, name)
+        write_image(p, np.clip(img, 0, 1), bits=8, force=True)
+        paths[name] = p
+    return paths
+
+
+def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
+    """Observed band values of sample pixels against the facet angle, with the fitted model
+    (the source paper's Fig. 6b)."""
+    import jax.numpy as jnp
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from silkjax.geometry import geometry
+    from silkjax.reflectance import band_reflectance
+
+    P, step = maps.preview, maps.step
+    picks = sorted(maps.obs)
+    if not picks:
+        return False
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), sharey=False)
+    for ax, i in zip(axes.ravel(), picks):
+        yy, xx = ctx.sample_pixels[i]
+        py, px = yy // step, xx // step
+        # parameters at the preview pixel nearest to the picked one
+        py, px = min(py, P["alpha"].shape[0] - 1), min(px, P["alpha"].shape[1] - 1)
+        o = maps.obs[i]
+        N = P["normals"][py, px]
+        g = geometry(jnp.asarray(N)[None], jnp.asarray(ctx.L), jnp.asarray(ctx.V))
+        beta = np.atleast_1d(P["beta"][py, px])
+        model = np.asarray(
+            band_reflectance(
+                g,
+                jnp.asarray(P["diffuse"][py, px])[None],
+                jnp.asarray(beta)[None] if beta.size > 1 else jnp.asarray(beta)[None, :],
+                jnp.asarray(P["mu"][py, px]),
+                jnp.asarray(P["n"][py, px]),
+                distribution=settings.distribution,
+            )
+        )
+        phi = np.degrees(np.asarray(g.phi))
+        order = np.argsort(phi)
+        for b, color in zip(
+            range(o["y"].shape[1]),
+            ["tab:red", "tab:green", "tab:blue", "salmon", "lightgreen", "lightblue"],
+        ):
+            used = o["w"][:, b] > 0
+            ax.plot(phi[order], model[order, b], "_", color=color, ms=9, mew=1.5)
+            ax.plot(phi[used], o["y"][used, b], "o", ms=3, color=color)
+            ax.plot(phi[~used], o["y"][~used, b], "x", ms=4, color=color)
+        ax.set_title(f"pixel (row {yy}, col {xx})", fontsize=9)
+        ax.set_xlabel("facet angle φ (deg)")
+        ax.set_ylabel("reflectance factor")
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        "Observed band values (dots; crosses: saturated or dropped) and the fitted model (dashes), per view"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def _fig_chart(path, chart_info, cal) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from silkjax.colorimetry import WAVELENGTHS
+
+    if chart_info is None:
+        return False
+    n = len(chart_info.names)
+    cols = 6
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(13, 2.0 * rows), sharex=True, sharey=True)
+    for k, ax in enumerate(np.atleast_1d(axes).ravel()):
+        if k >= n:
+            ax.set_axis_off()
+            continue
+        ax.plot(WAVELENGTHS, chart_info.reference[k], "k-", lw=1.5)
+        ax.plot(WAVELENGTHS, chart_info.estimated[k], "-", color="tab:blue", lw=1.2)
+        ax.set_title(chart_info.names[k], fontsize=8)
+        ax.set_ylim(0, 1.05)
+    fig.suptitle(
+        "Chart patches: reference (black) and estimated from the camera (blue); fitted on these "
+        f"patches, leave-one-out mean dE00 {float(cal.loo_delta_e):.2f}"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def _fig_hist(path, maps) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = maps.samples
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, k, label in zip(axes, ("rms", "beta", "mu"), ("RMS residual", "β", "μ")):
+        a = s[k]
+        if a.size:
+            ax.hist(a, bins=60, color="tab:blue")
+        ax.set_xlabel(label)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("valid pixels")
+    fig.suptitle("Residuals and parameters over the valid pixels")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx) -> str:
+    from silkjax.fit import RESULTS
+    from silkjax.pipeline import plots
+    from silkjax.pipeline.tables import calibration_table
+
+    write_previews(out, maps.preview, cal, cap, ctx.settings)
+    figs = os.path.join(out, "previews")
+    P = maps.preview
+    plots.needle_map(
+        os.path.join(figs, "needle_map.png"),
+        P["normals"],
+        np.ones(P["alpha"].shape, bool),
+        title="needle map: fitted normals projected on the sample plane",
+    )
+    have_curves = _fig_fit_curves(
+        os.path.join(figs, "fit_curves.png"), maps, ctx, cap, ctx.settings
+    )
+    have_chart = _fig_chart(os.path.join(figs, "chart_spectra.png"), chart_info, cal)
+    _fig_hist(os.path.join(figs, "histograms.png"), maps)
+    esc = html.escape
+    rows = "".join(
+        f"<tr><td>{esc(k)}</td><td>{esc(str(v))}</td></tr>"
+        for k, v in [
+            ("sample", summary["sample"]),
+            ("size", f"{summary['size'][1]} x {summary['size'][0]} px"),
+            ("views", summary["views"]),
+            ("bands", ", ".join(summary["bands"])),
+            (
+                "valid pixels",
+                f"{summary['valid_pixels']} of {summary['pixels']} ({100 * summary['valid_fraction']:.1f} %)",
+            ),
+            (
+                "median alpha / beta / mu",
+                " / ".join(f"{summary['median'][k]:.3f}" for k in ("alpha", "beta", "mu")),
+            ),
+            ("median RMS residual", f"{summary['median']['rms']:.4f}"),
+            ("lights", summary["lights"]["source"]),
+            ("registration", summary.get("registration_note", "")),
+        ]
+    )
+    res = "".join(
+        f"<tr><td>{esc(n)}</td><td>{summary['results'][n]}</td><td>{esc(RESULTS.message(i))}</td></tr>"
+        for i, n in enumerate(RESULT_NAMES)
+    )
+    light_rows = "".join(
+        f"<tr><td>{k}</td><td>{d:.2f}</td></tr>" for k, d in enumerate(lights.deviation_deg)
+    )
+    sat = sorted(scan.frames.values(), key=lambda r: -r["saturated_fraction"])[:8]
+    sat_rows = "".join(
+        f"<tr><td>{esc(r['file'])}</td><td>{r['kind']}</td><td>{100 * r['saturated_fraction']:.2f} %</td></tr>"
+        for r in sat
+    )
+    img = lambda name, w=420: f'<img src="previews/{name}" width="{w}">'
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>silkjax fit: {esc(cap.name)}</title>
+<style>body{{font-family:sans-serif;max-width:1300px;margin:auto}} td,th{{padding:2px 10px}}
+table{{border-collapse:collapse}} tr:nth-child(even){{background:#f3f3f3}} img{{margin:4px}}</style></head><body>
+<h1>silkjax fit: {esc(cap.name)}</h1>
+<p>Dataset <code>{esc(cap.root)}</code>. Maps in this folder: {esc(", ".join(summary["outputs"]))}.</p>
+<h2>Summary</h2><table>{rows}</table>
+<h3>Result codes</h3><table><tr><th>code</th><th>pixels</th><th>meaning / what to do</th></tr>{res}</table>
+<h2>Renders</h2><p>{img("render.png")}{img("diffuse_srgb.png")}<br>Left: eq. 1 rendered with the fitted maps,
+light at 30°, camera on the normal, under {esc(cap.illuminant)} (sRGB). Right: the diffuse reflectance alone.</p>
+<h2>Fit curves of sample pixels (cf. the source paper's Fig. 6b)</h2>
+{img("fit_curves.png", 1100) if have_curves else "<p>no sample pixels</p>"}
+<h2>Spectral calibration (cf. Fig. 6a)</h2>
+<pre>{esc(calibration_table(cal))}</pre>
+{img("chart_spectra.png", 1100) if have_chart else "<p>calibration loaded from a file</p>"}
+<h2>Normals (cf. Fig. 7)</h2><p>{img("needle_map.png", 560)}{img("normals.png")}</p>
+<h2>Parameter maps</h2><p>{img("alpha.png", 300)}{img("beta.png", 300)}{img("mu.png", 300)}<br>
+α (grey), β and μ (viridis, 1st to 99th percentile)</p>
+<h2>Residuals and validity</h2><p>{img("histograms.png", 1100)}</p>
+<p>{img("rms.png", 360)}{img("valid.png", 360)}<br>RMS residual (magma); valid map: green successful,
+orange iteration limit, red too few observations, blue no highlight seen; dimmed = not valid.</p>
+<h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th></tr>{light_rows}</table>
+<h2>Most saturated frames</h2><table><tr><th>file</th><th>kind</th><th>saturated pixels</th></tr>{sat_rows}</table>
+</body></html>"""
+    path = os.path.join(out, "report.html")
+    with open(path, "w") as f:
+        f.write(doc)
+    return path

@@ -1,0 +1,192 @@
+"""The whole run of :func:`fit_capture`."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+
+import numpy as np
+
+from silkjax.pipeline import state as _state
+from silkjax.pipeline.calibrate import calibrate_chart
+from silkjax.pipeline.frames import FrameReader
+from silkjax.pipeline.lights import calibrate_lights
+from silkjax.pipeline.progress import ProgressFn, StageProgress
+from silkjax.pipeline.register import register
+from silkjax.pipeline.scan import scan
+from silkjax.pipeline.settings import FitSettings
+from silkjax.pipeline.tiles import FitContext, fit_tile
+
+
+def _quiet(*_args) -> None:
+    return None
+
+
+def fit_capture(
+    dataset: str | os.PathLike,
+    out: str | os.PathLike,
+    settings: FitSettings | None = None,
+    *,
+    force: bool = False,
+    progress: ProgressFn | None = None,
+    echo: Callable[[str], None] | None = None,
+    stop_after_tiles: int | None = None,
+) -> dict:
+    """Run the whole `silkjax fit` pipeline on a capture dataset.
+
+    Stages: validate (:func:`silkjax.io.capture.read_capture`), scan, calibrate (chart), lights
+    (mirrored ball), register (comb on open), fit (tile by tile; finished tiles are kept in
+    ``out/.partial`` and a killed run resumes when called again with the same arguments), maps,
+    report. The dataset is only read.
+
+    **Arguments:**
+
+    - `dataset`: the capture folder (``capture.toml``, ``frames.csv``, images;
+      docs/capture-format.md).
+    - `out`: the output folder, outside the dataset; new, empty, or a resumable run's.
+    - `settings`: a :class:`FitSettings` (``None``: the defaults).
+    - `force`: overwrite a finished or foreign output folder.
+    - `progress`: ``progress(stage, done, total, unit)`` callback (:data:`ProgressFn`), or
+      ``None``.
+    - `echo`: called with each line of information for a person (``print`` on the command
+      line), or ``None``.
+    - `stop_after_tiles`: raise ``KeyboardInterrupt`` after that many newly fitted tiles, as a
+      kill would (for tests of resuming).
+
+    **Returns:**
+
+    The summary (also written to ``out/summary.json``): sizes, valid pixels, result-code
+    counts, medians, lights, registration, stage timings (``"timings_s"``) and ``"total_s"``.
+
+    **Raises:**
+
+    :class:`silkjax.pipeline.PipelineError` or :class:`silkjax.io.DataError` with one sentence
+    naming the file and what to fix.
+    """
+    import jax.numpy as jnp
+
+    from silkjax import datasets
+    from silkjax.io.calibration import save_calibration
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline import maps as _maps
+    from silkjax.pipeline import report as _report
+
+    dataset, out = os.fspath(dataset), os.fspath(out)
+    settings = settings or FitSettings()
+    echo = echo or _quiet
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    bars = StageProgress(progress)
+
+    def stage(name, t0):
+        timings[name] = time.perf_counter() - t0
+        return time.perf_counter()
+
+    t = time.perf_counter()
+    cap = read_capture(dataset)
+    sdict = asdict(settings)
+    state = _state.prepare_out(out, cap.root, cap.fingerprint, sdict, force)
+    geoms = cap.sample_geometries()
+    H, W = cap.height, cap.width
+    echo(
+        f"{cap.name}: {W}x{H} px, {len(geoms)} views x {len(cap.shots)} shots, "
+        f"{len(cap.of('ps', 'open'))} photometric-stereo lights, {len(cap.frames)} frames"
+    )
+    t = stage("validate", t)
+    reader = FrameReader(cap)
+    sc = scan(cap, reader, bars)
+    t = stage("scan", t)
+
+    os.makedirs(os.path.join(out, _state.PARTIAL, "tiles"), exist_ok=True)
+    tiles_dir = os.path.join(out, _state.PARTIAL, "tiles")
+    chart = calibrate_chart(cap, reader)
+    cal = chart.calibration
+    save_calibration(os.path.join(out, "calibration.json"), cal, force=True)
+    echo(
+        f"spectral calibration: {cal.n_basis} basis vectors, LOO mean dE00 "
+        f"{float(cal.loo_delta_e):.2f} on the chart ({cap.chart.source})"
+    )
+    t = stage("calibrate", t)
+    lights = calibrate_lights(cap, reader)
+    if lights.source == "mirrored ball":
+        echo(
+            f"lights from the mirrored ball: {len(lights.lights)} directions, "
+            f"{np.mean(lights.deviation_deg):.2f} deg mean from the nominal angles"
+        )
+    t = stage("lights", t)
+    reg = register(cap, sc.crops)
+    med = reg.median
+    reg_note = ""
+    if "comb" in cap.shots:
+        reg_note = f"comb shot offset from open: dy={med[0]:+.2f}, dx={med[1]:+.2f} px (median of {len(geoms)} views)"
+        if np.abs(med).max() > 0.25 and not settings.align:
+            reg_note += "; pass --align to correct it"
+        elif settings.align:
+            reg_note += "; aligned"
+        echo(reg_note)
+    t = stage("register", t)
+
+    L, V = cap.sample_directions()
+    tile_rows = settings.tile_rows or max(1, 16384 // W)
+    tile_rows = min(tile_rows, H)
+    n_tiles = math.ceil(H / tile_rows)
+    sample_pixels = [(int(H * fy), int(W * fx)) for fy in (0.3, 0.7) for fx in (0.23, 0.5, 0.77)]
+    ctx = FitContext(
+        tile_pixels=tile_rows * W,
+        shift=np.asarray(med, np.float32),
+        geometries=geoms,
+        L=L,
+        V=V,
+        lights=lights.lights,
+        calibration=cal,
+        illuminant=jnp.asarray(cap.illuminant_spectrum, jnp.float32),
+        cmfs=jnp.asarray(datasets.cmfs(), jnp.float32),
+        sample_pixels=sample_pixels,
+        settings=settings,
+    )
+    done = {
+        i for i in range(n_tiles) if os.path.isfile(os.path.join(tiles_dir, f"tile_{i:05d}.npz"))
+    }
+    if state is not None and done:
+        echo(f"resuming: {len(done)} of {n_tiles} tiles already fitted in {out}")
+    _state.atomic_json(
+        _state.state_path(out),
+        {
+            "fingerprint": cap.fingerprint,
+            "settings": sdict,
+            "tile_rows": tile_rows,
+            "tiles": n_tiles,
+            "dataset": cap.root,
+        },
+    )
+    new = 0
+    with bars.bar(H * W, "fit", "px") as bar:
+        bar.update(sum(min(tile_rows, H - i * tile_rows) * W for i in done))
+        for i in range(n_tiles):
+            if i in done:
+                continue
+            y0, y1 = i * tile_rows, min(H, (i + 1) * tile_rows)
+            res = fit_tile(cap, reader, ctx, y0, y1, settings)
+            _state.save_npz(os.path.join(tiles_dir, f"tile_{i:05d}.npz"), **res)
+            bar.update((y1 - y0) * W)
+            new += 1
+            if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
+                raise KeyboardInterrupt
+    reader.close()
+    t = stage("fit", t)
+
+    maps = _maps.write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, bars)
+    t = stage("write maps", t)
+    summary = _maps.summarise(cap, maps, lights, reg, timings, settings)
+    summary["registration_note"] = reg_note
+    _report.write_report(out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx)
+    t = stage("report", t)
+    summary["timings_s"] = timings
+    summary["total_s"] = time.perf_counter() - t_start
+    shutil.rmtree(os.path.join(out, _state.PARTIAL), ignore_errors=True)
+    _state.atomic_json(os.path.join(out, "summary.json"), summary)
+    return summary

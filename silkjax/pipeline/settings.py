@@ -1,0 +1,31 @@
+"""Options of :func:`silkjax.pipeline.fit_capture` that change its results."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Options that change the results (a resumed run must use the same ones).
+
+    **Fields:**
+
+    - `distribution`: facet distribution, ``"gaussian"`` (the paper's), ``"beckmann"`` or ``"ggx"``.
+    - `specular`: ``"shared"`` (one neutral β) or ``"per_band"``.
+    - `fit_refractive_index`: fit n per pixel; ``None`` takes the dataset's ``[geometry]`` setting.
+    - `align`: translate the comb shots onto the open shots by the measured median shift.
+    - `ps_method`: photometric stereo, ``"suv"``, ``"robust"`` or ``"lstsq"``.
+    - `max_steps`: Levenberg–Marquardt iteration limit.
+    - `tile_rows`: rows per tile (``None``: about 16k pixels a tile).
+    - `full_spectra`: also write ``spectra.exr`` with 61 channels.
+    """
+
+    distribution: str = "gaussian"
+    specular: str = "shared"
+    fit_refractive_index: bool | None = None
+    align: bool = False
+    ps_method: str = "suv"
+    max_steps: int = 50
+    tile_rows: int | None = None
+    full_spectra: bool = False

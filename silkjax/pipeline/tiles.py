@@ -1,0 +1,152 @@
+"""The fit stage's tile kernel: correction, normals, Torrance–Sparrow fit and spectra for a band
+of rows."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from silkjax.pipeline.errors import PipelineError
+from silkjax.pipeline.normals import ps_normals
+from silkjax.pipeline.settings import FitSettings
+
+
+@dataclass
+class FitContext:
+    """What every tile of a run shares.
+
+    **Fields:** `tile_pixels` (padded pixels a tile, fixed: one compiled program), `shift` of the
+    comb shot ``(2,)``, the sample view `geometries`, light and view directions `L`, `V`
+    ``(J, 3)``, the photometric-stereo `lights` ``(K, 3)``, the spectral `calibration`, the
+    `illuminant` spectrum ``(W,)`` and `cmfs` ``(W, 3)``, the report's `sample_pixels`
+    (row, column) and the `settings`.
+    """
+
+    tile_pixels: int
+    shift: np.ndarray
+    geometries: list
+    L: np.ndarray
+    V: np.ndarray
+    lights: np.ndarray
+    calibration: object
+    illuminant: object
+    cmfs: object
+    sample_pixels: list[tuple[int, int]]
+    settings: FitSettings
+
+
+def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettings) -> dict:
+    """Fit the rows ``y0:y1``; returns flat per-pixel arrays (numpy)."""
+    import jax.numpy as jnp
+
+    from silkjax import fit, preprocess, spectral
+    from silkjax.colorimetry import spectra_to_xyz
+    from silkjax.io.images import read_image
+
+    H, W = cap.height, cap.width
+    P_pad = ctx.tile_pixels
+    shift = ctx.shift if settings.align else None
+    halo = int(math.ceil(abs(shift).max())) + 1 if shift is not None else 0
+    r0, r1 = max(0, y0 - halo), min(H, y1 + halo)
+    inner = slice(y0 - r0, y0 - r0 + (y1 - y0))
+    P = (y1 - y0) * W
+    levels = {s: reader.white_level(s, r0, r1) for s in cap.shots}
+    geoms = ctx.geometries
+    J, B = len(geoms), len(cap.bands)
+    y = np.zeros((P_pad, J, B), np.float32)
+    w = np.zeros((P_pad, J, B), np.float32)
+    for j, g in enumerate(geoms):
+        for si, s in enumerate(cap.shots):
+            v, ok = reader.corrected(g[s], r0, r1, levels[s])
+            if s == "comb" and shift is not None:
+                v = np.asarray(preprocess.translate(jnp.asarray(v), jnp.asarray(-shift)))
+                ok = (
+                    np.asarray(
+                        preprocess.translate(jnp.asarray(ok, jnp.float32), jnp.asarray(-shift))
+                    )
+                    > 0.999
+                )
+            y[:P, j, 3 * si : 3 * si + 3] = v[inner].reshape(P, 3)
+            w[:P, j, 3 * si : 3 * si + 3] = ok[inner].reshape(P, 3)
+    # normals: photometric stereo, then alternate with the fit (see `refine_normals`)
+    fit_n = (
+        cap.fit_refractive_index
+        if settings.fit_refractive_index is None
+        else settings.fit_refractive_index
+    )
+
+    def ts_fit(N):
+        return fit.fit_torrance_sparrow(
+            y,
+            ctx.L,
+            ctx.V,
+            N,
+            weights=w,
+            refractive_index=cap.refractive_index,
+            fit_refractive_index=fit_n,
+            distribution=settings.distribution,
+            specular=settings.specular,
+            max_steps=settings.max_steps,
+            chunk_size=P_pad,
+        )
+
+    ps_valid = np.ones(P_pad, bool)
+    albedo = np.zeros(P_pad, np.float32)
+    if cap.normals == "photometric":
+        ps = cap.of("ps", "open")
+        Y = np.zeros((P_pad, len(ps), 3), np.float32)
+        Wt = np.zeros((P_pad, len(ps)), np.float32)
+        for k, f in enumerate(ps):
+            v, ok = reader.corrected(f, y0, y1, levels["open"][inner])
+            Y[:P, k] = v.reshape(P, 3)
+            Wt[:P, k] = ok.all(axis=2).reshape(P)
+        N, ps_valid, albedo = ps_normals(Y, Wt, ctx.lights, settings.ps_method)
+        r = ts_fit(N)
+    elif cap.normals == "flat":
+        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
+        r = ts_fit(N)
+    else:
+        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
+        n = read_image(cap.normals, rows=(y0, y1), channels=("N.x", "N.y", "N.z")).reshape(P, 3)
+        nn = np.linalg.norm(n, axis=1, keepdims=True)
+        if not np.all(np.isfinite(n)) or np.any(np.abs(nn - 1) > 1e-2):
+            bad = np.flatnonzero(~np.isfinite(nn[:, 0]) | (np.abs(nn[:, 0] - 1) > 1e-2))[0]
+            raise PipelineError(
+                f"{cap.normals}: not a unit normal at row {y0 + bad // W}, column {bad % W}"
+            )
+        N[:P] = n / nn
+        r = ts_fit(N)
+    cal = ctx.calibration
+    d = jnp.asarray(r.diffuse, jnp.float32)
+    coef = np.asarray(spectral.features(d, cal.degree) @ cal.weights.astype(jnp.float32))
+    S = spectral.estimate(cal, d)
+    alpha = np.asarray(spectra_to_xyz(S, ctx.illuminant, ctx.cmfs)[..., 1])
+    valid = ps_valid & np.asarray(r.converged)
+    out = {
+        "diffuse": r.diffuse,
+        "coefficients": coef,
+        "alpha": alpha,
+        "beta": r.specular,
+        "mu": r.roughness,
+        "n": r.refractive_index,
+        "diffuse_std": r.diffuse_std,
+        "beta_std": r.specular_std,
+        "mu_std": r.roughness_std,
+        "n_std": r.refractive_index_std,
+        "rms": r.rms,
+        "result": r.result,
+        "num_used": r.num_used,
+        "valid": valid,
+        "normals": N,
+        "ps_valid": ps_valid,
+        "albedo": albedo,
+    }
+    out = {k: np.asarray(v)[:P] for k, v in out.items()}
+    # observations of the report's sample pixels that fall in this tile
+    picks = [(i, yy, xx) for i, (yy, xx) in enumerate(ctx.sample_pixels) if y0 <= yy < y1]
+    for i, yy, xx in picks:
+        p = (yy - y0) * W + xx
+        out[f"obs{i}_y"], out[f"obs{i}_w"] = y[p], w[p]
+    return out
