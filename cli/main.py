@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_fit.register(sub)
     cmd_render.register(sub)
     cmd_capture.register(sub)
+    from cli import cmd_camera
+
+    cmd_camera.register(sub)
     cmd_fit.register_bench(sub)
     return p
 
