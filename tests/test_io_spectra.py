@@ -167,21 +167,24 @@ def test_bad_responses(tmp_path, text, message):
         read_responses_csv(_write(tmp_path / "r.csv", text), ["open.R", "open.G", "open.B"])
 
 
+RGB = ["open.R", "open.G", "open.B"]
+
+
 def test_match_patches_names_missing_ones(tmp_path):
     names, cc = datasets.colorchecker()
     write_spectra_csv(tmp_path / "s.csv", names[:3], cc[:3])
     ref = read_spectra_csv(tmp_path / "s.csv")
     write_responses_csv(
-        tmp_path / "r.csv", [names[2], names[0], names[1]], np.ones((3, 3)) * 0.2, ["R", "G", "B"]
+        tmp_path / "r.csv", [names[2], names[0], names[1]], cc[[2, 0, 1]][:, [10, 30, 50]], RGB
     )
     n, C, R = match_patches(read_responses_csv(tmp_path / "r.csv"), ref)
     np.testing.assert_allclose(R[0], cc[2], atol=1e-6)
-    write_responses_csv(tmp_path / "r2.csv", [names[0], "ghost"], np.ones((2, 3)), ["R", "G", "B"])
+    write_responses_csv(tmp_path / "r2.csv", [names[0], "ghost"], np.ones((2, 3)), RGB)
     with pytest.raises(
         DataError, match=r"r2\.csv: patches \['ghost'\] have no reference spectrum in .*s\.csv"
     ):
         match_patches(read_responses_csv(tmp_path / "r2.csv"), ref)
-    write_responses_csv(tmp_path / "r3.csv", names[:2], np.ones((2, 3)), ["R", "G", "B"])
+    write_responses_csv(tmp_path / "r3.csv", names[:2], np.ones((2, 3)), RGB)
     with pytest.raises(
         DataError,
         match=r"s\.csv: reference spectra \['" + names[2] + r"'\] have no camera response",

@@ -18,6 +18,7 @@ import numpy as np
 
 from silkjax.colorimetry import WAVELENGTHS
 from silkjax.io.errors import DataError, refuse_overwrite
+from silkjax.io.text import read_text
 
 SCHEMA = "silkjax.calibration/1"
 
@@ -29,11 +30,18 @@ def _list(a) -> list:
 
 
 def save_calibration(path: str | os.PathLike, cal, *, force: bool = False) -> None:
-    """Write `cal` to `path` as JSON (atomically). Refuses to overwrite unless `force`."""
+    """Write `cal` to `path` as JSON (atomically). Refuses to overwrite unless `force`, and
+    refuses (``ValueError``, nothing written) a calibration holding non-finite values."""
     from silkjax import __version__
 
     path = os.fspath(path)
     refuse_overwrite(path, force)
+    for key in ("mean", "basis", "weights", "noise_std", "ridge", "loo_rmse", "loo_delta_e"):
+        if not np.all(np.isfinite(np.asarray(getattr(cal, key), np.float64))):
+            raise ValueError(
+                f"{path}: the calibration's {key!r} holds non-finite values (the chart data are "
+                "ill-conditioned: check the responses and reference for outliers); nothing written"
+            )
     doc = {
         "schema": SCHEMA,
         "bands": list(cal.bands),
@@ -85,10 +93,7 @@ def load_calibration(path: str | os.PathLike, *, dtype=None):
 
     path = os.fspath(path)
     try:
-        with open(path) as f:
-            doc = json.load(f)
-    except OSError as e:
-        raise DataError(path, f"cannot read: {e.strerror}") from None
+        doc = json.loads(read_text(path, "calibration JSON"))
     except json.JSONDecodeError as e:
         raise DataError(path, f"not valid JSON ({e.msg})", line=e.lineno) from None
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:

@@ -2,9 +2,10 @@
 
 A photometric-stereo folder holds one image per light, a mask and, optionally, the lights:
 
-- images: listed in ``filenames.txt`` (DiLiGenT) or ``<name>.txt`` with a count on its first line
-  (UW ``chrome.txt``), else every image file in natural order (``img.9`` before ``img.10``); files named like ``*mask*`` or
-  ``Normal_gt*`` are never taken as observations;
+- images: listed in ``filenames.txt`` (DiLiGenT; ``#`` starts a comment line; the order pairs
+  them with the lights, so a line that is not an image name is an error) or ``<name>.txt`` with a
+  count on its first line (UW ``chrome.txt``), else every image file in natural order (``img.9``
+  before ``img.10``); files named like ``*mask*`` or ``Normal_gt*`` are never observations;
 - ``mask.png`` / ``*mask*.<ext>``: the object (non-zero pixels);
 - ``light_directions.txt``: K rows ``x y z`` (unit vectors, x right, y up, z towards the camera);
   also the UW form (first line K, then K rows);
@@ -28,6 +29,7 @@ import numpy as np
 
 from silkjax.io.errors import DataError
 from silkjax.io.images import read_image, write_exr, write_image
+from silkjax.io.text import read_text
 
 __all__ = ["PSFolder", "read_ps_folder", "read_lights", "write_normal_map", "NORMAL_AXES"]
 
@@ -48,36 +50,66 @@ class PSFolder:
     intensities: np.ndarray | None = None
 
 
+def _number_lines(path: str, what: str) -> list[tuple[int, list[str]]]:
+    """The non-blank, non-comment (``#``) lines of a text file, split on blanks and commas."""
+    return [
+        (i + 1, ln.replace(",", " ").split())
+        for i, ln in enumerate(read_text(path, what).split("\n"))
+        if ln.strip() and not ln.lstrip().startswith("#")
+    ]
+
+
+def _numbers(path: str, line: int, toks: list[str], what: str) -> list[float]:
+    try:
+        v = [float(t) for t in toks]
+    except ValueError:
+        bad = next(t for t in toks if not _is_float(t))
+        raise DataError(
+            path, f"{bad!r} is not a number (expected {what}, got {' '.join(toks)!r})", line=line
+        ) from None
+    if not all(np.isfinite(v)):
+        raise DataError(path, f"non-finite value in {' '.join(toks)!r} ({what})", line=line)
+    return v
+
+
+def _is_float(t: str) -> bool:
+    try:
+        float(t)
+    except ValueError:
+        return False
+    return True
+
+
 def read_lights(path: str | os.PathLike, count: int | None = None) -> np.ndarray:
     """Read light directions (K × 3 text, or the UW form with K on the first line); checks that
-    each is a finite unit vector (within 1 %) and, if given, that there are `count` of them."""
+    each is a finite unit vector (within 1 %) above the sample (z > 0: z points towards the
+    camera) and, if given, that there are `count` of them."""
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            lines = [
-                (i + 1, ln.split())
-                for i, ln in enumerate(f)
-                if ln.strip() and not ln.lstrip().startswith("#")
-            ]
-    except OSError as e:
-        raise DataError(path, f"cannot read: {e.strerror}") from None
+    lines = _number_lines(path, "light directions")
     if lines and len(lines[0][1]) == 1:
-        declared = int(float(lines[0][1][0]))
+        line, toks = lines[0]
+        declared = _numbers(path, line, toks, "the number of lights")[0]
         lines = lines[1:]
         if declared != len(lines):
-            raise DataError(path, f"first line says {declared} lights, the file lists {len(lines)}")
+            raise DataError(
+                path, f"first line says {declared:g} lights, the file lists {len(lines)}"
+            )
     rows = []
     for line, toks in lines:
         if len(toks) != 3:
             raise DataError(path, f"expected 3 numbers (x y z), got {len(toks)}", line=line)
-        try:
-            v = [float(t) for t in toks]
-        except ValueError:
-            raise DataError(path, f"not a number in {' '.join(toks)!r}", line=line) from None
+        v = _numbers(path, line, toks, "x y z")
         n = float(np.linalg.norm(v))
-        if not np.all(np.isfinite(v)) or abs(n - 1) > 0.01:
+        if abs(n - 1) > 0.01:
             raise DataError(
                 path, f"light direction {v} is not a unit vector (norm {n:.4f})", line=line
+            )
+        if v[2] <= 0:
+            raise DataError(
+                path,
+                f"light direction {v} is at or below the horizon (z = {v[2]:g}; z points "
+                "towards the camera, so a light that reaches the visible surface has z > 0)",
+                line=line,
             )
         rows.append(np.asarray(v) / n)
     if not rows:
@@ -94,30 +126,48 @@ def _natural(name: str) -> list:
 
 def _list_images(folder: str) -> list[str]:
     listing = os.path.join(folder, "filenames.txt")
-    cands = (
-        [listing] if os.path.exists(listing) else sorted(glob.glob(os.path.join(folder, "*.txt")))
-    )
+    explicit = os.path.exists(listing)
+    cands = [listing] if explicit else sorted(glob.glob(os.path.join(folder, "*.txt")))
     for c in cands:
         if os.path.basename(c).startswith(("light", "lights")):
             continue
-        with open(c) as f:
-            entries = [ln.strip() for ln in f if ln.strip()]
-        if entries and entries[0].isdigit():
-            entries = entries[1:]  # UW listing: a count, then the files (the mask among them)
-        entries = [
-            os.path.basename(e) for e in entries if "mask" not in os.path.basename(e).lower()
+        lines = [
+            (i + 1, ln.strip())
+            for i, ln in enumerate(read_text(c, "image listing").split("\n"))
+            if ln.strip() and not ln.lstrip().startswith("#")
         ]
-        if entries and all(e.lower().endswith(_IMAGE_EXT) for e in entries):
+        if lines and lines[0][1].isdigit():
+            lines = lines[1:]  # UW listing: a count, then the files (the mask among them)
+        lines = [
+            (i, os.path.basename(e)) for i, e in lines if "mask" not in os.path.basename(e).lower()
+        ]
+        not_images = [(i, e) for i, e in lines if not e.lower().endswith(_IMAGE_EXT)]
+        if explicit and (not lines or not_images):
+            # filenames.txt pairs images with lights: never fall back to another order
+            if not lines:
+                raise DataError(c, "lists no images")
+            i, e = not_images[0]
+            raise DataError(
+                c,
+                f"{e!r} is not an image file name (expected one of {', '.join(_IMAGE_EXT)}; "
+                "comment lines start with #)",
+                line=i,
+            )
+        if lines and not not_images:
+            entries = [e for _, e in lines]
             missing = [e for e in entries if not os.path.exists(os.path.join(folder, e))]
             if missing:
                 raise DataError(c, f"lists images that are not in the folder: {missing[:5]}")
             return entries
     names = sorted(
-        f
-        for f in os.listdir(folder)
-        if f.lower().endswith(_IMAGE_EXT)
-        and "mask" not in f.lower()
-        and not f.startswith("Normal_gt")
+        (
+            f
+            for f in os.listdir(folder)
+            if f.lower().endswith(_IMAGE_EXT)
+            and "mask" not in f.lower()
+            and not f.startswith("Normal_gt")
+        ),
+        key=_natural,
     )
     if not names:
         raise DataError(folder, "no images found")
@@ -169,6 +219,8 @@ def read_ps_folder(
                 mpath, f"mask is {m.shape[1]}x{m.shape[0]}, the images are {shape[1]}x{shape[0]}"
             )
         mask = m.max(axis=2) > 0.5
+        if not mask.any():
+            raise DataError(mpath, "mask marks no pixels (expected the object's pixels non-zero)")
     lpath = (
         os.fspath(lights) if lights is not None else os.path.join(folder, "light_directions.txt")
     )
@@ -176,10 +228,13 @@ def read_ps_folder(
     ipath = os.path.join(folder, "light_intensities.txt")
     intens = None
     if os.path.exists(ipath):
-        try:
-            intens = np.atleast_2d(np.loadtxt(ipath))
-        except ValueError as e:
-            raise DataError(ipath, f"not a table of numbers ({e})") from None
+        rows = [
+            _numbers(ipath, line, toks, "one intensity per channel")
+            for line, toks in _number_lines(ipath, "light intensities")
+        ]
+        if len({len(r) for r in rows}) > 1:
+            raise DataError(ipath, "rows have different numbers of values")
+        intens = np.atleast_2d(np.asarray(rows, float)) if rows else np.zeros((0, 1))
         if intens.shape[0] != len(names) or intens.shape[1] not in (1, images.shape[3]):
             raise DataError(
                 ipath, f"shape {intens.shape}, expected ({len(names)}, 1 or {images.shape[3]})"
@@ -187,6 +242,16 @@ def read_ps_folder(
         if not np.all(np.isfinite(intens)) or np.any(intens <= 0):
             raise DataError(ipath, "light intensities must be finite and positive")
         images = images / intens[:, None, None, :]
+    peak = images[:, mask].max(axis=(1, 2))
+    if not np.any(peak > 0):
+        raise DataError(folder, "every image is black (0) inside the mask: nothing to measure")
+    black = np.flatnonzero(peak <= 0)
+    if black.size:
+        raise DataError(
+            os.path.join(folder, names[black[0]]),
+            "image is black (0) everywhere inside the mask: a failed exposure? remove it (and "
+            "its light)",
+        )
     return PSFolder(images, L, mask, tuple(names), folder, intens)
 
 

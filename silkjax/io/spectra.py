@@ -17,6 +17,7 @@ Values above 2 are taken as percent and divided by 100 (``scale`` records it).
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import re
@@ -26,6 +27,7 @@ import numpy as np
 
 from silkjax.colorimetry import WAVELENGTHS
 from silkjax.io.errors import DataError, refuse_overwrite
+from silkjax.io.text import read_text
 
 __all__ = [
     "SpectraTable",
@@ -37,7 +39,19 @@ __all__ = [
     "write_spectra_csv",
     "write_responses_csv",
     "match_patches",
+    "check_reference",
+    "check_responses",
+    "KNOWN_BANDS",
 ]
+
+KNOWN_BANDS = tuple(f"{s}.{c}" for s in ("open", "comb") for c in "RGB")
+"""The band names silkjax knows: shot (``open``, ``comb``) dot channel, shot-major."""
+
+REFLECTANCE_RANGE = (-0.05, 1.5)
+"""Plausible reference reflectance factors (fluorescent or glossy patches reach a little over 1)."""
+
+RESPONSE_RANGE = (-0.1, 3.0)
+"""Plausible white-normalised chart responses (noise around 0 on dark patches, sheen above 1)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +74,19 @@ class ResponsesTable:
     values: np.ndarray
     bands: tuple[str, ...]
     path: str
+
+
+def _csv_rows(path: str, text: str) -> list[tuple[int, list[str]]]:
+    """The non-blank rows of a CSV text with their line numbers (1-based, as an editor shows)."""
+    rows = []
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        for r in reader:
+            if any(c.strip() for c in r):
+                rows.append((reader.line_num, r))
+    except csv.Error as e:
+        raise DataError(path, f"not a valid CSV ({e})", line=reader.line_num) from None
+    return rows
 
 
 def _float(path, line: int, column: str, text: str) -> float:
@@ -109,12 +136,7 @@ def read_spectra_csv(path: str | os.PathLike) -> SpectraTable:
     """Read a spectra CSV (``wavelength_nm`` then one column per sample). See the module
     docstring; raises :class:`DataError` naming the line and column of any problem."""
     path = os.fspath(path)
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            rows = list(csv.reader(f))
-    except OSError as e:
-        raise DataError(path, f"cannot read: {e.strerror}") from None
-    rows = [(i + 1, r) for i, r in enumerate(rows) if any(c.strip() for c in r)]
+    rows = _csv_rows(path, read_text(path, "spectra CSV"))
     if not rows:
         raise DataError(path, "file is empty")
     hline, header = rows[0]
@@ -152,11 +174,7 @@ def _cgats_tokens(text: str) -> list[str]:
 def read_cgats(path: str | os.PathLike) -> SpectraTable:
     """Read spectral data from a CGATS.17 file (X-Rite i1Profiler / i1Pro exports, ArgyllCMS)."""
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8-sig", errors="replace") as f:
-            lines = f.read().splitlines()
-    except OSError as e:
-        raise DataError(path, f"cannot read: {e.strerror}") from None
+    lines = read_text(path, "CGATS file").splitlines()
     fields: list[str] = []
     data: list[tuple[int, list[str]]] = []
     declared_fields = declared_sets = None
@@ -239,11 +257,13 @@ def read_spectra(path: str | os.PathLike) -> SpectraTable:
     ``BEGIN_DATA_FORMAT`` line)."""
     p = os.fspath(path)
     try:
-        with open(p, encoding="utf-8-sig", errors="replace") as f:
+        with open(p, "rb") as f:
             head = f.read(65536)
+    except IsADirectoryError:
+        raise DataError(p, "is a folder, expected a spectra CSV or CGATS file") from None
     except OSError as e:
         raise DataError(p, f"cannot read: {e.strerror}") from None
-    return read_cgats(p) if "BEGIN_DATA_FORMAT" in head.upper() else read_spectra_csv(p)
+    return read_cgats(p) if b"BEGIN_DATA_FORMAT" in head.upper() else read_spectra_csv(p)
 
 
 def read_responses_csv(
@@ -256,12 +276,7 @@ def read_responses_csv(
     an error too, since they usually mean the wrong camera configuration.
     """
     path = os.fspath(path)
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            rows = list(csv.reader(f))
-    except OSError as e:
-        raise DataError(path, f"cannot read: {e.strerror}") from None
-    rows = [(i + 1, r) for i, r in enumerate(rows) if any(c.strip() for c in r)]
+    rows = _csv_rows(path, read_text(path, "chart responses CSV"))
     if not rows:
         raise DataError(path, "file is empty")
     hline, header = rows[0]
@@ -283,6 +298,13 @@ def read_responses_csv(
             raise DataError(path, msg, line=hline)
     else:
         bands = tuple(cols)
+    unknown = [c for c in cols if c not in KNOWN_BANDS]
+    if unknown:
+        raise DataError(
+            path,
+            f"unknown band column(s) {unknown}; silkjax's bands are {', '.join(KNOWN_BANDS)}",
+            line=hline,
+        )
     idx = [cols.index(b) for b in bands]
     names, vals = [], []
     for line, r in rows[1:]:
@@ -301,14 +323,69 @@ def read_responses_csv(
     return ResponsesTable(tuple(names), np.asarray(vals, float), bands, path)
 
 
+def check_reference(reference: SpectraTable) -> None:
+    """Check that chart reference spectra are plausible reflectance factors.
+
+    After the reader's percent rule (a table whose largest value exceeds 2 is read as percent),
+    every value must lie in ``REFLECTANCE_RANGE``; a table between 1.5 and 2 is ambiguous
+    (neither fractions nor percent) and refused.
+
+    **Raises:** :class:`DataError` naming the file, the sample and the wavelength.
+    """
+    v = reference.values
+    lo, hi = REFLECTANCE_RANGE
+    bad = (v < lo) | (v > hi)
+    if not bad.any():
+        return
+    m, w = np.unravel_index(int(np.argmax(np.where(bad, np.abs(v - 0.5), -1.0))), v.shape)
+    unit = "" if reference.scale == 1 else " (read as percent: values above 2 mean percent)"
+    raise DataError(
+        reference.path,
+        f"sample {reference.names[m]!r} at {WAVELENGTHS[w]:g} nm = "
+        f"{v[m, w] / reference.scale:g}{unit}: reference reflectances must be fractions "
+        f"{lo:g}..{hi:g} or percent {100 * lo:g}..{100 * hi:g}",
+    )
+
+
+def check_responses(responses: ResponsesTable) -> None:
+    """Check that chart responses are plausible white-normalised reflectance factors.
+
+    Every value must lie in ``RESPONSE_RANGE`` (raw camera counts, percent or an overflowing
+    value do not), and no band may have one value for every patch (a dead or wrong column).
+
+    **Raises:** :class:`DataError` naming the file, the patch and the band column.
+    """
+    v = responses.values
+    lo, hi = RESPONSE_RANGE
+    bad = (v < lo) | (v > hi)
+    if bad.any():
+        m, b = np.unravel_index(int(np.argmax(np.where(bad, np.abs(v - 0.5), -1.0))), v.shape)
+        raise DataError(
+            responses.path,
+            f"patch {responses.names[m]!r}, column {responses.bands[b]!r} = {v[m, b]:g}: "
+            f"responses must be white-normalised reflectance factors ({lo:g}..{hi:g}); "
+            "subtract the dark frame and divide by the white reference's response",
+        )
+    for b, name in enumerate(responses.bands):
+        col = v[:, b]
+        if col.size and float(col.max() - col.min()) <= 1e-9 * max(1.0, float(np.abs(col).max())):
+            raise DataError(
+                responses.path,
+                f"column {name!r} has the same value ({col[0]:g}) for every patch: a dead "
+                "channel or a wrong column",
+            )
+
+
 def match_patches(
     responses: ResponsesTable, reference: SpectraTable
 ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
     """Pair chart responses with reference spectra by patch name.
 
     Returns ``(names, responses (M, B), spectra (M, 61))`` in the responses' order. Every patch
-    must appear in both files; a missing name is an error naming both files.
+    must appear in both files; a missing name is an error naming both files. Both tables are
+    then checked with :func:`check_responses` and :func:`check_reference`.
     """
+
     ref = {n: i for i, n in enumerate(reference.names)}
     missing = [n for n in responses.names if n not in ref]
     unused = [n for n in reference.names if n not in set(responses.names)]
@@ -324,6 +401,8 @@ def match_patches(
             f"reference spectra {unused[:8]}{' …' if len(unused) > 8 else ''} have no camera "
             f"response in {responses.path}",
         )
+    check_responses(responses)
+    check_reference(reference)
     order = [ref[n] for n in responses.names]
     return responses.names, responses.values, reference.values[order]
 
