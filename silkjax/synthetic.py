@@ -158,6 +158,9 @@ DEFAULT_DYES = ("TCS4 (CIE 2017)", "TCS24 (CIE 2017)")
 crimson and a gold, a classic silk damask pair). They are not ColorChecker patches, so the chart
 calibration never saw them."""
 
+NEUTRAL_DYES = {"white": 0.8, "grey": 0.3}
+"""Flat reflectances of :func:`woven_sample`'s ``dye="white"`` and ``dye="grey"`` variants."""
+
 
 class WovenSample(eqx.Module):
     """Ground truth of a woven silk sample, image-shaped ``(H, W)`` (rows down, columns right;
@@ -226,6 +229,7 @@ def woven_sample(
     pitch: float = 8.0,
     dyes: np.ndarray | None = None,
     dye_names: tuple[str, str] = DEFAULT_DYES,
+    dye: str = "colour",
     warp: tuple[float, float] = (12.0, 0.2),
     weft: tuple[float, float] = (6.0, 0.32),
     refractive_index: float = 1.55,
@@ -244,7 +248,9 @@ def woven_sample(
     silk, the weft a softer spun one), modulated ±20 % (β) and ±15 % (μ) by smooth random fields.
 
     **Arguments:** `height`, `width` in pixels; `dyes` ``(2, 61)`` reflectances of warp and weft
-    (default: :data:`DEFAULT_DYES` from colour-science); `seed` fixes everything random.
+    (default: :data:`DEFAULT_DYES` from colour-science); `dye` ``"colour"`` (those dyes) or
+    ``"white"``/``"grey"``: both threads spectrally flat at :data:`NEUTRAL_DYES` (no chroma, so the
+    specular-free SUV projection has no signal); `seed` fixes everything random.
 
     **Returns:** :class:`WovenSample`.
     """
@@ -254,6 +260,13 @@ def woven_sample(
         raise ValueError(f"woven_sample: need at least 8x8 pixels, got {height}x{width}")
     if pitch < 3:
         raise ValueError(f"woven_sample: `pitch` must be >= 3 pixels, got {pitch}")
+    if dye not in ("colour", *NEUTRAL_DYES):
+        raise ValueError(
+            f"woven_sample: `dye` must be 'colour' or one of {tuple(NEUTRAL_DYES)}, got {dye!r}"
+        )
+    if dye != "colour":
+        dyes = np.full((2, 61), NEUTRAL_DYES[dye])
+        dye_names = (dye, dye)
     if dyes is None:
         names, spectra = datasets.cie2017_samples()
         try:

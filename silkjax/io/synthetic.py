@@ -49,6 +49,7 @@ class SimulationOptions:
         exposure_open: float = 0.02,
         white_level: float = 0.8,
         bands: int = 6,
+        dye: str = "colour",
         seed: int = 0,
     ):
         if bands not in (3, 6):
@@ -66,6 +67,7 @@ class SimulationOptions:
         self.camera, self.illuminant, self.comb_shift = camera, illuminant, tuple(comb_shift)
         self.light_error_deg, self.exposure_open = light_error_deg, exposure_open
         self.white_level, self.seed = white_level, seed
+        self.dye = dye  # "colour" (the two CIE 2017 dyes), "white" or "grey" (spectrally flat)
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -133,7 +135,9 @@ class SyntheticScene:
         self.vignette = {"open": 1 - 0.25 * r2, "comb": 1 - 0.32 * r2}
         self.fixed_pattern = rng.uniform(0, 1, (H, W, 3))
         self.shots = ("open", "comb") if o.bands == 6 else ("open",)
-        self.sample = synthetic.woven_sample(H, W, weave=o.weave, pitch=o.pitch, seed=o.seed)
+        self.sample = synthetic.woven_sample(
+            H, W, weave=o.weave, pitch=o.pitch, dye=o.dye, seed=o.seed
+        )
         self.diffuse = self.sample.diffuse_bands(self.system)
         self.chart_names, self.chart_spectra = datasets.colorchecker()
         chart_bands = np.asarray(
