@@ -97,3 +97,47 @@ def test_synthetic_comb_shift_moves_the_comb_frame_as_scipy_does():
     np.testing.assert_allclose(o, plain.frame("sample", "open", L, V, "k"))
     est = np.asarray(preprocess.estimate_shift(o.mean(axis=2), b.mean(axis=2)))
     np.testing.assert_allclose(est, shift, atol=0.1)
+
+
+def test_pipeline_align_undoes_an_independent_comb_shift(
+    synthetic_capture, synthetic_fit, tmp_path
+):
+    """End to end: the shared synthetic capture with its comb sample frames moved by SciPy (not
+    by `translate`) by (dy, dx) = (1.5, −1.0) px. `fit_capture` reports that offset with its
+    sign, and with ``align=True`` its maps come back to the unshifted capture's; a correction
+    of the wrong sign would double the misregistration instead (worse than not aligning)."""
+    import csv
+    import shutil
+
+    from silkjax.io.images import read_image, write_image
+    from silkjax.io.maps import read_maps
+    from silkjax.pipeline import FitSettings, fit_capture
+
+    shift = (1.5, -1.0)
+    d = tmp_path / "shifted"
+    shutil.copytree(synthetic_capture, d)
+    with open(d / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    moved = 0
+    for r in rows:
+        if r["kind"] == "sample" and r["shot"] == "comb":
+            raw = read_image(d / r["file"])
+            out = ndimage.shift(raw.astype(np.float64), (*shift, 0), order=1, mode="nearest")
+            write_image(d / r["file"], np.clip(out, 0, 1), bits=16, force=True)
+            moved += 1
+    assert moved >= 8
+    fits, summary = {}, {}
+    for align in (True, False):
+        out = tmp_path / f"fit_{align}"
+        # tile rows as synthetic_fit's: the same compiled program
+        summary[align] = fit_capture(d, out, FitSettings(tile_rows=16, align=align))
+        fits[align] = read_maps(out)
+    np.testing.assert_allclose(summary[True]["registration"]["median_shift_px"], shift, atol=0.1)
+
+    def spectra(m):
+        return m["mean"] + m["coefficients"] @ m["basis"].T
+
+    ref = spectra(read_maps(synthetic_fit[0]))
+    inner = (slice(4, -4), slice(4, -4))
+    err = {a: np.sqrt(((spectra(m) - ref)[inner] ** 2).mean()) for a, m in fits.items()}
+    assert err[True] < 0.5 * err[False], err
