@@ -27,12 +27,19 @@ def cmd_capture(args: argparse.Namespace) -> int:
             f"  silkjax capture {path} --simulate --out my-capture && silkjax fit my-capture --out my-fit"
         )
         return 0
-    if not args.plan or not args.out:
-        raise CLIError("give PLAN.toml and --out DATASET (or --example DIR for an example plan)")
+    camera = args.camera or ("simulated" if args.simulate else "gphoto2")
+    if not args.plan or (not args.out and camera != "none"):
+        raise CLIError(
+            "give PLAN.toml and --out DATASET (or --camera none for a motion-only dry run, or "
+            "--example DIR for an example plan)"
+        )
+    if args.simulate and args.port:
+        raise CLIError("give either --port (a real controller) or --simulate, not both")
+    if not args.simulate and not args.port:
+        raise CLIError("give --port (e.g. /dev/ttyUSB0 or socket://host:23), or --simulate")
     plan = read_plan(args.plan)
-    sim = None
-    if args.simulate:
-        from rig.sim import SimulatedGrbl
+    sim = scene = None
+    if camera == "simulated":
         from silkjax.io.synthetic import SimulationOptions, SyntheticScene
 
         conf = plan.doc.get("simulation", {})
@@ -49,11 +56,12 @@ def cmd_capture(args: argparse.Namespace) -> int:
                     f"{plan.path}: [camera] exposure.{s} = {want}: the simulated camera exposes the "
                     f"{s} shot for {scene.exposure[s]} s"
                 )
+    if args.simulate:
+        from rig.sim import SimulatedGrbl
+
         sim = SimulatedGrbl(axes=plan.rig["axes"], speed_factor=args.sim_speed).start()
         port = sim.port
     else:
-        if not args.port:
-            raise CLIError("give --port (e.g. /dev/ttyUSB0), or --simulate")
         port = args.port
     grbl = Grbl(
         port,
@@ -78,19 +86,28 @@ def cmd_capture(args: argparse.Namespace) -> int:
 
     session = Session(
         plan,
-        args.out,
+        args.out if camera != "none" else None,
         grbl,
         None,
         prompt=prompt,
         progress=progress,
         echo=lambda m: print(m, file=sys.stderr),
+        confirm_position=args.unlock,
     )
     # the simulated camera renders what the session's arms and filter make it see
-    session.camera = SimulatedCamera(scene, session.camera_state) if sim else Gphoto2Camera()
+    if camera == "simulated":
+        session.camera = SimulatedCamera(scene, session.camera_state)
+    elif camera == "gphoto2":
+        session.camera = Gphoto2Camera()
     try:
         summary = session.run(resume=args.resume)
     except (GrblConnectionError, GrblTimeout, GrblAlarm, GrblError) as e:
-        raise CLIError(f"{e}; nothing was lost: run again with --resume") from None
+        tail = (
+            "nothing was written"
+            if camera == "none"
+            else "nothing was lost: run again with --resume"
+        )
+        raise CLIError(f"{e}; {tail}") from None
     except SessionError as e:
         raise CLIError(str(e)) from None
     except KeyboardInterrupt:
@@ -104,7 +121,13 @@ def cmd_capture(args: argparse.Namespace) -> int:
         bar.close()
         if sim is not None:
             sim.stop()
-    if sim is not None and not os.path.exists(os.path.join(args.out, "truth")):
+    if camera == "none":
+        print(
+            f"dry run: moved through {summary['moved']} of {summary['frames']} frames, each "
+            "position verified; nothing written"
+        )
+        return 0
+    if scene is not None and not os.path.exists(os.path.join(args.out, "truth")):
         scene.write_truth(args.out)
     print(
         f"captured {summary['taken']} frames ({summary['resumed']} already there) of "
@@ -125,8 +148,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     cp.add_argument("plan", nargs="?", help="capture plan TOML")
     cp.add_argument("--out", help="dataset folder to write")
-    cp.add_argument("--port", help="GRBL serial port or pyserial URL (e.g. /dev/ttyUSB0)")
-    cp.add_argument("--camera", choices=("gphoto2",), default="gphoto2", help="camera backend")
+    cp.add_argument(
+        "--port", help="GRBL serial port or pyserial URL (e.g. /dev/ttyUSB0, socket://host:23)"
+    )
+    cp.add_argument(
+        "--camera",
+        choices=("gphoto2", "simulated", "none"),
+        help="camera: gphoto2 (default with --port), simulated (renders the synthetic sample; "
+        "default with --simulate) or none (a motion-only dry run: every move made and "
+        "verified, nothing written, no --out needed)",
+    )
+    cp.add_argument(
+        "--unlock",
+        action="store_true",
+        help="unlock an alarmed controller without homing: you confirm the arms stand where "
+        "GRBL's position says (docs/rig.md)",
+    )
     cp.add_argument(
         "--simulate",
         action="store_true",

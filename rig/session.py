@@ -156,6 +156,22 @@ def read_plan(path: str | os.PathLike) -> Plan:
     rig.setdefault("home", True)
     rig.setdefault("tolerance", 0.01)
     rig.setdefault("reconnects", 0)
+    rig.setdefault("unlock", False)
+    zero = rig.get("zero", {})
+    if not isinstance(zero, dict) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in zero.values()
+    ):
+        raise PlanError(
+            f"{path}: [rig.zero]: the machine position (degrees) of angle 0 per axis, e.g. "
+            "X = -90.0; got {zero!r}"
+        )
+    for ax in zero:
+        if ax not in rig["axes"]:
+            raise PlanError(f"{path}: [rig.zero] {ax} is not among axes {rig['axes']!r}")
+    rig["zero"] = {ax: float(v) for ax, v in zero.items()}
+    for k in ("home", "unlock"):
+        if not isinstance(rig[k], bool):
+            raise PlanError(f"{path}: [rig] {k} = {rig[k]!r}: true or false")
     for k in ("light_arm", "camera_arm", "turntable"):
         if rig[k] not in rig["axes"]:
             raise PlanError(f"{path}: [rig] {k} = {rig[k]!r} is not among axes {rig['axes']!r}")
@@ -271,8 +287,10 @@ class Session:
     """Execute `plan` into the dataset folder `out` with a connected-on-demand
     :class:`rig.grbl.Grbl` and a camera (see the module docstring).
 
-    **Arguments:** `grbl` (not yet opened); `camera` with ``capture(path, exposure_s=)``;
-    `prompt` called with a message when the operator must change the target (a real rig waits
+    **Arguments:** `grbl` (not yet opened); `camera` with ``capture(path, exposure_s=)``, or
+    None for a motion-only dry run (every move made and verified, nothing written, `out`
+    unused); `confirm_position` lets an alarmed controller be unlocked without homing (the
+    user states the arms are where GRBL says; also ``[rig] unlock = true``); `prompt` called with a message when the operator must change the target (a real rig waits
     for Enter; the simulation changes the target itself); `progress(done, total, eta_s)`.
     """
 
@@ -286,8 +304,11 @@ class Session:
         prompt: Callable[[str, PlannedFrame], None] | None = None,
         progress: Callable[[int, int, float | None], None] | None = None,
         echo: Callable[[str], None] = print,
+        confirm_position: bool = False,
     ):
-        self.plan, self.out, self.grbl, self.camera = plan, os.fspath(out), grbl, camera
+        self.plan, self.grbl, self.camera = plan, grbl, camera
+        self.out = os.fspath(out) if out is not None else None
+        self.confirm_position = confirm_position or bool(plan.rig.get("unlock", False))
         self.prompt, self.progress, self.echo = prompt, progress, echo
         self.current: PlannedFrame | None = None
         self.position: dict[str, float] = {}
@@ -328,8 +349,14 @@ class Session:
             done[int(rec["index"])] = rec
         return done
 
-    def _prepare(self, resume: bool) -> dict[int, dict]:
+    def _check_out(self, resume: bool) -> dict[int, dict]:
+        """Validate the output folder and the files the plan names; read the journal. Creates
+        nothing (a failed connection must leave no trace)."""
         out = self.out
+        if out is None:
+            raise SessionError("no output folder given (--out DATASET)")
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise SessionError(f"{out}: exists and is not a folder")
         if os.path.exists(out) and os.listdir(out):
             if not resume:
                 raise SessionError(
@@ -338,16 +365,7 @@ class Session:
                 )
             if not os.path.exists(os.path.join(out, JOURNAL)):
                 raise SessionError(f"{out}: has no {JOURNAL}: not a capture to resume")
-        os.makedirs(os.path.join(out, "images"), exist_ok=True)
-        done = self._journal()
-        if not done and not os.path.exists(os.path.join(out, JOURNAL)):
-            _fsync_write(
-                os.path.join(out, JOURNAL),
-                json.dumps({"plan": self.plan.digest, "frames": len(self.plan.frames)}) + "\n",
-            )
-        for name in os.listdir(os.path.join(out, "images")):
-            if ".tmp" in name:
-                os.unlink(os.path.join(out, "images", name))  # a frame cut by a crash
+        done = self._journal() if os.path.isdir(out) else {}
         retake = []
         for i, rec in list(done.items()):
             p = os.path.join(out, rec["file"])
@@ -358,7 +376,6 @@ class Session:
             self.echo(
                 f"retaking {len(retake)} journalled frame(s) whose file is missing or changed: {', '.join(retake[:5])}"
             )
-        # files the plan refers to travel with the dataset
         base = os.path.dirname(self.plan.path)
         for table, keys in COPIED.items():
             for k in keys:
@@ -368,36 +385,54 @@ class Session:
                         f"{self.plan.path}: [{table}] {k} = {rel!r}: give a path relative to the "
                         "plan's folder, inside it (it is copied to the same place in the dataset)"
                     )
-                if rel:
-                    src = os.path.join(base, rel)
-                    dst = os.path.join(out, rel)
-                    if not os.path.isfile(src):
-                        raise SessionError(
-                            f"{self.plan.path}: [{table}] {k} = {rel!r}: file not found next to the plan"
-                        )
-                    if not os.path.exists(dst):
-                        os.makedirs(os.path.dirname(dst) or out, exist_ok=True)
-                        shutil.copyfile(src, dst + ".tmp")
-                        os.replace(dst + ".tmp", dst)
+                if rel and not os.path.isfile(os.path.join(base, rel)):
+                    raise SessionError(
+                        f"{self.plan.path}: [{table}] {k} = {rel!r}: file not found next to the plan"
+                    )
         return done
 
-    def _move(self, f: PlannedFrame) -> None:
+    def _prepare(self) -> None:
+        """Create the folder, the journal's header and the copies of the plan's files."""
+        out = self.out
+        os.makedirs(os.path.join(out, "images"), exist_ok=True)
+        if not os.path.exists(os.path.join(out, JOURNAL)):
+            _fsync_write(
+                os.path.join(out, JOURNAL),
+                json.dumps({"plan": self.plan.digest, "frames": len(self.plan.frames)}) + "\n",
+            )
+        for name in os.listdir(os.path.join(out, "images")):
+            if ".tmp" in name:
+                os.unlink(os.path.join(out, "images", name))  # a frame cut by a crash
+        base = os.path.dirname(self.plan.path)
+        for table, keys in COPIED.items():
+            for k in keys:
+                rel = self.plan.manifest.get(table, {}).get(k)
+                if rel:
+                    dst = os.path.join(out, rel)
+                    if not os.path.exists(dst):
+                        os.makedirs(os.path.dirname(dst) or out, exist_ok=True)
+                        shutil.copyfile(os.path.join(base, rel), dst + ".tmp")
+                        os.replace(dst + ".tmp", dst)
+
+    def _targets(self, f: PlannedFrame) -> dict[str, float]:
         r = self.plan.rig
         targets = {r["turntable"]: f.turntable}
         if f.kind != "dark":
             targets[r["light_arm"]] = f.light_arm
             targets[r["camera_arm"]] = f.camera_arm
-        want_filter = f.shot
         if r["filter"] != "servo":
-            targets[r["filter"]] = float(
-                r["filter_comb"] if want_filter == "comb" else r["filter_open"]
-            )
-        elif want_filter != self.filter_state:
+            targets[r["filter"]] = float(r["filter_comb"] if f.shot == "comb" else r["filter_open"])
+        return targets
+
+    def _move(self, f: PlannedFrame) -> None:
+        r = self.plan.rig
+        want_filter = f.shot
+        if r["filter"] == "servo" and want_filter != self.filter_state:
             self.grbl.spindle(
                 float(r["filter_comb"] if want_filter == "comb" else r["filter_open"])
             )
-        st = self.grbl.move_to(targets)
-        self.position = dict(zip(self.grbl.axes, st.mpos))
+        st = self.grbl.move_to(self._targets(f))
+        self.position = self.grbl.rig_position(st)
         # the filter's state as the controller reports it, not as commanded
         if r["filter"] == "servo":
             try:
@@ -415,25 +450,69 @@ class Session:
             )
         self.filter_state = got
 
-    def run(self, *, resume: bool = False) -> dict:
-        """Capture every frame not yet journalled; returns a summary."""
-        from rig.camera import CameraError
-        from rig.grbl import GrblAlarm, GrblConnectionError, GrblError, GrblTimeout
+    def _connect(self, todo: list[PlannedFrame]) -> None:
+        """Connect and check settings, check every target against the soft-limit travel, then
+        home or verify: nothing moves before the whole plan is known to fit."""
+        from rig.grbl import GrblSettingsError, GrblStateError, GrblTravelError
 
-        done = self._prepare(resume)
+        r = self.plan.rig
+        home = bool(r["home"])
+        try:
+            self.grbl.set_zero(r["zero"])
+            self.grbl.connect(settings=self._settings(), home=home)
+            for f in todo:
+                try:
+                    self.grbl.check_travel(self._targets(f))
+                except GrblTravelError as e:
+                    raise SessionError(
+                        f"{self.plan.path}: frame {f.index + 1} ({f.file}) cannot be reached: "
+                        f"{e}. Nothing was moved"
+                    ) from None
+            self.grbl.ready(home=home, confirm_position=self.confirm_position)
+        except (GrblSettingsError, GrblStateError) as e:
+            self.grbl.close()
+            raise SessionError(f"{e}. Nothing was moved or written") from None
+        except BaseException:
+            self.grbl.close()
+            raise
+
+    def _settings(self) -> dict[int, float]:
+        return {int(k): float(v) for k, v in self.plan.rig.get("settings", {}).items()}
+
+    def run(self, *, resume: bool = False) -> dict:
+        """Capture every frame not yet journalled (or, without a camera, make and verify every
+        move); returns a summary."""
+        from rig.camera import CameraError
+        from rig.grbl import (
+            GrblAlarm,
+            GrblConnectionError,
+            GrblError,
+            GrblPositionError,
+            GrblSettingsError,
+            GrblStateError,
+            GrblTimeout,
+            GrblTravelError,
+        )
+
+        dry = self.camera is None
+        done = {} if dry else self._check_out(resume)
         frames = self.plan.frames
         todo = [f for f in frames if f.index not in done]
         if done:
             self.echo(f"resuming: {len(done)} of {len(frames)} frames already captured")
-        jpath = os.path.join(self.out, JOURNAL)
         t0 = time.monotonic()
         reconnects = int(self.plan.rig["reconnects"])
+        home = bool(self.plan.rig["home"])
         if todo:
-            self.grbl.open(
-                home=bool(self.plan.rig["home"]),
-                settings={int(k): float(v) for k, v in self.plan.rig.get("settings", {}).items()},
-            )
+            self._connect(todo)
+        if not dry:
+            self._prepare()
+        jpath = os.path.join(self.out, JOURNAL) if not dry else None
+        kept = (
+            "nothing is written in a dry run" if dry else "{n} frames are captured and journalled"
+        )
         last_group = None
+        moved = 0
         try:
             k = 0
             while k < len(todo):
@@ -444,32 +523,72 @@ class Session:
                 last_group = f.group
                 try:
                     self._move(f)
-                    final = os.path.join(self.out, f.file)
-                    tmp = os.path.join(
-                        self.out, os.path.dirname(f.file), f".{os.path.basename(f.file)}.tmp.tif"
-                    )
-                    self.camera.capture(tmp, exposure_s=f.exposure_s)
-                    with open(tmp, "rb") as fh:
-                        os.fsync(fh.fileno())
-                    os.replace(tmp, final)
+                    if not dry:
+                        final = os.path.join(self.out, f.file)
+                        tmp = os.path.join(
+                            self.out,
+                            os.path.dirname(f.file),
+                            f".{os.path.basename(f.file)}.tmp.tif",
+                        )
+                        self.camera.capture(tmp, exposure_s=f.exposure_s)
+                        with open(tmp, "rb") as fh:
+                            os.fsync(fh.fileno())
+                        os.replace(tmp, final)
                 except GrblConnectionError as e:
                     if reconnects > 0:
                         reconnects -= 1
-                        self.echo(f"link lost at {f.file} ({e}); reconnecting and re-homing")
-                        self.grbl.reconnect(home=True)
+                        self.echo(f"link lost at {f.file} ({e}); reconnecting")
+                        try:
+                            how = self.grbl.reconnect(
+                                home=home,
+                                settings=self._settings(),
+                                confirm_position=False,
+                            )
+                        except (
+                            GrblStateError,
+                            GrblConnectionError,
+                            GrblTimeout,
+                            GrblSettingsError,
+                        ) as e2:
+                            raise SessionError(
+                                f"link to the controller lost at frame {f.index + 1}/{len(frames)} "
+                                f"({f.file}) and not re-established: {e2}. "
+                                + kept.format(n=len(done))
+                                + "; fix it and run the same command with --resume"
+                            ) from None
+                        self.echo(
+                            {
+                                "verified": "reconnected; the position is the one expected",
+                                "homed": "reconnected and re-homed",
+                                "unlocked": "reconnected and unlocked at the expected position",
+                            }[how]
+                        )
                         self.filter_state = None
                         continue  # the frame is taken again from its move
                     raise SessionError(
                         f"link to the controller lost at frame {f.index + 1}/{len(frames)} ({f.file}): {e}. "
-                        f"{len(done)} frames are captured and journalled; run the same command with "
-                        "--resume to continue"
+                        + kept.format(n=len(done))
+                        + "; run the same command with --resume to continue"
                     ) from None
-                except (GrblAlarm, GrblError, GrblTimeout, CameraError) as e:
+                except (
+                    GrblAlarm,
+                    GrblError,
+                    GrblTimeout,
+                    GrblStateError,
+                    GrblPositionError,
+                    GrblTravelError,
+                    CameraError,
+                ) as e:
                     self.grbl.abort()
                     raise SessionError(
-                        f"stopped at frame {f.index + 1}/{len(frames)} ({f.file}): {e}. {len(done)} "
-                        "frames are captured and journalled; fix the cause and run again with --resume"
+                        f"stopped at frame {f.index + 1}/{len(frames)} ({f.file}): {e}. "
+                        + kept.format(n=len(done))
+                        + "; fix the cause and run again with --resume"
                     ) from None
+                moved += 1
+                k += 1
+                if dry:
+                    continue
                 rec = {
                     "index": f.index,
                     "file": f.file,
@@ -486,7 +605,6 @@ class Session:
                 _fsync_write(jpath, json.dumps(rec) + "\n", "a")
                 done[f.index] = rec
                 self.taken += 1
-                k += 1
                 if self.progress:
                     rate = (time.monotonic() - t0) / max(self.taken, 1)
                     self.progress(len(done), len(frames), rate * (len(frames) - len(done)))
@@ -495,10 +613,19 @@ class Session:
             raise
         finally:
             self.grbl.close()
+        if dry:
+            return {
+                "frames": len(frames),
+                "taken": 0,
+                "moved": moved,
+                "resumed": 0,
+                "seconds": time.monotonic() - t0,
+            }
         self._finish(done)
         return {
             "frames": len(frames),
             "taken": self.taken,
+            "moved": moved,
             "resumed": len(frames) - len(todo),
             "seconds": time.monotonic() - t0,
         }

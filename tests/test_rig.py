@@ -1,15 +1,17 @@
-"""The rig: the real GRBL driver against the simulated controller on a pseudo-terminal, the
-reply parser under garbage (hypothesis), cameras, and capture sessions with a dropped link and
---resume. No hardware needed."""
+"""The rig: the reply parser under garbage and the driver under random interleavings of
+commands, alarms, resets, link drops and late replies (hypothesis), cameras, capture sessions
+(a full plan with homing and soft limits on, a dropped link, --resume, reconnection without
+homing, alarms mid-plan) and `silkjax capture --port` dry runs. No hardware needed; the
+driver's own tests are in test_rig_grbl.py."""
 
 from __future__ import annotations
 
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -17,109 +19,40 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from rig.grbl import (
-    ALARMS,
-    ERRORS,
     Grbl,
     GrblAlarm,
     GrblConnectionError,
     GrblError,
-    GrblSettingsError,
+    GrblStateError,
     GrblTimeout,
+    GrblTravelError,
     LineBuffer,
     parse_line,
 )
-from rig.sim import SimulatedGrbl
+from rig.sim import DEFAULT_SETTINGS, ZERO, SimulatedGrbl
 
-
-@pytest.fixture
-def sim():
-    s = SimulatedGrbl(speed_factor=20).start()
-    yield s
-    s.stop()
-
-
-def driver(sim, **kw) -> Grbl:
-    return Grbl(sim.port, poll_interval=0.005, timeout=2.0, **kw)
-
-
-def test_open_home_move_and_verify(sim):
-    with driver(sim) as g:
-        g.open(home=True, settings={22: 1, 100: 80})
-        assert g.banner.startswith("Grbl 1.1")
-        st0 = g.status()
-        assert st0.idle and st0.mpos == (0.0, 0.0, 0.0)
-        st1 = g.move_to({"X": 30.0, "Y": -42.5, "Z": 120.0})
-        assert st1.idle and st1.mpos == pytest.approx((30.0, -42.5, 120.0), abs=1e-3)
-        # the barrier: the move was reported Idle only after the simulated motion took its time
-        assert any(line.startswith("G4 P0") for line in sim.lines_received)
-        g.spindle(1000)
-        assert g.status().fields["FS"].endswith(",1000")
-
-
-def test_settings_mismatch_names_the_setting(sim):
-    with driver(sim) as g:
-        g.open(home=True)
-        with pytest.raises(GrblSettingsError, match=r"\$100 is 80.*expects 100"):
-            g.check_settings({100: 100.0})
-
-
-def test_error_and_alarm_carry_grbl_meaning(sim):
-    with driver(sim) as g:
-        g.open(home=True)
-        with pytest.raises(GrblError) as e:
-            g.command("G7 X1")
-        assert e.value.code == 20 and ERRORS[20] in str(e.value)
-        with pytest.raises(GrblError, match="error:3"):
-            g.command("$Q")
-        with pytest.raises(GrblAlarm) as a:
-            g.move_to({"X": 120.0})  # beyond the soft limit of +-90
-        assert a.value.code == 2 and ALARMS[2] in str(a.value)
-        with pytest.raises(GrblError) as e:
-            g.command("G0 X10")
-        assert e.value.code == 9  # locked until unlocked
-        g.unlock()
-        assert g.move_to({"X": 10.0}).mpos[0] == pytest.approx(10.0)
-
-
-def test_feed_hold_on_abort(sim):
-    sim.speed_factor = 0.5
-    with driver(sim) as g:
-        g.open(home=True)
-        g.command("G90 G0 X80")
-        time.sleep(0.2)
-        g.abort()
-        time.sleep(0.1)
-        st = g.status()
-        assert st.state.startswith("Hold") and 0 < st.mpos[0] < 80
+FAST = dict(speed_factor=50, late_ok_delay=0.2, reset_pause=0.2)
+ZERO3 = {a: ZERO[a] for a in "XYZ"}
 
 
 def test_timeout_when_nothing_answers():
-    g = Grbl("loop://", timeout=0.3)  # pyserial's loopback: our own bytes come back, no GRBL
-    with pytest.raises(GrblTimeout, match="banner"):
+    g = Grbl("loop://", timeout=0.3, reset_retry=0.1)  # pyserial's loopback: no GRBL
+    with pytest.raises(GrblTimeout, match="no banner|status"):
         g.open()
     g.close()
     with pytest.raises(GrblConnectionError, match="cannot open"):
         Grbl("/nonexistent/ttyUSB9").open()
 
 
-def test_garbage_and_slow_replies(sim):
-    sim.garbage_every = 2
-    sim.reply_delay = 0.01
-    with driver(sim) as g:
-        g.open(home=True)
-        for x in (10.0, -20.0, 35.5):
-            assert g.move_to({"X": x, "Z": -x}).mpos[0] == pytest.approx(x)
-
-
-def test_link_dropped_mid_move_then_reconnect(sim):
-    sim.speed_factor = 2
-    with driver(sim) as g:
-        g.open(home=True)
-        sim.drop_after_moves = 0
-        with pytest.raises(GrblConnectionError, match="link lost"):
-            g.move_to({"X": 60.0})
-        g.reconnect(home=True, wait=0.05)  # the controller rebooted: re-homed
-        assert g.move_to({"X": 5.0}).mpos[0] == pytest.approx(5.0)
+def test_garbage_and_slow_replies():
+    with SimulatedGrbl(**FAST) as sim:
+        sim.garbage_every = 2
+        sim.reply_delay = 0.005
+        with Grbl(sim.port, poll_interval=0.005, timeout=2.0, reset_retry=0.2, zero=ZERO3) as g:
+            g.open(home=True)
+            for x in (10.0, -20.0, 35.5):
+                st = g.move_to({"X": x, "Z": -x})
+                assert g.rig_position(st)["X"] == pytest.approx(x)
 
 
 # --- the reply parser never crashes, whatever comes down the wire ---------------------------
@@ -223,22 +156,40 @@ def small_plan(tmp_path_factory):
     return write_example_plan(str(d), size=32, half_vectors=(-12, 12), turntable=(0, 90))
 
 
-def run_session(plan_path, out, *, drop_after=None, resume=False, messages=None):
+def run_session(
+    plan_path, out, *, drop_after=None, resume=False, messages=None, sim_kw=None, setup=None
+):
     from rig.camera import SimulatedCamera
     from rig.session import Session, read_plan
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene
 
     plan = read_plan(plan_path)
     scene = SyntheticScene(SimulationOptions(32, 32))
-    with SimulatedGrbl(speed_factor=50) as sim:
+    with SimulatedGrbl(**{**FAST, **(sim_kw or {})}) as sim:
         if drop_after is not None:
             sim.drop_after_moves = drop_after
-        g = Grbl(sim.port, poll_interval=0.002, timeout=2.0)
+        if setup:
+            setup(sim)
+        g = Grbl(sim.port, poll_interval=0.002, timeout=2.0, reset_retry=0.2)
         s = Session(
             plan, out, g, None, echo=(messages.append if messages is not None else lambda m: None)
         )
         s.camera = SimulatedCamera(scene, s.camera_state)
-        return s.run(resume=resume), s.camera.captures
+        try:
+            return s.run(resume=resume), s.camera.captures
+        finally:
+            run_session.sim = sim
+
+
+def copy_plan(small_plan, tmp_path, edit) -> str:
+    p = tmp_path / "plan" / "plan.toml"
+    p.parent.mkdir()
+    for name in ("chart_reference.csv", "ball_mask.png"):
+        (p.parent / name).write_bytes(
+            open(os.path.join(os.path.dirname(small_plan), name), "rb").read()
+        )
+    p.write_text(edit(open(small_plan).read()))
+    return str(p)
 
 
 def journal(out):
@@ -253,6 +204,11 @@ def test_full_plan_then_dropped_link_and_resume_give_the_same_dataset(small_plan
 
     a = str(tmp_path / "a")
     summary, taken = run_session(small_plan, a)
+    sim = run_session.sim  # homing and soft limits on, travel [-$13x, 0] as stock GRBL 1.1h
+    assert sim.settings[20] == sim.settings[22] == 1 and sim.alarms == []
+    assert all(known for _, known in sim.motions) and "$H" in sim.lines_received
+    machine = [float(v) for line, _ in sim.motions for v in re.findall(r"[XYZ](-?[\d.]+)", line)]
+    assert min(machine) <= -300 and max(machine) <= 0  # the turntable at -180 deg: machine -360
     cap = read_capture(a)
     assert summary["frames"] == len(cap.frames) == taken
     assert len(cap.sample_geometries()) == 4 and len(cap.of("ps")) == 12
@@ -277,27 +233,61 @@ def test_full_plan_then_dropped_link_and_resume_give_the_same_dataset(small_plan
         )
 
 
-def test_alarm_stops_with_a_consistent_journal(small_plan, tmp_path):
+def test_a_plan_beyond_the_travel_is_refused_before_anything_moves(small_plan, tmp_path):
     from rig.session import SessionError
 
-    text = open(small_plan).read()
-    bad = tmp_path / "plan" / "plan.toml"
-    bad.parent.mkdir()
-    for name in ("chart_reference.csv", "ball_mask.png"):
-        (bad.parent / name).write_bytes(
-            (open(os.path.join(os.path.dirname(small_plan), name), "rb")).read()
-        )
-    # a turntable angle beyond the controller's travel: GRBL raises ALARM:2 (soft limit)
-    bad.write_text(text.replace("[[35, 0, -180]", "[[35, 0, -200]"))
+    # a turntable angle beyond the controller's travel [-360, 0] (zero -180)
+    bad = copy_plan(small_plan, tmp_path, lambda t: t.replace("[[35, 0, -180]", "[[35, 0, -200]"))
     out = str(tmp_path / "c")
-    with pytest.raises(SessionError, match="ALARM:2.*journalled"):
-        run_session(str(bad), out)
+    with pytest.raises(SessionError, match=r"frame \d+ .*ball.*\[-360, 0\].*Nothing was moved"):
+        run_session(bad, out)
+    assert not os.path.exists(out)
+    assert run_session.sim.motions == [] and "$H" not in run_session.sim.lines_received
+
+
+def test_hard_limit_mid_plan_stops_with_a_consistent_journal_then_resume(small_plan, tmp_path):
+    from rig.session import SessionError
+
+    out = str(tmp_path / "c")
+    with pytest.raises(SessionError, match="ALARM:1.*homed again.*10 frames are captured"):
+        run_session(small_plan, out, setup=lambda sim: setattr(sim, "hard_limit_after_moves", 10))
     rec = journal(out)
     files = sorted(os.listdir(os.path.join(out, "images")))
     assert sorted(r["file"].split("/")[1] for r in rec) == [
         f for f in files if not f.startswith(".")
     ]
     assert not any(".tmp" in f for f in files)
+    summary, taken = run_session(small_plan, out, resume=True)  # homes at the start
+    assert taken == summary["frames"] - 10
+
+
+def test_reconnect_honours_home_false(small_plan, tmp_path):
+    """Defect 4 through a session: a rig without homing reconnects by re-verifying the
+    position (the old session always re-homed: error:5)."""
+    p = copy_plan(
+        small_plan,
+        tmp_path,
+        lambda t: (
+            t.replace("home = true", "home = false\nreconnects = 1")
+            .replace('"22" = 1  # homing enabled', '"22" = 0')
+            .replace('"20" = 1  # soft limits', '"20" = 0')
+        ),
+    )
+    messages: list[str] = []
+    out = str(tmp_path / "ds")
+    settings = {**DEFAULT_SETTINGS, 20: 0.0, 22: 0.0}
+
+    def setup(sim):
+        sim.drop_reboots = False
+        sim.drop_after_moves = 12
+
+    summary, taken = run_session(
+        p, out, messages=messages, sim_kw={"settings": settings}, setup=setup
+    )
+    assert taken == summary["frames"]
+    assert any("the position is the one expected" in m for m in messages)
+    sim = run_session.sim
+    assert "$H" not in sim.lines_received and not any(r[1] == "error:5" for r in sim.answers)
 
 
 def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys):
@@ -326,7 +316,7 @@ def test_filter_on_an_axis_and_camera_failure(small_plan, tmp_path):
 
     text = open(small_plan).read()
     text = text.replace('axes = "XYZ"', 'axes = "XYZA"').replace('filter = "servo"', 'filter = "A"')
-    text = text.replace("filter_comb = 1000", "filter_comb = 30")
+    text = text.replace("filter_comb = 1000", "filter_comb = -30")
     p = tmp_path / "plan" / "plan.toml"
     p.parent.mkdir()
     for name in ("chart_reference.csv", "ball_mask.png"):
@@ -344,22 +334,22 @@ def test_filter_on_an_axis_and_camera_failure(small_plan, tmp_path):
             super().capture(path, exposure_s=exposure_s)
 
     out = str(tmp_path / "ds")
-    with SimulatedGrbl(axes="XYZA", speed_factor=50) as sim:
-        g = Grbl(sim.port, axes="XYZA", poll_interval=0.002, timeout=2.0)
+    with SimulatedGrbl(axes="XYZA", **FAST) as sim:
+        g = Grbl(sim.port, axes="XYZA", poll_interval=0.002, timeout=2.0, reset_retry=0.2)
         s = Session(plan, out, g, None, echo=lambda m: None)
         s.camera = Flaky(scene, s.camera_state)
         with pytest.raises(SessionError, match="I/O in progress.*7 frames are captured"):
             s.run()
-        assert sim.pos["A"] in (0.0, 30.0)
+        assert sim.pos["A"] in (0.0, -30.0)
     assert len(journal(out)) == 7
-    with SimulatedGrbl(axes="XYZA", speed_factor=50) as sim:
-        g = Grbl(sim.port, axes="XYZA", poll_interval=0.002, timeout=2.0)
+    with SimulatedGrbl(axes="XYZA", **FAST) as sim:
+        g = Grbl(sim.port, axes="XYZA", poll_interval=0.002, timeout=2.0, reset_retry=0.2)
         s = Session(plan, out, g, None, echo=lambda m: None)
         s.camera = SimulatedCamera(scene, s.camera_state)
         s.run(resume=True)
     cap = read_capture(out)
     comb = [r for r in journal(out) if r["shot"] == "comb"]
-    assert comb and all(r["position"]["A"] == pytest.approx(30.0) for r in comb)
+    assert comb and all(r["position"]["A"] == pytest.approx(-30.0) for r in comb)
     assert len(cap.frames) == len(plan.frames)
 
 
@@ -383,3 +373,112 @@ def test_automatic_reconnect_finishes_the_plan(small_plan, tmp_path):
     rec = journal(out)
     assert sorted(r["index"] for r in rec) == list(range(summary["frames"]))
     assert len(read_capture(out).frames) == summary["frames"]
+
+
+# --- silkjax capture --port: motion-only dry runs, nothing created on a failed connect ------
+
+
+def test_capture_port_dry_run_and_failed_connect(small_plan, tmp_path, capsys):
+    """Defect 6: a real port with no (or a simulated) camera; a port that does not open
+    leaves no output folder."""
+    from cli.main import main
+    from silkjax.io.capture import read_capture
+
+    with SimulatedGrbl(**FAST) as sim:
+        argv = ["capture", small_plan, "--port", sim.port, "--yes", "--quiet"]
+        assert main([*argv, "--camera", "none"]) == 0
+        assert "dry run: moved through" in capsys.readouterr().out
+        assert len(sim.motions) > 20 and all(known for _, known in sim.motions)
+        out = tmp_path / "ds"
+        assert main([*argv, "--camera", "simulated", "--out", str(out)]) == 0
+        assert len(read_capture(str(out)).frames) == len(journal(str(out)))
+    bad = tmp_path / "never"
+    code = main(["capture", small_plan, "--port", str(tmp_path / "ttyNONE"), "--out", str(bad)])
+    assert code == 1 and "cannot open the serial port" in capsys.readouterr().err
+    assert not bad.exists()
+
+
+# --- random interleavings: replies never paired wrongly, no motion without a position ------
+
+OPS = st.lists(
+    st.one_of(
+        st.tuples(st.just("move"), st.floats(-80, 80).map(lambda v: round(v, 2))),
+        st.tuples(st.just("bad"), st.integers(0, 9999)),
+        st.tuples(st.just("softlimit"), st.just(0)),
+        st.tuples(st.just("hardlimit"), st.just(0)),
+        st.tuples(st.just("homefail"), st.sampled_from([8, 9, 10])),
+        st.tuples(st.just("reset"), st.just(0)),
+        st.tuples(st.just("drop"), st.booleans()),
+        st.tuples(st.just("stall"), st.just(0)),
+        st.tuples(st.just("hold"), st.just(0)),
+        st.tuples(st.just("recover"), st.booleans()),
+    ),
+    min_size=2,
+    max_size=7,
+)
+
+RIG_ERRORS = (
+    GrblAlarm,
+    GrblError,
+    GrblTimeout,
+    GrblConnectionError,
+    GrblStateError,
+    GrblTravelError,
+)
+
+
+def _subsequence(small, big) -> bool:
+    it = iter(big)
+    return all(any(x == y for y in it) for x in small)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=list(HealthCheck))
+@given(OPS)
+def test_random_interleavings_never_mispair_a_reply_nor_move_blind(ops):
+    import threading
+
+    with SimulatedGrbl(speed_factor=20, late_ok_delay=0.1, reset_pause=0.15) as sim:
+        g = Grbl(
+            sim.port, poll_interval=0.005, timeout=0.4, reset_retry=0.1, move_timeout=5, zero=ZERO3
+        )
+        g.open(home=True)
+        for op, arg in ops:
+            try:
+                if op == "move":
+                    g.move_to({"X": arg, "Y": -arg / 2})
+                elif op == "bad":
+                    g.command(f"G7 X1 ({arg})")
+                elif op == "softlimit":
+                    g.command("G53 G0 X5")
+                elif op == "hardlimit":
+                    sim.trigger_alarm(1)
+                    g.status()
+                elif op == "homefail":
+                    sim.fail_homing = arg
+                    g.home()
+                elif op == "reset":
+                    g.reset()
+                elif op == "drop":
+                    sim.drop_link(reboot=arg)
+                    g.reconnect(home=False, attempts=2, wait=0.05)
+                elif op == "stall":
+                    sim.stall(0.6)
+                    g.command("M3 S1")
+                elif op == "hold":
+                    threading.Timer(0.02, sim.press_hold).start()
+                    g.move_to({"X": -80.0, "Y": 80.0})
+                    g.resume()
+                elif op == "recover":
+                    if g._ser is None:
+                        g.reconnect(home=arg, attempts=2, wait=0.05)
+                    else:
+                        g.recover(home=arg)
+            except RIG_ERRORS:
+                pass
+            if op == "hold":
+                g.resume()
+            # every answer the driver took is the answer GRBL gave that very line, in order
+            assert _subsequence(g.answers, sim.answers), (g.answers, sim.answers)
+            # the arm never moved while the controller's position was unknown
+            assert all(known for _, known in sim.motions), sim.motions
+        g.close()
