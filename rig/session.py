@@ -11,6 +11,12 @@ crash, a dropped link or an alarm without retaking journalled frames (a journall
 file is missing or altered is retaken, and said so). ``frames.csv`` and ``capture.toml`` are
 written when the last frame is in: a dataset without them is unfinished.
 
+Before anything moves or is written, the controller is connected and its settings checked, and
+every frame is checked against the soft-limit travel in the plan's ``[rig.zero]`` frame
+(docs/rig.md). After a dropped link (``[rig] reconnects``) the position is re-verified: homing
+only where it cannot be and ``home = true``. Without a camera the session is a motion-only dry
+run.
+
 The plan format is documented in ``docs/capture-format.md`` ("Capture plans").
 """
 
