@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-CHROMA_MIN = 0.2
+CHROMA_MIN = 0.125
 """Below this chroma (see :func:`silkjax.photometric.specular_free`) a pixel is too grey for
-the specular-free projection and gets robust grey photometric stereo instead. Measured on the
-real DiLiGenT objects: below 0.2 the SUV shading is too noisy and loses to grey robust PS
-(ball, chroma 0.1-0.2: 7.4 against 2.6 deg; cat, mostly below 0.1: 17.6 against 6.6); at
-0.2-0.3 it wins slightly on the ball (2.22 against 2.33 deg). The synthetic silk dyes are at
-0.28-0.42, where it removes a 20 deg bias."""
+the specular-free projection and gets robust grey photometric stereo instead. Chosen on
+synthetic data only (``benchmarks/choose_chroma_min.py``): spheres of random colours from grey
+to saturated with neutral Torrance–Sparrow highlights (weak, DiLiGenT-like, and silk-strong),
+16-bit/0.5 % and 8-bit/2 % noise, a 2 % white-balance error, 12 and 40 lights; 0.125 minimises
+the mean normal error of this rule (1.49 deg, against 1.60 at 0.2 and 2.39 with SUV
+everywhere). The real DiLiGenT ball and cat are the held-out check
+(``tests/test_photometric.py``: 2.90 and 7.22 deg at 0.125; on them grey robust PS alone is
+best, 2.28 and 7.05). The synthetic silk dyes are at 0.28-0.42, where SUV removes a 20 deg
+bias."""
 
 
 def ps_normals(Y: np.ndarray, Wt: np.ndarray, lights: np.ndarray, method: str):
