@@ -57,7 +57,8 @@ def test_uw_chrome_ball_lights(data_dir):
     L = ps.lights_from_ball(d.images.mean(axis=3), d.mask)
     ref = read_lights(folder / "lights.txt", 12)
     err = np.degrees(np.arccos(np.clip(np.sum(L * ref, axis=1), -1, 1)))
-    assert err.mean() <= 3.5 and err.max() <= 9.0, err
+    # measured 3.07 deg mean, 8.52 max (light 1 of 12): limits ~4 % above, for float noise only
+    assert err.mean() <= 3.2 and err.max() <= 8.8, err
 
 
 def test_16bit_png_stays_16bit(data_dir):
@@ -277,8 +278,9 @@ def test_relative_intensities_from_matte_reference():
 )
 def test_fit_pipeline_normals_on_real_non_lambertian_objects(data_dir, folder, limit):
     """`silkjax fit`'s default photometric stereo (SUV specular-free shading for coloured pixels,
-    robust grey elsewhere) on real objects it was not designed on: it must stay close to robust
-    grey PS (ball 2.3, cat 7.0 deg) where the colours are weak. Measured: ball 2.88, cat 7.08."""
+    robust grey elsewhere) on real objects it was not designed on (CHROMA_MIN is chosen on
+    synthetic spheres, see silkjax/pipeline/normals.py): it must stay close to robust grey PS
+    (ball 2.3, cat 7.0 deg) where the colours are weak. Measured: ball 2.90, cat 7.22."""
     from silkjax.pipeline import ps_normals
 
     d = read_ps_folder(data_dir / "ps" / folder)
