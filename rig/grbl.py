@@ -447,6 +447,14 @@ class Grbl:
                 return False
         return True
 
+    def _waiting(self) -> int:
+        import serial
+
+        try:
+            return self._ser.in_waiting
+        except (serial.SerialException, OSError, TypeError) as e:
+            raise self._link_lost("reading", e) from None
+
     def _pump(self, until: float) -> bool:
         """Handle one line from GRBL, waiting for it until `until`; False if none came."""
         if not self._read(until):
@@ -595,13 +603,14 @@ class Grbl:
         :class:`GrblPositionUnknown` where the position cannot be trusted."""
         st = self._status()
         if home:
-            self.home()
-        elif st.base == "Alarm" or self._lost:
-            if not confirm_position:
-                raise GrblPositionUnknown(self._unknown_message(st))
-            self.command("$X")
-            self._lost = None
-        self._preamble()
+            self.home()  # sets the modal state itself
+        else:
+            if st.base == "Alarm" or self._lost:
+                if not confirm_position:
+                    raise GrblPositionUnknown(self._unknown_message(st))
+                self.command("$X")
+                self._lost = None
+            self._preamble()
         st = self._status()
         self._verified, self._lost = True, None
         self._expected = [self._machine(st)]
@@ -769,6 +778,10 @@ class Grbl:
             )
 
     def _send(self, line: str) -> _Pending:
+        # what already arrived was sent before this line: it cannot be this line's answer
+        while self._rx or (self._ser is not None and self._waiting()):
+            if not self._pump(0.0):
+                break
         p = _Pending(line, self._alarm_seq)
         self._outstanding.append(p)
         self._write(line.encode("ascii") + b"\n")
@@ -790,8 +803,8 @@ class Grbl:
         return self._transact(line, self.timeout if timeout is None else timeout)
 
     def _transact(self, line: str, timeout: float) -> list[str]:
-        banners = self._banner_seq
         p = self._send(line)
+        banners = self._banner_seq
         deadline = time.monotonic() + timeout
         while True:
             if self._alarm_seq != p.alarms:
@@ -823,8 +836,8 @@ class Grbl:
         st = self._status()
         if st.base in ("Hold", "Door"):
             self._check_state(st, "before the next command")
-        banners = self._banner_seq
         p = self._send(_MARKER)
+        banners = self._banner_seq
         deadline = time.monotonic() + self.timeout
         while p.reply is None and self._banner_seq == banners:
             if self._need_reset:
@@ -1037,8 +1050,8 @@ class Grbl:
 
     def _wait_motion(self, cmd: str) -> Status:
         """Wait for the planner to empty (``G4 P0``) and for an Idle report after it."""
-        banners = self._banner_seq
         p = self._send("G4 P0")
+        banners = self._banner_seq
         deadline = time.monotonic() + self.move_timeout
         seq = self._status_seq
         after: int | None = None  # the status count when the barrier's ok arrived

@@ -482,3 +482,21 @@ def test_random_interleavings_never_mispair_a_reply_nor_move_blind(ops):
             # the arm never moved while the controller's position was unknown
             assert all(known for _, known in sim.motions), sim.motions
         g.close()
+
+
+def test_home_false_on_an_alarmed_controller_needs_confirmation(small_plan, tmp_path):
+    """A dry run (no camera) of a plan without homing on a controller that starts in alarm:
+    refused with what to do, nothing written; with the user's confirmation it runs."""
+    from rig.session import Session, SessionError, read_plan
+
+    p = copy_plan(small_plan, tmp_path, lambda t: t.replace("home = true", "home = false"))
+    plan = read_plan(p)
+    with SimulatedGrbl(**FAST) as sim:
+        g = Grbl(sim.port, poll_interval=0.002, timeout=2.0, reset_retry=0.2)
+        with pytest.raises(SessionError, match="not known.*--unlock.*Nothing was moved"):
+            Session(plan, None, g, None, echo=lambda m: None).run()
+        assert sim.motions == [] and "$X" not in sim.lines_received
+        s = Session(plan, None, g, None, echo=lambda m: None, confirm_position=True)
+        summary = s.run()
+        assert summary["moved"] == summary["frames"] and summary["taken"] == 0
+        assert "$X" in sim.lines_received and "$H" not in sim.lines_received

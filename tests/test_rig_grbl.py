@@ -318,3 +318,110 @@ def test_defect5_jog_cancel_and_limits(sim):
         assert e.value.code == 15
         sim.speed_factor = 50
         g.move_to({"X": 0.0})
+
+
+# --- the protocol layer, line by line (a scripted link, no timing) --------------------------
+
+
+class ScriptedLink:
+    """A fake serial port: `answer(line)` returns the lines GRBL sends back for each line
+    written (realtime bytes are recorded, not answered)."""
+
+    def __init__(self, answer):
+        self.answer, self.sent, self._out = answer, [], bytearray()
+
+    def push(self, *lines: str) -> None:
+        for t in lines:
+            self._out += t.encode() + b"\r\n"
+
+    def write(self, data: bytes) -> None:
+        for chunk in data.split(b"\n"):
+            if chunk == b"?":
+                self.push("<Idle|MPos:0.000,0.000,0.000|FS:0,0>")
+            if chunk in (b"?", b"!", b"~", b"\x18", b"\x85") or not chunk:
+                continue
+            line = chunk.decode()
+            self.sent.append(line)
+            self.push(*self.answer(line))
+
+    def read(self, n: int) -> bytes:
+        if not self._out:
+            time.sleep(0.001)
+            return b""
+        data, self._out = bytes(self._out[:n]), self._out[n:]
+        return data
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._out)
+
+    def flush(self) -> None: ...
+
+    def reset_input_buffer(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def scripted(script: dict[str, list[str]]) -> tuple[Grbl, ScriptedLink]:
+    """A driver on a link where each line gets the scripted answers (default: ok)."""
+    link = ScriptedLink(lambda line: script.get(line, ["ok"]))
+    g = Grbl("script://", timeout=0.2, serial_for_url=lambda port, **kw: link)
+    g._connect()
+    return g, link
+
+
+def test_line_by_line_an_answer_after_an_alarm_is_accounted_not_reused():
+    g, link = scripted({"$H": ["ALARM:8"], "M5": ["ok"], "$G": ["[GC:G0 G54]", "ok"]})
+    with pytest.raises(GrblAlarm, match="ALARM:8"):
+        g.command("$H")
+    link.push("ok")  # GRBL's late answer to $H
+    assert g.command("M5") == []
+    assert link.sent == ["$H", "$G", "M5"]  # resynchronised by the marker first
+    assert g.strays == ["ok: late answer to '$H'"]
+    assert g.answers == [("M5", "ok")]
+
+
+def test_line_by_line_a_lost_answer_is_closed_by_the_marker():
+    g, link = scripted({"G4 P0": [], "G7": ["error:20"], "$G": ["[GC:G0 G54]", "ok"]})
+    with pytest.raises(GrblTimeout, match="G4 P0"):
+        g.command("G4 P0")
+    with pytest.raises(GrblError, match="error:20"):
+        g.command("G7")
+    assert link.sent == ["G4 P0", "$G", "G7"]
+    assert g.strays == ["(none): 'G4 P0' was never answered"]
+
+
+def test_line_by_line_info_lines_belong_to_their_command_and_pushes_to_none():
+    g, link = scripted({"$#": ["[G54:1.000,2.000,3.000]", "[MSG:Pgm End]", "ok"]})
+    # already on the wire before the command: a push, a stray ok, a startup block's result
+    link.push("[MSG:Caution: Unlocked]", "ok", ">G20:ok")
+    assert g.command("$#") == ["[G54:1.000,2.000,3.000]", "[MSG:Pgm End]"]
+    assert g.strays == ["ok: answers no command"] and g.startup == [">G20:ok"]
+
+
+def test_line_by_line_a_banner_discards_what_waits_and_costs_the_position():
+    g, link = scripted({"$H": []})
+    g._verified = True
+    link.push("Grbl 1.1h ['$' for help]")
+    with pytest.raises(GrblTimeout):
+        g.command("$H")  # the banner came before: the controller restarted
+    assert not g.position_verified and "restarted unexpectedly" in g._lost
+    g, link = scripted({"G0 X1": ["ALARM:2", "[MSG:Reset to continue]"]})
+    with pytest.raises(GrblAlarm, match="ALARM:2"):
+        g.command("G0 X1")
+    with pytest.raises(GrblStateError, match="Reset to continue"):
+        g.command("$X")
+    assert link.sent == ["G0 X1"]
+
+
+def test_parse_line_kinds():
+    from rig.grbl import parse_line
+
+    m = parse_line("<Idle|WPos:1.000,2.000,3.000|FS:0,0|WCO:-1.000,0.000,5.500>")
+    assert m.kind == "status" and m.status.wpos == (1, 2, 3) and m.status.wco == (-1, 0, 5.5)
+    assert m.status.mpos == () and m.status.base == "Idle"
+    assert parse_line("<Hold:0|MPos:0,0,0|FS:0,0>").status.base == "Hold"
+    assert parse_line(">G20:ok").kind == "startup"
+    assert parse_line(">G1X5:error:22").code == 22
+    assert parse_line("[GC:G0 G54 G17 G21 G90 G94 M5 M9 T0 F0 S0]").kind == "msg"
+    assert parse_line("ALARM:10").code == 10
