@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from silkjax.io import rig as _rig
 from silkjax.io.errors import DataError
 from silkjax.io.images import image_info, read_image
 
@@ -49,6 +50,11 @@ KEYS = {
     "ball": ("mask",),
     "geometry": ("refractive_index", "fit_refractive_index", "normals"),
 }
+# the perspective-rig keys (silkjax.io.rig): [camera] calibration, [geometry] projection, grid,
+# mm_per_px, camera and lamp distances, and the [markers] table
+KEYS["camera"] += _rig.CAMERA_KEYS
+KEYS["geometry"] += _rig.GEOMETRY_KEYS
+KEYS["markers"] = _rig.MARKER_KEYS
 """The tables of ``capture.toml`` and their keys (anything else is reported as a likely typo)."""
 
 
@@ -116,6 +122,9 @@ class Capture:
     manifest: dict = field(repr=False, default_factory=dict)
     channels: dict = field(repr=False, default_factory=dict)
     """Per image path, the channels to read in R, G, B order (from the headers)."""
+    rig: _rig.RigSpec | None = field(repr=False, default=None)
+    """Perspective captures (``[geometry] projection = "perspective"``): the camera, grid,
+    distances and markers (:class:`silkjax.io.rig.RigSpec`); None for rectified frames."""
 
     def of(self, kind: str, shot: str | None = None) -> list[Frame]:
         """Frames of one kind (and shot), in ``frames.csv`` order."""
@@ -480,14 +489,18 @@ def read_capture(folder: str | os.PathLike) -> Capture:
                 line=fr.line,
             )
 
+    # perspective rig: chart corners and ball mask then refer to the rectified grid
+    rig = _rig.read_rig(doc, root, mpath, (W, H))
+    FW, FH = (W, H) if rig is None else rig.grid
+
     # chart
     chart = _chart_spec(doc, root, mpath, fpath, by, shots)
     if chart.corners is not None:
         c = chart.corners
-        out = (c[:, 0] < -0.5) | (c[:, 0] > W - 0.5) | (c[:, 1] < -0.5) | (c[:, 1] > H - 0.5)
+        out = (c[:, 0] < -0.5) | (c[:, 0] > FW - 0.5) | (c[:, 1] < -0.5) | (c[:, 1] > FH - 0.5)
         if out.any():
             raise DataError(
-                mpath, f"[chart] corners {c[out].tolist()} lie outside the {W}x{H} frames"
+                mpath, f"[chart] corners {c[out].tolist()} lie outside the {FW}x{FH} frames"
             )
 
     # photometric stereo and ball
@@ -517,9 +530,9 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             )
         ball_mask = _inside(root, mrel, "[ball] mask", None, mpath)
         info = image_info(ball_mask)
-        if (info.width, info.height) != (W, H):
+        if (info.width, info.height) != (FW, FH):
             raise DataError(
-                ball_mask, f"mask is {info.width}x{info.height}, the frames are {W}x{H}"
+                ball_mask, f"mask is {info.width}x{info.height}, the frames are {FW}x{FH}"
             )
         ps_keys = {f.light_angles for f in by("ps", "open")}
         for fr in ball:
@@ -563,6 +576,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         fingerprint=_fingerprint(paths),
         manifest=doc,
         channels=channels,
+        rig=rig,
     )
 
 

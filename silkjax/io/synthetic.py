@@ -51,6 +51,8 @@ class SimulationOptions:
         bands: int = 6,
         dye: str = "colour",
         seed: int = 0,
+        projection: str = "rectified",
+        rig: dict | None = None,
     ):
         if bands not in (3, 6):
             raise ValueError(
@@ -68,6 +70,15 @@ class SimulationOptions:
         self.light_error_deg, self.exposure_open = light_error_deg, exposure_open
         self.white_level, self.seed = white_level, seed
         self.dye = dye  # "colour" (the two CIE 2017 dyes), "white" or "grey" (spectrally flat)
+        # "rectified" (frames in the sample's frame, distant light and camera) or "perspective"
+        # (a calibrated pinhole camera on the arm, a point lamp: silkjax.io.perspective_sim;
+        # `rig` overrides its RIG_DEFAULTS)
+        if projection not in ("rectified", "perspective"):
+            raise ValueError(
+                "SimulationOptions: `projection` must be 'rectified' or 'perspective', "
+                f"got {projection!r}"
+            )
+        self.projection, self.rig = projection, dict(rig or {})
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -306,6 +317,10 @@ def write_synthetic_capture(
     out = os.fspath(out)
     if os.path.exists(out) and os.listdir(out):
         raise FileExistsError(f"{out}: exists and is not empty; a dataset is never overwritten")
+    if getattr(o, "projection", "rectified") == "perspective":
+        from silkjax.io.perspective_sim import write_perspective_capture
+
+        return write_perspective_capture(out, o, progress=progress)
     os.makedirs(os.path.join(out, "images"), exist_ok=True)
     scene = SyntheticScene(o)
     rng = np.random.default_rng(o.seed + 2000)
