@@ -269,6 +269,9 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser(
         "bench",
         help="recovery of the synthetic sample's truth, or the 3- vs 6-band spectral comparison",
+        description="recovery: simulate and fit satin, twill and a plain-RGB capture and print "
+        "how well each recovers the ground truth; spectral: the chart-only comparison of six "
+        "against three bands on held-out ColorChecker patches.",
     )
     b.add_argument("what", choices=("recovery", "spectral"))
     b.add_argument("--out", default="silkjax-bench-spectral", help="spectral: output folder")

@@ -52,11 +52,17 @@ def run(out_dir: str, args) -> int:
     from silkjax.pipeline.recovery import recovery, recovery_table
     from silkjax.pipeline.tables import summary_table
 
-    check_out_dir(out_dir, args.force)
+    # a folder an earlier demo wrote (a synthetic dataset/, fit/, recovery.json, nothing else)
+    # is silkjax's own output: a second run replaces it
+    own = (
+        os.path.isfile(os.path.join(out_dir, "dataset", "truth", "simulation.json"))
+        and set(os.listdir(out_dir)) <= {"dataset", "fit", "recovery.json"}
+    )
+    check_out_dir(out_dir, args.force or own)
     t0 = time.perf_counter()
     ds = os.path.join(out_dir, "dataset")
     fit_dir = os.path.join(out_dir, "fit")
-    if args.force:
+    if args.force or own:
         import shutil
 
         for d in (ds, fit_dir):
