@@ -247,14 +247,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.set_defaults(func=cmd_fit)
 
     sm = sub.add_parser(
-        "simulate", help="write a synthetic woven-silk capture dataset with its ground truth"
+        "simulate",
+        help="write a synthetic woven-silk capture dataset with its ground truth",
+        description="Simulate a capture of the woven silk sample (satin or twill, thread-shaped "
+        "normals, varying beta and mu) through the two-shot camera, with chart, white, dark, "
+        "ball and photometric-stereo frames, into a new dataset folder for `silkjax fit`; the "
+        "ground truth goes to OUT/truth/ (which fit never reads).",
     )
     sm.add_argument("out", help="new dataset folder")
     simulation_options(sm)
     sm.set_defaults(func=cmd_simulate)
 
     d = sub.add_parser(
-        "demo", help="simulate a woven silk capture, fit it, and print recovery of the ground truth"
+        "demo",
+        help="simulate a woven silk capture, fit it, and print recovery of the ground truth",
+        description="The whole pipeline on the built-in synthetic silk sample: simulate a "
+        "capture into OUT/dataset, run `silkjax fit` into OUT/fit, print how well it recovers "
+        "the ground truth (OUT/recovery.json). Running it again into the same folder replaces "
+        "that folder's earlier demo.",
     )
     d.add_argument(
         "out", nargs="?", default="silkjax-demo", help="output folder (default: ./silkjax-demo)"
