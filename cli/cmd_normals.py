@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cli.common import CLIError, check_out_dir
+from cli.common import CLIError, busy, check_out_dir
 
 
 def cmd_normals(args: argparse.Namespace) -> int:
@@ -47,9 +47,11 @@ def cmd_normals(args: argparse.Namespace) -> int:
     grey = data.images @ (np.array([0.2989, 0.5870, 0.1140]) if C == 3 else np.full(C, 1 / C))
     idx = np.flatnonzero(data.mask.ravel())
     Y = grey.reshape(K, -1)[:, idx].T
-    res = photometric.normals(
-        jnp.asarray(Y, jnp.float32), jnp.asarray(lights, jnp.float32), method=args.method
-    )
+    with busy(f"photometric stereo ({args.method}) on {idx.size} pixels"):
+        res = photometric.normals(
+            jnp.asarray(Y, jnp.float32), jnp.asarray(lights, jnp.float32), method=args.method
+        )
+        res.normals.block_until_ready()
     nmap = np.zeros((H * W, 3), np.float32)
     nmap[:, 2] = 1.0
     nmap[idx] = np.asarray(res.normals)
@@ -93,6 +95,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     n = sub.add_parser(
         "normals",
         help="photometric-stereo normals, albedo and height from images under known lights",
+        description="Photometric stereo on a folder with one image per light and a mask "
+        "(DiLiGenT's filenames.txt / light_directions.txt / light_intensities.txt layout, or a "
+        "UW-style listing), lights from a file or calibrated from a mirrored-ball folder. Writes "
+        "normals.exr/.png (x right, y up, z towards the camera), albedo.exr, valid.exr, "
+        "height.exr, lights.txt and needle_map.png. Example input: `silkjax example normals DIR`.",
     )
     n.add_argument("--images", required=True, help="folder with one image per light (and a mask)")
     g = n.add_mutually_exclusive_group()

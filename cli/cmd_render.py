@@ -100,7 +100,14 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this module's subcommands to the `silkjax` parser."""
-    r = sub.add_parser("render", help="render fitted maps under a light, illuminant and display")
+    r = sub.add_parser(
+        "render",
+        help="render fitted maps under a light, illuminant and display",
+        description="Render the maps of `silkjax fit` (eq. 1 -> CIE XYZ -> chromatic adaptation -> "
+        "display RGB) under an illuminant (by name or a spectrum CSV) for a light and a view "
+        "direction in degrees; PNG for a display, EXR for linear sRGB. --gpu uses the moderngl "
+        "renderer (headless EGL).",
+    )
     r.add_argument("maps", help="output folder of silkjax fit")
     r.add_argument(
         "--illuminant",
@@ -127,9 +134,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument(
         "--adaptation",
-        choices=("cat02", "bradford"),
+        choices=("cat02", "bradford", "none"),
         default="cat02",
-        help="chromatic adaptation to the display white",
+        help="chromatic adaptation to the display white (none: the lamp's colour is kept)",
     )
     r.add_argument(
         "--appearance",
@@ -160,7 +167,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--force", action="store_true", help="overwrite --out")
     r.set_defaults(func=cmd_render)
 
-    v = sub.add_parser("view", help="interactive real-time viewer of fitted maps (a window)")
+    v = sub.add_parser(
+        "view",
+        help="interactive real-time viewer of fitted maps (a window)",
+        description="Open a window rendering the maps of `silkjax fit` in real time: drag to move "
+        "the light (right button: orbit the camera), I next illuminant, S sRGB / Display P3, C "
+        "flat sample / draped cloth, +/- drape, Q quit. --frames N --screenshot out.png records "
+        "a frame and quits.",
+    )
     v.add_argument("maps", help="output folder of silkjax fit")
     v.add_argument("--width", type=int, help="window size in pixels (default: up to 1024)")
     v.add_argument("--frames", type=int, help="quit after this many frames")

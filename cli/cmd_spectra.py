@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from cli.common import CLIError, band_list, check_out, floats
+from cli.common import (
+    CLIError,
+    band_list,
+    busy,
+    check_out,
+    nonneg_float,
+    nonneg_floats,
+    positive_int,
+)
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -19,6 +27,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     resp = read_responses_csv(args.responses, args.bands)
     ref = read_spectra(args.reference)
     names, C, R = match_patches(resp, ref)
+    if ref.scale != 1.0:
+        print(f"{args.reference}: reflectances in percent (values above 2), divided by 100")
     noise = None
     if args.noise_std is not None:
         if len(args.noise_std) not in (1, len(resp.bands)):
@@ -27,15 +37,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 f"{len(args.noise_std)}"
             )
         noise = jnp.asarray(args.noise_std)
-    cal = spectral.calibrate(
-        jnp.asarray(C),
-        jnp.asarray(R),
-        noise_std=noise,
-        n_basis=args.n_basis,
-        ridge=args.ridge,
-        degree=args.degree,
-        bands=resp.bands,
-    )
+    with busy(f"calibrating on {len(names)} patches (leave-one-out choice of basis, ridge, order)"):
+        cal = spectral.calibrate(
+            jnp.asarray(C),
+            jnp.asarray(R),
+            noise_std=noise,
+            n_basis=args.n_basis,
+            ridge=args.ridge,
+            degree=args.degree,
+            bands=resp.bands,
+        )
+        cal.weights.block_until_ready()
     save_calibration(args.out, cal, force=args.force)
     print(f"calibrated {len(names)} patches, {len(resp.bands)} bands ({', '.join(resp.bands)})")
     print(report.calibration_table(cal))
@@ -50,7 +62,7 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     from silkjax import spectral
     from silkjax.colorimetry import WAVELENGTHS
     from silkjax.io.calibration import load_calibration
-    from silkjax.io.images import image_info, read_image, write_exr
+    from silkjax.io.images import write_exr
     from silkjax.io.spectra import read_responses_csv, write_spectra_csv
 
     cal = load_calibration(args.calibration)
@@ -63,29 +75,38 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     if not args.open:
         raise CLIError("give --responses CSV, or --open IMAGE (and --comb IMAGE for six bands)")
     shots = [("open", args.open)] + ([("comb", args.comb)] if args.comb else [])
-    imgs = []
-    for _shot, path in shots:
-        info = image_info(path)
-        if len(info.channels) < 3:
-            raise CLIError(f"{path}: expected an RGB image, got channels {list(info.channels)}")
-        rgb = ("R", "G", "B") if {"R", "G", "B"} <= set(info.channels) else info.channels[:3]
-        imgs.append(read_image(path, colorspace=args.colorspace, channels=rgb))
-    if len(imgs) == 2 and imgs[0].shape != imgs[1].shape:
-        raise CLIError(
-            f"{args.comb}: size {imgs[1].shape[:2]} differs from {args.open} {imgs[0].shape[:2]}"
-        )
     bands = tuple(f"{s}.{c}" for s, _ in shots for c in "RGB")
     if bands != tuple(cal.bands):
         raise CLIError(
             f"{args.calibration}: calibrated for bands {list(cal.bands)}, the images give "
             f"{list(bands)}" + ("; add --comb" if len(cal.bands) == 6 and not args.comb else "")
         )
+    corr = _corrections(args, [s for s, _ in shots])
+    imgs = []
+    for i, (_shot, path) in enumerate(shots):
+        img, integer = _read_rgb(path, args.colorspace)
+        if imgs and img.shape != imgs[0].shape:
+            raise CLIError(
+                f"{path}: size {img.shape[:2]} differs from {args.open} {imgs[0].shape[:2]}"
+            )
+        if corr is None:
+            if integer:
+                raise CLIError(
+                    f"{path}: integer image (raw camera values?): give --dark, --white and "
+                    "--exposure to correct it, or a float EXR of white-normalised reflectance "
+                    "factors"
+                )
+            _check_reflectance(
+                path, img, "give --dark, --white and --exposure to correct raw frames"
+            )
+        else:
+            dark, white, t, t_white = (c[i] for c in corr)
+            img = _correct(img, dark, white, t, t_white, args.white_reflectance, path)
+            _check_reflectance(
+                path, img, "after the dark/white correction: check --exposure and --white-exposure"
+            )
+        imgs.append(img)
     stack = np.concatenate(imgs, axis=2)
-    if not np.all(np.isfinite(stack)):
-        bad = np.argwhere(~np.all(np.isfinite(stack), axis=2))
-        raise CLIError(
-            f"non-finite pixels in the input images, first at (row, col) {tuple(bad[0])}"
-        )
     H = stack.shape[0]
     out = np.empty(stack.shape[:2] + (61,), np.float32)
     step = max(1, (1 << 20) // stack.shape[1])  # about a megapixel per call: bounded memory
@@ -99,9 +120,117 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     return 0
 
 
+_FLOAT_FORMATS = ("half", "float", "double")
+
+
+def _read_rgb(path: str, colorspace: str):
+    """(H, W, 3) float32 pixels of an RGB image and whether the file stores integers."""
+    import numpy as np
+
+    from silkjax.io.images import image_info, read_image
+
+    info = image_info(path)
+    if len(info.channels) < 3:
+        raise CLIError(f"{path}: expected an RGB image, got channels {list(info.channels)}")
+    rgb = ("R", "G", "B") if {"R", "G", "B"} <= set(info.channels) else info.channels[:3]
+    img = read_image(path, colorspace=colorspace, channels=rgb)
+    bad = ~np.all(np.isfinite(img), axis=2)
+    if bad.any():
+        r, c = (int(v) for v in np.argwhere(bad)[0])
+        raise CLIError(
+            f"{path}: {int(bad.sum())} non-finite pixel(s), the first at (row, col) ({r}, {c})"
+        )
+    return img, info.format not in _FLOAT_FORMATS
+
+
+def _check_reflectance(path: str, img, hint: str) -> None:
+    """A float image given without --white must hold white-normalised reflectance factors."""
+    import numpy as np
+
+    lo, hi = (float(v) for v in np.percentile(img, [0.1, 99.9]))
+    if hi > 3.0 or lo < -0.1:
+        raise CLIError(
+            f"{path}: values {lo:.3g}..{hi:.3g} are not white-normalised reflectance factors "
+            f"(about 0..1.5): {hint}"
+        )
+
+
+def _per_shot(text: str | None, n: int, option: str, kind):
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if len(parts) == 1:
+        parts = parts * n
+    if len(parts) != n:
+        raise CLIError(f"{option}: give one value or {n} (one per shot), got {len(parts)}")
+    return [kind(option, p) for p in parts]
+
+
+def _seconds(option: str, text: str) -> float:
+    import math
+
+    try:
+        t = float(text)
+    except ValueError:
+        raise CLIError(f"{option}: {text!r} is not a number of seconds") from None
+    if not (math.isfinite(t) and 1e-7 <= t <= 1e5):
+        raise CLIError(f"{option}: {text!r} is not a plausible exposure (1e-7 to 1e5 s)")
+    return t
+
+
+def _corrections(args, shots: list[str]):
+    """Per shot (dark, white, exposure, white exposure) from the options, or None."""
+    n = len(shots)
+    given = [o for o in ("dark", "white", "exposure") if getattr(args, o) is not None]
+    if not given and args.white_exposure is None:
+        return None
+    if len(given) < 3:
+        missing = [f"--{o}" for o in ("dark", "white", "exposure") if o not in given]
+        raise CLIError(
+            f"correcting raw frames needs --dark, --white and --exposure; missing {', '.join(missing)}"
+        )
+    dark = _per_shot(args.dark, n, "--dark", lambda o, p: p)
+    white = _per_shot(args.white, n, "--white", lambda o, p: p)
+    t = _per_shot(args.exposure, n, "--exposure", _seconds)
+    tw = _per_shot(args.white_exposure, n, "--white-exposure", _seconds) or t
+    return dark, white, t, tw
+
+
+def _correct(img, dark_path, white_path, t, t_white, r_white, path):
+    """Dark-subtracted, white-normalised, exposure-scaled reflectance factors (silkjax.preprocess)."""
+    import numpy as np
+
+    from silkjax import preprocess
+
+    dark, _ = _read_rgb(dark_path, "linear")
+    white, _ = _read_rgb(white_path, "linear")
+    for p, a in ((dark_path, dark), (white_path, white)):
+        if a.shape != img.shape:
+            raise CLIError(f"{p}: size {a.shape[:2]} differs from {path} {img.shape[:2]}")
+    if np.any(white <= dark):
+        # a white frame no brighter than the dark: the wrong file, or a failed exposure
+        frac = float(np.mean(np.any(white <= dark, axis=2)))
+        if frac > 0.001:
+            raise CLIError(
+                f"{white_path}: not brighter than the dark frame {dark_path} in {100 * frac:.1f} % "
+                "of the pixels: the wrong file, or a failed white exposure"
+            )
+    level = preprocess.white_level(white, dark, t_white, 1.0, r_white)
+    out = np.asarray(preprocess.normalise(img, dark, t, level), np.float32)
+    return out
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this module's subcommands to the `silkjax` parser."""
-    c = sub.add_parser("calibrate", help="calibrate spectral estimation on a colour chart")
+    c = sub.add_parser(
+        "calibrate",
+        help="calibrate spectral estimation on a colour chart",
+        description="Fit the map from camera responses to reflectance spectra on a colour chart: "
+        "pairs chart responses (CSV: patch, then one column per band, white-normalised) with "
+        "reference spectra (CSV wavelength_nm + one column per patch, or CGATS) by patch name, "
+        "chooses basis size, ridge and feature order by leave-one-out, prints the LOO table and "
+        "writes calibration.json. Example inputs: `silkjax example calibrate DIR`.",
+    )
     c.add_argument(
         "--responses", required=True, help="chart responses CSV: patch, then one column per band"
     )
@@ -115,11 +244,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument(
         "--noise-std",
-        type=floats,
-        help="per-pixel noise std to regularise for: one value or one per band",
+        type=nonneg_floats,
+        help="per-pixel noise std to regularise for: one value or one per band (>= 0)",
     )
-    c.add_argument("--n-basis", type=int, help="PCA basis size (default: leave-one-out choice)")
-    c.add_argument("--ridge", type=float, help="ridge strength (default: leave-one-out choice)")
+    c.add_argument(
+        "--n-basis", type=positive_int, help="PCA basis size (default: leave-one-out choice)"
+    )
+    c.add_argument(
+        "--ridge", type=nonneg_float, help="ridge strength >= 0 (default: leave-one-out choice)"
+    )
     c.add_argument(
         "--degree", type=int, choices=(1, 2), help="feature order (default: leave-one-out choice)"
     )
@@ -127,11 +260,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     c.set_defaults(func=cmd_calibrate)
 
-    s = sub.add_parser("spectra", help="estimate reflectance spectra with a calibration")
+    s = sub.add_parser(
+        "spectra",
+        help="estimate reflectance spectra with a calibration",
+        description="Apply a calibration to patch responses (-> spectra CSV) or to an open and a "
+        "comb image (-> 61-channel float EXR, channels S400 … S700). Images must be white-"
+        "normalised reflectance factors (float EXR), or raw frames corrected here with --dark, "
+        "--white and --exposure. Example inputs: `silkjax example spectra DIR`.",
+    )
     s.add_argument("--calibration", required=True, help="calibration JSON from `silkjax calibrate`")
     s.add_argument("--responses", help="patch responses CSV -> spectra CSV")
     s.add_argument("--open", help="open-shot RGB image (EXR, 16-bit TIFF, PNG)")
     s.add_argument("--comb", help="comb-filter-shot RGB image")
+    s.add_argument(
+        "--dark", help="raw frames: dark frame (lens capped), one for both shots or OPEN,COMB"
+    )
+    s.add_argument(
+        "--white", help="raw frames: white-reference frame, one for both shots or OPEN,COMB"
+    )
+    s.add_argument("--exposure", help="raw frames: exposure in seconds, T or T_OPEN,T_COMB")
+    s.add_argument(
+        "--white-exposure", help="raw frames: the white's exposure (default: --exposure)"
+    )
+    s.add_argument(
+        "--white-reflectance",
+        type=nonneg_float,
+        default=1.0,
+        help="reflectance factor of the white reference (default 1; e.g. 0.99 for PTFE)",
+    )
     s.add_argument(
         "--colorspace",
         choices=("auto", "linear", "srgb"),

@@ -6,7 +6,12 @@ Nothing here imports JAX: ``silkjax --help`` stays instant.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import os
+import sys
+import threading
+import time
 
 
 class CLIError(Exception):
@@ -20,6 +25,69 @@ def floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated numbers, got {text!r}"
         ) from None
+
+
+def nonneg_float(text: str) -> float:
+    """A finite number >= 0 (ridge strengths, noise levels)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return v
+
+
+def nonneg_floats(text: str) -> list[float]:
+    """Comma-separated finite numbers >= 0."""
+    v = floats(text)
+    if not v or not all(math.isfinite(x) and x >= 0 for x in v):
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated finite numbers >= 0, got {text!r}"
+        )
+    return v
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return v
+
+
+@contextlib.contextmanager
+def busy(desc: str, *, stream=None):
+    """Show that a long single call is running: a line with the elapsed time, updated twice a
+    second on a terminal (one line at the start and one at the end otherwise)."""
+    stream = stream or sys.stderr
+    tty = hasattr(stream, "isatty") and stream.isatty()
+    t0 = time.perf_counter()
+    stop = threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(0.5):
+            stream.write(f"\r{desc} … {time.perf_counter() - t0:.0f} s")
+            stream.flush()
+
+    th = threading.Thread(target=tick, daemon=True) if tty else None
+    if th:
+        th.start()
+    else:
+        print(f"{desc} …", file=stream, flush=True)
+    ok = False
+    try:
+        yield
+        ok = True
+    finally:
+        stop.set()
+        if th:
+            th.join()
+        end = "done" if ok else "stopped"
+        msg = f"{desc}: {end} in {time.perf_counter() - t0:.1f} s"
+        print(("\r\x1b[K" if tty else "") + msg, file=stream, flush=True)
 
 
 def band_list(text: str) -> list[str]:

@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"silkjax {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    from cli import cmd_capture, cmd_fit, cmd_normals, cmd_render, cmd_spectra
+    from cli import cmd_capture, cmd_example, cmd_fit, cmd_normals, cmd_render, cmd_spectra
 
     cmd_spectra.register(sub)
     cmd_normals.register(sub)
@@ -38,12 +38,44 @@ def build_parser() -> argparse.ArgumentParser:
 
     cmd_camera.register(sub)
     cmd_fit.register_bench(sub)
+    cmd_example.register(sub)
     return p
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            return dict(a.choices)
+    return {}
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args``, but an unknown option is reported as such even when a required
+    option is missing too (argparse checks required options first, so a typo such as ``--otu``
+    for ``--out`` would read "the following arguments are required: --out")."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    required = [
+        a
+        for sp in _subparsers(parser).values()
+        for a in sp._actions
+        if a.required and a.option_strings
+    ]
+    for a in required:
+        a.required = False
+    try:
+        ns, extra = parser.parse_known_args(argv)
+    finally:
+        for a in required:
+            a.required = True
+    if extra:
+        sp = _subparsers(parser).get(getattr(ns, "command", None) or "", parser)
+        sp.error(f"unrecognized arguments: {' '.join(extra)}")
+    return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return 2

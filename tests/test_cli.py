@@ -160,10 +160,9 @@ def test_spectra_errors(calibration, tmp_path, capsys):
         )
         == 1
     )
-    assert (
-        "non-finite pixels in the input images, first at (row, col) (2, 1)"
-        in capsys.readouterr().err
-    )
+    err = capsys.readouterr().err
+    assert "comb.exr: 1 non-finite pixel(s), the first at (row, col) (2, 1)" in err
+    assert "np.int64" not in err
     assert not (tmp_path / "s.exr").exists()
     (tmp_path / "cal.json").write_text('{"schema": "silkjax.calibration/0"}')
     assert (
@@ -185,7 +184,7 @@ def test_spectra_errors(calibration, tmp_path, capsys):
 
 
 def test_calibrate_reader_error_exit_code(tmp_path):
-    (tmp_path / "r.csv").write_text("patch,R,G,B\na,0.1,0.2\n")
+    (tmp_path / "r.csv").write_text("patch,open.R,open.G,open.B\na,0.1,0.2\n")
     (tmp_path / "s.csv").write_text("wavelength_nm,a\n400,0.1\n700,0.2\n")
     p = subprocess.run(
         [

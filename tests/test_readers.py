@@ -1,0 +1,371 @@
+"""Bad input to `calibrate`, `spectra` and `normals` (issues 16 and 18): each fault gives one line
+naming the file or option, exit status 1 (2 for option values), nothing written — or, where the
+input is legitimate, the correct result."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from cli.cmd_example import example_calibrate, example_normals, example_spectra
+from cli.main import build_parser, main
+from silkjax.io import DataError
+from silkjax.io.spectra import read_responses_csv, read_spectra, write_spectra_csv
+
+BANDS = "open.R,open.G,open.B,comb.R,comb.G,comb.B"
+
+
+def silk(*args) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def chart(tmp_path_factory):
+    d = tmp_path_factory.mktemp("chart")
+    example_calibrate(str(d))
+    return d
+
+
+@pytest.fixture(scope="module")
+def percent_calibration(chart, tmp_path_factory):
+    """`silkjax calibrate` on the example chart with its reference written in percent."""
+    d = tmp_path_factory.mktemp("cal")
+    ref = read_spectra(chart / "chart_spectra.csv")
+    write_spectra_csv(d / "percent.csv", ref.names, ref.values * 100)
+    out = d / "cal.json"
+    rc = silk(
+        "calibrate",
+        "--responses",
+        chart / "chart_rgb6.csv",
+        "--reference",
+        d / "percent.csv",
+        "--n-basis",
+        6,
+        "--ridge",
+        1e-3,
+        "--degree",
+        1,
+        "--out",
+        out,
+    )
+    assert rc == 0
+    assert read_spectra(d / "percent.csv").scale == 0.01
+    return out
+
+
+def _calibrate(capsys, chart, responses, reference=None, *extra):
+    out = responses.parent / "out.json"
+    rc = silk(
+        "calibrate",
+        "--responses",
+        responses,
+        "--reference",
+        reference or chart / "chart_spectra.csv",
+        *extra,
+        "--out",
+        out,
+    )
+    err = capsys.readouterr().err
+    assert not out.exists()
+    return rc, err
+
+
+def _edit_responses(chart, tmp_path, edit):
+    r = read_responses_csv(chart / "chart_rgb6.csv")
+    v = r.values.copy()
+    edit(v)
+    from silkjax.io.spectra import write_responses_csv
+
+    write_responses_csv(tmp_path / "r.csv", r.names, v, r.bands)
+    return tmp_path / "r.csv"
+
+
+# --- calibrate --------------------------------------------------------------------------------
+
+
+def test_calibrate_refuses_an_overflowing_response(chart, tmp_path, capsys):
+    def edit(v):
+        v[3, 2] = 1e30
+
+    rc, err = _calibrate(capsys, chart, _edit_responses(chart, tmp_path, edit))
+    assert rc == 1
+    assert "r.csv: patch" in err and "'open.B' = 1e+30" in err and "reflectance factors" in err
+
+
+def test_calibrate_refuses_all_zero_responses(chart, tmp_path, capsys):
+    rc, err = _calibrate(
+        capsys, chart, _edit_responses(chart, tmp_path, lambda v: v.__setitem__(Ellipsis, 0.0))
+    )
+    assert rc == 1 and "column 'open.R' has the same value (0) for every patch" in err
+
+
+def test_calibrate_refuses_raw_counts(chart, tmp_path, capsys):
+    rc, err = _calibrate(capsys, chart, _edit_responses(chart, tmp_path, lambda v: v.__imul__(255)))
+    assert rc == 1 and "white-normalised reflectance factors" in err
+
+
+@pytest.mark.parametrize(
+    "option, value, message",
+    [
+        ("--ridge", "-1", "expected a finite number >= 0, got '-1'"),
+        ("--noise-std", "-1", "finite numbers >= 0, got '-1'"),
+        ("--noise-std", "nan", "finite numbers >= 0, got 'nan'"),
+        ("--n-basis", "0", "expected a whole number >= 1"),
+    ],
+)
+def test_calibrate_option_values(chart, tmp_path, capsys, option, value, message):
+    with pytest.raises(SystemExit) as e:
+        silk(
+            "calibrate",
+            "--responses",
+            chart / "chart_rgb6.csv",
+            "--reference",
+            chart / "chart_spectra.csv",
+            option,
+            value,
+            "--out",
+            tmp_path / "c.json",
+        )
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {option}" in err and message in err
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_calibrate_unknown_band_name(chart, tmp_path, capsys):
+    text = (chart / "chart_rgb6.csv").read_text().replace("open.G", "open.X", 1)
+    (tmp_path / "r.csv").write_text(text)
+    rc, err = _calibrate(
+        capsys, chart, tmp_path / "r.csv", None, "--bands", BANDS.replace("open.G", "open.X")
+    )
+    assert rc == 1 and "r.csv:1: unknown band column(s) ['open.X']" in err
+
+
+def test_reference_in_percent_is_read_as_percent_and_said(percent_calibration, chart, capsys):
+    import json
+
+    doc = json.loads(percent_calibration.read_text())
+    assert np.all(np.isfinite(doc["weights"]))
+    # the percent table gives the same calibration as fractions would: its mean is a reflectance
+    ref = read_spectra(chart / "chart_spectra.csv")
+    np.testing.assert_allclose(doc["mean"], ref.values.mean(axis=0), atol=1e-6)
+
+
+def test_reference_out_of_range(chart, tmp_path, capsys):
+    ref = read_spectra(chart / "chart_spectra.csv")
+    v = ref.values.copy()
+    v[5, 10] = 1.8  # neither a fraction nor percent
+    write_spectra_csv(tmp_path / "s.csv", ref.names, v)
+    rc, err = _calibrate(capsys, chart, chart / "chart_rgb6.csv", tmp_path / "s.csv")
+    assert rc == 1 and f"s.csv: sample {ref.names[5]!r} at 450 nm = 1.8" in err
+    v = ref.values * 100
+    v[0, 0] = 400.0  # percent, but 400 %
+    write_spectra_csv(tmp_path / "p.csv", ref.names, v)
+    rc, err = _calibrate(capsys, chart, chart / "chart_rgb6.csv", tmp_path / "p.csv")
+    assert rc == 1 and "= 400 (read as percent" in err
+
+
+def test_no_nan_calibration_is_written(tmp_path, percent_calibration):
+    from silkjax.io.calibration import load_calibration, save_calibration
+
+    cal = load_calibration(percent_calibration)
+    import equinox as eqx
+
+    bad = eqx.tree_at(lambda c: c.weights, cal, cal.weights * np.nan)
+    with pytest.raises(ValueError, match=r"c\.json: the calibration's 'weights' holds non-finite"):
+        save_calibration(tmp_path / "c.json", bad)
+    assert not (tmp_path / "c.json").exists()
+
+
+# --- text encodings -----------------------------------------------------------------------------
+
+
+def test_bom_is_accepted_everywhere(chart, tmp_path):
+    for name in ("chart_rgb6.csv", "chart_spectra.csv"):
+        (tmp_path / name).write_bytes(b"\xef\xbb\xbf" + (chart / name).read_bytes())
+    r = read_responses_csv(tmp_path / "chart_rgb6.csv", BANDS.split(","))
+    s = read_spectra(tmp_path / "chart_spectra.csv")
+    assert r.names == read_responses_csv(chart / "chart_rgb6.csv").names
+    np.testing.assert_array_equal(s.values, read_spectra(chart / "chart_spectra.csv").values)
+    cgats = "\ufeffCGATS.17\nBEGIN_DATA_FORMAT\nSAMPLE_NAME " + " ".join(
+        f"SPECTRAL_NM{w}" for w in range(400, 701, 10)
+    )
+    cgats += "\nEND_DATA_FORMAT\nBEGIN_DATA\nA " + " ".join(["50"] * 31) + "\nEND_DATA\n"
+    (tmp_path / "c.txt").write_text(cgats, encoding="utf-8")
+    np.testing.assert_allclose(read_spectra(tmp_path / "c.txt").values, 0.5)
+
+
+def test_non_utf8_text_names_file_line_and_column(chart, tmp_path):
+    lines = (chart / "chart_spectra.csv").read_bytes().split(b"\n")
+    lines[3] = lines[3][:4] + b"\xe9" + lines[3][4:]  # a Latin-1 'é' on line 4
+    (tmp_path / "s.csv").write_bytes(b"\n".join(lines))
+    with pytest.raises(DataError, match=r"s\.csv:4: spectra CSV is not UTF-8 text \(byte 0xe9 at "):
+        read_spectra(tmp_path / "s.csv")
+    (tmp_path / "l.txt").write_bytes(b"0 0 1\n0.6 0 0.8 \xff\n")
+    from silkjax.io.ps import read_lights
+
+    with pytest.raises(DataError, match=r"l\.txt:2: light directions is not UTF-8"):
+        read_lights(tmp_path / "l.txt")
+
+
+# --- spectra ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    d = tmp_path_factory.mktemp("images")
+    example_spectra(str(d))
+    return d
+
+
+def test_spectra_raw_frames_are_corrected_like_the_corrected_images(
+    percent_calibration, images, tmp_path
+):
+    from silkjax.io.images import read_image
+
+    cal = percent_calibration
+    a, b = tmp_path / "a.exr", tmp_path / "b.exr"
+    assert silk("spectra", "--calibration", cal, "--open", images / "open.exr", "--comb",
+                images / "comb.exr", "--out", a) == 0  # fmt: skip
+    raw = images / "raw"
+    assert silk("spectra", "--calibration", cal, "--open", raw / "open.tif", "--comb",
+                raw / "comb.tif", "--dark", raw / "dark.tif", "--white",
+                f"{raw / 'white_open.tif'},{raw / 'white_comb.tif'}", "--exposure", "0.02,0.05",
+                "--out", b) == 0  # fmt: skip
+    # 16-bit quantisation of the raw frames: 1/65535 of full scale
+    np.testing.assert_allclose(read_image(b), read_image(a), atol=2e-3)
+
+
+def test_spectra_refuses_uncorrected_input(percent_calibration, images, tmp_path, capsys):
+    raw = images / "raw"
+    out = tmp_path / "s.exr"
+    base = ("spectra", "--calibration", percent_calibration, "--out", out)
+    assert silk(*base, "--open", raw / "open.tif", "--comb", raw / "comb.tif") == 1
+    assert "open.tif: integer image (raw camera values?): give --dark" in capsys.readouterr().err
+    from silkjax.io.images import read_image, write_exr
+
+    counts = read_image(images / "open.exr") * 4000.0  # raw counts stored as float
+    write_exr(tmp_path / "counts.exr", counts, ["R", "G", "B"])
+    assert silk(*base, "--open", tmp_path / "counts.exr", "--comb", images / "comb.exr") == 1
+    assert "counts.exr: values" in capsys.readouterr().err
+    assert silk(*base, "--open", raw / "open.tif", "--comb", raw / "comb.tif", "--dark",
+                raw / "dark.tif", "--exposure", "0.02") == 1  # fmt: skip
+    assert "needs --dark, --white and --exposure; missing --white" in capsys.readouterr().err
+    assert silk(*base, "--open", raw / "open.tif", "--comb", raw / "comb.tif", "--dark",
+                raw / "dark.tif", "--white", raw / "dark.tif", "--exposure", "0.02") == 1  # fmt: skip
+    assert "dark.tif: not brighter than the dark frame" in capsys.readouterr().err
+    assert not out.exists()
+
+
+# --- normals ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ps(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ps") / "sphere"
+    d.mkdir()
+    example_normals(str(d))
+    return d
+
+
+def _copy(ps, tmp_path):
+    d = tmp_path / "ps"
+    shutil.copytree(ps, d)
+    return d
+
+
+def _normals(capsys, d, *extra):
+    out = d.parent / "out"
+    rc = silk("normals", "--images", d, *extra, "--out", out)
+    return rc, capsys.readouterr(), out
+
+
+def _mean_error_deg(out, ps):
+    from silkjax.io.images import read_image
+
+    n = read_image(out / "normals.exr")
+    m = read_image(ps / "mask.png")[..., 0] > 0.5
+    H, W = m.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = 0.42 * H
+    nx, ny = (xx - (W - 1) / 2) / r, -(yy - (H - 1) / 2) / r
+    truth = np.stack([nx, ny, np.sqrt(np.clip(1 - nx**2 - ny**2, 0, 1))], -1)
+    cos = np.clip(np.sum(n * truth, -1)[m], -1, 1)
+    return float(np.degrees(np.arccos(cos)).mean())
+
+
+def test_filenames_txt_comment_and_order_keep_images_with_their_lights(ps, tmp_path, capsys):
+    d = _copy(ps, tmp_path)
+    names = (d / "filenames.txt").read_text().split()
+    L = np.loadtxt(d / "light_directions.txt")
+    I = np.loadtxt(d / "light_intensities.txt")  # noqa: E741
+    order = np.random.default_rng(0).permutation(len(names))
+    (d / "filenames.txt").write_text(
+        "# DiLiGenT-style listing, one image per light\n" + "".join(names[i] + "\n" for i in order)
+    )
+    np.savetxt(d / "light_directions.txt", L[order])
+    np.savetxt(d / "light_intensities.txt", I[order])
+    rc, _, out = _normals(capsys, d)
+    assert rc == 0
+    assert _mean_error_deg(out, ps) < 1.0
+    (d / "filenames.txt").write_text("# listing\n" + "".join(n + "\n" for n in names) + "notes\n")
+    rc, cap, out2 = _normals(capsys, d, "--force")
+    assert rc == 1
+    assert f"filenames.txt:{len(names) + 2}: 'notes' is not an image file name" in cap.err
+
+
+def test_normals_bad_light_files(ps, tmp_path, capsys):
+    d = _copy(ps, tmp_path)
+    L = (d / "light_directions.txt").read_text().splitlines()
+    (d / "light_directions.txt").write_text("\n".join(L[:2] + ["0.1 abc 0.99"] + L[3:]) + "\n")
+    rc, cap, out = _normals(capsys, d)
+    assert rc == 1 and "light_directions.txt:3: 'abc' is not a number (expected x y z" in cap.err
+    assert not out.exists()
+    (d / "light_directions.txt").write_text("\n".join(L[:4] + ["0.6 0 -0.8"] + L[5:]) + "\n")
+    rc, cap, out = _normals(capsys, d)
+    assert rc == 1 and "light_directions.txt:5: light direction" in cap.err
+    assert "below the horizon" in cap.err and not out.exists()
+    (d / "light_directions.txt").write_text("ten\n" + "\n".join(L) + "\n")
+    rc, cap, out = _normals(capsys, d)
+    assert rc == 1 and "light_directions.txt:1: 'ten' is not a number" in cap.err
+
+
+def test_normals_empty_mask_and_black_images(ps, tmp_path, capsys):
+    from silkjax.io.images import write_image
+
+    d = _copy(ps, tmp_path)
+    write_image(d / "mask.png", np.zeros((48, 48, 3)), force=True)
+    rc, cap, out = _normals(capsys, d)
+    assert rc == 1 and "mask.png: mask marks no pixels" in cap.err and not out.exists()
+    shutil.copy(ps / "mask.png", d / "mask.png")
+    write_image(d / "004.png", np.zeros((48, 48, 3)), bits=16, force=True)
+    rc, cap, out = _normals(capsys, d)
+    assert rc == 1 and "004.png: image is black (0) everywhere inside the mask" in cap.err
+    for f in d.glob("0*.png"):
+        write_image(f, np.zeros((48, 48, 3)), bits=16, force=True)
+    rc, cap, out = _normals(capsys, d)
+    assert rc == 1 and "every image is black (0) inside the mask" in cap.err
+    assert not out.exists()
+
+
+# --- the command line itself --------------------------------------------------------------------
+
+
+def test_unknown_option_is_reported_as_unknown(capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        silk("calibrate", "--responses", "r.csv", "--reference", "s.csv", "--otu", tmp_path)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "silkjax calibrate: error: unrecognized arguments: --otu" in err
+    assert "required" not in err
+
+
+def test_every_subcommand_has_a_description():
+    import argparse
+
+    p = build_parser()
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [name for name, sp in sub.choices.items() if not (sp.description or "").strip()]
+    assert not missing, f"subcommands without a description in --help: {missing}"
