@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import math
 import os
 import tomllib
@@ -24,6 +25,7 @@ import numpy as np
 from silkjax.io import rig as _rig
 from silkjax.io.errors import DataError
 from silkjax.io.images import image_info, read_image
+from silkjax.io.text import read_text
 
 __all__ = [
     "SCHEMA",
@@ -247,8 +249,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     if not os.path.isfile(mpath):
         raise DataError(root, "no capture.toml: not a capture dataset (see docs/capture-format.md)")
     try:
-        with open(mpath, "rb") as f:
-            doc = tomllib.load(f)
+        doc = tomllib.loads(read_text(mpath, "capture manifest"))
     except tomllib.TOMLDecodeError as e:
         raise DataError(mpath, f"not valid TOML: {e}") from None
     schema = doc.get("schema")
@@ -339,7 +340,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         raise DataError(root, "no frames.csv (the list of images) in the dataset")
     frames: list[Frame] = []
     seen_files: dict[str, int] = {}
-    with open(fpath, newline="") as f:
+    with io.StringIO(read_text(fpath, "frames list"), newline="") as f:
         reader = csv.reader(f)
         try:
             header = [h.strip() for h in next(reader)]
