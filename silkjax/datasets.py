@@ -74,11 +74,25 @@ def cmfs() -> np.ndarray:
     return _msds_to_array(colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"])
 
 
+ILLUMINANT_ALIASES = {
+    "TL84": "FL11",
+    "LED-2700K": "LED-B1",
+    "LED-3000K": "LED-B2",
+    "LED-4000K": "LED-B3",
+    "LED-5000K": "LED-B4",
+    "LED-6500K": "LED-B5",
+}
+"""Common lamp names for CIE illuminants: TL84 (the Philips triphosphor fluorescent of shops and
+viewing booths) is CIE F11; museum LEDs by nominal colour temperature are the CIE 015:2018
+phosphor-converted LED illuminants LED-B1 … B5 (2733, 2998, 4103, 5109 and 6598 K)."""
+
+
 def illuminant_names() -> tuple[str, ...]:
-    """Names accepted by :func:`illuminant` (colour-science's ``SDS_ILLUMINANTS`` keys)."""
+    """Names accepted by :func:`illuminant` (colour-science's ``SDS_ILLUMINANTS`` keys, then the
+    aliases of :data:`ILLUMINANT_ALIASES`)."""
     import colour
 
-    return tuple(colour.SDS_ILLUMINANTS.keys())
+    return tuple(colour.SDS_ILLUMINANTS.keys()) + tuple(ILLUMINANT_ALIASES)
 
 
 @functools.cache
@@ -86,11 +100,12 @@ def illuminant(name: str) -> np.ndarray:
     """Relative spectral power of a CIE illuminant by name (``"D65"``, ``"A"``, ``"FL2"``, ``"F11"``,
     ``"LED-B1"``…), shape ``(61,)``, scaled so its maximum is 1.
 
-    ``"F2"``-style names are accepted for colour-science's ``"FL2"``.
+    ``"F2"``-style names are accepted for colour-science's ``"FL2"``, and the aliases of
+    :data:`ILLUMINANT_ALIASES` (``"TL84"`` and the LED colour temperatures) for their CIE names.
     """
     import colour
 
-    key = name
+    key = ILLUMINANT_ALIASES.get(name, name)
     if key not in colour.SDS_ILLUMINANTS and key.upper().startswith("F") and key[1:].isdigit():
         key = "FL" + key[1:]
     if key not in colour.SDS_ILLUMINANTS:

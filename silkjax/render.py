@@ -147,10 +147,16 @@ def display_matrix(
 ) -> Array:
     """``(3, 3)`` matrix from scene XYZ to linear display RGB: adapt `scene_white` (XYZ,
     ``Y = 1``) to the display's D65 white with `adaptation` (``"cat02"`` or ``"bradford"``),
-    then the display primaries (`space` ``"srgb"`` or ``"display-p3"``)."""
+    then the display primaries (`space` ``"srgb"`` or ``"display-p3"``).
+
+    ``adaptation="none"`` skips the adaptation: the scene's XYZ go to the display as they are,
+    so a warm lamp looks warm on the screen (what a camera with a fixed daylight balance shows,
+    and how a viewer adapted to the display, not to the lamp, would see it)."""
     if space not in DISPLAYS:
         raise ValueError(f"display_matrix: `space` must be one of {tuple(DISPLAYS)}, got {space!r}")
     w = jnp.asarray(scene_white)
+    if adaptation == "none":
+        return jnp.asarray(DISPLAYS[space], w.dtype)
     cat = chromatic_adaptation_matrix(w, jnp.asarray(DISPLAY_WHITE, w.dtype), transform=adaptation)
     return jnp.asarray(DISPLAYS[space], w.dtype) @ cat
 
