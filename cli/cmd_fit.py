@@ -63,6 +63,10 @@ def _settings(args: argparse.Namespace):
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from silkjax.io.rig import PERSPECTIVE_NOT_FITTED, is_perspective
+
+    if is_perspective(args.dataset):
+        raise CLIError(f"{args.dataset}/capture.toml: {PERSPECTIVE_NOT_FITTED}")
     from silkjax.pipeline import PARTIAL, fit_capture
     from silkjax.pipeline.tables import summary_table
 
@@ -150,6 +154,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def simulation_options(p: argparse.ArgumentParser, size: str = "256") -> None:
+    p.add_argument(
+        "--projection",
+        choices=("rectified", "perspective"),
+        default="rectified",
+        help="rectified frames (default), or perspective: every frame through a 50 mm camera "
+        "with lens distortion on the arm, ArUco markers around the sample, a point lamp at "
+        "110 mm, ChArUco calibration shots and camera.json (see silkjax.io.perspective_sim)",
+    )
     p.add_argument(
         "--size", type=size_arg, default=size_arg(size), help=f"N or WxH pixels (default {size})"
     )

@@ -31,6 +31,7 @@ def simulate(out: str, args, *, quiet: bool = False) -> dict:
         illuminant=args.illuminant,
         comb_shift=tuple(args.comb_shift),
         bands=getattr(args, "bands", 6),
+        projection=getattr(args, "projection", "rectified"),
         seed=args.seed,
     )
     with tqdm(
@@ -52,6 +53,14 @@ def run(out_dir: str, args) -> int:
     from silkjax.pipeline.recovery import recovery, recovery_table
     from silkjax.pipeline.tables import summary_table
 
+    if getattr(args, "projection", "rectified") == "perspective":
+        from cli.common import CLIError
+        from silkjax.io.rig import PERSPECTIVE_NOT_FITTED
+
+        raise CLIError(
+            f"--projection perspective: {PERSPECTIVE_NOT_FITTED}; `silkjax simulate "
+            "--projection perspective` writes such a capture"
+        )
     # a folder an earlier demo wrote (a synthetic dataset/, fit/, recovery.json, nothing else)
     # is silkjax's own output: a second run replaces it
     own = (

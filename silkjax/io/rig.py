@@ -223,3 +223,25 @@ def _markers(t: dict, src: str) -> dict:
         "pose_tolerance_deg": tol_deg,
         "pose_tolerance_mm": tol_mm,
     }
+
+
+def is_perspective(dataset: str | os.PathLike) -> bool:
+    """Whether the dataset's ``capture.toml`` declares ``[geometry] projection =
+    "perspective"`` (False when it cannot be read: :func:`~silkjax.io.capture.read_capture`
+    then reports why)."""
+    import tomllib
+
+    try:
+        with open(os.path.join(os.fspath(dataset), "capture.toml"), "rb") as f:
+            doc = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError):
+        return False
+    geo = doc.get("geometry")
+    return isinstance(geo, dict) and geo.get("projection") == "perspective"
+
+
+PERSPECTIVE_NOT_FITTED = (
+    "[geometry] projection = 'perspective': this silkjax validates and simulates camera "
+    "captures but does not rectify them for the fit yet (silkjax.rectify has the kernels); fit "
+    "a rectified capture"
+)
