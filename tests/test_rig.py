@@ -15,7 +15,7 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from rig.grbl import (
@@ -434,7 +434,12 @@ def _subsequence(small, big) -> bool:
 
 @settings(max_examples=12, deadline=None, suppress_health_check=list(HealthCheck))
 @given(OPS)
+@example([("hardlimit", 0), ("recover", False), ("drop", True), ("recover", True)])
+@example([("homefail", 9), ("recover", False), ("softlimit", 0), ("recover", False)])
+@example([("stall", 0), ("hold", 0), ("bad", 1), ("reset", 0)])
 def test_random_interleavings_never_mispair_a_reply_nor_move_blind(ops):
+    """After every operation the driver is also asked to move: it must refuse where GRBL's
+    position is unknown, and every answer it takes must be GRBL's answer to that line."""
     import threading
 
     with SimulatedGrbl(speed_factor=20, late_ok_delay=0.1, reset_pause=0.15) as sim:
@@ -477,6 +482,10 @@ def test_random_interleavings_never_mispair_a_reply_nor_move_blind(ops):
                 pass
             if op == "hold":
                 g.resume()
+            try:
+                g.move_to({"Z": float(len(sim.motions) % 7)})  # unique enough: moves interleave
+            except RIG_ERRORS:
+                pass
             # every answer the driver took is the answer GRBL gave that very line, in order
             assert _subsequence(g.answers, sim.answers), (g.answers, sim.answers)
             # the arm never moved while the controller's position was unknown
