@@ -369,3 +369,20 @@ def test_every_subcommand_has_a_description():
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
     missing = [name for name, sp in sub.choices.items() if not (sp.description or "").strip()]
     assert not missing, f"subcommands without a description in --help: {missing}"
+
+
+def test_capture_manifest_and_frames_list_with_bom_or_latin1(tmp_path):
+    from silkjax.io.capture import read_capture
+    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+    d = tmp_path / "cap"
+    write_synthetic_capture(d, SimulationOptions(16, 16, views=4, ps_lights=3))
+    clean = read_capture(d)
+    for name in ("frames.csv", "capture.toml"):
+        (d / name).write_bytes(b"\xef\xbb\xbf" + (d / name).read_bytes())
+    assert [f.file for f in read_capture(d).frames] == [f.file for f in clean.frames]
+    lines = (d / "frames.csv").read_bytes().split(b"\n")
+    lines[2] = lines[2].replace(b".", b"\xe9.", 1)
+    (d / "frames.csv").write_bytes(b"\n".join(lines))
+    with pytest.raises(DataError, match=r"frames\.csv:3: frames list is not UTF-8 text"):
+        read_capture(d)
