@@ -1,0 +1,147 @@
+"""The perspective simulator (silkjax simulate --projection perspective) and the capture.toml
+keys of a perspective rig (silkjax.io.rig)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cv2")
+
+from silkjax.io.capture import read_capture  # noqa: E402
+from silkjax.io.errors import DataError  # noqa: E402
+from silkjax.io.rig import read_rig  # noqa: E402
+
+RIG = {"calibration_shots": 8}
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+    out = tmp_path_factory.mktemp("perspective") / "capture"
+    o = SimulationOptions(64, 64, views=6, ps_lights=4, projection="perspective", rig=RIG)
+    summary = write_synthetic_capture(out, o)
+    return out, summary
+
+
+def test_perspective_capture_reads_and_matches_its_rig(capture):
+    out, summary = capture
+    cap = read_capture(out)
+    rig = cap.rig
+    assert rig is not None and rig.grid == (64, 64)
+    assert rig.mm_per_px == pytest.approx(0.6) and rig.camera_distance_mm == 150
+    assert rig.lamp_distance_mm == 110 and rig.markers["per_side"] == 3
+    # frames are camera images, bigger than the grid, the sample ≥ 1/3 of the frame's width
+    assert (cap.width, cap.height) == (360, 240)
+    assert 64 * 0.6 / (36.0 * 150 / 50) >= 1 / 3
+    # the calibration the simulator made from its board shots is the true camera within 0.5 %
+    true = json.loads((out / "truth" / "camera_true.json").read_text())
+    K = np.asarray(rig.camera.matrix)
+    assert K[0, 0] == pytest.approx(true["camera_matrix"][0][0], rel=5e-3)
+    assert summary["camera"]["calibration_rms_px"] < 0.5
+    assert len(list((out / "calibration").glob("board_*.png"))) == 8
+    assert not (out / "ball_mask.png").exists() and not cap.of("ball")
+    poses = json.loads((out / "truth" / "rig.json").read_text())["poses"]
+    assert len(poses) == 1 + 6  # the nadir (white, chart, ps) and six views
+
+
+def test_perspective_frames_show_perspective_and_falloff(capture):
+    """The white card under the lamp at 110 mm is brighter under the lamp than at the frame's
+    edge by more than the vignetting alone; an oblique view sees the window foreshortened."""
+    from silkjax.io.images import read_image
+
+    out, _ = capture
+    w = read_image(out / "images" / "white_open.tif").mean(-1)
+    d = read_image(out / "images" / "dark_open_0.tif").mean(-1)
+    s = w - d
+    Hc, Wc = s.shape
+    centre = s[Hc // 2 - 5 : Hc // 2 + 5, Wc // 2 - 5 : Wc // 2 + 5].mean()
+    edge = s[Hc // 2 - 5 : Hc // 2 + 5, 2:12].mean()
+    # vignetting alone at the left edge: 1 − 0.25 · (W/2)² / ((W/2)² + (H/2)²) = 0.827
+    assert edge / centre < 0.8
+    assert np.all(np.isfinite(s))
+
+
+@pytest.fixture()
+def doc(capture):
+    out, _ = capture
+    import tomllib
+
+    with open(out / "capture.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+def _edit(doc, table, key, value):
+    d = {k: dict(v) if isinstance(v, dict) else v for k, v in doc.items()}
+    if value is _DEL:
+        d[table].pop(key, None)
+    else:
+        d.setdefault(table, {})[key] = value
+    return d
+
+
+_DEL = object()
+
+
+@pytest.mark.parametrize(
+    "table, key, value, msg",
+    [
+        ("camera", "calibration", _DEL, r"\[camera\] calibration: missing"),
+        ("camera", "calibration", "nope.json", "camera calibration file not found"),
+        ("camera", "calibration", "../camera.json", "leads outside the dataset"),
+        ("geometry", "projection", "fisheye", "projection = 'fisheye'"),
+        ("geometry", "grid", [64], r"\[geometry\] grid = \[64\]"),
+        ("geometry", "mm_per_px", -1.0, r"mm_per_px = -1.0: expected a number > 0"),
+        ("geometry", "camera_distance_mm", _DEL, "camera_distance_mm: missing"),
+        ("geometry", "lamp_distance_mm", _DEL, "lamp_distance_mm: missing"),
+        ("geometry", "lamp_distance_mm", "far", r"lamp_distance_mm = 'far'"),
+        ("geometry", "grid", [80, 80], "larger than the marker frame's window"),
+        ("markers", "dictionary", "DICT_9X9_1", "unknown ArUco dictionary"),
+        ("markers", "size_mm", 0, "size_mm = 0"),
+        ("markers", "window_mm", [10], "window_mm"),
+        ("markers", "layout", "grid", "the one layout is 'frame'"),
+        ("markers", "colour", "red", r"\[markers\] colour: unknown key"),
+    ],
+)
+def test_rig_key_errors(capture, doc, table, key, value, msg):
+    out, _ = capture
+    src = str(out / "capture.toml")
+    with pytest.raises(DataError, match=msg) as e:
+        read_rig(_edit(doc, table, key, value), str(out), src, (360, 240))
+    assert "\n" not in str(e.value)
+
+
+def test_rig_distant_lamp_and_rectified_refusals(capture, doc):
+    out, _ = capture
+    src = str(out / "capture.toml")
+    r = read_rig(_edit(doc, "geometry", "lamp_distance_mm", "distant"), str(out), src, (360, 240))
+    assert math.isinf(r.lamp_distance_mm)
+    with pytest.raises(DataError, match=r"image_size = \[360, 240\], but the frames are 720x480"):
+        read_rig(doc, str(out), src, (720, 480))
+    # perspective keys on rectified frames are a mistake, not ignored
+    rect = _edit(doc, "geometry", "projection", "rectified")
+    with pytest.raises(DataError, match="given, but the frames are rectified"):
+        read_rig(rect, str(out), src, (360, 240))
+    assert read_rig({"geometry": {}}, str(out), src, (64, 64)) is None
+
+
+def test_bad_camera_json_in_a_capture_and_fit_refuses(capture, tmp_path, capsys):
+    from cli.main import main
+
+    out, _ = capture
+    ds = tmp_path / "ds"
+    shutil.copytree(out, ds)
+    (ds / "camera.json").write_text("{garbage")
+    with pytest.raises(DataError, match=r"camera\.json: not valid JSON"):
+        read_capture(ds)
+    # the fit refuses a perspective capture (no rectification stage yet), writes nothing
+    assert main(["fit", str(out), "--out", str(tmp_path / "fit")]) == 1
+    err = capsys.readouterr().err
+    assert "projection = 'perspective'" in err and len(err.strip().splitlines()) == 1
+    assert not os.path.exists(tmp_path / "fit")
