@@ -349,6 +349,19 @@ MUTATIONS = [
         ["tests/test_photometric.py", "-k", "uw_chrome_ball"],
         finding=7,
     ),
+    Mutation(
+        "ball-radius-minus-2pct",
+        "the chrome ball's radius is taken 2 % too small",
+        [
+            (
+                "silkjax/photometric.py",
+                "nx, ny = (hx - cx) / r, -(hy - cy) / r",
+                "nx, ny = (hx - cx) / (0.98 * r), -(hy - cy) / (0.98 * r)",
+            )
+        ],
+        ["tests/test_photometric.py", "-k", "uw_chrome_ball"],
+        finding=7,
+    ),
 ]
 
 
