@@ -66,6 +66,19 @@ MUTATIONS = [
         finding=1,
     ),
     Mutation(
+        "drop-G-seen-by-the-fit",
+        "the same break, against the fit's recovery from independently made observations",
+        [
+            (
+                "silkjax/reflectance.py",
+                "g_over_cr = jnp.minimum(jnp.minimum(1.0 / cr, k), k * ci / cr)",
+                "g_over_cr = 1.0 / cr",
+            )
+        ],
+        ["tests/test_fit_reference.py", "-k", "gaussian"],
+        finding=1,
+    ),
+    Mutation(
         "G-light-term-dropped",
         "the V-cavity min() forgets its light term 2(N·H)(N·L)/(V·H)",
         [
