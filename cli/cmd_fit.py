@@ -47,6 +47,20 @@ class TqdmProgress:
         self.stage = None
 
 
+ACCEPTABLE = ("no-signal", "negative", "white-level", "encoding", "exposure", "chart")
+"""silkjax.pipeline.checks.ACCEPTABLE (repeated here: --help must not import the library)."""
+
+
+def _accept_arg(text: str) -> tuple[str, ...]:
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [n for n in names if n not in ACCEPTABLE]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown check(s) {bad or [text]}; the checks are {', '.join(ACCEPTABLE)}"
+        )
+    return names
+
+
 def _settings(args: argparse.Namespace):
     from silkjax.pipeline import FitSettings
 
@@ -79,6 +93,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
             force=args.force,
             progress=bars,
             echo=print,
+            accept=args.accept,
         )
     except KeyboardInterrupt:
         bars.close()
@@ -209,7 +224,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("dataset", help="capture dataset folder (capture.toml, frames.csv, images)")
     f.add_argument("--out", required=True, help="output folder (never inside the dataset)")
     f.add_argument(
-        "--force", action="store_true", help="overwrite a finished or foreign output folder"
+        "--force",
+        action="store_true",
+        help="start over: remove what an earlier fit wrote in the output folder (other files stay)",
     )
     f.add_argument(
         "--distribution",
@@ -254,6 +271,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--tile-rows", type=int, help="rows per tile (default: about 16k pixels a tile)")
     f.add_argument(
         "--full-spectra", action="store_true", help="also write spectra.exr with 61 channels"
+    )
+    f.add_argument(
+        "--accept",
+        type=_accept_arg,
+        default=(),
+        metavar="CHECK[,CHECK]",
+        help="go on despite these plausibility checks: " + ", ".join(ACCEPTABLE),
     )
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=cmd_fit)

@@ -180,9 +180,9 @@ def _first_sample(rows):
     return next(i for i, r in enumerate(rows) if r[1] == "sample")
 
 
-def _fails(d, tmp_path, capsys, *needles):
+def _fails(d, tmp_path, capsys, *needles, options=()):
     out = tmp_path / "out"
-    assert silk("fit", d, "--out", out, "--quiet") == 1
+    assert silk("fit", d, "--out", out, "--quiet", *options) == 1
     err = capsys.readouterr().err
     for n in needles:
         assert n in err, err
@@ -227,7 +227,17 @@ def test_nan_pixels(dataset, tmp_path, capsys):
     rows[i][0] = rows[i][0].replace(".tif", ".exr")
     write_exr(d / rows[i][0], img, ["R", "G", "B"])
     _write_rows(d, rows)
-    _fails(d, tmp_path, capsys, rows[i][0], f"line {i + 1}", "non-finite", "row 10, column 20")
+    # (an EXR among 16-bit TIFFs is another encoding: accepted, to reach the pixels)
+    _fails(
+        d,
+        tmp_path,
+        capsys,
+        rows[i][0],
+        f"line {i + 1}",
+        "non-finite",
+        "row 10, column 20",
+        options=("--accept", "encoding"),
+    )
 
 
 def test_all_saturated_frame(dataset, tmp_path, capsys):

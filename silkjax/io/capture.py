@@ -43,6 +43,9 @@ KINDS = ("sample", "dark", "white", "ball", "ps", "chart")
 SHOTS = ("open", "comb")
 COLUMNS = ("file", "kind", "shot", "theta_l", "phi_l", "theta_v", "phi_v", "exposure_s")
 CHANNELS = ("R", "G", "B")
+EXPOSURE_RANGE = (1e-7, 1e5)
+"""Plausible exposure times in seconds (outside them a value is a typo and float32 arithmetic
+on it overflows or underflows)."""
 KEYS = {
     "sample": ("name", "description"),
     "camera": ("bands", "saturation", "model"),
@@ -121,12 +124,19 @@ class Capture:
     height: int
     frames: tuple[Frame, ...]
     fingerprint: str
+    """Names, sizes and modification times of the manifest, frames.csv and the frames (a cheap
+    identity; :func:`silkjax.pipeline.fit_capture` resumes on content hashes instead)."""
     manifest: dict = field(repr=False, default_factory=dict)
     channels: dict = field(repr=False, default_factory=dict)
     """Per image path, the channels to read in R, G, B order (from the headers)."""
     rig: _rig.RigSpec | None = field(repr=False, default=None)
     """Perspective captures (``[geometry] projection = "perspective"``): the camera, grid,
     distances and markers (:class:`silkjax.io.rig.RigSpec`); None for rectified frames."""
+    formats: dict = field(repr=False, default_factory=dict)
+    """Per frame path, the pixel format of its header (``"uint16"``, ``"uint8"``, ``"half"`` …)."""
+    inputs: tuple[str, ...] = ()
+    """Every input file that is not a frame: capture.toml, frames.csv and the files the manifest
+    names (illuminant spectrum, chart reference/responses/calibration, ball mask, normal map)."""
 
     def of(self, kind: str, shot: str | None = None) -> list[Frame]:
         """Frames of one kind (and shot), in ``frames.csv`` order."""
@@ -410,6 +420,13 @@ def read_capture(folder: str | os.PathLike) -> Capture:
                     f"column 'exposure_s' = {t:g}: must be a positive time in seconds",
                     line=line,
                 )
+            if not EXPOSURE_RANGE[0] <= t <= EXPOSURE_RANGE[1]:
+                raise DataError(
+                    fpath,
+                    f"column 'exposure_s' = {t:g} s is not a plausible exposure (expected "
+                    f"{EXPOSURE_RANGE[0]:g} to {EXPOSURE_RANGE[1]:g} s)",
+                    line=line,
+                )
             frames.append(Frame(line, rel, full, kind, shot, tl, pl, tv, pv, t))
     if not frames:
         raise DataError(fpath, "lists no frames")
@@ -418,8 +435,10 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     W = H = None
     first = None
     channels = {}
+    formats = {}
     for fr in frames:
         info = image_info(fr.path)
+        formats[fr.path] = info.format
         names = info.channels
         channels[fr.path] = CHANNELS if set(CHANNELS) <= set(names) else tuple(names[:3])
         if len(info.channels) < 3:
@@ -557,6 +576,14 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             raise DataError(fpath, "two 'ball' frames under the same light")
 
     paths = [mpath, fpath] + [f.path for f in cap_frames]
+    inputs = [mpath, fpath]
+    if ill_file is not None:
+        inputs.append(os.path.join(root, ill_file))
+    for p in (chart.reference, chart.responses, chart.calibration, ball_mask):
+        if p is not None:
+            inputs.append(p)
+    if normals not in ("photometric", "flat"):
+        inputs.append(normals)
     return Capture(
         root=root,
         name=name,
@@ -578,6 +605,8 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         manifest=doc,
         channels=channels,
         rig=rig,
+        formats=formats,
+        inputs=tuple(dict.fromkeys(os.path.realpath(p) for p in inputs)),
     )
 
 

@@ -8,8 +8,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from silkjax.pipeline.checks import hint
 from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.frames import FrameReader
+
+LOO_MAX = 10.0
+"""A chart calibration whose leave-one-out mean ΔE00 exceeds this did not see the chart's
+patches (corners on the wrong area, or a reference of another chart)."""
+CHART_LEVEL = (0.5, 2.0)
+"""The chart's patches, white-normalised, must read within this factor of their reference
+spectra's mean (median over the patches): outside it the white level is wrong."""
 
 
 @dataclass
@@ -40,8 +48,11 @@ class ChartCalibration:
     chart: ChartPatches | None
 
 
-def calibrate_chart(cap, reader: FrameReader) -> ChartCalibration:
-    """The spectral calibration and what it was computed from."""
+def calibrate_chart(
+    cap, reader: FrameReader, *, reference=None, accept: frozenset[str] = frozenset()
+) -> ChartCalibration:
+    """The spectral calibration and what it was computed from. `reference` is the chart
+    reference table already read (:class:`silkjax.pipeline.checks.Preflight`)."""
     import jax.numpy as jnp
 
     from silkjax import chart, spectral
@@ -57,7 +68,7 @@ def calibrate_chart(cap, reader: FrameReader) -> ChartCalibration:
                 f"{list(cap.bands)}"
             )
         return ChartCalibration(cal, None)
-    ref = read_spectra(spec.reference)
+    ref = reference if reference is not None else read_spectra(spec.reference)
     if spec.source == "responses":
         resp = read_responses_csv(spec.responses, cap.bands)
         names, C, R = match_patches(resp, ref)
@@ -81,9 +92,16 @@ def calibrate_chart(cap, reader: FrameReader) -> ChartCalibration:
             raise PipelineError(f"{os.path.join(cap.root, 'capture.toml')}: [chart] {e}") from None
         sat_patch = [k for k in range(spec.rows * spec.cols) if np.any(stats.means[k] < 0)]
         if sat_patch:
+            files = ", ".join(cap.of("chart", s)[0].file for s in cap.shots)
+            raw = [reader.raw(cap.of("chart", s)[0], y0, y1) for s in cap.shots]
+            if any(np.any(r >= cap.saturation) for r in raw):
+                raise PipelineError(
+                    f"chart frames {files}: patch(es) {sat_patch} are saturated; shoot the chart "
+                    "with a shorter exposure"
+                )
             raise PipelineError(
-                f"chart frames: patch(es) {sat_patch} are saturated; shoot the chart with a "
-                "shorter exposure"
+                f"chart frames {files}: patch(es) {sat_patch} have no usable pixels (the white "
+                "reference gives no level there: a masked or dark white frame)"
             )
         names = spec.patches or ref.names[: spec.rows * spec.cols]
         missing = [n for n in names if n not in ref.names]
@@ -95,11 +113,32 @@ def calibrate_chart(cap, reader: FrameReader) -> ChartCalibration:
         C = stats.means
         noise = stats.noise_std
         names = tuple(names)
+        ratio = float(np.median(C.mean(axis=1) / np.maximum(R.mean(axis=1), 1e-3)))
+        lo, hi = CHART_LEVEL
+        if not lo <= ratio <= hi and "white-level" not in accept:
+            whites = ", ".join(w.file for w in cap.of("white"))
+            why = "darker" if ratio > hi else "brighter"
+            raise PipelineError(
+                f"white reference {whites}: {why} than its expected level: the chart's patches "
+                f"read {ratio:.2f} times their reference reflectances in {spec.reference} "
+                f"(check the white frames' exposure_s and [white] reflectance) "
+                + hint("white-level")
+            )
     cal = spectral.calibrate(
         jnp.asarray(C, jnp.float32),
         jnp.asarray(R, jnp.float32),
         noise_std=None if noise is None else jnp.asarray(noise, jnp.float32),
         bands=tuple(cap.bands),
     )
+    loo = float(cal.loo_delta_e)
+    if not loo <= LOO_MAX and "chart" not in accept:
+        where = (
+            spec.responses if spec.source == "responses" else f"{cap.root}/capture.toml: [chart]"
+        )
+        raise PipelineError(
+            f"{where}: the chart calibration's leave-one-out mean dE00 is {loo:.1f} (a chart "
+            f"gives 1 to 5, at most {LOO_MAX:g}): the corners miss the patches or the "
+            "reference spectra are of another chart " + hint("chart")
+        )
     est = np.asarray(spectral.estimate(cal, jnp.asarray(C, jnp.float32)))
     return ChartCalibration(cal, ChartPatches(list(names), np.asarray(C), np.asarray(R), est))

@@ -28,8 +28,9 @@ class Lights:
     deviation_deg: list[float]
 
 
-def calibrate_lights(cap, reader: FrameReader) -> Lights:
-    """Light directions of the photometric-stereo frames: from the mirrored ball, else nominal."""
+def calibrate_lights(cap, reader: FrameReader, *, mask: np.ndarray | None = None) -> Lights:
+    """Light directions of the photometric-stereo frames: from the mirrored ball, else nominal.
+    `mask` is the ball's mask ``(H, W)`` bool when already read (it is read otherwise)."""
     from silkjax import geometry, photometric
     from silkjax.io.images import read_image
 
@@ -43,7 +44,11 @@ def calibrate_lights(cap, reader: FrameReader) -> Lights:
         return Lights(nominal, nominal, "none", [])
     if not balls:
         return Lights(nominal, nominal, "nominal angles", [0.0] * len(ps))
-    m = read_image(cap.ball_mask, colorspace="linear").max(axis=2) > 0.5
+    m = (
+        mask
+        if mask is not None
+        else read_image(cap.ball_mask, colorspace="linear").max(axis=2) > 0.5
+    )
     if m.sum() < 50:
         raise PipelineError(
             f"{cap.ball_mask}: the ball mask marks {int(m.sum())} pixels; it must mark the ball"

@@ -16,7 +16,23 @@ NORMAL_AXES = "x right, y up, z out of the sample (towards a camera on its norma
 PREVIEW_MAX = 1024
 SAMPLES_MAX = 1_000_000
 """Valid pixels kept (a uniform sample over the tiles) for the summary medians and histograms."""
-RESULT_NAMES = ("successful", "max_steps_reached", "too_few_observations", "no_highlight")
+RESULT_NAMES = (
+    "successful",
+    "max_steps_reached",
+    "too_few_observations",
+    "no_highlight",
+    "out_of_bounds",
+)
+"""Names of the result codes in valid.exr: silkjax.fit.RESULTS, then the pipeline's
+:data:`silkjax.pipeline.tiles.OUT_OF_BOUNDS`."""
+
+
+def result_message(code: int) -> str:
+    """What result `code` of valid.exr means and what to do."""
+    from silkjax.fit import RESULTS
+    from silkjax.pipeline.tiles import OUT_OF_BOUNDS, OUT_OF_BOUNDS_MESSAGE
+
+    return OUT_OF_BOUNDS_MESSAGE if code == OUT_OF_BOUNDS else RESULTS.message(code)
 
 
 def _map_files(cap, cal, settings) -> dict[str, tuple[tuple[str, ...], str]]:
@@ -41,7 +57,10 @@ def _map_files(cap, cal, settings) -> dict[str, tuple[tuple[str, ...], str]]:
         "n.exr": (("n",), "refractive index (fitted or the dataset's fixed value)"),
         "normals.exr": (("N.x", "N.y", "N.z"), f"unit normals, {NORMAL_AXES}"),
         "rms.exr": (("rms",), "RMS residual of the fit (reflectance factor)"),
-        "valid.exr": (("valid", "result"), "valid 1/0; result code of silkjax.fit.RESULTS"),
+        "valid.exr": (
+            ("valid", "result"),
+            "valid 1/0; result code of silkjax.fit.RESULTS, 4 = outside the physical bounds",
+        ),
         "std.exr": (
             tuple(f"diffuse.{b}" for b in cap.bands)
             + tuple(f"std.{c}" for c in beta)
@@ -107,7 +126,9 @@ class MapsResult:
     files: list[str]
 
 
-def write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, progress) -> MapsResult:
+def write_maps(
+    out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, progress, checkpoint=None
+) -> MapsResult:
     """Stream the tiles into the EXR maps; returns decimated previews and statistics."""
     H, W = cap.height, cap.width
     step = max(1, math.ceil(max(H, W) / PREVIEW_MAX))
@@ -170,6 +191,8 @@ def write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, progress)
                         j = int(k[3:-2])
                         obs[j] = {"y": t[k], "w": t[f"obs{j}_w"]}
                 bar.update(1)
+                if checkpoint is not None:
+                    checkpoint(f"maps:{i}")
         for wr in writers.values():
             wr.close()
     except BaseException:
@@ -223,7 +246,6 @@ def _write_basis(path: str, cal) -> None:
 def summarise(cap, maps, lights, reg, timings, settings) -> dict:
     s = maps.samples
     med = lambda a: float(np.median(a)) if a.size else float("nan")
-    from silkjax.fit import RESULTS
 
     return {
         "schema": "silkjax.fit-summary/1",
@@ -240,7 +262,7 @@ def summarise(cap, maps, lights, reg, timings, settings) -> dict:
         "valid_fraction": maps.valid / maps.pixels,
         "normals_not_valid": maps.ps_invalid,
         "results": {name: int(c) for name, c in zip(RESULT_NAMES, maps.counts)},
-        "result_messages": {name: RESULTS.message(i) for i, name in enumerate(RESULT_NAMES)},
+        "result_messages": {name: result_message(i) for i, name in enumerate(RESULT_NAMES)},
         "median": {
             "alpha": med(s["alpha"]),
             "beta": med(s["beta"]),

@@ -32,7 +32,7 @@ def needle_map(
         angles="xy",
         scale_units="xy",
         scale=1,
-        width=0.002,
+        width=0.0035,
         headwidth=0,
         headlength=0,
         headaxislength=0,

@@ -12,7 +12,8 @@ import os
 import numpy as np
 
 from silkjax.io.images import write_image
-from silkjax.pipeline.maps import RESULT_NAMES
+from silkjax.pipeline import colours, figures
+from silkjax.pipeline.maps import RESULT_NAMES, result_message
 
 
 def _srgb_of(xyz, white_xyz):
@@ -28,9 +29,20 @@ def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
     return np.asarray(spectra_to_xyz(S.astype(np.float32), illuminant, cmfs))
 
 
-def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.0)) -> np.ndarray:
-    """sRGB render of the fitted maps with :func:`silkjax.render.render` (eq. 1 under the
-    dataset's illuminant, CAT02 to the display white); a per-band β renders as its band mean."""
+def render_preview(
+    P: dict,
+    cal,
+    cap,
+    settings,
+    light=(30.0, 0.0),
+    view=(0.0, 0.0),
+    *,
+    illuminant: np.ndarray | None = None,
+    adaptation: str = "cat02",
+) -> np.ndarray:
+    """sRGB render of the fitted maps with :func:`silkjax.render.render` (eq. 1 under
+    `illuminant`, default the dataset's, then `adaptation` to the display white); a per-band β
+    renders as its band mean."""
     import jax.numpy as jnp
 
     from silkjax import datasets, render
@@ -49,8 +61,10 @@ def render_preview(P: dict, cal, cap, settings, light=(30.0, 0.0), view=(0.0, 0.
         distribution=settings.distribution,
     )
     d = lambda a: direction(*np.radians(a))  # noqa: E731
-    E = f(cap.illuminant_spectrum)
-    return np.asarray(render.render(maps, d(light), d(view), E, f(datasets.cmfs())))
+    E = f(cap.illuminant_spectrum if illuminant is None else illuminant)
+    return np.asarray(
+        render.render(maps, d(light), d(view), E, f(datasets.cmfs()), adaptation=adaptation)
+    )
 
 
 def _cmap(a, name="viridis", lo=None, hi=None):
@@ -62,6 +76,13 @@ def _cmap(a, name="viridis", lo=None, hi=None):
     return matplotlib.colormaps[name](x)[..., :3]
 
 
+def _alpha_top(P) -> float:
+    """α's 99.5th percentile over the valid pixels: the white of alpha.png, so a dark silk is
+    seen (α is a reflectance factor; dyed silk is often below 0.1)."""
+    a = P["alpha"][P["valid"].astype(bool)]
+    return max(float(np.percentile(a, 99.5)) if a.size else 1.0, 1e-6)
+
+
 def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
     from silkjax import datasets
     from silkjax.colorimetry import white_xyz
@@ -70,19 +91,25 @@ def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
     os.makedirs(d, exist_ok=True)
     E, cm = cap.illuminant_spectrum, datasets.cmfs()
     wxyz = np.asarray(white_xyz(E, cm))
-    codes = np.array([[0.2, 0.7, 0.3], [0.95, 0.6, 0.1], [0.8, 0.1, 0.1], [0.3, 0.5, 0.9]])
+    codes = np.array(
+        [[0.2, 0.7, 0.3], [0.95, 0.6, 0.1], [0.8, 0.1, 0.1], [0.3, 0.5, 0.9], [0.6, 0.2, 0.7]]
+    )
     beta = P["beta"] if P["beta"].ndim == 2 else P["beta"]
     beta = beta.mean(axis=-1) if beta.ndim == 3 else beta
     imgs = {
         "render.png": render_preview(P, cal, cap, settings),
         "diffuse_srgb.png": _srgb_of(diffuse_xyz(P["coefficients"], cal, E, cm), wxyz),
-        "alpha.png": np.repeat(np.clip(P["alpha"], 0, 1)[..., None], 3, axis=2),
+        "alpha.png": np.repeat(np.clip(P["alpha"] / _alpha_top(P), 0, 1)[..., None], 3, axis=2),
         "beta.png": _cmap(beta),
         "mu.png": _cmap(P["mu"]),
         "normals.png": (P["normals"] + 1) / 2,
         "rms.png": _cmap(P["rms"], "magma"),
-        "valid.png": codes[np.clip(P["result"].astype(int), 0, 3)]
-        * np.where(P["valid"].astype(bool), 1.0, 0.45)[..., None],
+        # valid pixels pale grey, every failed pixel in its code's colour
+        "valid.png": np.where(
+            (P["valid"].astype(bool) & (P["result"].astype(int) == 0))[..., None],
+            0.87,
+            codes[np.clip(P["result"].astype(int), 0, len(codes) - 1)],
+        ),
     }
     paths = {}
     for name, img in imgs.items():
@@ -108,7 +135,8 @@ def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
     picks = sorted(maps.obs)
     if not picks:
         return False
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), sharey=False)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7.2), sharey=False)
+    colors = ["tab:red", "tab:green", "tab:blue", "salmon", "lightgreen", "lightblue"]
     for ax, i in zip(axes.ravel(), picks):
         yy, xx = ctx.sample_pixels[i]
         py, px = yy // step, xx // step
@@ -130,10 +158,7 @@ def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
         )
         phi = np.degrees(np.asarray(g.phi))
         order = np.argsort(phi)
-        for b, color in zip(
-            range(o["y"].shape[1]),
-            ["tab:red", "tab:green", "tab:blue", "salmon", "lightgreen", "lightblue"],
-        ):
+        for b, color in zip(range(o["y"].shape[1]), colors):
             used = o["w"][:, b] > 0
             ax.plot(phi[order], model[order, b], "_", color=color, ms=9, mew=1.5)
             ax.plot(phi[used], o["y"][used, b], "o", ms=3, color=color)
@@ -142,10 +167,18 @@ def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
         ax.set_xlabel("facet angle φ (deg)")
         ax.set_ylabel("reflectance factor")
         ax.grid(alpha=0.3)
-    fig.suptitle(
-        "Observed band values (dots; crosses: saturated or dropped) and the fitted model (dashes), per view"
-    )
-    fig.tight_layout()
+    from matplotlib.lines import Line2D
+
+    handles = [
+        Line2D([], [], color=c, marker="o", ls="", label=band) for band, c in zip(cap.bands, colors)
+    ] + [
+        Line2D([], [], color="k", marker="o", ls="", ms=3, label="observed"),
+        Line2D([], [], color="k", marker="x", ls="", label="saturated / dropped"),
+        Line2D([], [], color="k", marker="_", ls="", ms=9, label="fitted model"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
+    fig.suptitle("Observed band values and the fitted model per view, for six sample pixels")
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return True
@@ -173,10 +206,13 @@ def _fig_chart(path, chart_info, cal) -> bool:
         ax.plot(WAVELENGTHS, chart_info.estimated[k], "-", color="tab:blue", lw=1.2)
         ax.set_title(chart_info.names[k], fontsize=8)
         ax.set_ylim(0, 1.05)
+        ax.grid(alpha=0.3)
     fig.suptitle(
-        "Chart patches: reference (black) and estimated from the camera (blue); fitted on these "
-        f"patches, leave-one-out mean dE00 {float(cal.loo_delta_e):.2f}"
+        "Chart patches: reference (black, spectrophotometer) and estimated from the camera (blue);"
+        f" leave-one-out mean ΔE00 {float(cal.loo_delta_e):.2f}"
     )
+    fig.supxlabel("wavelength (nm)")
+    fig.supylabel("spectral reflectance factor")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -205,25 +241,84 @@ def _fig_hist(path, maps) -> None:
     plt.close(fig)
 
 
-def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx) -> str:
-    from silkjax.fit import RESULTS
+NEEDLES = 28
+"""Needles along the longer side of the needle map: enough to read the weave, few enough to see
+each one."""
+PAPER = (
+    "K. Mochizuki, N. Tanaka and H. Morikawa, \u201cEstimation of Reflection Properties of Silk "
+    "Textile with Multi-band Camera\u201d (Shinshu University)"
+)
+"""The source paper whose model (eq. 1) and figures the report follows."""
+
+
+def _fig_illuminants(path, P, cal, cap, settings) -> None:
+    """Thumbnails (at most 256 px a side) rendered under the museum illuminants, adapted to the
+    display white, and tungsten without adaptation (the lamp's colour as a camera sees it)."""
+    from silkjax import datasets
+
+    s = max(1, -(-max(P["alpha"].shape) // 256))
+    T = {k: v[::s, ::s] for k, v in P.items()}
+    renders = {
+        name: render_preview(T, cal, cap, settings, illuminant=datasets.illuminant(name))
+        for name in colours.ILLUMINANTS
+    }
+    renders["A, not adapted"] = render_preview(
+        T, cal, cap, settings, illuminant=datasets.illuminant("A"), adaptation="none"
+    )
+    figures.illuminant_strip(
+        path,
+        renders,
+        "The fitted sample rendered under each illuminant (light at 30°, camera on the normal), "
+        "adapted to the display white (CAT02); last: tungsten without adaptation",
+    )
+
+
+def write_report(
+    out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx, checkpoint=None
+) -> str:
     from silkjax.pipeline import plots
     from silkjax.pipeline.tables import calibration_table
 
     write_previews(out, maps.preview, cal, cap, ctx.settings)
+    if checkpoint is not None:
+        checkpoint("report:previews")
     figs = os.path.join(out, "previews")
     P = maps.preview
+    H, W = P["alpha"].shape
     plots.needle_map(
         os.path.join(figs, "needle_map.png"),
         P["normals"],
         np.ones(P["alpha"].shape, bool),
-        title="needle map: fitted normals projected on the sample plane",
+        step=max(2, round(max(H, W) / NEEDLES)),
+        title=f"needle map: fitted normals projected on the sample plane (one in "
+        f"{max(2, round(max(H, W) / NEEDLES)) * maps.step} px)",
     )
+    settings = ctx.settings
+    figures.parameter_maps(
+        os.path.join(figs, "parameter_maps.png"),
+        P,
+        distribution=settings.distribution,
+        result_names=RESULT_NAMES,
+        result_messages=tuple(result_message(i) for i in range(len(RESULT_NAMES))),
+    )
+    sample = None
+    if P["valid"].any():
+        S = np.asarray(cal.mean) + np.asarray(P["coefficients"]) @ np.asarray(cal.basis).T
+        sample = colours.sample_colours(S, P["valid"].astype(bool))
+        with open(os.path.join(out, "colours.csv"), "w") as f:
+            f.write(colours.colours_csv(sample))
+        figures.colours_figure(
+            os.path.join(figs, "colours.png"), sample, reference=colours.REFERENCE
+        )
+        figures.cluster_map(os.path.join(figs, "clusters.png"), sample, reference=colours.REFERENCE)
+    _fig_illuminants(os.path.join(figs, "illuminants.png"), P, cal, cap, settings)
     have_curves = _fig_fit_curves(
         os.path.join(figs, "fit_curves.png"), maps, ctx, cap, ctx.settings
     )
     have_chart = _fig_chart(os.path.join(figs, "chart_spectra.png"), chart_info, cal)
     _fig_hist(os.path.join(figs, "histograms.png"), maps)
+    if checkpoint is not None:
+        checkpoint("report:figures")
     esc = html.escape
     rows = "".join(
         f"<tr><td>{esc(k)}</td><td>{esc(str(v))}</td></tr>"
@@ -246,7 +341,7 @@ def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ct
         ]
     )
     res = "".join(
-        f"<tr><td>{esc(n)}</td><td>{summary['results'][n]}</td><td>{esc(RESULTS.message(i))}</td></tr>"
+        f"<tr><td>{esc(n)}</td><td>{summary['results'][n]}</td><td>{esc(result_message(i))}</td></tr>"
         for i, n in enumerate(RESULT_NAMES)
     )
     light_rows = "".join(
@@ -257,27 +352,58 @@ def write_report(out, cap, cal, chart_info, maps, lights, reg, scan, summary, ct
         f"<tr><td>{esc(r['file'])}</td><td>{r['kind']}</td><td>{100 * r['saturated_fraction']:.2f} %</td></tr>"
         for r in sat
     )
-    img = lambda name, w=420: f'<img src="previews/{name}" width="{w}">'
+    img = lambda name, w=420: f'<img src="previews/{name}" width="{w}">'  # noqa: E731
+    if sample is not None:
+        head = "".join(f"<th>L*a*b* {esc(n)}</th>" for n in sample.illuminants) + "".join(
+            f"<th>ΔE00 {esc(n)}</th>" for n in sample.illuminants if n != colours.REFERENCE
+        )
+        crow = "".join(
+            f"<tr><td>{j + 1}</td><td>{100 * c.fraction:.1f} %</td>"
+            + "".join(
+                f"<td>{' '.join(f'{x:.1f}' for x in c.lab[n])}</td>" for n in sample.illuminants
+            )
+            + "".join(
+                f"<td>{c.inconstancy[n]:.2f}</td>"
+                for n in sample.illuminants
+                if n != colours.REFERENCE
+            )
+            + "</tr>"
+            for j, c in enumerate(sample.clusters)
+        )
+        colour_html = f"""<p>The fitted diffuse spectra α·S(λ) grouped by colour
+(k-means in CIELAB under {colours.REFERENCE}; {len(sample.clusters)} colour(s) by the silhouette
+criterion). CIELAB under each illuminant is relative to that illuminant's white. ΔE00 is the colour
+inconstancy: how far the colour moves from its {colours.REFERENCE} appearance under the other lamp
+after the eye has adapted (CAT02) — above about 1–2 a viewer sees the change. Also in
+<code>colours.csv</code> (with the mean spectra).</p>
+<table><tr><th>colour</th><th>pixels</th>{head}</tr>{crow}</table>
+<p>{img("colours.png", 1100)}</p><p>{img("clusters.png", 360)}</p>"""
+    else:
+        colour_html = "<p>No valid pixel: no colours to report.</p>"
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>silkjax fit: {esc(cap.name)}</title>
 <style>body{{font-family:sans-serif;max-width:1300px;margin:auto}} td,th{{padding:2px 10px}}
 table{{border-collapse:collapse}} tr:nth-child(even){{background:#f3f3f3}} img{{margin:4px}}</style></head><body>
 <h1>silkjax fit: {esc(cap.name)}</h1>
-<p>Dataset <code>{esc(cap.root)}</code>. Maps in this folder: {esc(", ".join(summary["outputs"]))}.</p>
+<p>Dataset <code>{esc(cap.root)}</code>. Maps in this folder: {esc(", ".join(summary["outputs"]))}.
+The reflection model is eq. 1 of {esc(PAPER)}: a diffuse term α·S(λ) and a Torrance–Sparrow
+specular term (weight β, roughness μ, Fresnel with index n); figures marked “cf.” follow that
+paper's.</p>
 <h2>Summary</h2><table>{rows}</table>
 <h3>Result codes</h3><table><tr><th>code</th><th>pixels</th><th>meaning / what to do</th></tr>{res}</table>
+<h2>The sample's colours</h2>{colour_html}
 <h2>Renders</h2><p>{img("render.png")}{img("diffuse_srgb.png")}<br>Left: eq. 1 rendered with the fitted maps,
 light at 30°, camera on the normal, under {esc(cap.illuminant)} (sRGB). Right: the diffuse reflectance alone.</p>
-<h2>Fit curves of sample pixels (cf. the source paper's Fig. 6b)</h2>
+<p>{img("illuminants.png", 1250)}</p>
+<h2>Parameter maps and validity</h2><p>{img("parameter_maps.png", 1250)}</p>
+<p>Not-valid pixels are blank in the parameter maps and coloured by their result code in the validity
+map (the table above says what each code means and what to do).</p>
+<h2>Fit curves of sample pixels (cf. the paper's Fig. 6b)</h2>
 {img("fit_curves.png", 1100) if have_curves else "<p>no sample pixels</p>"}
-<h2>Spectral calibration (cf. Fig. 6a)</h2>
+<h2>Spectral calibration (cf. the paper's Fig. 6a)</h2>
 <pre>{esc(calibration_table(cal))}</pre>
 {img("chart_spectra.png", 1100) if have_chart else "<p>calibration loaded from a file</p>"}
-<h2>Normals (cf. Fig. 7)</h2><p>{img("needle_map.png", 560)}{img("normals.png")}</p>
-<h2>Parameter maps</h2><p>{img("alpha.png", 300)}{img("beta.png", 300)}{img("mu.png", 300)}<br>
-α (grey), β and μ (viridis, 1st to 99th percentile)</p>
-<h2>Residuals and validity</h2><p>{img("histograms.png", 1100)}</p>
-<p>{img("rms.png", 360)}{img("valid.png", 360)}<br>RMS residual (magma); valid map: green successful,
-orange iteration limit, red too few observations, blue no highlight seen; dimmed = not valid.</p>
+<h2>Normals (cf. the paper's Fig. 7)</h2><p>{img("needle_map.png", 560)}{img("normals.png")}</p>
+<h2>Residual and parameter histograms</h2><p>{img("histograms.png", 1100)}</p>
 <h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th></tr>{light_rows}</table>
 <h2>Most saturated frames</h2><table><tr><th>file</th><th>kind</th><th>saturated pixels</th></tr>{sat_rows}</table>
 </body></html>"""

@@ -2,22 +2,24 @@
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict
 
 import numpy as np
 
 from silkjax.pipeline import state as _state
 from silkjax.pipeline.calibrate import calibrate_chart
+from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.frames import FrameReader
 from silkjax.pipeline.lights import calibrate_lights
 from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
-from silkjax.pipeline.scan import scan
+from silkjax.pipeline.scan import plausibility, scan
 from silkjax.pipeline.settings import FitSettings
 from silkjax.pipeline.tiles import FitContext, fit_tile
 
@@ -34,6 +36,8 @@ def fit_capture(
     force: bool = False,
     progress: ProgressFn | None = None,
     echo: Callable[[str], None] | None = None,
+    accept: Iterable[str] = (),
+    checkpoint: Callable[[str], None] | None = None,
     stop_after_tiles: int | None = None,
 ) -> dict:
     """Run the whole `silkjax fit` pipeline on a capture dataset.
@@ -54,8 +58,20 @@ def fit_capture(
       ``None``.
     - `echo`: called with each line of information for a person (``print`` on the command
       line), or ``None``.
+    - `accept`: names of plausibility checks to accept instead of stopping
+      (:data:`silkjax.pipeline.checks.ACCEPTABLE`: ``"no-signal"``, ``"negative"``,
+      ``"white-level"``, ``"encoding"``, ``"exposure"``, ``"chart"``).
+    - `checkpoint`: called with a name at every point where a kill must leave a resumable
+      folder (``"state"``, ``"scan:FILE"``, ``"calibrate"``, ``"lights"``, ``"register"``,
+      ``"fit:I"``, ``"maps:I"``, ``"report:previews"``, ``"report:figures"``, ``"summary"``): for
+      tests that interrupt the run there.
     - `stop_after_tiles`: raise ``KeyboardInterrupt`` after that many newly fitted tiles, as a
       kill would (for tests of resuming).
+
+    Resuming: the run's state is written before the first stage and keys on the content of
+    every input (the small files' bytes, the frames' decoded pixels, hashed while the scan reads
+    them) and on `settings`; a changed input stops the run naming it. An error before any tile
+    is fitted removes what the run created; after, the folder stays resumable.
 
     **Returns:**
 
@@ -67,18 +83,79 @@ def fit_capture(
     :class:`silkjax.pipeline.PipelineError` or :class:`silkjax.io.DataError` with one sentence
     naming the file and what to fix.
     """
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline.checks import check_accept, preflight
+
+    dataset, out = os.fspath(dataset), os.fspath(out)
+    settings = settings or FitSettings()
+    accepted = check_accept(accept)
+    t0 = time.perf_counter()
+    cap = read_capture(dataset)
+    pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
+    sdict = asdict(settings)
+    state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)
+    created = not os.path.exists(out)
+    try:
+        return _run(
+            cap,
+            pre,
+            out,
+            settings,
+            state,
+            t0,
+            echo=echo or _quiet,
+            progress=progress,
+            accept=accepted,
+            checkpoint=checkpoint or _quiet,
+            stop_after_tiles=stop_after_tiles,
+        )
+    except _state.InputChanged:
+        raise
+    except Exception as e:
+        fitted = os.path.isdir(_state.tiles_dir(out)) and any(
+            n.endswith(".npz") and n.startswith("tile_") for n in os.listdir(_state.tiles_dir(out))
+        )
+        if os.path.isdir(out):
+            _state.clean_debris(out)
+            if not fitted:  # nothing worth resuming: leave the folder as it was
+                if created:
+                    shutil.rmtree(out, ignore_errors=True)
+                else:
+                    _state.remove_outputs(out)
+        if isinstance(e, OSError) and (e.errno == errno.ENOSPC or "No space left" in str(e)):
+            need = _space_needed(cap, settings)
+            try:
+                free = shutil.disk_usage(
+                    out if os.path.isdir(out) else os.path.dirname(os.path.abspath(out))
+                ).free
+            except OSError:
+                free = 0
+            keep = "the fitted tiles are kept: " if fitted else ""
+            raise PipelineError(
+                f"{out}: no space left on the device ({free / 2**20:.0f} MB free); this fit needs "
+                f"about {need / 2**20:.0f} MB there; {keep}free space and run the same command "
+                "again"
+            ) from None
+        raise
+
+
+def _space_needed(cap, settings) -> int:
+    """Bytes a fit writes: its tiles, its maps and previews (an estimate)."""
+    B = len(cap.bands)
+    per_px = 4 * ((3 * B + 22) + (2 * B + 22) + (61 if settings.full_spectra else 0))
+    return cap.height * cap.width * per_px + 20 * 2**20
+
+
+def _run(
+    cap, pre, out, settings, state, t_start, *, echo, progress, accept, checkpoint, stop_after_tiles
+) -> dict:
     import jax.numpy as jnp
 
     from silkjax import datasets
     from silkjax.io.calibration import save_calibration
-    from silkjax.io.capture import read_capture
     from silkjax.pipeline import maps as _maps
     from silkjax.pipeline import report as _report
 
-    dataset, out = os.fspath(dataset), os.fspath(out)
-    settings = settings or FitSettings()
-    echo = echo or _quiet
-    t_start = time.perf_counter()
     timings: dict[str, float] = {}
     bars = StageProgress(progress)
 
@@ -86,10 +163,8 @@ def fit_capture(
         timings[name] = time.perf_counter() - t0
         return time.perf_counter()
 
-    t = time.perf_counter()
-    cap = read_capture(dataset)
+    t = t_start
     sdict = asdict(settings)
-    state = _state.prepare_out(out, cap.root, cap.fingerprint, sdict, force)
     geoms = cap.sample_geometries()
     H, W = cap.height, cap.width
     echo(
@@ -97,13 +172,34 @@ def fit_capture(
         f"{len(cap.of('ps', 'open'))} photometric-stereo lights, {len(cap.frames)} frames"
     )
     t = stage("validate", t)
+    tiles_dir = _state.tiles_dir(out)
+    os.makedirs(tiles_dir, exist_ok=True)
+    gone = _state.clean_debris(out)
+    if state is not None:
+        echo(
+            f"resuming the interrupted fit in {out}"
+            + (f" (removed {len(gone)} temporary file(s) it left)" if gone else "")
+        )
+    doc = state or {
+        "schema": _state.STATE_SCHEMA,
+        "dataset": cap.root,
+        "settings": sdict,
+        "inputs": pre.inputs,
+        "frames": None,
+    }
+    _state.atomic_json(_state.state_path(out), doc)
+    checkpoint("state")
     reader = FrameReader(cap)
-    sc = scan(cap, reader, bars)
+    sc = scan(cap, reader, bars, accept=accept, checkpoint=checkpoint, plausible=False)
+    if doc.get("frames") is None:
+        doc["frames"] = sc.hashes
+        _state.atomic_json(_state.state_path(out), doc)
+    else:
+        _state.check_frames(out, doc, sc.hashes)  # a changed frame first: it explains the rest
+    plausibility(cap, sc.frames, accept)
     t = stage("scan", t)
 
-    os.makedirs(os.path.join(out, _state.PARTIAL, "tiles"), exist_ok=True)
-    tiles_dir = os.path.join(out, _state.PARTIAL, "tiles")
-    chart = calibrate_chart(cap, reader)
+    chart = calibrate_chart(cap, reader, reference=pre.reference, accept=accept)
     cal = chart.calibration
     save_calibration(os.path.join(out, "calibration.json"), cal, force=True)
     echo(
@@ -111,13 +207,15 @@ def fit_capture(
         f"{float(cal.loo_delta_e):.2f} on the chart ({cap.chart.source})"
     )
     t = stage("calibrate", t)
-    lights = calibrate_lights(cap, reader)
+    checkpoint("calibrate")
+    lights = calibrate_lights(cap, reader, mask=pre.ball_mask)
     if lights.source == "mirrored ball":
         echo(
             f"lights from the mirrored ball: {len(lights.lights)} directions, "
             f"{np.mean(lights.deviation_deg):.2f} deg mean from the nominal angles"
         )
     t = stage("lights", t)
+    checkpoint("lights")
     reg = register(cap, sc.crops)
     med = reg.median
     reg_note = ""
@@ -129,6 +227,7 @@ def fit_capture(
             reg_note += "; aligned"
         echo(reg_note)
     t = stage("register", t)
+    checkpoint("register")
 
     L, V = cap.sample_directions()
     tile_rows = settings.tile_rows or max(1, 16384 // W)
@@ -153,16 +252,9 @@ def fit_capture(
     }
     if state is not None and done:
         echo(f"resuming: {len(done)} of {n_tiles} tiles already fitted in {out}")
-    _state.atomic_json(
-        _state.state_path(out),
-        {
-            "fingerprint": cap.fingerprint,
-            "settings": sdict,
-            "tile_rows": tile_rows,
-            "tiles": n_tiles,
-            "dataset": cap.root,
-        },
-    )
+    if doc.get("tiles") != n_tiles:
+        doc.update(tile_rows=tile_rows, tiles=n_tiles)
+        _state.atomic_json(_state.state_path(out), doc)
     new = 0
     with bars.bar(H * W, "fit", "px") as bar:
         bar.update(sum(min(tile_rows, H - i * tile_rows) * W for i in done))
@@ -173,20 +265,26 @@ def fit_capture(
             res = fit_tile(cap, reader, ctx, y0, y1, settings)
             _state.save_npz(os.path.join(tiles_dir, f"tile_{i:05d}.npz"), **res)
             bar.update((y1 - y0) * W)
+            checkpoint(f"fit:{i}")
             new += 1
             if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
                 raise KeyboardInterrupt
     reader.close()
     t = stage("fit", t)
 
-    maps = _maps.write_maps(out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, bars)
+    maps = _maps.write_maps(
+        out, cap, cal, tiles_dir, n_tiles, tile_rows, settings, bars, checkpoint
+    )
     t = stage("write maps", t)
     summary = _maps.summarise(cap, maps, lights, reg, timings, settings)
     summary["registration_note"] = reg_note
-    _report.write_report(out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx)
+    _report.write_report(
+        out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx, checkpoint
+    )
     t = stage("report", t)
     summary["timings_s"] = timings
     summary["total_s"] = time.perf_counter() - t_start
-    shutil.rmtree(os.path.join(out, _state.PARTIAL), ignore_errors=True)
+    checkpoint("summary")
     _state.atomic_json(os.path.join(out, "summary.json"), summary)
+    shutil.rmtree(os.path.join(out, _state.PARTIAL), ignore_errors=True)
     return summary

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
+import math
+import statistics
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from silkjax.pipeline.checks import hint
 from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.frames import FrameReader
 from silkjax.pipeline.progress import StageProgress
@@ -19,15 +23,42 @@ class ScanResult:
 
     - `frames`: per frame path, ``{"file", "kind", "shot", "saturated_fraction", "mean"}``.
     - `crops`: per sample frame path, a central grey crop ``(c, c)`` for registration.
+    - `hashes`: per frame (name relative to the dataset), a hash of its decoded pixels.
     """
 
     frames: dict[str, dict] = field(default_factory=dict)
     crops: dict[str, np.ndarray] = field(default_factory=dict)
+    hashes: dict[str, str] = field(default_factory=dict)
 
 
-def scan(cap, reader: FrameReader, progress: StageProgress, band_rows: int = 256) -> ScanResult:
-    """Read every frame once: non-finite pixels and all-saturated frames are errors; returns
-    per-frame statistics and central grey crops of the sample views for registration."""
+NO_SIGNAL = 0.002
+"""A frame's mean must exceed its dark's by this fraction of full scale."""
+NEGATIVE = -1e-3
+"""Raw levels below this are negative (float frames only; integer ones cannot be)."""
+WHITE_MAX = 1.5
+"""The sample views' median reflectance factor (whole-frame mean, white-normalised) above which
+the white reference is darker than the sample."""
+REFLECTANCE_RANGE = (1e-3, 20.0)
+"""A frame's whole-frame mean reflectance factor outside this range contradicts its exposure."""
+PAIR_RATIO = 4.0
+"""Open and comb shots of one view whose mean reflectance factors differ more than this: one
+of their exposures is wrong."""
+
+
+def scan(
+    cap,
+    reader: FrameReader,
+    progress: StageProgress,
+    band_rows: int = 256,
+    *,
+    accept: frozenset[str] = frozenset(),
+    checkpoint=None,
+    plausible: bool = True,
+) -> ScanResult:
+    """Read every frame once: non-finite pixels, all-saturated frames, negative levels and the
+    :func:`plausibility` checks are errors; returns per-frame statistics, content hashes and
+    central grey crops of the sample views for registration. `plausible=False` leaves
+    :func:`plausibility` to the caller."""
     H, W = cap.height, cap.width
     c = min(512, H, W)
     cy0, cx0 = (H - c) // 2, (W - c) // 2
@@ -36,10 +67,13 @@ def scan(cap, reader: FrameReader, progress: StageProgress, band_rows: int = 256
         for f in cap.frames:
             bad, first, sat, total = 0, None, 0, 0
             mean = 0.0
+            neg, neg_first, lowest = 0, None, 0.0
+            digest = hashlib.blake2b(digest_size=16)
             crop = np.zeros((c, c), np.float32) if f.kind == "sample" else None
             for y0 in range(0, H, band_rows):
                 y1 = min(H, y0 + band_rows)
                 px = reader.raw(f, y0, y1)
+                digest.update(np.ascontiguousarray(px).tobytes())
                 fin = np.isfinite(px).all(axis=2)
                 if not fin.all():
                     nb = np.argwhere(~fin)
@@ -54,7 +88,15 @@ def scan(cap, reader: FrameReader, progress: StageProgress, band_rows: int = 256
                 )
                 sat += int(s.sum())
                 total += s.size
-                mean += float(px.sum())
+                mean += float(px.sum(dtype=np.float64))
+                low = px.min(axis=2)
+                nn = low < NEGATIVE
+                if nn.any():
+                    neg += int(nn.sum())
+                    lowest = min(lowest, float(low.min()))
+                    if neg_first is None:
+                        q = np.argwhere(nn)[0]
+                        neg_first = (int(q[0]) + y0, int(q[1]))
                 if crop is not None:
                     a, b = max(y0, cy0), min(y1, cy0 + c)
                     if a < b:
@@ -75,6 +117,12 @@ def scan(cap, reader: FrameReader, progress: StageProgress, band_rows: int = 256
                     f"{where}: {100 * sat / total:.1f} % of the pixels are saturated (>= "
                     f"{cap.saturation:g} of full scale); retake the frame with a shorter exposure"
                 )
+            if neg and "negative" not in accept:
+                raise PipelineError(
+                    f"{where}: {neg} pixel(s) with negative levels, the lowest {lowest:.3g}, the "
+                    f"first at row {neg_first[0]}, column {neg_first[1]}: raw frames are never "
+                    "negative (was it dark-subtracted already?) " + hint("negative")
+                )
             res.frames[f.path] = {
                 "file": f.file,
                 "kind": f.kind,
@@ -82,7 +130,121 @@ def scan(cap, reader: FrameReader, progress: StageProgress, band_rows: int = 256
                 "saturated_fraction": sat / max(total, 1),
                 "mean": mean / max(total * 3, 1),
             }
+            res.hashes[f.file] = digest.hexdigest()
             if crop is not None:
                 res.crops[f.path] = crop
             bar.update(1)
+            if checkpoint is not None:
+                checkpoint(f"scan:{f.file}")
+    if plausible:
+        plausibility(cap, res.frames, accept)
     return res
+
+
+def _reflectance(cap, stats: dict) -> tuple[dict, dict, dict]:
+    """Per frame: mean level above its dark; per shot: the white level (per second at
+    reflectance 1); per non-dark frame: its whole-frame mean reflectance factor."""
+    dark = {}
+    for f in cap.frames:
+        if f.kind != "dark":
+            ds = cap.dark_for(f)
+            dark[f.path] = float(np.mean([stats[d.path]["mean"] for d in ds]))
+    signal = {p: stats[p]["mean"] - d for p, d in dark.items()}
+    level = {}
+    for shot in cap.shots:
+        lv = [
+            signal[w.path]
+            / (w.exposure_s * max(math.cos(math.radians(w.theta_l)), 1e-6) * cap.white_reflectance)
+            for w in cap.of("white", shot)
+        ]
+        level[shot] = float(np.mean(lv))
+    refl = {
+        f.path: signal[f.path] / (f.exposure_s * level[f.shot])
+        for f in cap.frames
+        if f.kind in ("sample", "ps", "chart") and level[f.shot] > 0
+    }
+    return signal, level, refl
+
+
+def plausibility(cap, stats: dict, accept: frozenset[str] = frozenset()) -> None:
+    """Frame levels that cannot be right, each a :class:`PipelineError` naming the frame and the
+    evidence unless `accept` holds the check's name: no signal above the dark (or a dark
+    brighter than the frame), a white reference darker than the sample, a level that
+    contradicts the frame's exposure_s."""
+    dark_of = {f.path: cap.dark_for(f) for f in cap.frames if f.kind != "dark"}
+    signal, level, refl = _reflectance(cap, stats)
+    where = lambda f: f"{f.path} (frames.csv line {f.line})"  # noqa: E731
+    order = sorted(
+        (f for f in cap.frames if f.kind not in ("dark", "ball")),
+        key=lambda f: f.kind != "white",  # a bad white frame explains the others
+    )
+    if "no-signal" not in accept:
+        for f in order:
+            m, s = stats[f.path]["mean"], signal[f.path]
+            ds = dark_of[f.path]
+            if m < NO_SIGNAL:
+                what = "the white reference" if f.kind == "white" else f"this {f.kind} frame"
+                raise PipelineError(
+                    f"{where(f)}: {what} has no signal: it is black (mean level {m:.4f}; a lens "
+                    "cap, a light that did not fire, a wrong file?) " + hint("no-signal")
+                )
+            if s < -NO_SIGNAL:
+                raise PipelineError(
+                    f"{where(f)}: its dark frame {ds[0].file} (mean level "
+                    f"{m - s:.4f}) is brighter than the frame itself ({m:.4f}): are the dark and "
+                    "signal frames swapped? " + hint("no-signal")
+                )
+            if s < NO_SIGNAL:
+                what = "the white reference" if f.kind == "white" else f"this {f.kind} frame"
+                raise PipelineError(
+                    f"{where(f)}: {what} has no signal: mean level {m:.4f}, its dark "
+                    f"{ds[0].file} {m - s:.4f} (a lens cap, a light that did not fire, the dark "
+                    "frame given twice?) " + hint("no-signal")
+                )
+    samples = [refl[f.path] for f in cap.of("sample") if f.path in refl]
+    if samples and "white-level" not in accept:
+        med = statistics.median(samples)
+        if med > WHITE_MAX:
+            whites = ", ".join(w.file for w in cap.of("white"))
+            raise PipelineError(
+                f"white reference {whites}: darker than the sample: the sample views' median "
+                f"reflectance factor is {med:.2f} against the white's {cap.white_reflectance:g} "
+                "(white frame underexposed, or its exposure_s too long?) " + hint("white-level")
+            )
+    if "exposure" in accept:
+        return
+    lo, hi = REFLECTANCE_RANGE
+    for f in cap.frames:
+        r = refl.get(f.path)
+        if r is None or signal[f.path] < NO_SIGNAL:
+            continue
+        if not lo <= r <= hi:
+            raise PipelineError(
+                f"{where(f)}: level {signal[f.path]:.4f} above dark at exposure_s = "
+                f"{f.exposure_s:g} s is a reflectance factor of {r:.3g} against the white "
+                f"reference; the frame's exposure_s is likely wrong " + hint("exposure")
+            )
+    if "comb" in cap.shots:
+        by_shot = {
+            s: statistics.median([refl[g[s].path] for g in cap.sample_geometries()])
+            for s in cap.shots
+        }
+        for g in cap.sample_geometries():
+            a, b = refl[g["open"].path], refl[g["comb"].path]
+            if min(a, b, by_shot["open"], by_shot["comb"]) <= 0:
+                continue  # a frame without signal (accepted above)
+            ratio = (a / by_shot["open"]) / (b / by_shot["comb"])
+            if not 1 / PAIR_RATIO <= ratio <= PAIR_RATIO:
+                # the frame farther from its shot's typical level is the suspect
+                f = (
+                    g["open"]
+                    if abs(math.log(a / by_shot["open"])) > abs(math.log(b / by_shot["comb"]))
+                    else g["comb"]
+                )
+                other = g["comb"] if f is g["open"] else g["open"]
+                raise PipelineError(
+                    f"{where(f)}: reflectance factor {refl[f.path]:.3g} at exposure_s = "
+                    f"{f.exposure_s:g} s, but {refl[other.path]:.3g} in {other.file}, the other "
+                    f"shot of the same view ({max(ratio, 1 / ratio):.1f}x apart relative to the "
+                    "other views): its exposure_s is likely wrong " + hint("exposure")
+                )

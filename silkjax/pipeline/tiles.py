@@ -12,6 +12,32 @@ from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.normals import ps_normals
 from silkjax.pipeline.settings import FitSettings
 
+BOUNDS = {"beta": (0.0, 1e3), "mu": (1e-3, 1.5), "diffuse": (-0.02, 1.5), "n": (1.0, 4.0)}
+"""Physical limits of the fitted parameters: specular weight β, roughness μ (radians for the
+Gaussian distribution, slope RMS for Beckmann/GGX), diffuse band values d (reflectance factors)
+and refractive index n. A converged pixel outside them is not valid (:data:`OUT_OF_BOUNDS`)."""
+OUT_OF_BOUNDS = 4
+"""Result code of a pixel whose fit converged outside :data:`BOUNDS` (after the codes of
+:class:`silkjax.fit.RESULTS`)."""
+OUT_OF_BOUNDS_MESSAGE = (
+    "converged outside the physical bounds (beta 0..1e3, mu 1e-3..1.5, diffuse -0.02..1.5, "
+    "n 1..4): an unobserved highlight, a bad frame or a wrong exposure_s; not valid"
+)
+
+
+def in_bounds(diffuse, beta, mu, n, result) -> np.ndarray:
+    """Pixels ``(P,)`` whose parameters lie within :data:`BOUNDS` (μ is not checked where the fit
+    saw no highlight: it is undetermined there and β ≈ 0)."""
+    from silkjax.fit import RESULTS
+
+    def within(a, key):
+        lo, hi = BOUNDS[key]
+        a = np.asarray(a).reshape(len(result), -1)
+        return np.all(np.isfinite(a) & (a >= lo) & (a <= hi), axis=1)
+
+    mu_ok = within(mu, "mu") | (np.asarray(result) == RESULTS.no_highlight)
+    return within(diffuse, "diffuse") & within(beta, "beta") & mu_ok & within(n, "n")
+
 
 @dataclass
 class FitContext:
@@ -124,6 +150,10 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
     S = spectral.estimate(cal, d)
     alpha = np.asarray(spectra_to_xyz(S, ctx.illuminant, ctx.cmfs)[..., 1])
     valid = ps_valid & np.asarray(r.converged)
+    result = np.asarray(r.result)
+    ok = in_bounds(r.diffuse, r.specular, r.roughness, r.refractive_index, result)
+    result = np.where(valid & ~ok, OUT_OF_BOUNDS, result).astype(result.dtype)
+    valid = valid & ok
     out = {
         "diffuse": r.diffuse,
         "coefficients": coef,
@@ -136,7 +166,7 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
         "mu_std": r.roughness_std,
         "n_std": r.refractive_index_std,
         "rms": r.rms,
-        "result": r.result,
+        "result": result,
         "num_used": r.num_used,
         "valid": valid,
         "normals": N,
