@@ -317,6 +317,7 @@ class _Pending:
 
 
 _MARKER = "$G"
+_KEPT = (2, 4, 5)  # alarms after which GRBL keeps the position
 _MOVING = ("Run", "Jog", "Home")
 
 
@@ -696,8 +697,9 @@ class Grbl:
     ) -> str:
         """Reopen a dropped link: let a motion end, reset, check `settings`, then re-verify the
         position: where GRBL is Idle at the position the driver expects, nothing else is
-        needed; otherwise (it rebooted, alarmed, or is elsewhere) it homes only if `home`,
-        unlocks only with `confirm_position` and a matching position, or raises
+        needed; otherwise (it rebooted, is in alarm for a reason lost with the link, or is
+        elsewhere) it homes only if `home`, unlocks only with `confirm_position` and a matching
+        position, or raises
         :class:`GrblPositionUnknown`. Retries `attempts` times `wait` seconds apart on link
         errors. Returns ``"verified"``, ``"homed"`` or ``"unlocked"``."""
         expect = self._expected
@@ -706,27 +708,30 @@ class Grbl:
             self.close()
             try:
                 self.connect(settings=settings, home=home)
-                return self._reestablish(home, confirm_position, expect)
+                # why GRBL is in alarm after a dropped link is unknown: never unlock by itself
+                return self._reestablish(home, confirm_position, expect, unlock_ok=False)
             except (GrblConnectionError, GrblTimeout) as e:
                 last = e
                 time.sleep(wait)
         raise GrblConnectionError(f"{self.port}: could not reconnect ({last})")
 
     def recover(self, *, home: bool = False, confirm_position: bool = False) -> str:
-        """After an alarm (or a stall): soft reset (repeated until the banner), then, as in
-        :meth:`reconnect`, unlock only where the position is kept and equals the expected one,
-        home if `home`, or raise :class:`GrblPositionUnknown` with what to do."""
+        """After an alarm (or a stall): soft reset (repeated until the banner), then unlock
+        only after an alarm seen on this connection that keeps the position (ALARM:2, 4, 5)
+        and at the expected position; else home if `home`, or raise
+        :class:`GrblPositionUnknown` with what to do."""
         expect = self._expected if self._lost is None else None
+        unlock_ok = self._lost is None and self.alarm in _KEPT
         self.reset()
-        return self._reestablish(home, confirm_position, expect)
+        return self._reestablish(home, confirm_position, expect, unlock_ok=unlock_ok)
 
-    def _reestablish(self, home: bool, confirm: bool, expect) -> str:
+    def _reestablish(self, home: bool, confirm: bool, expect, *, unlock_ok: bool) -> str:
         st = self._status()
         matches = expect is not None and self._lost is None and self._at(st, expect)
         if matches and st.base == "Idle":
             how = "verified"
-        elif matches and st.base == "Alarm":
-            self.command("$X")  # the position is kept and is the expected one
+        elif matches and st.base == "Alarm" and unlock_ok:
+            self.command("$X")  # an alarm that keeps the position, and it is the expected one
             how = "unlocked"
         elif home:
             self.home()
@@ -765,9 +770,16 @@ class Grbl:
 
     # -- commands -----------------------------------------------------------------------------
 
+    def _absorb(self) -> None:
+        """Handle every line that has already arrived (without waiting)."""
+        while self._rx or (self._ser is not None and self._waiting()):
+            if not self._pump(0.0):
+                break
+
     def _usable(self, what: str) -> None:
         if self._ser is None:
             raise GrblConnectionError(f"{self.port}: not connected (call open())")
+        self._absorb()  # an alarm already on the wire counts before deciding
         if self._need_reset:
             code = self.alarm if self.alarm in RESET_ONLY else None
             action = ALARM_ACTIONS.get(code, "reset it") if code else "reset it"
@@ -778,10 +790,7 @@ class Grbl:
             )
 
     def _send(self, line: str) -> _Pending:
-        # what already arrived was sent before this line: it cannot be this line's answer
-        while self._rx or (self._ser is not None and self._waiting()):
-            if not self._pump(0.0):
-                break
+        self._absorb()  # what already arrived was sent before this line: not its answer
         p = _Pending(line, self._alarm_seq)
         self._outstanding.append(p)
         self._write(line.encode("ascii") + b"\n")

@@ -294,8 +294,11 @@ class SimulatedGrbl:
             self._send(text)
 
     def trigger_alarm(self, code: int = 1) -> None:
-        """Raise an alarm now (1: a hard limit switch closes)."""
+        """Raise an alarm now (1: a hard limit switch closes; as GRBL's limit interrupt, only
+        outside the Alarm state)."""
         with self._lock:
+            if code == 1 and self.state == "Alarm":
+                return
             self._alarm(code, time.monotonic())
 
     # -- motion -------------------------------------------------------------------------------

@@ -437,6 +437,7 @@ def _subsequence(small, big) -> bool:
 @example([("hardlimit", 0), ("recover", False), ("drop", True), ("recover", True)])
 @example([("homefail", 9), ("recover", False), ("softlimit", 0), ("recover", False)])
 @example([("stall", 0), ("hold", 0), ("bad", 1), ("reset", 0)])
+@example([("softlimit", 0), ("hardlimit", 0), ("drop", False)])  # found by this test
 def test_random_interleavings_never_mispair_a_reply_nor_move_blind(ops):
     """After every operation the driver is also asked to move: it must refuse where GRBL's
     position is unknown, and every answer it takes must be GRBL's answer to that line."""
