@@ -180,7 +180,7 @@ def example_capture(d: str) -> list[str]:
 def example_fit(d: str) -> list[str]:
     from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 
-    write_synthetic_capture(d, SimulationOptions(32, 32, views=16, ps_lights=8))
+    write_synthetic_capture(d, SimulationOptions(32, 32))
     return [f"silkjax fit {d} --out my-fit"]
 
 
