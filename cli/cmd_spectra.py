@@ -189,6 +189,11 @@ def _corrections(args, shots: list[str]):
         raise CLIError(
             f"correcting raw frames needs --dark, --white and --exposure; missing {', '.join(missing)}"
         )
+    if not 0 < args.white_reflectance <= 1.2:
+        raise CLIError(
+            f"--white-reflectance {args.white_reflectance:g}: expected the white reference's "
+            "reflectance factor, in (0, 1.2] (e.g. 0.99 for PTFE)"
+        )
     dark = _per_shot(args.dark, n, "--dark", lambda o, p: p)
     white = _per_shot(args.white, n, "--white", lambda o, p: p)
     t = _per_shot(args.exposure, n, "--exposure", _seconds)

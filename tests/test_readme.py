@@ -176,3 +176,18 @@ def test_readme_command_line(readme_run, line):
     if status == "skip":
         pytest.skip(f"README line {line.number}: {msg}")
     assert status == "ok", f"README line {line.number} `{line.text}` ({seconds:.1f} s): {msg}"
+
+
+def test_dev_runs_in_the_callers_folder(tmp_path):
+    """`path/to/dev silkjax …` from another folder: relative paths are the caller's."""
+    name = f"readme-cwd-{os.getpid()}"
+    p = subprocess.run(
+        [str(REPO / "dev"), "silkjax", "example", "calibrate", name],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert (tmp_path / name / "chart_rgb6.csv").is_file()
+    assert not (REPO / name).exists()
