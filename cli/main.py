@@ -49,27 +49,42 @@ def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentP
     return {}
 
 
+class _Retry(Exception):
+    pass
+
+
+def _retry(message: str) -> None:
+    raise _Retry(message)
+
+
 def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
     """``parser.parse_args``, but an unknown option is reported as such even when a required
     option is missing too (argparse checks required options first, so a typo such as ``--otu``
     for ``--out`` would read "the following arguments are required: --out")."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    required = [
-        a
-        for sp in _subparsers(parser).values()
-        for a in sp._actions
-        if a.required and a.option_strings
-    ]
-    for a in required:
-        a.required = False
-    try:
-        ns, extra = parser.parse_known_args(argv)
-    finally:
+    subs = _subparsers(parser)
+    if not any(a in ("-h", "--help", "--version") for a in argv):
+        # a silent first pass without required options finds the unknown ones
+        required = [
+            a for sp in subs.values() for a in sp._actions if a.required and a.option_strings
+        ]
+        parsers = [parser, *subs.values()]
         for a in required:
-            a.required = True
-    if extra:
-        sp = _subparsers(parser).get(getattr(ns, "command", None) or "", parser)
-        sp.error(f"unrecognized arguments: {' '.join(extra)}")
+            a.required = False
+        for p in parsers:
+            p.error = _retry  # any other error: left to the real pass below, with its usage
+        try:
+            ns, extra = parser.parse_known_args(argv)
+        except _Retry:
+            ns, extra = None, []
+        finally:
+            for a in required:
+                a.required = True
+            for p in parsers:
+                del p.error
+        if extra:
+            sp = subs.get(getattr(ns, "command", None) or "", parser)
+            sp.error(f"unrecognized arguments: {' '.join(extra)}")
     return parser.parse_args(argv)
 
 
