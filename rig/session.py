@@ -594,6 +594,9 @@ class Session:
                 moved += 1
                 k += 1
                 if dry:
+                    if self.progress:
+                        rate = (time.monotonic() - t0) / moved
+                        self.progress(moved, len(todo), rate * (len(todo) - moved))
                     continue
                 rec = {
                     "index": f.index,
