@@ -20,6 +20,9 @@ def cmd_normals(args: argparse.Namespace) -> int:
     from silkjax.io.ps import read_ps_folder, write_normal_map
     from silkjax.pipeline import plots
 
+    methods = getattr(photometric, "METHODS", ("lstsq", "robust"))
+    if args.method not in methods:
+        raise CLIError(f"--method {args.method!r}: choose one of {', '.join(methods)}")
     t0 = time.perf_counter()
     data = read_ps_folder(args.images, lights=args.lights)
     K, H, W, C = data.images.shape
@@ -113,9 +116,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     n.add_argument(
         "--method",
-        choices=("lstsq", "robust"),
         default="robust",
-        help="least squares, or robust to shadows and highlights (default)",
+        help="a method of silkjax.photometric.normals: lstsq (least squares), robust to shadows "
+        "and highlights (default), or another the library offers (listed on a wrong name)",
     )
     n.add_argument("--out", required=True, help="output folder")
     n.add_argument("--force", action="store_true", help="write into an existing output folder")

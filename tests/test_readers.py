@@ -350,6 +350,15 @@ def test_normals_empty_mask_and_black_images(ps, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_normals_unknown_method_lists_the_librarys(ps, tmp_path, capsys):
+    from silkjax import photometric
+
+    rc, cap, out = _normals(capsys, _copy(ps, tmp_path), "--method", "bogus")
+    assert rc == 1 and "--method 'bogus': choose one of" in cap.err
+    assert all(m in cap.err for m in getattr(photometric, "METHODS", ("lstsq", "robust")))
+    assert not out.exists()
+
+
 # --- the command line itself --------------------------------------------------------------------
 
 
