@@ -12,17 +12,19 @@ coloured sheen of dyed silk). The paper's single-band fit of (α, β, μ) is ``B
 Algorithm, per pixel:
 
 1. *Start point by variable projection.* For fixed μ the model is linear in (d, β); on a grid of
-   μ values solve that small non-negative least-squares problem in closed form and keep the best.
+   μ values solve that small non-negative least-squares problem in closed form, keep the best,
+   and refine μ once by the vertex of the parabola (in log μ) through it and its neighbours.
 2. *Levenberg–Marquardt* on ``x = log(parameters)`` (positivity by reparameterisation;
    ``n = 1 + exp(x_n)``) minimising ``Σ w_jb (ρ_jb(x) − y_jb)²``.
 
 Two implementations of step 2 give the same answer (a test pins them pixel by pixel):
 
-- ``method="batched"`` (default, fast): pixels on the last axis; the normal equations have an
+- ``method="batched"`` (default, fast): pixels first, ``(P, J)`` arrays per band; the normal equations have an
   arrow structure (each band's local parameters couple only through the shared ones), so they
   are solved in closed form by a Schur complement of at most 3×3; Marquardt damping with
-  per-pixel accept/reject; a pixel stops updating once its step is below `xtol`, and a chunk stops
-  when all its pixels have.
+  per-pixel accept/reject; a pixel stops once its next step is below `xtol` or predicts a cost
+  decrease below ``ftol · σ²`` (it is then within ~√ftol standard errors of the optimum), and a
+  chunk stops when all its pixels have.
 - ``method="optimistix"``: ``optimistix.least_squares`` with ``LevenbergMarquardt`` vmapped over
   pixels (``throw=False``): the reference and robust path.
 
@@ -51,7 +53,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from silkjax._linalg import adjugate_sym3
-from silkjax.geometry import geometry as _geometry
+from silkjax.geometry import Geometry
 from silkjax.reflectance import (
     DISTRIBUTIONS,
     _dist_arg,
@@ -190,20 +192,26 @@ def _matvec(M, v):
 
 
 # ----------------------------------------------------------------------------------------------
-# Batched kernel. Layout: pixels first, ``(P, J, B)`` observations, ``(P, J)`` geometry, ``(P, k)``
-# parameters; reductions run over the minor (configuration, band) axes. Measured on this CPU, the
-# minor-axis reductions are 2.7x faster than pixels-last column reductions (benchmarks/README.md).
+# Batched kernel. Layout: every array is ``(P,)`` or ``(P, J)`` (pixels first, configurations on
+# the minor axis), bands are Python tuples of ``(P, J)`` arrays and parameters tuples of ``(P,)``
+# arrays, so that every reduction is a minor-axis sum ``(P, J) -> (P,)`` and everything else is
+# elementwise. Measured on this CPU with XLA's default pipeline (benchmarks/README.md): a sum
+# over J of a ``(P, J, B)`` array (B = 1 included) goes through XLA:CPU's YNNPACK reduce, which
+# does not fuse its elementwise producers and ran 10-30x slower than the fused ``(P, J) -> (P,)``
+# sum; pixels-last column sums were 2-3x slower again. With this layout the default settings
+# are as fast as with ``--xla_cpu_experimental_ynn_fusion_type=``.
 
 
 class _Data(eqx.Module):
-    y: Array  # (P, J, B)
-    w: Array  # (P, J, B)
+    y: tuple[Array, ...]  # B × (P, J) observations
+    w: tuple[Array, ...]  # B × (P, J) weights (0: not used)
     ci: Array  # (P, J) cos θi, 0 where not lit
     t: Array  # (P, J) parameter-free argument of D
     s: Array  # (P, J) F·G/cosθr·(D factor) at the fixed n
     gf: Array  # (P, J) G/cosθr·(D factor) (for a fitted n)
     clh: Array  # (P, J) cos θH (for a fitted n)
     n0: Array  # (P,) refractive index (start / fixed)
+    cc: tuple[Array, ...]  # B × (P,) Σ_j w ci² (parameter-free Gauss–Newton entry of d_b)
 
 
 def _sizes(B: int, opts: FitOptions) -> tuple[int, int]:
@@ -211,71 +219,107 @@ def _sizes(B: int, opts: FitOptions) -> tuple[int, int]:
     return nb, B + nb + 1 + int(opts.fit_refractive_index)
 
 
-def _normal_equations(x: Array, data: _Data, opts: FitOptions):
-    """Cost, gradient and Gauss–Newton matrix at ``x (P, k)`` in arrow form.
+def _sum_j(a: Array) -> Array:
+    return jnp.sum(a, axis=-1)
 
-    Returns ``(cost, A, C, Dm, gl, gs)``: ``A`` the nl×nl local blocks (entries ``(P, B)``),
-    ``C`` the nl×ns coupling (``(P, B)``), ``Dm`` the ns×ns shared block (``(P,)``), and the local
-    and shared gradients. Local parameters of band b: ``log d_b`` (and ``log β_b`` per band);
-    shared: ``log β`` (when shared), ``log μ``, (``log(n − 1)``).
+
+def _normal_equations(x: tuple[Array, ...], data: _Data, opts: FitOptions):
+    """Cost, gradient and Gauss–Newton matrix at ``x`` (k arrays ``(P,)``) in arrow form.
+
+    Returns ``(cost, A, C, Dm, gl, gs)``: per band b the nl×nl local block ``A[b]`` and the
+    nl×ns coupling ``C[b]``, the ns×ns shared block ``Dm``, the local gradients ``gl[b]`` and
+    the shared gradient ``gs`` (all entries ``(P,)``). Local parameters of band b: ``log d_b``
+    (and ``log β_b`` per band); shared: ``log β`` (when shared), ``log μ``, (``log(n − 1)``).
+
+    Every Jacobian column is a per-pixel factor times a ``(P, J)`` function: local columns
+    ``d_b ci`` (and ``β_b q``), shared columns ``β_b u`` with ``u`` one of ``q = s D``,
+    ``s ∂D/∂log μ``, ``∂s/∂log(n−1) D``. So the shared sums combine the bands elementwise first
+    (``Σ_b w_b β_b²``, ``Σ_b β_b w_b r_b``) and need one reduction each, whatever B.
     """
-    B = data.y.shape[2]
+    B = len(data.y)
     nb, _ = _sizes(B, opts)
-    kind = opts.distribution
-    d = jnp.exp(x[:, :B])  # (P, B)
-    beta = jnp.exp(x[:, B : B + nb])  # (P, nb)
-    mu = jnp.exp(x[:, B + nb])  # (P,)
-    D, dD = _dist_eval(data.t, mu[:, None], kind)  # (P, J)
+    per_band = opts.specular == "per_band"
+    d = [jnp.exp(x[b]) for b in range(B)]
+    beta = [jnp.exp(x[B + i]) for i in range(nb)]
+    mu = jnp.exp(x[B + nb])
+    D, dD = _dist_eval(data.t, mu[:, None], opts.distribution)  # (P, J)
     if opts.fit_refractive_index:
-        n = 1.0 + jnp.exp(x[:, B + nb + 1])
+        n = 1.0 + jnp.exp(x[B + nb + 1])
         F, dF = jax.jvp(lambda nn: fresnel(data.clh, nn), (n[:, None],), ((n - 1.0)[:, None],))
         s, ds = F * data.gf, dF * data.gf
     else:
         s = data.s
-    q = s * D  # (P, J)
-    jd = d[:, None, :] * data.ci[:, :, None]  # (P, J, B): ∂/∂log d_b (band b only)
-    jb = beta[:, None, :] * q[:, :, None]  # (P, J, nb→B): ∂/∂log β
-    r = jd + jb - data.y
-    w = data.w
-    wr = w * r
-    cost = jnp.sum(wr * r, axis=(1, 2))
-    shared_cols = [beta[:, None, :] * (s * dD)[:, :, None]]  # ∂/∂log μ
+    q = s * D
+    u = [s * dD]  # shared functions (times β_b)
     if opts.fit_refractive_index:
-        shared_cols.append(beta[:, None, :] * (ds * D)[:, :, None])
-    if opts.specular == "per_band":
-        local_cols = [jd, jb]
-    else:
-        local_cols = [jd]
-        shared_cols = [jb] + shared_cols
-    sum_j = lambda a: jnp.sum(a, axis=1)
-    sum_jb = lambda a: jnp.sum(a, axis=(1, 2))
-    wl = [w * c for c in local_cols]
-    ws = [w * c for c in shared_cols]
-    A = [[sum_j(wl[i] * lc) for lc in local_cols] for i in range(len(wl))]
-    C = [[sum_j(wl[i] * sc) for sc in shared_cols] for i in range(len(wl))]
-    Dm = [[sum_jb(ws[i] * sc) for sc in shared_cols] for i in range(len(ws))]
-    gl = [sum_j(c * wr) for c in local_cols]
-    gs = [sum_jb(c * wr) for c in shared_cols]
+        u.append(ds * D)
+    if not per_band:
+        u = [q] + u
+    bb = lambda b: beta[b if per_band else 0][:, None]
+    r = [d[b][:, None] * data.ci + bb(b) * q - data.y[b] for b in range(B)]
+    wr = [data.w[b] * r[b] for b in range(B)]
+    cost = _sum_j(sum(wr[b] * r[b] for b in range(B)))
+    w_bb = sum(data.w[b] * bb(b) * bb(b) for b in range(B))  # Σ_b w_b β_b²
+    r_bb = sum(wr[b] * bb(b) for b in range(B))  # Σ_b β_b w_b r_b
+    ns = len(u)
+    Dm = [[None] * ns for _ in range(ns)]
+    for k in range(ns):
+        for m in range(k, ns):
+            Dm[k][m] = Dm[m][k] = _sum_j(w_bb * u[k] * u[m])
+    gs = [_sum_j(u[k] * r_bb) for k in range(ns)]
+    A, C, gl = [], [], []
+    for b in range(B):
+        be = beta[b if per_band else 0]
+        wb = data.w[b]
+        if per_band:  # local (log d_b, log β_b): functions (ci, q), factors (d_b, β_b)
+            wq = wb * q
+            cq = _sum_j(wq * data.ci)
+            A.append(
+                [
+                    [d[b] * d[b] * data.cc[b], d[b] * be * cq],
+                    [d[b] * be * cq, be * be * _sum_j(wq * q)],
+                ]
+            )
+            C.append(
+                [
+                    [d[b] * be * _sum_j(wb * data.ci * uk) for uk in u],
+                    [be * be * _sum_j(wq * uk) for uk in u],
+                ]
+            )
+            gl.append([d[b] * _sum_j(wr[b] * data.ci), be * _sum_j(wr[b] * q)])
+        else:
+            wc = wb * data.ci
+            A.append([[d[b] * d[b] * data.cc[b]]])
+            C.append([[d[b] * be * _sum_j(wc * uk) for uk in u]])
+            gl.append([d[b] * _sum_j(wr[b] * data.ci)])
     return cost, A, C, Dm, gl, gs
 
 
+def _damp(M, lam):
+    n = len(M)
+    return [[M[i][k] * (1.0 + lam) if i == k else M[i][k] for k in range(n)] for i in range(n)]
+
+
 def _schur(A, C, Dm, lam=None):
-    """Inverse local blocks ``Ai``, ``Ai C`` and the Schur complement of the (damped) arrow
-    matrix."""
-    nl, ns = len(A), len(Dm)
+    """Inverse local blocks ``Ai[b]``, ``Ai[b] C[b]`` and the Schur complement of the (damped)
+    arrow matrix."""
+    ns = len(Dm)
     if lam is not None:
-        A = [
-            [A[i][k] * (1.0 + lam[:, None]) if i == k else A[i][k] for k in range(nl)]
-            for i in range(nl)
-        ]
-        Dm = [
-            [Dm[i][k] * (1.0 + lam) if i == k else Dm[i][k] for k in range(ns)] for i in range(ns)
-        ]
-    Ai, ok_l = _inv_sym(A)
-    AiC = [[sum(Ai[i][m] * C[m][k] for m in range(nl)) for k in range(ns)] for i in range(nl)]
+        A = [_damp(Ab, lam) for Ab in A]
+        Dm = _damp(Dm, lam)
+    Ai, AiC, ok_l = [], [], []
+    for Ab, Cb in zip(A, C):
+        inv, ok = _inv_sym(Ab)
+        nl = len(Ab)
+        Ai.append(inv)
+        AiC.append(
+            [[sum(inv[i][m] * Cb[m][k] for m in range(nl)) for k in range(ns)] for i in range(nl)]
+        )
+        ok_l.append(ok)
     S = [
         [
-            Dm[k][l] - jnp.sum(sum(C[m][k] * AiC[m][l] for m in range(nl)), axis=-1)
+            Dm[k][l]
+            - sum(sum(Cb[m][k] * AiCb[m][l] for m in range(len(Cb))) for Cb, AiCb in zip(C, AiC))
             for l in range(ns)
         ]
         for k in range(ns)
@@ -285,165 +329,221 @@ def _schur(A, C, Dm, lam=None):
 
 def _solve_arrow(A, C, Dm, gl, gs, lam):
     """Solve ``(JᵀJ + λ diag(JᵀJ)) δ = −Jᵀr`` by the Schur complement of the local blocks.
-    Returns the step as lists (local entries ``(P, B)``, shared ``(P,)``)."""
-    nl, ns = len(A), len(Dm)
+    Returns the step as lists (per band local entries, shared entries; all ``(P,)``)."""
+    ns = len(Dm)
     Ai, AiC, S, _ = _schur(A, C, Dm, lam)
-    Aig = _matvec(Ai, gl)
-    rhs = [gs[k] - jnp.sum(sum(C[m][k] * Aig[m] for m in range(nl)), axis=-1) for k in range(ns)]
+    Aig = [_matvec(Aib, glb) for Aib, glb in zip(Ai, gl)]
+    rhs = [
+        gs[k] - sum(sum(Cb[m][k] * g[m] for m in range(len(g))) for Cb, g in zip(C, Aig))
+        for k in range(ns)
+    ]
     Si, _ = _inv_sym(S)
     ds = _matvec(Si, rhs)
-    dl = [Aig[i] - sum(AiC[i][k] * ds[k][:, None] for k in range(ns)) for i in range(nl)]
-    return [-v for v in dl], [-v for v in ds]
+    dl = [
+        [g[i] - sum(AiCb[i][k] * ds[k] for k in range(ns)) for i in range(len(g))]
+        for g, AiCb in zip(Aig, AiC)
+    ]
+    return [[-v for v in row] for row in dl], [-v for v in ds]
 
 
-def _pack(local, shared, opts: FitOptions) -> Array:
-    """Lists in arrow order -> ``(P, k)`` in parameter order [d (B), β (nb), μ, (n)]."""
+def _pack(local, shared, opts: FitOptions) -> list[Array]:
+    """Arrow order (per band local lists, shared list) -> parameter order
+    [d (B), β (nb), μ, (n)]."""
+    d = [row[0] for row in local]
     if opts.specular == "per_band":
-        cols = [local[0], local[1], shared[0][:, None]]
-        rest = shared[1:]
-    else:
-        cols = [local[0], shared[0][:, None], shared[1][:, None]]
-        rest = shared[2:]
-    cols += [v[:, None] for v in rest]
-    return jnp.concatenate(cols, axis=-1)
+        return d + [row[1] for row in local] + list(shared)
+    return d + list(shared)
 
 
-def _covariance_diag(A, C, Dm, opts: FitOptions) -> Array:
-    """Diagonal of ``(JᵀJ)⁻¹`` in parameter order ``(P, k)``; ``finfo.max`` for parameters the
-    data do not determine (singular blocks)."""
-    nl, ns = len(A), len(Dm)
+def _covariance_diag(A, C, Dm, opts: FitOptions) -> list[Array]:
+    """Diagonal of ``(JᵀJ)⁻¹`` in parameter order (k arrays ``(P,)``); ``finfo.max`` for
+    parameters the data do not determine (singular blocks)."""
+    ns = len(Dm)
     Ai, AiC, S, ok_l = _schur(A, C, Dm)
     Si, ok_s = _inv_sym(S)
     big = jnp.finfo(Dm[0][0].dtype).max
     local = []
-    for i in range(nl):
-        v = Ai[i][i]
-        for k in range(ns):
-            for l in range(ns):
-                v = v + AiC[i][k] * Si[k][l][:, None] * AiC[i][l]
-        local.append(jnp.where(ok_l & ok_s[:, None], v, big))
+    for Aib, AiCb, okb in zip(Ai, AiC, ok_l):
+        row = []
+        for i in range(len(Aib)):
+            v = Aib[i][i]
+            for k in range(ns):
+                for l in range(ns):
+                    v = v + AiCb[i][k] * Si[k][l] * AiCb[i][l]
+            row.append(jnp.where(okb & ok_s, v, big))
+        local.append(row)
     shared = [jnp.where(ok_s, Si[k][k], big) for k in range(ns)]
     return _pack(local, shared, opts)
 
 
-def _start(data: _Data, opts: FitOptions) -> Array:
-    """Variable-projection start ``x0 (P, k)``: for each μ on the grid, the non-negative LS
-    solution for (d, β) in closed form; the μ with the lowest cost wins."""
+def _start(data: _Data, opts: FitOptions) -> list[Array]:
+    """Variable-projection start (k arrays ``(P,)``): for each μ on the grid, the non-negative
+    LS solution for (d, β) in closed form; the μ with the lowest cost wins."""
     y, w, ci = data.y, data.w, data.ci
-    P, _, B = y.shape
-    dt = y.dtype
-    c3 = ci[:, :, None]
-    wc = w * c3
-    cc = jnp.sum(wc * c3, axis=1)  # (P, B)
-    cy = jnp.sum(wc * y, axis=1)
-    yy = jnp.sum(w * y * y, axis=1)
+    B = len(y)
+    P = ci.shape[0]
+    dt = ci.dtype
+    nb, _ = _sizes(B, opts)
     safe = lambda a: jnp.where(a > 0, a, 1.0)
+    div = lambda a, b: jnp.where(b > 0, a / safe(b), 0.0)
     s = data.s
     if opts.fit_refractive_index:
         s = fresnel(data.clh, data.n0[:, None]) * data.gf
-    grid = jnp.asarray(opts.roughness_grid, dt)
-
-    def band_cost(d, b, cq, qq, qy):
-        return yy - 2 * d * cy - 2 * b * qy + d * d * cc + 2 * d * b * cq + b * b * qq
+    grid = jnp.asarray(sorted(opts.roughness_grid), dt)
+    cc = data.cc
+    wc = [w[b] * ci for b in range(B)]
+    cy = [_sum_j(wc[b] * y[b]) for b in range(B)]
+    # cost up to the constant Σ w y²: d² cc − 2 d cy − 2 β qy + 2 d β cq + β² qq, per band
+    per_band = opts.specular == "per_band"
+    if not per_band:
+        W = sum(w)
+        wy = sum(w[b] * y[b] for b in range(B))
 
     def one(mu):
         D, _ = _dist_eval(data.t, mu, opts.distribution)
-        q = (s * D)[:, :, None]  # (P, J, 1)
-        wq = w * q
-        cq = jnp.sum(wq * c3, axis=1)  # (P, B)
-        qq = jnp.sum(wq * q, axis=1)
-        qy = jnp.sum(wq * y, axis=1)
-        if opts.specular == "per_band":  # exact 2×2 NNLS per band
-            det = cc * qq - cq * cq
-            okd = det > 1e-12 * safe(cc * qq)
-            d_u = jnp.where(okd, (qq * cy - cq * qy) / safe(det), 0.0)
-            b_u = jnp.where(okd, (cc * qy - cq * cy) / safe(det), 0.0)
-            both = okd & (d_u >= 0) & (b_u >= 0)
-            d1 = jnp.where(cc > 0, jnp.maximum(cy, 0) / safe(cc), 0.0)
-            b1 = jnp.where(qq > 0, jnp.maximum(qy, 0) / safe(qq), 0.0)
-            use_d = band_cost(d1, 0.0, cq, qq, qy) <= band_cost(0.0, b1, cq, qq, qy)
-            d = jnp.where(both, d_u, jnp.where(use_d, d1, 0.0))
-            b = jnp.where(both, b_u, jnp.where(use_d, 0.0, b1))
-        else:  # shared β: eliminate each d_b, solve for β, clip, one projected pass
-            num = jnp.sum(qy - jnp.where(cc > 0, cq * cy / safe(cc), 0.0), axis=1)
-            den = jnp.sum(qq - jnp.where(cc > 0, cq * cq / safe(cc), 0.0), axis=1)
-            b = jnp.maximum(jnp.where(den > 0, num / safe(den), 0.0), 0.0)[:, None]
-            d = jnp.where(cc > 0, jnp.maximum(cy - b * cq, 0.0) / safe(cc), 0.0)
-            qq_all = jnp.sum(qq, axis=1)
-            b = jnp.maximum(
-                jnp.where(qq_all > 0, jnp.sum(qy - d * cq, axis=1) / safe(qq_all), 0.0), 0.0
-            )[:, None]
-            d = jnp.where(cc > 0, jnp.maximum(cy - b * cq, 0.0) / safe(cc), 0.0)
-        return jnp.sum(band_cost(d, b, cq, qq, qy), axis=1), d, b
+        q = s * D  # (P, J)
+        cq = [_sum_j(wc[b] * q) for b in range(B)]
+        if per_band:  # exact 2×2 NNLS per band
+            cost = 0.0
+            ds, bs = [], []
+            for b in range(B):
+                wq = w[b] * q
+                qq, qy = _sum_j(wq * q), _sum_j(wq * y[b])
+                c_, cy_, cq_ = cc[b], cy[b], cq[b]
+                det = c_ * qq - cq_ * cq_
+                okd = det > 1e-12 * safe(c_ * qq)
+                d_u = jnp.where(okd, (qq * cy_ - cq_ * qy) / safe(det), 0.0)
+                b_u = jnp.where(okd, (c_ * qy - cq_ * cy_) / safe(det), 0.0)
+                both = okd & (d_u >= 0) & (b_u >= 0)
+                d1 = div(jnp.maximum(cy_, 0), c_)
+                b1 = div(jnp.maximum(qy, 0), qq)
+                use_d = -d1 * cy_ <= -b1 * qy  # the better one-parameter fit (d1 cy = d1² cc)
+                db = jnp.where(both, d_u, jnp.where(use_d, d1, 0.0))
+                be = jnp.where(both, b_u, jnp.where(use_d, 0.0, b1))
+                cost = cost + db * (db * c_ - 2 * cy_ + 2 * be * cq_) + be * (be * qq - 2 * qy)
+                ds.append(db)
+                bs.append(be)
+            return cost, ds, bs
+        # shared β: eliminate each d_b, solve for β, clip, one projected pass
+        qq, qy = _sum_j(W * q * q), _sum_j(wy * q)
+        num = qy - sum(div(cq[b] * cy[b], cc[b]) for b in range(B))
+        den = qq - sum(div(cq[b] * cq[b], cc[b]) for b in range(B))
+        be = jnp.maximum(div(num, den), 0.0)
+        ds = [div(jnp.maximum(cy[b] - be * cq[b], 0.0), cc[b]) for b in range(B)]
+        be = jnp.maximum(div(qy - sum(ds[b] * cq[b] for b in range(B)), qq), 0.0)
+        ds = [div(jnp.maximum(cy[b] - be * cq[b], 0.0), cc[b]) for b in range(B)]
+        cost = sum(ds[b] * (ds[b] * cc[b] - 2 * cy[b] + 2 * be * cq[b]) for b in range(B))
+        cost = cost + be * (be * qq - 2 * qy)
+        return cost, ds, [be]
 
     def body(carry, mu):
-        best, bd, bb, bm = carry
+        best, bd, bb, bm, c_lo, m_lo, c_hi, m_hi, prev_c, prev_m, was_best = carry
         c, d, b = one(mu)
         better = c < best
+        pick = lambda new, old: [jnp.where(better, n_, o_) for n_, o_ in zip(new, old)]
+        after = was_best & ~better  # the grid point just above the best so far
         return (
             jnp.where(better, c, best),
-            jnp.where(better[:, None], d, bd),
-            jnp.where(better[:, None], b, bb),
+            pick(d, bd),
+            pick(b, bb),
             jnp.where(better, mu, bm),
+            jnp.where(better, prev_c, c_lo),
+            jnp.where(better, prev_m, m_lo),
+            jnp.where(better, jnp.inf, jnp.where(after, c, c_hi)),
+            jnp.where(after, mu, m_hi),
+            c,
+            jnp.broadcast_to(mu, prev_m.shape),
+            better,
         ), None
 
-    nb, _ = _sizes(B, opts)
-    init = (
-        jnp.full((P,), jnp.inf, dt),
-        jnp.zeros((P, B), dt),
-        jnp.zeros((P, nb), dt),
-        jnp.full((P,), grid[len(opts.roughness_grid) // 2], dt),
-    )
-    (_, d, b, mu), _ = jax.lax.scan(body, init, grid)
+    inf = jnp.full((P,), jnp.inf, dt)
+    mid = jnp.full((P,), grid[len(opts.roughness_grid) // 2], dt)
+    zeros = jnp.zeros((P,), dt)
+    init = (inf, [zeros] * B, [zeros] * nb, mid, inf, mid, inf, mid, inf, mid, zeros > 0)
+    (best, d, b, mu, c_lo, m_lo, c_hi, m_hi, *_), _ = jax.lax.scan(body, init, grid)
+    # refine μ by the vertex of the parabola through the best grid point and its neighbours
+    # (in log μ), then one more closed-form (d, β) solve there; kept only if it is better
+    x0, x1, x2 = jnp.log(m_lo), jnp.log(mu), jnp.log(m_hi)
+    inner = jnp.isfinite(c_lo) & jnp.isfinite(c_hi)
+    f0, f2 = jnp.where(inner, c_lo - best, 0.0), jnp.where(inner, c_hi - best, 0.0)
+    h0, h2 = x1 - x0, x2 - x1
+    den = h0 * f2 + h2 * f0
+    num = h0 * h0 * f2 - h2 * h2 * f0
+    ok = inner & (den > 0)
+    xr = jnp.clip(x1 + 0.5 * num / jnp.where(ok, den, 1.0), x0, x2)
+    mu_r = jnp.where(ok, jnp.exp(xr), mu)
+    c, dr, br = one(mu_r[:, None])
+    better = ok & (c < best)
+    d = [jnp.where(better, n_, o_) for n_, o_ in zip(dr, d)]
+    b = [jnp.where(better, n_, o_) for n_, o_ in zip(br, b)]
+    mu = jnp.where(better, mu_r, mu)
     floor = jnp.asarray(1e-6, dt)
-    cols = [jnp.log(jnp.maximum(d, floor)), jnp.log(jnp.maximum(b, floor)), jnp.log(mu)[:, None]]
+    x = [jnp.log(jnp.maximum(v, floor)) for v in d + b] + [jnp.log(mu)]
     if opts.fit_refractive_index:
-        cols.append(jnp.log(jnp.maximum(data.n0 - 1.0, 1e-3))[:, None])
-    return jnp.concatenate(cols, axis=-1)
+        x.append(jnp.log(jnp.maximum(data.n0 - 1.0, 1e-3)))
+    return x
+
+
+def _step(A, C, Dm, gl, gs, lam, opts: FitOptions):
+    """The damped Gauss–Newton step (parameter order, clipped, finite) and the decrease of
+    the cost it predicts, ``−2 gᵀδ − δᵀ(JᵀJ)δ = −gᵀδ + λ δᵀ diag(JᵀJ) δ``."""
+    dl, ds = _solve_arrow(A, C, Dm, gl, gs, lam)
+    gd = sum(sum(g * v for g, v in zip(gb, db)) for gb, db in zip(gl, dl))
+    gd = gd + sum(g * v for g, v in zip(gs, ds))
+    dd = sum(sum(Ab[i][i] * v * v for i, v in enumerate(db)) for Ab, db in zip(A, dl))
+    dd = dd + sum(Dm[k][k] * v * v for k, v in enumerate(ds))
+    step = [jnp.clip(jnp.where(jnp.isfinite(v), v, 0.0), -5.0, 5.0) for v in _pack(dl, ds, opts)]
+    return step, lam * dd - gd
 
 
 def _lm_loop(x, lam, steps, stop, data: _Data, dof: Array, opts: FitOptions, until: int):
     """LM iterations on all given pixels until fewer than `until` are still running (or none),
-    each pixel at most ``opts.max_steps`` steps in total. Returns ``(x, lam, steps, stop, conv)``."""
-    dt = x.dtype
-    cost, A, C, Dm, gl, gs = _normal_equations(x, data, opts)
+    each pixel at most ``opts.max_steps`` steps in total. Returns ``(x, lam, steps, stop, conv)``.
+
+    Each iteration evaluates the model once (at the trial point) and solves for the next step
+    at once, so that a pixel whose next step predicts a negligible decrease stops without
+    taking it."""
+    dt = lam.dtype
     xtol = jnp.asarray(opts.xtol, dt)
     ftol = jnp.asarray(opts.ftol, dt)
-    conv = jnp.zeros_like(stop)
+
+    def done(cost, step, pred, lam):
+        small = functools.reduce(jnp.maximum, [jnp.abs(v) for v in step]) <= xtol
+        # predicted decrease below ftol·σ²: within ~sqrt(ftol) standard errors of the optimum
+        near = (pred <= ftol * cost / dof) & (lam <= 1e-2)
+        return small | near
+
+    cost, A, C, Dm, gl, gs = _normal_equations(x, data, opts)
+    step, pred = _step(A, C, Dm, gl, gs, lam, opts)
+    conv = ~stop & done(cost, step, pred, lam)
+    stop = stop | conv
 
     def cond(state):
-        return jnp.sum(~state[8]) > until
+        return jnp.sum(~state[10]) > until
 
     def body(state):
-        x, cost, A, C, Dm, gl, gs, lam, stop, conv, steps = state
-        dl, ds = _solve_arrow(A, C, Dm, gl, gs, lam)
-        step = _pack(dl, ds, opts)
-        step = jnp.clip(jnp.where(jnp.isfinite(step), step, 0.0), -5.0, 5.0)
-        xn = x + step
+        x, cost, A, C, Dm, gl, gs, step, pred, lam, stop, conv, steps = state
+        xn = [a + b for a, b in zip(x, step)]
         cn, An, Cn, Dn, gln, gsn = _normal_equations(xn, data, opts)
         accept = (cn <= cost) & jnp.isfinite(cn) & ~stop
-        small = jnp.max(jnp.abs(step), axis=-1) <= xtol
         flat = accept & (cost - cn <= ftol * cost / dof)
-
-        def pick(new, old):
-            m = accept.reshape(accept.shape + (1,) * (new.ndim - 1))
-            return jnp.where(m, new, old)
-
-        x = pick(xn, x)
-        cost = pick(cn, cost)
-        A, C, Dm, gl, gs = jax.tree_util.tree_map(pick, (An, Cn, Dn, gln, gsn), (A, C, Dm, gl, gs))
+        pick = lambda new, old: jnp.where(accept, new, old)
+        x, cost, A, C, Dm, gl, gs = jax.tree_util.tree_map(
+            pick, (xn, cn, An, Cn, Dn, gln, gsn), (x, cost, A, C, Dm, gl, gs)
+        )
         lam = jnp.where(stop, lam, jnp.where(accept, jnp.maximum(lam * 0.3, 1e-7), lam * 10.0))
         steps = steps + (~stop).astype(jnp.int32)
-        conv = conv | (~stop & (small | flat | (lam > 1e10)))
+        step, pred = _step(A, C, Dm, gl, gs, lam, opts)
+        conv = conv | (~stop & (flat | done(cost, step, pred, lam) | (lam > 1e10)))
         stop = stop | conv | (steps >= opts.max_steps)
-        return x, cost, A, C, Dm, gl, gs, lam, stop, conv, steps
+        return x, cost, A, C, Dm, gl, gs, step, pred, lam, stop, conv, steps
 
-    state = (x, cost, A, C, Dm, gl, gs, lam, stop, conv, steps)
+    state = (x, cost, A, C, Dm, gl, gs, step, pred, lam, stop, conv, steps)
     x, *_, lam, stop, conv, steps = jax.lax.while_loop(cond, body, state)
     return x, lam, steps, stop, conv
 
 
-def _lm_batched(x0: Array, data: _Data, active: Array, dof: Array, opts: FitOptions):
+def _lm_batched(x0: list[Array], data: _Data, active: Array, dof: Array, opts: FitOptions):
     """Pixel-batched LM with per-pixel accept/reject; returns ``(x, steps, converged)``.
 
     A pixel stops when its step is below `xtol`, or when an accepted step lowered the cost by
@@ -454,37 +554,39 @@ def _lm_batched(x0: Array, data: _Data, active: Array, dof: Array, opts: FitOpti
     are still running; those are gathered into a buffer a quarter the size and go on there, and
     so on (P, P/4, P/16, ...). A pixel's iterates do not depend on which pixels share its batch.
     """
-    P = x0.shape[0]
-    lam = jnp.full((P,), 1e-3, x0.dtype)
+    P = active.shape[0]
+    dt = data.ci.dtype
+    lam = jnp.full((P,), 1e-3, dt)
     steps = jnp.zeros((P,), jnp.int32)
     stop = ~active
     conv = jnp.zeros_like(stop)
-    x = x0
+    x = list(x0)
     sizes = [P]
     while sizes[-1] // 4 >= 256:
         sizes.append(sizes[-1] // 4)
     for level, cap in enumerate(sizes):
         until = sizes[level + 1] if level + 1 < len(sizes) else 0
         if level == 0:
-            x, lam, steps, stop, c = _lm_loop(x, lam, steps, stop, data, dof, opts, until)
-            conv = c
+            x, lam, steps, stop, conv = _lm_loop(x, lam, steps, stop, data, dof, opts, until)
             continue
         (idx,) = jnp.nonzero(~stop, size=cap, fill_value=P)
         real = idx < P
         g = jnp.minimum(idx, P - 1)
-        sub = jax.tree_util.tree_map(lambda a, g=g: a[g], data)
+        take = lambda a, g=g: a[g]
+        sub = jax.tree_util.tree_map(take, data)
         xs, ls, ss, st, cs = _lm_loop(
-            x[g], lam[g], steps[g], stop[g] | ~real, sub, dof[g], opts, until
+            [take(v) for v in x], lam[g], steps[g], stop[g] | ~real, sub, dof[g], opts, until
         )
         put = lambda a, v, idx=idx: a.at[idx].set(v, mode="drop")
-        x, lam, steps = put(x, xs), put(lam, ls), put(steps, ss)
+        x = [put(a, v) for a, v in zip(x, xs)]
+        lam, steps = put(lam, ls), put(steps, ss)
         stop, conv = put(stop, st | ~real), put(conv, cs | conv[g])
     return x, steps, conv | ~active
 
 
 def _residual_one(x: Array, args) -> Array:
     """Per-pixel weighted residuals ``(J·B,)`` of the log-parameters ``x (k,)``: the readable
-    reference of the model, used by the optimistix path."""
+    reference of the model, used by the optimistix path (``y``, ``w`` ``(J, B)``)."""
     y, w, ci, t, s, gf, clh, opts = args
     B = y.shape[1]
     nb, _ = _sizes(B, opts)
@@ -511,9 +613,15 @@ def _lm_optimistix(x0: Array, data: _Data, active: Array, opts: FitOptions):
         return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
     d = data
-    x, steps, ok = jax.vmap(one)(x0, d.y, d.w, d.ci, d.t, d.s, d.gf, d.clh)
+    y, w = jnp.stack(d.y, axis=-1), jnp.stack(d.w, axis=-1)
+    x, steps, ok = jax.vmap(one)(x0, y, w, d.ci, d.t, d.s, d.gf, d.clh)
     x = jnp.where(active[:, None], x, x0)
     return x, jnp.where(active, steps, 0).astype(jnp.int32), ok | ~active
+
+
+def _dot3(a: Array, b: Array) -> Array:
+    """``a · b`` over the last axis of length 3, written out (elementwise, no reduction)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def prepare(
@@ -531,28 +639,43 @@ def prepare(
     weights of one chunk. Returns the kernel's data and the usable observations per pixel."""
     y = jnp.asarray(intensities)
     dt = y.dtype
+    B = y.shape[2]
     N = jnp.asarray(normals, dt)[:, None, :]  # (P, 1, 3)
     L = jnp.asarray(lights, dt)
     V = jnp.asarray(views, dt)
-    g = _geometry(N, L if L.ndim == 3 else L[None], V if V.ndim == 3 else V[None])  # (P, J)
+    L = L if L.ndim == 3 else L[None]
+    V = V if V.ndim == 3 else V[None]
+    Hs = L + V
+    hn = jnp.sqrt(_dot3(Hs, Hs))
+    okh = hn > 1e-12
+    H = jnp.where(
+        okh[..., None], Hs / jnp.where(okh, hn, 1.0)[..., None], jnp.array([0.0, 0.0, 1.0], dt)
+    )
+    g = Geometry(_dot3(N, L), _dot3(N, V), _dot3(N, H), jnp.clip(_dot3(L, H), 0.0, 1.0))
+    shape = jnp.broadcast_shapes(g.cos_i.shape, g.cos_r.shape, g.cos_nh.shape, g.cos_lh.shape)
+    g = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, shape), g)  # (P, J)
     lit = g.lit(0.0)
     usable = lit & (g.cos_i >= grazing) & (g.cos_r >= grazing)
-    finite = jnp.isfinite(y)
-    w = jnp.ones_like(y) if weights is None else jnp.asarray(weights, dt)
-    if w.ndim == 2:
-        w = w[..., None]
-    w = jnp.where(jnp.isfinite(w), jnp.maximum(w, 0.0), 0.0)
-    w = jnp.where(finite & usable[..., None] & (y < saturation), w, 0.0) * jnp.ones_like(y)
-    y = jnp.where(finite, y, 0.0)
+    wt = None
+    if weights is not None:
+        wt = jnp.asarray(weights, dt)
+        wt = jnp.where(jnp.isfinite(wt), jnp.maximum(wt, 0.0), 0.0)
+    ys, ws = [], []
+    for b in range(B):
+        yb = y[:, :, b]
+        finite = jnp.isfinite(yb)
+        wb = jnp.ones_like(yb) if wt is None else (wt if wt.ndim == 2 else wt[:, :, b])
+        ws.append(jnp.where(finite & usable & (yb < saturation), wb, 0.0))
+        ys.append(jnp.where(finite, yb, 0.0))
     n0 = jnp.broadcast_to(jnp.asarray(refractive_index, dt), y.shape[:1])
     ci = jnp.where(lit, g.cos_i, 0.0)
     t = _dist_arg(g.cos_nh, distribution)
     s = specular_geometry(g, n0[:, None], distribution)
     F = fresnel(g.cos_lh, n0[:, None])
     gf = jnp.where(F > 0, s / jnp.where(F > 0, F, 1.0), 0.0)
-    used = jnp.sum(w > 0, axis=(1, 2)).astype(jnp.int32)
-    clh = jnp.broadcast_to(g.cos_lh, ci.shape)
-    return _Data(y, w, ci, t, s, gf, clh, n0), used
+    used = sum(_sum_j((wb > 0).astype(jnp.int32)) for wb in ws)
+    cc = tuple(_sum_j(wb * ci * ci) for wb in ws)
+    return _Data(tuple(ys), tuple(ws), ci, t, s, gf, g.cos_lh, n0, cc), used
 
 
 def _check_options(opts: FitOptions) -> None:
@@ -644,11 +767,13 @@ def _fit(
     x0 = _start(data, opts)
     if opts.method == "batched":
         x, steps, done = _lm_batched(x0, data, active, jnp.maximum(used - k, 1).astype(dt), opts)
+        x = [jnp.where(active, a, b) for a, b in zip(x, x0)]
     else:
-        x, steps, done = _lm_optimistix(x0, data, active, opts)
-    x = jnp.where(active[:, None], x, x0)
+        xs, steps, done = _lm_optimistix(jnp.stack(x0, axis=-1), data, active, opts)
+        x = [xs[:, i] for i in range(k)]
     cost, A, C, Dm, _, _ = _normal_equations(x, data, opts)
-    var_log = _covariance_diag(A, C, Dm, opts)
+    var_log = jnp.stack(_covariance_diag(A, C, Dm, opts), axis=-1)
+    x = jnp.stack(x, axis=-1)
     p = jnp.exp(x)  # natural parameters; d/dx = p (and n − 1 for n = 1 + exp(x))
     scale = p
     if opts.fit_refractive_index:
@@ -658,7 +783,7 @@ def _fit(
     big = jnp.finfo(dt).max
     std = scale * jnp.sqrt(var_log * sigma2[:, None])
     std = jnp.where((var_log < big) & jnp.isfinite(std), std, big)
-    rms = jnp.sqrt(cost / jnp.maximum(jnp.sum(data.w, axis=(1, 2)), jnp.finfo(dt).tiny))
+    rms = jnp.sqrt(cost / jnp.maximum(sum(_sum_j(wb) for wb in data.w), jnp.finfo(dt).tiny))
     beta = p[:, B : B + nb]
     no_hl = jnp.max(beta, axis=-1) <= 1e-5
     code = jnp.where(
@@ -744,7 +869,8 @@ def fit_torrance_sparrow(
       ``"beckmann"`` or ``"ggx"``.
     - `specular`: ``"shared"`` β (neutral highlight) or ``"per_band"`` β with a shared μ.
     - `method`: ``"batched"`` (fast) or ``"optimistix"`` (reference).
-    - `roughness_grid`: μ values of the start-point search (default 12 values, 0.02 … 1).
+    - `roughness_grid`: μ values of the start-point search (default 12 values, 0.02 … 1; the
+      best is refined by a parabola through its neighbours).
     - `max_steps`, `xtol`: LM iteration limit and relative step tolerance.
     - `chunk_size`: pixels per compiled call (the tail is padded, so one compile serves any P);
       rounded up to a multiple of the number of devices.
