@@ -296,7 +296,7 @@ def marker_reflectance(
     """Reflectance of the printed markers at sample-plane points (mm) and where they are.
 
     **Returns:** ``(reflectance, on_marker)`` of the points' shape; `on_marker` marks the
-    markers' squares (their black borders included) and a white quiet zone of half a cell
+    markers' squares (their black borders included) and a white quiet zone of two cells
     around each (the holder's paper)."""
     out = np.full(np.shape(x), WHITE)
     on = np.zeros(np.shape(x), bool)
@@ -306,7 +306,7 @@ def marker_reflectance(
         x0, y0 = c[0, 0], c[0, 1]  # top-left (smallest x, largest y)
         u = (x - x0) / layout.size_mm
         v = (y0 - y) / layout.size_mm
-        quiet = 0.5 / n
+        quiet = 2.0 / n
         zone = (u >= -quiet) & (u < 1 + quiet) & (v >= -quiet) & (v < 1 + quiet)
         m = (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
         on |= zone
