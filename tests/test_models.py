@@ -1,0 +1,313 @@
+"""The reflection-model family (silkjax.models): each model's terms (finite, zero behind the
+surface, reciprocal, energy <= 1, float64 gradients, batch == single), the one generic fit
+(against the paper's fast path and the optimistix reference), synthetic recovery per model,
+per-pixel model choice and normal refinement.
+
+Fits share one pixel count (P = 256, J = 32, B = 3) so each model compiles once for the file.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from silkjax import synthetic as syn
+from silkjax.models import MODELS, fit_reflectance, make_frame, predict, simulate
+from silkjax.models._solver import natural, refined_normal, terms_at, transformed
+
+NAMES = tuple(MODELS)
+PHYSICAL = tuple(n for n, m in MODELS.items() if m.physical)
+P, J, B = 256, 32, 3
+
+
+def _directions(num, seed, lower=-1.0):
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(lower, 1.0, num)
+    a = rng.uniform(0, 2 * np.pi, num)
+    s = np.sqrt(1 - z * z)
+    return np.stack([s * np.cos(a), s * np.sin(a), z], -1)
+
+
+def _theta(model, where=0.5):
+    """Parameters at a fraction `where` of each grid's span (natural units)."""
+    return np.array([p.grid[0] + where * (p.grid[-1] - p.grid[0]) for p in model.params])
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_terms_finite_and_zero_behind_the_surface(name):
+    model = MODELS[name]
+    n = np.array([0.0, 0.0, 1.0])
+    l = _directions(400, 0)
+    v = _directions(400, 1)
+    mirror = np.array([[0.3, 0.2, math.sqrt(1 - 0.13)]])
+    l = np.concatenate([l, mirror, n[None], [[1.0, 0.0, 0.0]]])  # exact mirror, normal, grazing
+    v = np.concatenate([v, mirror * [-1, -1, 1], n[None], [[-1.0, 0.0, 0.0]]])
+    for where in (0.0, 0.5, 1.0):
+        for lo_hi in (None, "lower", "upper"):
+            th = _theta(model, where)
+            if lo_hi is not None:  # the ends of the ranges (not only the grid)
+                th = np.array([getattr(p, lo_hi) * (1.0001 if lo_hi == "lower" else 0.9999) for p in model.params])  # fmt: skip
+            T = np.asarray(model.evaluate(jnp.asarray(th, jnp.float32), make_frame(jnp.asarray(n, jnp.float32), jnp.asarray(l, jnp.float32), jnp.asarray(v, jnp.float32))))  # fmt: skip
+            assert np.all(np.isfinite(T)), (name, th)
+            assert np.all(T >= 0)
+            behind = (l[:, 2] <= 0) | (v[:, 2] <= 0)
+            assert np.all(T[behind] == 0.0)
+            assert np.any(T[~behind] > 0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reciprocity(name):
+    """f = ρ / cos θi is symmetric in light and view (tilted normal, off-plane directions)."""
+    model = MODELS[name]
+    with jax.enable_x64(True):
+        n = jnp.asarray([0.2, -0.1, 1.0]) / jnp.sqrt(1.05)
+        l = jnp.asarray(_directions(200, 2, lower=0.2))
+        v = jnp.asarray(_directions(200, 3, lower=0.2))
+        th = jnp.asarray(_theta(model, 0.4))
+        T1 = model.evaluate(th, make_frame(n, l, v))
+        T2 = model.evaluate(th, make_frame(n, v, l))
+        ci, cr = l @ n, v @ n
+        ok = (ci > 0.05) & (cr > 0.05)
+        f1 = np.asarray(T1 / ci[:, None])[ok]
+        f2 = np.asarray(T2 / cr[:, None])[ok]
+        np.testing.assert_allclose(f1, f2, rtol=1e-9, atol=1e-12)
+
+
+def _albedo(model, th, theta_i, k):
+    """Directional albedo ``∫ f cos θr dω`` of term `k` by midpoint quadrature in
+    ``(cos θr, φ)`` (float64)."""
+    nu, nphi = 400, 256
+    mu = (np.arange(nu) + 0.5) / nu
+    phi = (np.arange(nphi) + 0.5) / nphi * 2 * np.pi
+    M, Ph = np.meshgrid(mu, phi, indexing="ij")
+    s = np.sqrt(1 - M * M)
+    v = np.stack([s * np.cos(Ph), s * np.sin(Ph), M], -1).reshape(-1, 3)
+    l = np.array([math.sin(theta_i), 0.0, math.cos(theta_i)])
+    T = model.evaluate(jnp.asarray(th), make_frame(jnp.asarray([0.0, 0.0, 1.0]), jnp.broadcast_to(jnp.asarray(l), v.shape), jnp.asarray(v)))  # fmt: skip
+    rho = np.asarray(T)[:, k]
+    f = rho / (math.pi * l[2])
+    return float(np.sum(f * v[:, 2]) * (1.0 / nu) * (2 * np.pi / nphi))
+
+
+@pytest.mark.parametrize("name", PHYSICAL)
+def test_energy_at_most_one(name):
+    """Each albedo term with weight 1 reflects at most the incident energy (so weights summing to
+    <= 1 conserve energy); roughness from moderately sharp (0.1, resolved by the quadrature) to
+    the rough end of the range."""
+    model = MODELS[name]
+    ks = [i for i, t in enumerate(model.terms) if t.name in model.albedo_terms]
+    assert ks
+    with jax.enable_x64(True):
+        lambert_albedo = _albedo(model, _theta(model, 0.5), 0.3, 0)
+        assert abs(lambert_albedo - 1.0) < 2e-3  # the quadrature itself
+        for rough in (0.1, 0.4, 0.9):
+            th = _theta(model, 0.5)
+            th[0] = rough
+            for ti in (0.0, 0.8, 1.3):
+                for k in ks:
+                    a = _albedo(model, th, ti, k)
+                    assert 0.0 <= a <= 1.0 + 5e-3, (name, rough, ti, model.terms[k].name, a)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_float64_gradients_match_finite_differences(name):
+    """Terms' derivatives with respect to the transformed parameters and the normal's angles
+    (what the solver differentiates) against central differences."""
+    from jax.test_util import check_grads
+
+    model = MODELS[name]
+    with jax.enable_x64(True):
+        n0 = jnp.asarray([0.1, 0.05, 1.0]) / jnp.sqrt(1.0125)
+        l = jnp.asarray(_directions(24, 4, lower=0.25))
+        v = jnp.asarray(_directions(24, 5, lower=0.25))
+        wts = jnp.asarray(np.random.default_rng(6).uniform(0.5, 1.0, len(model.terms)))
+        xt = jnp.asarray(transformed(model, _theta(model, 0.37)[None])[0])
+        z = jnp.concatenate([xt, jnp.asarray([0.03, -0.02])])
+        f = lambda z: jnp.sum(terms_at(model, z, n0, l, v, True) @ wts)
+        check_grads(f, (z,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_batch_equals_single(name):
+    if True:
+        model = MODELS[name]
+        rng = np.random.default_rng(7)
+        n = jnp.asarray(syn.tilted_normals(4, 0.3, seed=8), jnp.float32)
+        l = jnp.asarray(np.stack([_directions(16, 9 + i, 0.1) for i in range(4)]), jnp.float32)
+        v = jnp.asarray(np.stack([_directions(16, 19 + i, 0.1) for i in range(4)]), jnp.float32)
+        th = jnp.asarray(
+            np.stack([_theta(model, w) for w in rng.uniform(0.1, 0.9, 4)]), jnp.float32
+        )
+        ev = lambda t, n, l, v: model.evaluate(t, make_frame(n, l, v))
+        batch = np.asarray(jax.vmap(ev)(th, n, l, v))
+        for i in range(4):
+            np.testing.assert_allclose(batch[i], np.asarray(ev(th[i], n[i], l[i], v[i])), rtol=1e-5, atol=1e-7)  # fmt: skip
+
+
+def test_parameters_state_ranges_and_units():
+    for m in MODELS.values():
+        assert m.description and m.references
+        for p in m.params:
+            assert p.lower < p.upper and p.unit and p.description
+            assert all(p.lower <= g <= p.upper for g in p.grid)
+        for t in m.terms:
+            assert t.lower < t.upper and t.unit and t.description
+        if m.physical:
+            assert set(m.albedo_terms) <= {t.name for t in m.terms}
+
+
+# ----------------------------------------------------------------------------------------------
+# Fits (P = 256 pixels, J = 32 configurations, 3 bands, 1 % noise).
+
+
+@pytest.fixture(scope="module")
+def configs():
+    return syn.configurations(J)
+
+
+def _problem(name, configs, seed=0, normals=None):
+    model = MODELS[name]
+    L, V = configs
+    N = np.tile([0.0, 0.0, 1.0], (P, 1)) if normals is None else normals
+    truth, x = simulate.draw(model, P, B, seed=seed)
+    y = simulate.observe(model, x, L, V, N, noise=0.01, seed=seed + 1)
+    return truth, x, y, L, V, N
+
+
+def _rel(a, b):
+    return float(np.median(np.abs(np.asarray(a) - b) / np.abs(b)))
+
+
+def _angle_err(a, b):
+    return np.abs((a - b + np.pi / 2) % np.pi - np.pi / 2)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_synthetic_recovery(name, configs):
+    """1 % noise, J = 32: every parameter within 5 % median relative error (the fibre angle
+    within 3 degrees), >= 99 % converged."""
+    truth, _, y, L, V, N = _problem(name, configs)
+    r = fit_reflectance(y, L, V, N, model=name, paper_fast_path=False)
+    assert np.mean(r.converged) >= 0.99
+    for k, v in truth.items():
+        got = r.params[name][k]
+        assert np.all(np.isfinite(got)) and np.all(np.isfinite(r.std[name][k]))
+        if k == "fibre_angle":
+            assert np.degrees(np.median(_angle_err(got, v))) <= 3.0
+        else:
+            assert _rel(got, v) <= 0.05, (name, k, _rel(got, v))
+    # predict reproduces the noise-free observations at the fitted configurations
+    clean = simulate.observe(MODELS[name], _problem(name, configs)[1], L, V, N, noise=0.0)
+    pred = predict(r, L, V)
+    assert pred.shape == (P, J, B)
+    assert np.median(np.abs(pred - clean) / np.maximum(clean, 1e-3)) < 0.01
+
+
+def test_generic_solver_matches_the_papers_fast_path(configs):
+    L, V = configs
+    truth = syn.draw_truth(P, B, seed=3)
+    N = np.tile([0.0, 0.0, 1.0], (P, 1))
+    y = syn.observations(truth, L, V, N, noise=0.01, seed=4)
+    fast = fit_reflectance(y, L, V, N, model="paper")
+    gen = fit_reflectance(y, L, V, N, model="paper", paper_fast_path=False)
+    assert fast.converged.mean() == 1.0 and gen.converged.mean() == 1.0
+    for k in ("diffuse", "specular", "roughness"):
+        a, b = fast.params["paper"][k], gen.params["paper"][k]
+        assert np.median(np.abs(a - b) / np.abs(a)) < 1e-3, k
+        # pixel by pixel within a tenth of the standard error
+        s = np.maximum(fast.std["paper"][k], 1e-6)
+        assert np.quantile(np.abs(a - b) / s, 0.99) < 0.1, k
+
+
+def test_batched_matches_optimistix_reference(configs):
+    name = "ggx_fresnel"
+    _, _, y, L, V, N = _problem(name, configs, seed=5)
+    y, N = y[:32], N[:32]
+    a = fit_reflectance(y, L, V, N, model=name, chunk_size=32)
+    b = fit_reflectance(y, L, V, N, model=name, chunk_size=32, method="optimistix")
+    for k in ("diffuse", "roughness", "specular_f0"):
+        np.testing.assert_allclose(a.params[name][k], b.params[name][k], rtol=2e-2, atol=1e-4)
+
+
+def test_a_pixels_fit_does_not_depend_on_its_batch(configs):
+    _, _, y, L, V, N = _problem("ggx", configs, seed=9)
+    perm = np.random.default_rng(0).permutation(P)
+    a = fit_reflectance(y, L, V, N, model="ggx")
+    b = fit_reflectance(y[perm], L, V, N[perm], model="ggx")
+    np.testing.assert_allclose(a.params["ggx"]["roughness"][perm], b.params["ggx"]["roughness"], rtol=1e-5)  # fmt: skip
+
+
+def test_auto_picks_the_true_model_and_never_a_richer_one_without_data(configs):
+    """Half the pixels are single-lobe GGX, half GGX + Charlie sheen: the choice by
+    cross-validation picks the true model on >= 90 % of them; with only 6 usable views, or no
+    highlight, the simpler model is kept."""
+    L, V = configs
+    _, _, y1, *_ = _problem("ggx", configs, seed=11)
+    _, _, y2, _, _, N = _problem("sheen", configs, seed=12)
+    y = np.concatenate([y1[: P // 2], y2[P // 2 :]])
+    true = np.array(["ggx"] * (P // 2) + ["sheen"] * (P // 2))
+    r = fit_reflectance(y, L, V, N, model=("ggx", "sheen"))
+    assert np.mean(r.model == true) >= 0.9
+    # few views: 6 of 32 configurations usable
+    w = np.zeros((P, J))
+    w[:, ::6] = 1.0
+    few = fit_reflectance(y, L, V, N, model=("ggx", "sheen"), weights=w)
+    assert np.mean(few.model == "ggx") >= 0.95
+    # no highlight: diffuse only
+    flat = np.repeat(np.maximum(L[:, 2], 0)[None, :, None], P, 0) * np.linspace(0.1, 0.8, B)
+    flat = flat * (1 + 0.01 * np.random.default_rng(1).standard_normal(flat.shape))
+    r0 = fit_reflectance(flat.astype(np.float32), L, V, N, model=("ggx", "sheen"))
+    assert np.mean(r0.model == "ggx") >= 0.95
+
+
+@pytest.mark.parametrize("name", ["paper", "ggx"])
+def test_refined_normals_are_corrected(name, configs):
+    """Given normals perturbed by 10-20 degrees: refined to <= 2 degrees mean error with 32
+    views; roughness and specular recovery no worse than with the true normals fixed."""
+    rng = np.random.default_rng(13)
+    true_n = syn.tilted_normals(P, 0.3, seed=14)
+    truth, x, y, L, V, N = _problem(name, configs, seed=15, normals=true_n)
+    tilt = np.radians(rng.uniform(10, 20, P))
+    az = rng.uniform(0, 2 * np.pi, P)
+    given = np.asarray(refined_normal(jnp.asarray(true_n), jnp.asarray(np.stack([np.tan(tilt) * np.cos(az), np.tan(tilt) * np.sin(az)], -1))))  # fmt: skip
+    fixed = fit_reflectance(y, L, V, true_n, model=name, paper_fast_path=False)
+    ref = fit_reflectance(y, L, V, given, model=name, refine_normals=True, normal_weight=1e-4)
+    err = np.degrees(np.arccos(np.clip(np.sum(ref.normals * true_n, -1), -1, 1)))
+    assert np.mean(err) <= 2.0, np.mean(err)
+    assert np.mean(ref.converged) >= 0.99
+    for k in ("roughness", "specular"):
+        e_fixed = _rel(fixed.params[name][k], truth[k])
+        e_ref = _rel(ref.params[name][k], truth[k])
+        assert e_ref <= e_fixed * 1.15 + 0.002, (k, e_ref, e_fixed)
+
+
+def test_bad_input_raises_clear_errors(configs):
+    L, V = configs
+    y = np.ones((4, J, B), np.float32)
+    N = np.tile([0.0, 0.0, 1.0], (4, 1))
+    with pytest.raises(ValueError, match="unknown `model` 'nope'"):
+        fit_reflectance(y, L, V, N, model="nope")
+    with pytest.raises(ValueError, match=r"`intensities` must have shape \(P, J, B\)"):
+        fit_reflectance(y[0], L, V, N)
+    with pytest.raises(ValueError, match=r"`lights` must have shape \(32, 3\)"):
+        fit_reflectance(y, L[:5], V, N)
+    with pytest.raises(ValueError, match=r"`normals`\[0\] has length 2"):
+        fit_reflectance(y, L, V, 2 * N)
+    with pytest.raises(ValueError, match="`loss` must be"):
+        fit_reflectance(y, L, V, N, loss="l1")
+    with pytest.raises(ValueError, match="`folds` must be within"):
+        fit_reflectance(y, L, V, N, model=("ggx", "sheen"), folds=1)
+    with pytest.raises(ValueError, match="`normal_weight` must be >= 0"):
+        fit_reflectance(y, L, V, N, refine_normals=True, normal_weight=-1.0)
+
+
+def test_natural_parameters_stay_in_range():
+    for m in MODELS.values():
+        th = np.asarray(natural(m, jnp.asarray(np.array([[-50.0] * len(m.params), [50.0] * len(m.params)]))))  # fmt: skip
+        for i, p in enumerate(m.params):
+            if p.transform != "angle":
+                assert p.lower <= th[0, i] <= p.upper and p.lower <= th[1, i] <= p.upper
