@@ -106,8 +106,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise
     print()
     print(summary_table(summary))
-    if "--align" in summary.get("registration_note", ""):
-        print(summary["registration_note"])  # advice is repeated below the table; a plain note is not
+    if "--align" in summary.get("registration_note", ""):  # advice: repeated below the table
+        print(summary["registration_note"])
     print(f"\nwrote the maps, previews and report to {args.out} (open {args.out}/report.html)")
     return 0
 
