@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from cli.xla import tune_xla
 
-    tune_xla()  # before the command imports JAX
+    tune_xla()  # persistent compilation cache (no XLA flags); before the command imports JAX
     from silkjax.pipeline.errors import PipelineError
 
     try:

@@ -1,29 +1,45 @@
-"""XLA settings the edges (the CLI, the benchmarks, the test suite) apply before JAX is imported.
+"""JAX settings the edges (the CLI, the benchmarks, the test suite) apply before JAX is imported.
 
-The library never sets them: a user importing silkjax keeps their own XLA configuration.
+The library never sets them: a user importing silkjax keeps their own JAX/XLA configuration.
 
-``--xla_cpu_experimental_ynn_fusion_type=`` (empty) turns off XLA:CPU's experimental YNNPACK
-fusions. Measured on the 2-core CI machine with jax 0.10 (benchmarks/README.md), the
-Torrance–Sparrow fit is 5–10x faster without them (its per-pixel reductions over the
-configuration axis run slowly through the YNN path). The flag is harmless on GPU.
+XLA flags: none any more. Earlier kernels needed ``--xla_cpu_experimental_ynn_fusion_type=``
+(their per-pixel sums over ``(P, J, B)`` arrays ran 5-12x slower through XLA:CPU's YNNPACK
+reduce); the kernels are now laid out so that XLA's default pipeline is as fast
+(benchmarks/README.md, "default XLA flags" beside "best flags"), so nothing is set.
+
+Persistent compilation cache: compiled programs are kept in the user's cache folder
+(``$XDG_CACHE_HOME/silkjax/jax``, default ``~/.cache/silkjax/jax``), so a second ``silkjax``
+run, benchmark or test session does not recompile. It is set through JAX's own environment
+variables (``JAX_COMPILATION_CACHE_DIR``), which keeps ``silkjax --help`` free of a JAX import.
+A folder the user already chose is kept; ``SILKJAX_JAX_CACHE=0`` turns the cache off.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
-FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=",)
+
+def cache_dir() -> Path:
+    """The persistent compilation cache folder the edges use."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "silkjax" / "jax"
 
 
 def tune_xla() -> bool:
-    """Append silkjax's XLA flags to ``XLA_FLAGS`` unless the user set the same option, or set
-    ``SILKJAX_XLA_DEFAULTS=1`` to keep XLA's defaults. Returns False (and changes nothing) when
-    JAX was already imported, since XLA reads the flags once."""
-    if os.environ.get("SILKJAX_XLA_DEFAULTS") == "1" or "jax" in sys.modules:
+    """Enable JAX's persistent compilation cache in :func:`cache_dir` (unless the user set
+    ``JAX_COMPILATION_CACHE_DIR`` or ``SILKJAX_JAX_CACHE=0``). Sets no XLA flags. Returns False
+    (and changes nothing) when JAX was already imported, since JAX reads these once."""
+    if os.environ.get("SILKJAX_JAX_CACHE") == "0" or "jax" in sys.modules:
         return False
-    current = os.environ.get("XLA_FLAGS", "")
-    add = [f for f in FLAGS if f.split("=")[0] not in current]
-    if add:
-        os.environ["XLA_FLAGS"] = " ".join([current, *add]).strip()
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        d = cache_dir()
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            return False  # read-only home: run without the cache
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(d)
+    # cache every program that took at least half a second to compile (JAX's default: 1 s)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     return True

@@ -13,7 +13,7 @@ import pytest
 
 from cli.xla import tune_xla
 
-tune_xla()  # the suite runs with the CLI's XLA settings (set before any test imports JAX)
+tune_xla()  # persistent compilation cache, as the CLI has it (set before any test imports JAX)
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("SILKJAX_DATA", REPO.parent / "shared" / "data"))
