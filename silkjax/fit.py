@@ -1006,3 +1006,12 @@ def fit_torrance_sparrow(
     if pending is not None:
         collect(pending)
     return FitResult(**out)
+
+
+# ----------------------------------------------------------------------------------------------
+# The reflection-model family (issue 13): any model of silkjax.models, a per-pixel choice among
+# several, and normal refinement. `fit_torrance_sparrow` above stays the paper's fast path
+# (`fit_reflectance(model="paper")` dispatches to it).
+from silkjax.models import fit_reflectance, predict  # noqa: E402
+
+__all__ += ["fit_reflectance", "predict"]
