@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cli.common import CLIError
+from cli.common import CLIError, busy
 
 EXAMPLES = ("calibrate", "spectra", "normals", "capture", "fit")
 BANDS = ("open.R", "open.G", "open.B", "comb.R", "comb.G", "comb.B")
@@ -194,7 +194,8 @@ def cmd_example(args: argparse.Namespace) -> int:
     make = globals()[f"example_{args.name}"]
     os.makedirs(d, exist_ok=True)
     try:
-        commands = make(d)
+        with busy(f"writing the {args.name} example into {d}"):
+            commands = make(d)
     except BaseException:
         import shutil
 

@@ -110,8 +110,9 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     H = stack.shape[0]
     out = np.empty(stack.shape[:2] + (61,), np.float32)
     step = max(1, (1 << 20) // stack.shape[1])  # about a megapixel per call: bounded memory
-    for y in range(0, H, step):
-        out[y : y + step] = np.asarray(spectral.estimate(cal, stack[y : y + step]))
+    with busy(f"estimating spectra of {H}x{stack.shape[1]} pixels"):
+        for y in range(0, H, step):
+            out[y : y + step] = np.asarray(spectral.estimate(cal, stack[y : y + step]))
     names = [f"S{int(w)}" for w in WAVELENGTHS]
     write_exr(
         args.out, out, names, metadata={"silkjax:wavelengths_nm": "400:700:5"}, force=args.force
