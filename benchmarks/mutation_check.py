@@ -209,6 +209,31 @@ MUTATIONS = [
         ],
         [REF, "-k", "v_cavity or band_reflectance"],
     ),
+    # --- the model family of silkjax.models (issue 13)
+    Mutation(
+        "sheen-charlie-exponent",
+        "the Charlie sheen distribution uses sin^(2/r) for sin^(1/r)",
+        [
+            (
+                "silkjax/models/_base.py",
+                "s2 ** (0.5 / r) / (2.0 * math.pi)",
+                "s2 ** (1.0 / r) / (2.0 * math.pi)",
+            )
+        ],
+        ["tests/test_models_reference.py", "-k", "sheen"],
+    ),
+    Mutation(
+        "anisotropic-axes-swapped",
+        "the anisotropic lobe is wide along the fibre instead of across it",
+        [
+            (
+                "silkjax/models/anisotropic.py",
+                "ax, ay = alpha, alpha * elongation",
+                "ax, ay = alpha * elongation, alpha",
+            )
+        ],
+        ["tests/test_models_reference.py", "-k", "anisotropic"],
+    ),
     # --- finding 4: the adaptation option
     Mutation(
         "adaptation-option-ignored",
