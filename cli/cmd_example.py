@@ -180,7 +180,7 @@ def example_capture(d: str) -> list[str]:
 def example_fit(d: str) -> list[str]:
     from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 
-    write_synthetic_capture(d, SimulationOptions(32, 32))
+    write_synthetic_capture(d, SimulationOptions(64, 64))  # a smaller ball misplaces the lights
     return [f"silkjax fit {d} --out my-fit"]
 
 
