@@ -173,7 +173,7 @@ def example_capture(d: str) -> list[str]:
     from rig.plans import write_example_plan
 
     os.rmdir(d)  # write_example_plan makes it
-    write_example_plan(d, size=32)
+    write_example_plan(d)  # 64x64 frames, as `silkjax capture --example`
     return [f"silkjax capture {d}/plan.toml --simulate --out my-capture"]
 
 
