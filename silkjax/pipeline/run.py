@@ -85,12 +85,14 @@ def fit_capture(
     """
     from silkjax.io.capture import read_capture
     from silkjax.pipeline.checks import check_accept, preflight
+    from silkjax.pipeline.reflection import check_settings
 
     dataset, out = os.fspath(dataset), os.fspath(out)
     settings = settings or FitSettings()
     accepted = check_accept(accept)
     t0 = time.perf_counter()
     cap = read_capture(dataset)
+    check_settings(settings, cap.refractive_index, cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index)  # fmt: skip
     pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
     sdict = asdict(settings)
     state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)

@@ -19,6 +19,11 @@ class FitSettings:
     - `max_steps`: Levenberg–Marquardt iteration limit.
     - `tile_rows`: rows per tile (``None``: about 16k pixels a tile).
     - `full_spectra`: also write ``spectra.exr`` with 61 channels.
+    - `model`: reflection model, ``"paper"`` (the paper's fast path, following `distribution`
+      and `specular`), a name of :data:`silkjax.models.MODELS`, several comma-separated, or
+      ``"auto"`` (chosen per pixel by held-out views; :mod:`silkjax.pipeline.reflection`).
+    - `normals`: ``"photometric"`` (the photometric-stereo or given normals) or ``"refine"``
+      (refined inside the reflection fit, started from them).
     """
 
     distribution: str = "gaussian"
@@ -29,3 +34,5 @@ class FitSettings:
     max_steps: int = 50
     tile_rows: int | None = None
     full_spectra: bool = False
+    model: str = "paper"
+    normals: str = "photometric"

@@ -10,6 +10,7 @@ import numpy as np
 
 from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.normals import ps_normals
+from silkjax.pipeline.reflection import fit_tile_models, uses_family
 from silkjax.pipeline.settings import FitSettings
 
 BOUNDS = {"beta": (0.0, 1e3), "mu": (1e-3, 1.5), "diffuse": (-0.02, 1.5), "n": (1.0, 4.0)}
@@ -104,6 +105,8 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
     )
 
     def ts_fit(N):
+        if uses_family(settings):  # --model NAME|auto or --normals refine: silkjax.models
+            return fit_tile_models(y, w, ctx.L, ctx.V, N, settings, cap.refractive_index)
         return fit.fit_torrance_sparrow(
             y,
             ctx.L,
@@ -169,9 +172,10 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
         "result": result,
         "num_used": r.num_used,
         "valid": valid,
-        "normals": N,
+        "normals": getattr(r, "normals", N),
         "ps_valid": ps_valid,
         "albedo": albedo,
+        **getattr(r, "extra", {}),
     }
     out = {k: np.asarray(v)[:P] for k, v in out.items()}
     # observations of the report's sample pixels that fall in this tile
