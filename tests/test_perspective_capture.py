@@ -145,3 +145,48 @@ def test_bad_camera_json_in_a_capture_and_fit_refuses(capture, tmp_path, capsys)
     err = capsys.readouterr().err
     assert "projection = 'perspective'" in err and len(err.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "fit")
+
+
+def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture):
+    """Perspective frames rectified to reflectance factors on the grid (flat field in camera
+    coordinates, marker poses, per-pixel lamp irradiance) match the model evaluated on the
+    truth with each pixel's own light and view directions; the distant-light / orthographic
+    approximation of the same frames is measurably worse."""
+    import jax.numpy as jnp
+
+    from silkjax.geometry import geometry
+    from silkjax.io.rectify_capture import Rectifier
+    from silkjax.io.synthetic import SimulationOptions, SyntheticScene, read_truth
+    from silkjax.reflectance import band_reflectance
+
+    out, _ = capture
+    cap = read_capture(out)
+    truth = read_truth(out)
+    diffuse = SyntheticScene(SimulationOptions(64, 64)).diffuse[..., :3]
+    near, far = Rectifier(cap), Rectifier(cap, distant=True)
+    e_near, e_far = [], []
+    for g in cap.sample_geometries():
+        f = g["open"]
+        v, d = near.view(f), far.view(f)
+        assert v.source == "markers" and v.usable.mean() > 0.95
+        assert np.all(np.isfinite(v.rho)) and np.all(np.isfinite(d.rho))
+        # the same pixel sees the lamp several degrees apart across the sample
+        spread = np.degrees(np.ptp(np.arccos(np.clip(v.light[..., 2], -1, 1))))
+        assert spread > 3.0
+        geo = geometry(
+            jnp.asarray(truth["normals"], jnp.float32), jnp.asarray(v.light), jnp.asarray(v.view)
+        )
+        ref = np.asarray(
+            band_reflectance(
+                geo,
+                jnp.asarray(diffuse, jnp.float32),
+                jnp.asarray(truth["beta"])[..., None],
+                jnp.asarray(truth["mu"]),
+                jnp.asarray(truth["n"]),
+            )
+        )
+        m = v.usable & d.usable & (ref.mean(-1) > 0.02)
+        e_near.append(np.median(np.abs(v.rho - ref)[m] / ref[m]))
+        e_far.append(np.median(np.abs(d.rho - ref)[m] / ref[m]))
+    assert np.median(e_near) < 0.1, e_near
+    assert np.median(e_near) < 0.75 * np.median(e_far), (e_near, e_far)
