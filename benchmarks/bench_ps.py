@@ -1,10 +1,16 @@
-"""Photometric-stereo throughput: silkjax.photometric.normals vs NumPy lstsq, and the memory floor.
+"""Photometric stereo: accuracy on real objects and throughput, silkjax vs NumPy lstsq.
 
-2048×2048 pixels × 12 lights (synthetic Lambertian data, float32). Paths: silkjax's shared
-pseudo-inverse (no weights), silkjax's per-pixel weighted closed-form 3×3 solves (weights given),
-silkjax robust (per-pixel ranking + weighted solve), and NumPy's ``lstsq`` with all pixels as right-hand
-sides. The floor is the bytes that must move (intensities in; normals, albedo, residual, valid
-out) divided by the measured copy bandwidth of this machine. Writes benchmarks/results/ps.json.
+1. Accuracy and speed per real object (DiLiGenT ball 16-bit and cat 8-bit crop in
+   ``$SILKJAX_DATA/ps``, lights and intensities as published, grey = MATLAB rgb2gray): mean and
+   median angular error against ``Normal_gt.mat`` for silkjax ``lstsq``, ``trimmed`` (the robust
+   method before issue 17), ``robust`` (IRLS, issue 17) and NumPy ``lstsq``, with times and the
+   speed ratio against NumPy lstsq measured in the same run. Skipped when the data are absent.
+2. Throughput on 2048×2048 pixels × 12 lights (synthetic Lambertian data, float32): silkjax's
+   shared pseudo-inverse (no weights), per-pixel weighted closed-form 3×3 solves (weights
+   given), trimmed, robust, and NumPy's ``lstsq`` with all pixels as right-hand sides; the
+   floor is the bytes that must move divided by the measured copy bandwidth.
+
+Writes benchmarks/results/ps.json.
 
     ./dev bench ps [--size 2048] [--lights 12] [--repeat 3]
 """
@@ -12,10 +18,16 @@ out) divided by the measured copy bandwidth of this machine. Writes benchmarks/r
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 from _results import write_results
+
+GREY = np.array([0.2989, 0.5870, 0.1140])
+OBJECTS = ("DiLiGenT_ballPNG_16bit", "DiLiGenT_crop8bit_catPNG")
+METHODS = ("lstsq", "trimmed", "robust")
 
 
 def best_of(fn, repeat):
@@ -25,6 +37,70 @@ def best_of(fn, repeat):
         fn()
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def numpy_normals(Y, L):
+    x, *_ = np.linalg.lstsq(L, Y.T, rcond=None)
+    rho = np.linalg.norm(x, axis=0)
+    return (x / np.maximum(rho, 1e-12)).T, rho
+
+
+def angular(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1, 1)))
+
+
+def real_objects(repeat):
+    import jax
+    import jax.numpy as jnp
+
+    from silkjax import photometric as ps
+    from silkjax.io.ps import read_ps_folder
+
+    root = Path(
+        os.environ.get("SILKJAX_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
+    )
+    out = {}
+    for name in OBJECTS:
+        folder = root / "ps" / name
+        if not folder.is_dir():
+            print(f"{folder} not found: skipping the real-object table")
+            continue
+        import scipy.io
+
+        d = read_ps_folder(folder)
+        gt = scipy.io.loadmat(folder / "Normal_gt.mat")["Normal_gt"]
+        m = d.mask & (np.linalg.norm(gt, axis=-1) > 0.5)
+        Y = np.ascontiguousarray((d.images @ GREY)[:, m].T.astype(np.float32))
+        L = d.lights.astype(np.float32)
+        Yj, Lj = jnp.asarray(Y), jnp.asarray(L)
+        rows = {}
+        for meth in METHODS:
+            fn = lambda meth=meth, Yj=Yj, Lj=Lj: jax.block_until_ready(
+                ps.normals(Yj, Lj, method=meth)
+            )
+            r = fn()
+            e = angular(np.asarray(r.normals), gt[m])
+            rows[f"silkjax {meth}"] = dict(
+                mean=float(e.mean()), median=float(np.median(e)), seconds=best_of(fn, repeat)
+            )
+        n_np, _ = numpy_normals(Y, L)
+        e = angular(n_np, gt[m])
+        rows["numpy lstsq"] = dict(
+            mean=float(e.mean()),
+            median=float(np.median(e)),
+            seconds=best_of(lambda Y=Y, L=L: numpy_normals(Y, L), repeat),
+        )
+        base = rows["numpy lstsq"]["seconds"]
+        print(f"\n{name}: {Y.shape[0]} px x {Y.shape[1]} lights")
+        print(f"{'method':<20}{'mean deg':>10}{'median':>9}{'ms':>9}{'vs numpy':>10}")
+        for k, v in rows.items():
+            v["ratio_vs_numpy"] = base / v["seconds"]
+            print(
+                f"{k:<20}{v['mean']:>10.2f}{v['median']:>9.2f}{v['seconds'] * 1e3:>9.1f}"
+                f"{v['ratio_vs_numpy']:>10.2f}"
+            )
+        out[name] = dict(pixels=int(Y.shape[0]), lights=int(Y.shape[1]), rows=rows)
+    return out
 
 
 def main() -> None:
@@ -38,6 +114,8 @@ def main() -> None:
     import jax.numpy as jnp
 
     from silkjax import photometric as ps
+
+    objects = real_objects(args.repeat)
 
     P, K = args.size * args.size, args.lights
     rng = np.random.default_rng(0)
@@ -56,6 +134,7 @@ def main() -> None:
     paths = {
         "silkjax lstsq (shared pinv)": lambda: ps.normals(Yj, Lj),
         "silkjax weighted 3x3": lambda: ps.normals(Yj, Lj, weights=Wj),
+        "silkjax trimmed": lambda: ps.normals(Yj, Lj, method="trimmed"),
         "silkjax robust": lambda: ps.normals(Yj, Lj, method="robust"),
     }
     timings = {}
@@ -65,40 +144,40 @@ def main() -> None:
         compile_s[name] = time.perf_counter() - t
         timings[name] = best_of(lambda fn=fn: jax.block_until_ready(fn()), args.repeat)
 
-    def numpy_lstsq():
-        x, *_ = np.linalg.lstsq(L, Y.T, rcond=None)
-        rho = np.linalg.norm(x, axis=0)
-        return x / np.maximum(rho, 1e-12), rho
-
-    timings["numpy lstsq"] = best_of(numpy_lstsq, args.repeat)
+    timings["numpy lstsq"] = best_of(lambda: numpy_normals(Y, L), args.repeat)
 
     big = np.empty(64 << 20, np.uint8)
     dst = np.empty_like(big)
     copy_s = best_of(lambda: np.copyto(dst, big), 5)
     bandwidth = 2 * big.nbytes / copy_s  # read + write
-    moved = (
-        P * K * 4 + P * (3 + 1 + 1) * 4 + P
-    )  # intensities in; normals, albedo, residual, valid out
+    # intensities in; normals, albedo, residual, outlier fraction, std error, confidence, valid out
+    moved = P * K * 4 + P * (3 + 1 + 1 + 3) * 4 + P
     floor_s = moved / bandwidth
 
     base = timings["numpy lstsq"]
+    lst = timings["silkjax lstsq (shared pinv)"]
     print(
-        f"photometric stereo, {args.size}x{args.size} px x {K} lights, float32, {jax.devices()[0].platform}"
+        f"\nphotometric stereo, {args.size}x{args.size} px x {K} lights, float32, {jax.devices()[0].platform}"
     )
-    print(f"{'path':<30}{'seconds':>9}{'Mpx/s':>9}{'vs numpy':>10}{'x floor':>9}")
+    print(f"{'path':<30}{'seconds':>9}{'Mpx/s':>9}{'vs numpy':>10}{'x lstsq':>9}{'x floor':>9}")
     for name, t in timings.items():
-        print(f"{name:<30}{t:>9.3f}{P / t / 1e6:>9.1f}{base / t:>10.2f}{t / floor_s:>9.1f}")
+        print(
+            f"{name:<30}{t:>9.3f}{P / t / 1e6:>9.1f}{base / t:>10.2f}{t / lst:>9.2f}{t / floor_s:>9.1f}"
+        )
     print(
         f"memory floor {floor_s * 1e3:.1f} ms ({moved / 1e6:.0f} MB at {bandwidth / 1e9:.1f} GB/s copy bandwidth)"
     )
     print("compile: " + ", ".join(f"{k} {v:.2f} s" for k, v in compile_s.items()))
     res = {
         "benchmark": "photometric_normals",
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "objects": objects,
         "pixels": P,
         "lights": K,
         "seconds": timings,
         "mpx_per_s": {k: P / v / 1e6 for k, v in timings.items()},
         "ratio_vs_numpy": {k: base / v for k, v in timings.items()},
+        "ratio_vs_silkjax_lstsq": {k: v / lst for k, v in timings.items()},
         "floor_s": floor_s,
         "bytes_moved": moved,
         "copy_bandwidth_Bps": bandwidth,

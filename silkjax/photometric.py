@@ -7,11 +7,18 @@ unit vectors from the surface towards the light. Images are flattened to a pixel
 caller (``image.reshape(-1, K)``); maps come back in the same pixel order.
 
 Lambertian model ``y_k = ρ · max(n·l_k, 0)``: ``N' = Y L⁺``, ``N = N'/‖N'‖``, ``ρ = ‖N'‖``.
+Methods of :func:`normals`: ``"lstsq"`` (the source paper's least squares), ``"trimmed"`` (rank
+trimming of the darkest and brightest observations, silkjax's robust method before issue 17) and
+``"robust"`` (iteratively reweighted least squares with an attached-shadow model and Tukey's
+biweight on the residuals, see :func:`normals`).
 """
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -28,6 +35,8 @@ __all__ = [
     "height_from_normals",
     "angular_error",
     "specular_free",
+    "METHODS",
+    "HEIGHT_METHODS",
 ]
 
 
@@ -38,6 +47,15 @@ class PSResult(eqx.Module):
     - `albedo` ``(P,)`` or ``(P, B)`` for multi-band input (0 where not valid);
     - `residual` ``(P,)`` RMS of the weighted Lambertian residual over the observations used;
     - `valid` ``(P,)`` bool; `num_used` ``(P,)`` observations used.
+    - `outlier_fraction` ``(P,)``: fraction of the pixel's usable observations with the light
+      above its horizon (predicted ``n·l > shadow``) that the Lambertian fit does not explain
+      (``|residual| > 3σ``, :data:`OUTLIER_CUT`, σ the pixel's noise scale): highlights,
+      cast shadows, other non-Lambertian readings. Computed the same way for every method.
+    - `std_error` ``(P,)``: standard error of the normal's direction in radians,
+      ``(σ/ρ) · sqrt(tr G⁻¹ − nᵀ G⁻¹ n)`` with ``G = Σ w l lᵀ`` over the observations used
+      (noise only: a bias from unmodelled reflection is not in it).
+    - `confidence` ``(P,)`` in [0, 1]: ``(1 − outlier_fraction) / (1 + (std_error / 2°)²)``;
+      0 where not valid.
     """
 
     normals: Array
@@ -45,33 +63,157 @@ class PSResult(eqx.Module):
     residual: Array
     valid: Array
     num_used: Array
+    outlier_fraction: Array
+    std_error: Array
+    confidence: Array
 
 
-def _solve3(G: Array, r: Array) -> tuple[Array, Array]:
-    """Closed-form solve of batched symmetric 3×3 systems ``G x = r`` (``G (..., 3, 3)``,
-    ``r (..., 3)``) by the adjugate; returns ``(x, det)``."""
-    (A, Bc, C, E, F, I), det = adjugate_sym3(
-        G[..., 0, 0], G[..., 0, 1], G[..., 0, 2], G[..., 1, 1], G[..., 1, 2], G[..., 2, 2]
-    )
-    safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
-    x0 = (A * r[..., 0] + Bc * r[..., 1] + C * r[..., 2]) / safe
-    x1 = (Bc * r[..., 0] + E * r[..., 1] + F * r[..., 2]) / safe
-    x2 = (C * r[..., 0] + F * r[..., 1] + I * r[..., 2]) / safe
-    return jnp.stack([x0, x1, x2], axis=-1), det
+METHODS = ("lstsq", "trimmed", "robust")
+"""Methods of :func:`normals`."""
+
+ROBUST_THRESHOLD = 1.5
+"""Tukey biweight cut of ``method="robust"`` in units of the pixel's noise scale σ (the RMS
+residual of the readings in use with 3 degrees of freedom removed, made consistent for Gaussian
+noise by the truncation factor of :func:`_truncated_rms`). Chosen on SYNTHETIC data only
+(spheres, 12 and 96 lights; Lambertian with noise, Gaussian and GGX specular lobes of several
+widths, Wolff diffuse, soft terminators, ambient, cast shadows, mesoscale self-shadowing, 8-bit
+quantisation; 24 scenes): mean error 2.79 deg at 1.5, 2.91 at 2.0, 3.20 at 2.5, 3.57 at 3.0
+(trimmed: 5.57, lstsq ~9). Scales without the consistency factor (an unweighted RMS, a
+biweight-weighted RMS) were also tried: they shrink below the noise and flag clean readings as
+outliers, for no better accuracy (2.78 and 2.87 deg at their best cuts). The DiLiGenT objects
+the tests use were not used to choose it."""
+
+ROBUST_SHADOW = 0.05
+"""Attached-shadow cut of ``method="robust"``: observations whose predicted shading ``n·l`` is at
+most this are left out (the Lambertian ``max(n·l, 0)`` is not linear there). Chosen on
+synthetic scenes (an earlier 21-scene set, cut 3 with the weighted scale: 0.0 and 0.05 within
+0.2 deg; 0.1 +0.2, 0.2 +0.7 deg)."""
+
+ROBUST_ITERATIONS = 8
+"""Reweighting steps of ``method="robust"`` (the same earlier synthetic set: 3 steps +0.4 deg,
+5 +0.15, 12 -0.06 against 8)."""
+
+OUTLIER_CUT = 3.0
+"""Residual, in units of the pixel's noise scale σ (the RMS residual of the observations used,
+divided by the truncation factor of the robust method's cut), beyond which a reading counts in
+:attr:`PSResult.outlier_fraction`. On clean Gaussian noise 3.4 % of the readings exceed it
+(24 lights; a Gaussian alone would give 0.3 %: the scale kept by the 1.5σ cut of the robust
+solve is still a little below the noise)."""
+
+CONFIDENCE_SCALE = float(np.radians(2.0))
+"""Standard error (radians) at which :attr:`PSResult.confidence` halves (a scale, not fitted)."""
 
 
-def _robust_weights(y: Array, low: float, high: float) -> Array:
+def _kth_smallest(y: Array, k: int, steps: int = 32) -> Array:
+    """Per row of ``y (P, K)``, a value ``t`` with at most `k` entries below it and at least
+    ``k + 1`` at or below it: the ``(k+1)``-th smallest, found by bisection on the value (a
+    partial selection: `steps` passes of compare-and-count over K, no sort, which XLA's CPU
+    backend runs slowly)."""
+    lo = jnp.min(y, axis=-1)
+    hi = jnp.max(y, axis=-1)
+
+    def body(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        below = jnp.sum(y < mid[:, None], axis=-1)
+        return jnp.where(below <= k, mid, lo), jnp.where(below <= k, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, steps, body, (lo, hi))
+    # the smallest entry at or above lo is the order statistic (exact up to ties)
+    return jnp.min(jnp.where(y >= lo[:, None], y, jnp.inf), axis=-1)
+
+
+def _trimmed_weights(y: Array, usable: Array, low: float, high: float) -> Array:
     """Per pixel, weight 0 on the darkest `low` and brightest `high` fraction of the K
-    observations (shadows and highlights), 1 on the rest. ``y (P, K)``. One sort per pixel; ties
-    with the cut values are kept."""
+    observations (shadows and highlights), 1 on the rest, times `usable`. ``y (P, K)``. The cut
+    values come from a partial selection (:func:`_kth_smallest`); ties with them are kept."""
     K = y.shape[-1]
     lo = int(np.floor(low * K))
     hi = K - int(np.floor(high * K))
-    s = jnp.sort(y, axis=-1)
-    return ((y >= s[:, lo : lo + 1]) & (y <= s[:, hi - 1 : hi])).astype(y.dtype)
+    w = usable
+    if lo > 0:
+        w = w * (y >= _kth_smallest(y, lo)[:, None])
+    if hi < K:
+        w = w * (y <= -_kth_smallest(-y, K - hi)[:, None])
+    return w
 
 
-@eqx.filter_jit
+def _gram(w: Array, L: Array) -> Array:
+    """``Σ_k w_pk l_k l_kᵀ`` as the six upper-triangle entries ``(P, 6)`` (one matmul)."""
+    i, j = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)
+    return w @ (L[:, i] * L[:, j])
+
+
+def _wsolve(grey: Array, L: Array, w: Array) -> tuple[Array, Array, Array]:
+    """Weighted least squares per pixel: ``(x (P, 3), det (P,), gram (P, 6))``."""
+    g = _gram(w, L)
+    r = (w * grey) @ L
+    (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[:, m] for m in range(6)))
+    safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
+    x0 = (A * r[:, 0] + Bc * r[:, 1] + C * r[:, 2]) / safe
+    x1 = (Bc * r[:, 0] + E * r[:, 1] + F * r[:, 2]) / safe
+    x2 = (C * r[:, 0] + F * r[:, 1] + I * r[:, 2]) / safe
+    return jnp.stack([x0, x1, x2], axis=-1), det, g
+
+
+def _rms(w: Array, r: Array, floor: Array, dof: int = 0) -> Array:
+    """Weighted RMS of `r` over the last axis, ``Σ w r² / (Σ w − dof)``, at least `floor`."""
+    num = jnp.sum(w * r * r, axis=-1)
+    return jnp.maximum(jnp.sqrt(num / jnp.maximum(jnp.sum(w, axis=-1) - dof, 1.0)), floor)
+
+
+def _truncated_rms(c: float) -> float:
+    """RMS of a standard normal variable restricted to ``|x| < c``: the RMS residual of the
+    readings a cut at ``c σ`` keeps is ``κ σ`` for Gaussian noise, so dividing by κ keeps the
+    scale consistent from step to step instead of shrinking below the noise."""
+    c = float(c)
+    pdf = math.exp(-0.5 * c * c) / math.sqrt(2 * math.pi)
+    mass = math.erf(c / math.sqrt(2))
+    return math.sqrt(max(1.0 - 2 * c * pdf / mass, 1e-6))
+
+
+def _irls(
+    grey: Array, L: Array, usable: Array, threshold: float, shadow: float, iterations: int
+) -> Array:
+    """Iteratively reweighted least squares, Tukey's biweight on the residual in units of the
+    pixel's RMS residual, observations in predicted attached shadow left out; started from
+    least squares on every usable observation. Returns the final weights ``(P, K)``."""
+    tiny = jnp.asarray(jnp.finfo(grey.dtype).tiny, grey.dtype)
+    kappa = _truncated_rms(threshold)
+
+    def step(_, w):
+        x, _, _ = _wsolve(grey, L, w)
+        pred = x @ L.T  # ρ n·l
+        rho = jnp.linalg.norm(x, axis=-1)
+        r = grey - pred
+        sigma = _rms(jnp.where(w > 0, usable, 0.0), r, 1e-3 * rho + tiny, 3) / kappa
+        u = r / (threshold * sigma[:, None])
+        tukey = jnp.square(jnp.maximum(1.0 - u * u, 0.0))
+        lit = pred > shadow * rho[:, None]
+        return usable * jnp.where(lit, tukey, 0.0)
+
+    return jax.lax.fori_loop(0, iterations, step, usable)
+
+
+def _check_lights(L: np.ndarray, where: str) -> None:
+    """Value checks on concrete light directions ``(K, 3)``: finite, non-zero, not coplanar."""
+    if not np.all(np.isfinite(L)):
+        bad = np.flatnonzero(~np.all(np.isfinite(L), axis=1)).tolist()
+        raise ValueError(f"{where}: `lights` rows {bad} are not finite")
+    norm = np.linalg.norm(L, axis=1)
+    if np.any(norm < 1e-6):
+        raise ValueError(
+            f"{where}: `lights` rows {np.flatnonzero(norm < 1e-6).tolist()} are zero vectors"
+        )
+    sv = np.linalg.svd(L / norm[:, None], compute_uv=False)
+    if sv[-1] < 1e-3 * sv[0]:
+        raise ValueError(
+            f"{where}: the {L.shape[0]} light directions are coplanar (singular values "
+            f"{np.round(sv, 4).tolist()}): photometric stereo needs at least 3 lights that do "
+            "not lie in one plane through the origin"
+        )
+
+
 def normals(
     intensities: ArrayLike,
     lights: ArrayLike,
@@ -81,6 +223,9 @@ def normals(
     band_weights: ArrayLike | None = None,
     drop_dark: float = 0.4,
     drop_bright: float = 0.1,
+    threshold: float = ROBUST_THRESHOLD,
+    shadow: float = ROBUST_SHADOW,
+    iterations: int = ROBUST_ITERATIONS,
     min_observations: int = 3,
 ) -> PSResult:
     """Per-pixel normals and albedo by Lambertian photometric stereo.
@@ -88,37 +233,107 @@ def normals(
     **Arguments:**
 
     - `intensities`: ``(P, K)`` grey or ``(P, K, B)`` multi-band observations, linear, already
-      divided by each light's intensity.
-    - `lights`: unit light directions ``(K, 3)`` (towards the light; x right, y up, z to camera).
+      divided by each light's intensity. Non-finite entries are left out (weight 0).
+    - `lights`: unit light directions ``(K, 3)`` (towards the light; x right, y up, z to camera),
+      ``K ≥ 3`` and not coplanar.
     - `weights`: optional ``(P, K)`` observation weights (0 drops a shadowed, saturated or
       specular observation). Without weights and with ``method="lstsq"`` one shared
-      pseudo-inverse serves all pixels; with weights every pixel gets its own weighted 3×3 solve
+      pseudo-inverse serves all pixels; otherwise every pixel gets its own weighted 3×3 solve
       (closed form).
-    - `method`: ``"lstsq"`` (classic least squares) or ``"robust"``: per pixel, drop the darkest
-      `drop_dark` and the brightest `drop_bright` fraction of the observations (attached shadows
-      and specular highlights of non-Lambertian surfaces such as silk), then solve the weighted
-      problem. Combined with `weights` when both are given.
+    - `method`:
+        - ``"lstsq"``: least squares (the source paper's method);
+        - ``"trimmed"``: per pixel, drop the darkest `drop_dark` and the brightest `drop_bright`
+          fraction of the observations (by a partial selection), then least squares;
+        - ``"robust"``: iteratively reweighted least squares. Started from least squares on
+          every usable observation; each of `iterations` steps leaves out the observations in
+          the current normal's attached shadow (``n·l ≤ shadow``) and weights the others by
+          Tukey's biweight ``(1 − (r / (threshold·σ))²)²`` (0 beyond), ``r`` the Lambertian
+          residual and σ the pixel's RMS residual over the observations the previous step
+          used, so highlights and cast shadows get weight 0 and the cut tightens as the fit
+          improves. No order
+          statistics. Hyper-parameters were chosen on synthetic data only
+          (:data:`ROBUST_THRESHOLD`).
+      Combined with `weights` when both are given.
     - `band_weights`: ``(B,)`` weights turning multi-band observations into the grey signal that
       determines the normal (default: equal); the albedo is then fitted per band.
     - `min_observations`: pixels with fewer usable observations are not valid.
 
     **Returns:** :class:`PSResult`. Every output is finite; invalid pixels get normal
-    ``(0, 0, 1)`` and albedo 0.
+    ``(0, 0, 1)``, albedo 0 and confidence 0.
+
+    **Raises:** `ValueError` for bad shapes, an unknown method, fewer than 3 lights, no pixels,
+    and (for concrete arrays) non-finite, zero or coplanar light directions.
+
+    *References:* R. J. Woodham, "Photometric method for determining surface orientation from
+    multiple images", Opt. Eng. 19(1), 1980 (least squares). P. W. Holland, R. E. Welsch,
+    "Robust regression using iteratively reweighted least-squares", Comm. Stat. 6(9), 1977, and
+    A. E. Beaton, J. W. Tukey, "The fitting of power series ...", Technometrics 16(2), 1974
+    (biweight). Robust photometric stereo as outlier rejection: S. Ikehata, D. Wipf, Y.
+    Matsushita, K. Aizawa, "Robust photometric stereo using sparse regression", CVPR 2012; L.
+    Wu et al., "Robust photometric stereo via low-rank matrix completion and recovery", ACCV
+    2010.
     """
     y = jnp.asarray(intensities)
-    if not jnp.issubdtype(y.dtype, jnp.floating):
-        y = y.astype(jnp.float32)
-    L = jnp.asarray(lights, y.dtype)
     if y.ndim not in (2, 3):
         raise ValueError(
             f"normals: `intensities` must have shape (P, K) or (P, K, B), got {y.shape}"
         )
-    if L.shape != (y.shape[1], 3):
+    if jnp.shape(lights) != (y.shape[1], 3):
         raise ValueError(
-            f"normals: `lights` must have shape ({y.shape[1]}, 3) to match intensities {y.shape}, got {L.shape}"
+            f"normals: `lights` must have shape ({y.shape[1]}, 3) to match intensities {y.shape}, got {jnp.shape(lights)}"
         )
-    if method not in ("lstsq", "robust"):
-        raise ValueError(f"normals: `method` must be 'lstsq' or 'robust', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"normals: `method` must be one of {METHODS}, got {method!r}")
+    if y.shape[1] < 3:
+        raise ValueError(
+            f"normals: photometric stereo needs at least 3 lights, got K = {y.shape[1]}"
+        )
+    if y.shape[0] == 0:
+        raise ValueError(
+            "normals: no pixels (P = 0): the mask or the valid observations select nothing"
+        )
+    if not isinstance(lights, jax.core.Tracer):
+        _check_lights(np.asarray(lights, np.float64), "normals")
+    return _normals(
+        y,
+        lights,
+        weights,
+        band_weights,
+        method=method,
+        drop_dark=drop_dark,
+        drop_bright=drop_bright,
+        threshold=threshold,
+        shadow=shadow,
+        iterations=iterations,
+        min_observations=min_observations,
+    )
+
+
+CHUNK = 16384
+"""Pixels per block of :func:`normals`: every method's passes over a block stay in cache
+(measured on the 2-core CI machine: 2.3x faster than whole-image passes for the robust method
+at 1024² x 12 lights)."""
+
+
+@eqx.filter_jit
+def _normals(
+    y: Array,
+    lights: ArrayLike,
+    weights: ArrayLike | None,
+    band_weights: ArrayLike | None,
+    *,
+    method: str,
+    drop_dark: float,
+    drop_bright: float,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    min_observations: int,
+) -> PSResult:
+    if not jnp.issubdtype(y.dtype, jnp.floating):
+        y = y.astype(jnp.float32)
+    L = jnp.asarray(lights, y.dtype)
+    L = L / jnp.linalg.norm(L, axis=-1, keepdims=True)
     multi = y.ndim == 3
     if multi:
         bw = (
@@ -129,50 +344,112 @@ def normals(
         grey = y @ bw / jnp.sum(bw)
     else:
         grey = y
-    grey = jnp.where(jnp.isfinite(grey), grey, 0.0)
-    w = None if weights is None else jnp.asarray(weights, y.dtype)
-    if w is not None and w.shape != grey.shape:
-        raise ValueError(f"normals: `weights` must have shape {grey.shape}, got {w.shape}")
-    if method == "robust":
-        rw = _robust_weights(grey, drop_dark, drop_bright)
-        w = rw if w is None else w * rw
-
-    if w is None:
-        pinv = jnp.linalg.pinv(L)  # (3, K): one factorisation, P right-hand sides
-        n_raw = grey @ pinv.T
-        used = jnp.full(grey.shape[:1], grey.shape[1], jnp.int32)
-        ok = jnp.ones(grey.shape[:1], bool) & (grey.shape[1] >= min_observations)
-        wk = jnp.ones_like(grey)
+    finite = jnp.isfinite(grey)
+    grey = jnp.where(finite, grey, 0.0)
+    if weights is not None:
+        w_in = jnp.asarray(weights, y.dtype)
+        if w_in.shape != grey.shape:
+            raise ValueError(f"normals: `weights` must have shape {grey.shape}, got {w_in.shape}")
+        usable = jnp.where(jnp.isfinite(w_in), jnp.maximum(w_in, 0.0), 0.0) * finite
     else:
-        wk = jnp.where(jnp.isfinite(w), jnp.maximum(w, 0.0), 0.0)
-        G = jnp.einsum("pk,ki,kj->pij", wk, L, L)
-        r = jnp.einsum("pk,pk,ki->pi", wk, grey, L)
-        n_raw, det = _solve3(G, r)
-        used = jnp.sum(wk > 0, axis=-1).astype(jnp.int32)
-        scale = jnp.sum(wk, axis=-1) ** 3 / 27.0
-        ok = (used >= min_observations) & (
-            jnp.abs(det) > 1e-6 * jnp.maximum(scale, jnp.finfo(y.dtype).tiny)
-        )
+        usable = finite.astype(y.dtype)
+    shared = method == "lstsq" and weights is None
+    pinv = jnp.linalg.pinv(L)  # (3, K)
+
+    def block(args):
+        g_, u_ = args[0], args[1]
+        if shared:
+            # one pseudo-inverse for the block; a non-finite observation needs per-pixel solves
+            x, det, gram = jax.lax.cond(
+                jnp.all(u_ > 0), lambda: _pinv_solve(g_, L, pinv), lambda: _wsolve(g_, L, u_)
+            )
+            wk = u_
+        else:
+            if method == "lstsq":
+                wk = u_
+            elif method == "trimmed":
+                wk = _trimmed_weights(g_, u_, drop_dark, drop_bright)
+            else:
+                wk = _irls(g_, L, u_, threshold, shadow, iterations)
+            x, det, gram = _wsolve(g_, L, wk)
+        out = _finish(g_, L, u_, wk, x, det, gram, threshold, shadow, min_observations)
+        if multi:
+            yb = jnp.where(jnp.isfinite(args[2]), args[2], 0.0)
+            num = jnp.einsum("pk,pk,pkb->pb", wk, out[-1], yb)
+            den = jnp.sum(wk * out[-1] ** 2, axis=-1)[:, None]
+            albedo = jnp.where(out[3][:, None], num / jnp.where(den > 0, den, 1.0), 0.0)
+        else:
+            albedo = out[1]
+        return (out[0], albedo) + out[2:-1]
+
+    P, K = grey.shape
+    c = min(CHUNK, P)
+    nb = -(-P // c)
+    pad = nb * c - P
+
+    def split(a):
+        a = jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
+        return a.reshape((nb, c) + a.shape[1:])
+
+    args = (split(grey), split(usable)) + ((split(y),) if multi else ())
+    res = jax.lax.map(block, args)
+    n, albedo, residual, ok, used, frac, std, conf = (
+        r.reshape((nb * c,) + r.shape[2:])[:P] for r in res
+    )
+    return PSResult(n, albedo, residual, ok, used, frac, std, conf)
+
+
+def _pinv_solve(grey: Array, L: Array, pinv: Array) -> tuple[Array, Array, Array]:
+    """Least squares with every observation: ``grey @ pinv.T``, with the shared Gram matrix."""
+    g0 = _gram(jnp.ones((1, L.shape[0]), grey.dtype), L)
+    _, d0 = adjugate_sym3(*(g0[:, m] for m in range(6)))
+    P = grey.shape[0]
+    return grey @ pinv.T, jnp.broadcast_to(d0, (P,)), jnp.broadcast_to(g0, (P, 6))
+
+
+def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observations):
+    """Normals, albedo, residual and the diagnostics of :class:`PSResult` from a block's solve;
+    the last entry is the shading ``n·l (P, K)`` (for the multi-band albedo)."""
+    dtype = grey.dtype
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+    used = jnp.sum(wk > 0, axis=-1).astype(jnp.int32)
+    scale = jnp.sum(wk, axis=-1) ** 3 / 27.0
+    ok = (used >= min_observations) & (jnp.abs(det) > 1e-6 * jnp.maximum(scale, tiny))
     rho = jnp.linalg.norm(n_raw, axis=-1)
     ok = ok & (rho > 0) & jnp.all(jnp.isfinite(n_raw), axis=-1)
     n = jnp.where(
         ok[:, None],
         n_raw / jnp.where(rho > 0, rho, 1.0)[:, None],
-        jnp.array([0.0, 0.0, 1.0], y.dtype),
+        jnp.array([0.0, 0.0, 1.0], dtype),
     )
     shading = n @ L.T  # (P, K)
-    pred = rho[:, None] * shading
-    res = jnp.sqrt(
-        jnp.sum(wk * (grey - pred) ** 2, axis=-1) / jnp.maximum(jnp.sum(wk, axis=-1), 1.0)
+    r = grey - rho[:, None] * shading
+    res = jnp.sqrt(jnp.sum(wk * r**2, axis=-1) / jnp.maximum(jnp.sum(wk, axis=-1), 1.0))
+    # diagnostics, the same for every method
+    # σ: RMS residual of the observations used, made consistent for the cut that kept them
+    sigma = _rms((wk > 0).astype(dtype), r, 1e-3 * rho + tiny, 3) / _truncated_rms(threshold)
+    lit = (usable > 0) & (shading > shadow)
+    out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma[:, None])
+    frac = jnp.sum(out, axis=-1) / jnp.maximum(jnp.sum(lit, axis=-1), 1)
+    # direction variance: tr G⁻¹ − nᵀ G⁻¹ n, G⁻¹ = adj(G) / det
+    (A, Bc, C, E, F, I), _ = adjugate_sym3(*(g[:, m] for m in range(6)))
+    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    quad = A * nx * nx + E * ny * ny + I * nz * nz + 2 * (Bc * nx * ny + C * nx * nz + F * ny * nz)
+    safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
+    var_dir = jnp.maximum((A + E + I - quad) / safe, 0.0)
+    std = jnp.where(ok, jnp.sqrt(var_dir) * res / jnp.where(rho > 0, rho, 1.0), 0.0)
+    conf = jnp.where(ok, (1.0 - frac) / (1.0 + (std / CONFIDENCE_SCALE) ** 2), 0.0)
+    return (
+        n,
+        jnp.where(ok, rho, 0.0),
+        jnp.where(ok, res, 0.0),
+        ok,
+        used,
+        jnp.where(ok, frac, 0.0).astype(dtype),
+        std.astype(dtype),
+        conf.astype(dtype),
+        shading,
     )
-    if multi:
-        yb = jnp.where(jnp.isfinite(y), y, 0.0)
-        num = jnp.einsum("pk,pk,pkb->pb", wk, shading, yb)
-        den = jnp.sum(wk * shading**2, axis=-1)[:, None]
-        albedo = jnp.where(ok[:, None], num / jnp.where(den > 0, den, 1.0), 0.0)
-    else:
-        albedo = jnp.where(ok, rho, 0.0)
-    return PSResult(n, albedo, jnp.where(ok, res, 0.0), ok, used)
 
 
 def angular_error(a: ArrayLike, b: ArrayLike) -> Array:
@@ -293,25 +570,18 @@ def relative_intensities(
     return e / e.mean(axis=0)
 
 
-def height_from_normals(normal_map: ArrayLike, mask: ArrayLike | None = None) -> Array:
-    """Height map from a normal map by Frankot–Chellappa integration (FFT, periodic boundary).
+HEIGHT_METHODS = ("fc", "poisson", "l1")
+"""Methods of :func:`height_from_normals`."""
 
-    **Arguments:** `normal_map` ``(H, W, 3)`` (x right, y up, z to camera); `mask` ``(H, W)``
-    (outside it the gradients are set to 0).
 
-    **Returns:** heights ``(H, W)`` in pixel units, zero mean over the mask.
-
-    *References:* R. T. Frankot, R. Chellappa, "A method for enforcing integrability in shape
-    from shading algorithms", IEEE PAMI 10(4), 1988.
-    """
-    n = jnp.asarray(normal_map)
-    H, W = n.shape[:2]
+def _gradients(n: Array) -> tuple[Array, Array]:
+    """``(dz/dx along columns, dz/d(row))`` from normals (x right, y up: rows run towards −y)."""
     nz = jnp.where(jnp.abs(n[..., 2]) > 1e-3, n[..., 2], 1e-3)
-    p = -n[..., 0] / nz  # dz/dx (x right)
-    q = n[..., 1] / nz  # dz/d(row): y up means rows run towards −y
-    if mask is not None:
-        mk = jnp.asarray(mask, bool)
-        p, q = jnp.where(mk, p, 0.0), jnp.where(mk, q, 0.0)
+    return -n[..., 0] / nz, n[..., 1] / nz
+
+
+def _frankot_chellappa(p: Array, q: Array) -> Array:
+    H, W = p.shape
     wx = jnp.fft.fftfreq(W) * 2 * jnp.pi
     wy = jnp.fft.fftfreq(H) * 2 * jnp.pi
     WX, WY = jnp.meshgrid(wx, wy)
@@ -319,11 +589,128 @@ def height_from_normals(normal_map: ArrayLike, mask: ArrayLike | None = None) ->
     P, Q = jnp.fft.fft2(p), jnp.fft.fft2(q)
     Z = (-1j * WX * P - 1j * WY * Q) / jnp.where(denom > 0, denom, 1.0)
     Z = jnp.where(denom > 0, Z, 0.0)
-    z = jnp.real(jnp.fft.ifft2(Z)).astype(n.dtype)
-    if mask is not None:
-        mk = jnp.asarray(mask, bool)
-        z = jnp.where(mk, z - jnp.sum(jnp.where(mk, z, 0)) / jnp.maximum(jnp.sum(mk), 1), 0.0)
-    return z
+    return jnp.real(jnp.fft.ifft2(Z)).astype(p.dtype)
+
+
+@eqx.filter_jit
+def _weighted_poisson(
+    p: Array, q: Array, c: Array, z0: Array, *, iterations: int, reweight: int
+) -> Array:
+    """Minimise ``Σ wx (z[i,j+1] − z[i,j] − gx)² + Σ wy (z[i+1,j] − z[i,j] − gy)²`` by
+    conjugate gradients from `z0`. An edge's weight is the mean confidence `c` of its two
+    pixels and its gradient their confidence-weighted mean, so a pixel of confidence 0 takes
+    its height from its neighbours' normals. With `reweight` > 0, that many IRLS rounds of the
+    L1 version (edge weights ``w / max(|residual|, ε)``)."""
+
+    def edge(a, b, ga, gb):
+        s = a + b
+        return 0.5 * s, jnp.where(s > 0, (a * ga + b * gb) / jnp.where(s > 0, s, 1.0), 0.0)
+
+    wx, gx = edge(c[:, 1:], c[:, :-1], p[:, 1:], p[:, :-1])
+    wy, gy = edge(c[1:, :], c[:-1, :], q[1:, :], q[:-1, :])
+    eps = jnp.asarray(1e-3, p.dtype)
+    reg = jnp.asarray(1e-6, p.dtype)  # fixes the free constant (and isolated pixels)
+
+    def dx(z):
+        return z[:, 1:] - z[:, :-1]
+
+    def dy(z):
+        return z[1:, :] - z[:-1, :]
+
+    def dxT(e):
+        return jnp.pad(e, ((0, 0), (1, 0))) - jnp.pad(e, ((0, 0), (0, 1)))
+
+    def dyT(e):
+        return jnp.pad(e, ((1, 0), (0, 0))) - jnp.pad(e, ((0, 1), (0, 0)))
+
+    def solve(z, ax, ay):
+        A = lambda v: dxT(ax * dx(v)) + dyT(ay * dy(v)) + reg * v
+        b = dxT(ax * gx) + dyT(ay * gy)
+        diag = (
+            jnp.pad(ax, ((0, 0), (1, 0)))
+            + jnp.pad(ax, ((0, 0), (0, 1)))
+            + jnp.pad(ay, ((1, 0), (0, 0)))
+            + jnp.pad(ay, ((0, 1), (0, 0)))
+            + reg
+        )
+        z, _ = jax.scipy.sparse.linalg.cg(A, b, x0=z, maxiter=iterations, M=lambda v: v / diag)
+        return z
+
+    z = solve(z0, wx, wy)
+
+    def round_(_, z):
+        ax = wx / jnp.maximum(jnp.abs(dx(z) - gx), eps)
+        ay = wy / jnp.maximum(jnp.abs(dy(z) - gy), eps)
+        return solve(z, ax, ay)
+
+    return jax.lax.fori_loop(0, reweight, round_, z)
+
+
+def height_from_normals(
+    normal_map: ArrayLike,
+    mask: ArrayLike | None = None,
+    *,
+    method: str = "fc",
+    confidence: ArrayLike | None = None,
+    iterations: int = 500,
+    reweight: int = 5,
+) -> Array:
+    """Height map from a normal map.
+
+    - ``"fc"``: Frankot–Chellappa (FFT, periodic boundary; gradients outside `mask` set to 0).
+    - ``"poisson"``: weighted least squares on the pixel-to-pixel height differences, each
+      edge weighted by the mean `confidence` of its two pixels (e.g.
+      :attr:`PSResult.confidence`) with their confidence-weighted mean gradient (a pixel of
+      confidence 0 is filled from its neighbours), edges leaving `mask` dropped (a free
+      boundary, no periodic wrap); solved by Jacobi-preconditioned conjugate gradients started from the
+      Frankot–Chellappa heights.
+    - ``"l1"``: the same with the L1 norm of the edge residuals, by `reweight` rounds of
+      iteratively reweighted least squares: robust to outlier normals and to height
+      discontinuities, where the integrability error concentrates on a few edges.
+
+    **Arguments:** `normal_map` ``(H, W, 3)`` (x right, y up, z to camera); `mask` ``(H, W)``
+    bool; `confidence` ``(H, W)`` in [0, 1] (default 1); `iterations` conjugate-gradient steps
+    per solve.
+
+    **Returns:** heights ``(H, W)`` in pixel units (heights grow towards the camera), zero mean
+    over the mask and 0 outside it.
+
+    **Raises:** `ValueError` for bad shapes, an unknown method or a mask that selects nothing.
+
+    *References:* R. T. Frankot, R. Chellappa, "A method for enforcing integrability in shape
+    from shading algorithms", IEEE PAMI 10(4), 1988. A. Agrawal, R. Raskar, R. Chellappa,
+    "What is the range of surface reconstructions from a gradient field?", ECCV 2006 (weighted
+    and L1 integration). Y. Quéau, J.-D. Durou, J.-F. Aujol, "Normal integration: a survey",
+    J. Math. Imaging Vis. 60, 2018.
+    """
+    n = jnp.asarray(normal_map)
+    if n.ndim != 3 or n.shape[-1] != 3:
+        raise ValueError(f"height_from_normals: `normal_map` must be (H, W, 3), got {n.shape}")
+    if method not in HEIGHT_METHODS:
+        raise ValueError(
+            f"height_from_normals: `method` must be one of {HEIGHT_METHODS}, got {method!r}"
+        )
+    if not jnp.issubdtype(n.dtype, jnp.floating):
+        n = n.astype(jnp.float32)
+    H, W = n.shape[:2]
+    mk = jnp.ones((H, W), bool) if mask is None else jnp.asarray(mask, bool)
+    if mk.shape != (H, W):
+        raise ValueError(f"height_from_normals: `mask` must be ({H}, {W}), got {mk.shape}")
+    if not isinstance(mk, jax.core.Tracer) and not bool(jnp.any(mk)):
+        raise ValueError("height_from_normals: the mask selects no pixel")
+    p, q = _gradients(n)
+    p, q = jnp.where(mk, p, 0.0), jnp.where(mk, q, 0.0)
+    z = _frankot_chellappa(p, q)
+    if method != "fc":
+        c = jnp.ones((H, W), n.dtype) if confidence is None else jnp.asarray(confidence, n.dtype)
+        if c.shape != (H, W):
+            raise ValueError(f"height_from_normals: `confidence` must be ({H}, {W}), got {c.shape}")
+        c = jnp.where(mk & jnp.isfinite(c), jnp.clip(c, 0.0, 1.0), 0.0)
+        z = _weighted_poisson(
+            p, q, c, z, iterations=iterations, reweight=reweight if method == "l1" else 0
+        )
+    cnt = jnp.maximum(jnp.sum(mk), 1)
+    return jnp.where(mk, z - jnp.sum(jnp.where(mk, z, 0)) / cnt, 0.0).astype(n.dtype)
 
 
 def specular_free(observations: ArrayLike, source: ArrayLike | None = None) -> tuple[Array, Array]:

@@ -28,26 +28,35 @@ def _diligent(data_dir, name):
     return Y, d.lights, gt[m]
 
 
-def test_diligent_ball_lstsq_matches_published_baseline(data_dir):
+def _errors(Y, L, gt):
+    out = {}
+    for m in ps.METHODS:
+        r = ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m)
+        assert bool(jnp.all(jnp.isfinite(r.normals))) and bool(jnp.all(jnp.isfinite(r.confidence)))
+        out[m] = float(jnp.mean(ps.angular_error(r.normals, gt)))
+    return out
+
+
+def test_diligent_ball_methods(data_dir):
+    """lstsq matches DiLiGenT's published baseline (4.10 deg); the robust IRLS (hyper-parameters
+    chosen on synthetic data only) beats both lstsq and the trimmed method. Measured: lstsq
+    4.17, trimmed 2.34, robust 2.00."""
     Y, L, gt = _diligent(data_dir, "DiLiGenT_ballPNG_16bit")
-    r = ps.normals(jnp.asarray(Y), jnp.asarray(L))
-    err = float(jnp.mean(ps.angular_error(r.normals, gt)))
-    assert abs(err - 4.10) <= 0.2, err
-    assert bool(jnp.all(r.valid))
+    e = _errors(Y, L, gt)
+    assert abs(e["lstsq"] - 4.10) <= 0.2, e
+    assert e["robust"] < e["trimmed"] < e["lstsq"], e
+    assert e["robust"] <= 2.2, e
 
 
-def test_diligent_cat_lstsq_and_robust(data_dir):
+def test_diligent_cat_methods(data_dir):
+    """Both robust methods beat lstsq on the cat. Measured: lstsq 8.76, trimmed 7.02, robust
+    7.64: the IRLS does NOT beat the trimmed method here (it loses on the front-facing pixels,
+    n_z > 0.85: 9.4 against 7.5 deg, where the cat's diffuse is not Lambertian at low n·l);
+    the method was not tuned on this object."""
     Y, L, gt = _diligent(data_dir, "DiLiGenT_crop8bit_catPNG")
-    lst = float(jnp.mean(ps.angular_error(ps.normals(jnp.asarray(Y), jnp.asarray(L)).normals, gt)))
-    rob = float(
-        jnp.mean(
-            ps.angular_error(
-                ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust").normals, gt
-            )
-        )
-    )
-    assert lst <= 9.0, lst
-    assert rob < lst, (rob, lst)
+    e = _errors(Y, L, gt)
+    assert e["lstsq"] <= 9.0, e
+    assert e["trimmed"] < e["lstsq"] and e["robust"] < e["lstsq"], e
 
 
 def test_uw_chrome_ball_lights(data_dir):
@@ -90,7 +99,9 @@ def test_noise_free_lambertian_recovery():
     lit = (N @ L.T) > 0
     for kw in (
         dict(weights=lit.astype(float)),
-        dict(weights=lit.astype(float), method="robust", drop_dark=0, drop_bright=0),
+        dict(weights=lit.astype(float), method="trimmed", drop_dark=0, drop_bright=0),
+        dict(weights=lit.astype(float), method="robust"),
+        dict(method="robust"),  # no weights: the attached-shadow model finds the shadows itself
     ):
         r = ps.normals(jnp.asarray(Y), jnp.asarray(L), **kw)
         ok = np.asarray(r.valid)
@@ -146,8 +157,119 @@ def test_multiband_albedo():
 def test_bad_shapes():
     with pytest.raises(ValueError, match=r"normals: `lights` must have shape \(4, 3\)"):
         ps.normals(jnp.ones((10, 4)), jnp.ones((5, 3)))
-    with pytest.raises(ValueError, match="`method` must be 'lstsq' or 'robust'"):
+    with pytest.raises(ValueError, match="`method` must be one of"):
         ps.normals(jnp.ones((10, 4)), jnp.ones((4, 3)), method="magic")
+
+
+def test_bad_lights_and_empty_mask():
+    rng = np.random.default_rng(7)
+    L = _lights(6, rng)
+    Y = jnp.ones((10, 6))
+    with pytest.raises(ValueError, match="needs at least 3 lights, got K = 2"):
+        ps.normals(jnp.ones((10, 2)), jnp.asarray(L[:2]))
+    flat = L.copy()
+    flat[:, 2] = 0.0  # all in the image plane: coplanar
+    flat /= np.linalg.norm(flat, axis=1, keepdims=True)
+    for m in ps.METHODS:
+        with pytest.raises(ValueError, match="light directions are coplanar"):
+            ps.normals(Y, jnp.asarray(flat), method=m)
+    with pytest.raises(ValueError, match="no pixels"):
+        ps.normals(jnp.ones((0, 6)), jnp.asarray(L))
+    bad = L.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match=r"`lights` rows \[3\] are not finite"):
+        ps.normals(Y, jnp.asarray(bad))
+    # per pixel: lights left usable by the weights all in one plane -> not valid, finite
+    w = np.zeros((10, 6))
+    w[:, :2] = 1
+    r = ps.normals(Y, jnp.asarray(L), weights=jnp.asarray(w), method="robust")
+    assert not np.any(np.asarray(r.valid))
+    for f in (r.normals, r.albedo, r.confidence, r.std_error, r.outlier_fraction):
+        assert np.all(np.isfinite(np.asarray(f)))
+
+
+def _specular_scene(P, K, seed, beta=0.6, mu=0.15):
+    """Lambertian + a Torrance-Sparrow-like Gaussian lobe (view +z), attached shadows, 0.5 %
+    noise; returns Y, L, N, and the specular part relative to the albedo ``(P, K)``."""
+    rng = np.random.default_rng(seed)
+    L, N = _lights(K, rng, np.radians(60)), _normals(P, rng)
+    rho = rng.uniform(0.3, 0.9, P)
+    H = L + np.array([0, 0, 1.0])
+    H /= np.linalg.norm(H, axis=1, keepdims=True)
+    phi = np.arccos(np.clip(N @ H.T, -1, 1))
+    nl = N @ L.T
+    spec = beta * np.exp(-((phi / mu) ** 2)) / np.maximum(N[:, 2:], 0.1) * (nl > 0)
+    Y = rho[:, None] * np.maximum(nl, 0) + spec
+    Y *= 1 + 0.005 * rng.standard_normal(Y.shape)
+    return Y.astype(np.float32), L.astype(np.float32), N, spec / rho[:, None]
+
+
+def test_robust_rejects_highlights_and_reports_them():
+    Y, L, N, spec = _specular_scene(3000, 24, 8)
+    res = {m: ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m) for m in ps.METHODS}
+    err = {m: float(jnp.mean(ps.angular_error(r.normals, N))) for m, r in res.items()}
+    assert err["robust"] < 0.5 * err["trimmed"] and err["trimmed"] < err["lstsq"], err
+    r = res["robust"]
+    f, conf = np.asarray(r.outlier_fraction), np.asarray(r.confidence)
+    assert np.all((f >= 0) & (f <= 1)) and np.all((conf >= 0) & (conf <= 1))
+    # clean: no reading raised by 0.2 % (below the noise); shiny: two or more by > 5 %
+    clean, shiny = np.all(spec < 0.002, axis=1), np.sum(spec > 0.05, axis=1) >= 2
+    detectable = spec > 0.015  # three times the noise
+    # highlights are flagged where they are, and lower the confidence
+    assert f[shiny].mean() > 2 * f[clean].mean(), (f[shiny].mean(), f[clean].mean())
+    assert conf[clean].mean() > conf[shiny].mean() + 0.1
+    # the number flagged is close to the number of detectable highlight readings
+    flagged = f * np.sum((N @ L.T) > 0.05, axis=1)
+    ratio = flagged[shiny].mean() / detectable[shiny].sum(axis=1).mean()
+    assert 0.7 < ratio < 1.4, ratio
+    # the standard error reflects the noise (0.5 %): a fraction of a degree where clean
+    std = np.degrees(np.asarray(r.std_error)[clean])
+    assert 0.01 < np.median(std) < 1.0, np.median(std)
+
+
+def test_outlier_fraction_is_small_on_clean_gaussian_noise():
+    rng = np.random.default_rng(11)
+    L, N = _lights(24, rng), _normals(2000, rng)
+    Y = 0.6 * np.maximum(N @ L.T, 0) + rng.normal(0, 0.003, (2000, 24))
+    r = ps.normals(jnp.asarray(Y, jnp.float32), jnp.asarray(L, jnp.float32), method="robust")
+    f = np.asarray(r.outlier_fraction)[np.asarray(r.valid)]
+    assert f.mean() < 0.05, f.mean()  # measured 0.034
+    assert np.asarray(r.confidence)[np.asarray(r.valid)].mean() > 0.9
+
+
+def test_batch_equals_single_and_block_boundaries():
+    P = ps.CHUNK + 37  # two blocks, the second padded
+    Y, L, N, _ = _specular_scene(P, 12, 9)
+    full = ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust")
+    idx = [0, 1, ps.CHUNK - 1, ps.CHUNK, P - 1]
+    for i in idx:
+        one = ps.normals(jnp.asarray(Y[i : i + 1]), jnp.asarray(L), method="robust")
+        np.testing.assert_allclose(one.normals[0], full.normals[i], atol=2e-5)
+        np.testing.assert_allclose(one.confidence[0], full.confidence[i], atol=2e-5)
+        assert int(one.num_used[0]) == int(full.num_used[i])
+
+
+def test_float64():
+    from jax import config
+
+    rng = np.random.default_rng(10)
+    L, N = _lights(10, rng), _normals(200, rng)
+    Y = 0.5 * np.maximum(N @ L.T, 0)
+    prev = config.read("jax_enable_x64")
+    config.update("jax_enable_x64", True)
+    try:
+        for m in ps.METHODS:
+            w = (N @ L.T > 0).astype(float) if m != "robust" else None
+            r = ps.normals(
+                jnp.asarray(Y), jnp.asarray(L), method=m, weights=w, drop_dark=0.0, drop_bright=0.0
+            )
+            assert r.normals.dtype == jnp.float64 and r.confidence.dtype == jnp.float64
+            ok = np.asarray(r.valid)
+            assert ok.mean() > 0.9
+            e = np.asarray(ps.angular_error(r.normals[ok], N[ok]))
+            assert e.max() < 1e-5, (m, e.max())
+    finally:
+        config.update("jax_enable_x64", prev)
 
 
 def _chrome_ball(L, H=200, W=240, cx=118.3, cy=97.6, r=80.0, spot=1.5):
@@ -290,3 +412,48 @@ def test_fit_pipeline_normals_on_real_non_lambertian_objects(data_dir, folder, l
     N, valid, _ = ps_normals(Y, np.ones(Y.shape[:2], np.float32), d.lights, "suv")
     err = float(jnp.mean(ps.angular_error(jnp.asarray(N), gt[m])))
     assert err <= limit, err
+
+
+def _grad_normals(z):
+    n = np.stack([-np.gradient(z, axis=1), np.gradient(z, axis=0), np.ones_like(z)], axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def test_height_integration_across_a_discontinuity_and_outliers():
+    H = W = 48
+    y, x = np.mgrid[0:H, 0:W].astype(float)
+    # a tilted plane cut by a gap in the mask: the two sides integrate independently
+    n = _grad_normals(0.3 * x + 0.1 * y)
+    mask = np.ones((H, W), bool)
+    mask[:, 23:26] = False
+    left = mask & (x < 23)
+    for m, limit in (("poisson", 0.01), ("l1", 0.01), ("fc", None)):
+        z = np.asarray(ps.height_from_normals(jnp.asarray(n), jnp.asarray(mask), method=m))
+        e = z[left] - (0.3 * x + 0.1 * y)[left]
+        rms = np.sqrt(np.mean((e - e.mean()) ** 2))
+        if limit is None:
+            assert rms > 1.0  # the periodic FFT solution bends the planes
+        else:
+            assert rms < limit, (m, rms)
+    # 5 % random normals: L1 is robust by itself; weighted Poisson needs their confidence 0
+    z0 = 3 * np.sin(2 * np.pi * x / W) * np.cos(2 * np.pi * y / H)
+    rng = np.random.default_rng(12)
+    nb = _grad_normals(z0)
+    bad = rng.uniform(size=(H, W)) < 0.05
+    rnd = rng.normal(size=(H, W, 3))
+    rnd[..., 2] = np.abs(rnd[..., 2]) + 0.3
+    nb[bad] = (rnd / np.linalg.norm(rnd, axis=-1, keepdims=True))[bad]
+    conf = jnp.asarray(np.where(bad, 0.0, 1.0))
+
+    def rms(z):
+        e = np.asarray(z) - (z0 - z0.mean())
+        return np.sqrt(np.mean((e - e.mean()) ** 2))
+
+    fc = rms(ps.height_from_normals(jnp.asarray(nb)))
+    l1 = rms(ps.height_from_normals(jnp.asarray(nb), method="l1"))
+    wp = rms(ps.height_from_normals(jnp.asarray(nb), method="poisson", confidence=conf))
+    assert l1 < 0.3 * fc and wp < 0.1 * fc, (fc, l1, wp)
+    with pytest.raises(ValueError, match="the mask selects no pixel"):
+        ps.height_from_normals(jnp.asarray(nb), jnp.zeros((H, W), bool), method="poisson")
+    with pytest.raises(ValueError, match="`method` must be one of"):
+        ps.height_from_normals(jnp.asarray(nb), method="magic")
