@@ -73,6 +73,8 @@ def _settings(args: argparse.Namespace):
         max_steps=args.max_steps,
         tile_rows=args.tile_rows,
         full_spectra=args.full_spectra,
+        model=args.model,
+        normals=args.normals,
     )
 
 
@@ -271,6 +273,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--tile-rows", type=int, help="rows per tile (default: about 16k pixels a tile)")
     f.add_argument(
         "--full-spectra", action="store_true", help="also write spectra.exr with 61 channels"
+    )
+    f.add_argument(
+        "--model",
+        default="paper",
+        metavar="paper|NAME[,NAME]|auto",
+        help="reflection model: the paper's Torrance-Sparrow (default, reproducible), a model of "
+        "silkjax.models (ggx, sheen, anisotropic, ...), several chosen per pixel, or auto",
+    )
+    f.add_argument(
+        "--normals",
+        choices=("photometric", "refine"),
+        default="photometric",
+        help="photometric-stereo normals as they are (default), or refined inside the "
+        "reflection fit from the highlights across the views",
     )
     f.add_argument(
         "--accept",

@@ -142,52 +142,97 @@ def fit_tile_models(y, w, L, V, N, settings, refractive_index: float, confidence
     prior = NORMAL_PRIOR * (
         np.ones(P, np.float32) if confidence is None else np.clip(confidence, 1e-3, 1.0)
     )
-    r = fit.fit_reflectance(
-        y,
-        L,
-        V,
-        N,
-        model=names if len(names) > 1 else names[0],
-        weights=w,
-        refine_normals=refine,
-        normal_weight=prior.astype(np.float32),
-        max_steps=max(settings.max_steps, 100),
-        chunk_size=P,
-        paper_fast_path=False,
+
+    def run(N0):
+        r = fit.fit_reflectance(
+            y,
+            L,
+            V,
+            N0,
+            model=names if len(names) > 1 else names[0],
+            weights=w,
+            refine_normals=refine,
+            normal_weight=prior.astype(np.float32),
+            max_steps=max(settings.max_steps, 100),
+            chunk_size=P,
+            paper_fast_path=False,
+        )
+        return _family_fit(r, settings, P, B)
+
+    out = run(N)
+    if not refine:
+        return out
+    # a second start at the brightest view's half vector: where photometric stereo is tilted far
+    # (a grey silk's sheen), the highlight is outside the first start's basin; the lower
+    # residual of the two wins (the first start unless the second is better by 1 %)
+    alt = run(highlight_normals(y, w, L, V, N))
+    take = alt.rms < 0.99 * out.rms
+    return merge(out, alt, take)
+
+
+def highlight_normals(y, w, L, V, N) -> np.ndarray:
+    """Per pixel, the half vector ``(L + V)/|L + V|`` of its brightest usable view (band mean);
+    `N` where a pixel has no usable view. ``y``, ``w`` ``(P, J, B)``, ``L``, ``V`` ``(J, 3)``,
+    ``N`` ``(P, 3)``; returns ``(P, 3)`` unit vectors."""
+    wb = np.asarray(w, np.float32)
+    used = wb.sum(axis=2)
+    s = np.where(
+        used > 0, (np.asarray(y, np.float32) * wb).sum(axis=2) / np.maximum(used, 1e-9), -np.inf
     )
-    zeros = np.zeros(P, np.float32)
-    big = np.float32(np.finfo(np.float32).max)
+    j = np.argmax(s, axis=1)
+    H = np.asarray(L, np.float32)[j] + np.asarray(V, np.float32)[j]
+    H = H / np.maximum(np.linalg.norm(H, axis=1, keepdims=True), 1e-9)
+    return np.where(np.isfinite(s.max(axis=1))[:, None], H, np.asarray(N, np.float32)).astype(
+        np.float32
+    )
 
-    def chosen(name, like):
-        try:
-            return np.asarray(r.chosen(name), np.float32)
-        except KeyError:
-            return like
 
-    def chosen_std(name, like):
-        out = None
-        for m, c in enumerate(r.candidates):
-            if name not in r.std[c]:
-                continue
-            v = np.asarray(r.std[c][name], np.float32)
-            out = np.zeros(v.shape, np.float32) if out is None or out.shape != v.shape else out
-            sel = np.asarray(r.model_index) == m
-            out[sel] = v[sel]
-        return like if out is None else out
+def merge(a: FamilyFit, b: FamilyFit, take_b: np.ndarray) -> FamilyFit:
+    """Per pixel, `b` where `take_b` ``(P,)`` else `a`."""
 
-    beta = chosen("specular", zeros)
-    if beta.ndim == 2 and settings.specular == "shared" and settings.model == "paper":
-        beta = beta.mean(axis=1)
-    n_idx = chosen("refractive_index", np.full(P, refractive_index, np.float32))
+    def pick(u, v):
+        t = take_b.reshape((-1,) + (1,) * (np.ndim(u) - 1))
+        return np.where(t, v, u)
+
+    fields = {k: pick(getattr(a, k), getattr(b, k)) for k in a.__dataclass_fields__ if k != "extra"}
+    return FamilyFit(**fields, extra={k: pick(a.extra[k], b.extra[k]) for k in a.extra})
+
+
+def _family_fit(r, settings, P: int, B: int) -> FamilyFit:
+    """The :class:`FamilyFit` of a :class:`silkjax.fit.ReflectanceFit` of `P` pixels."""
+    from silkjax.models import MODELS
     from silkjax.models.paper import REFRACTIVE_INDEX
 
-    if "refractive_index" not in sum((list(r.params[c]) for c in r.candidates), []):
-        n_idx = np.full(P, REFRACTIVE_INDEX, np.float32)
+    zeros = np.zeros(P, np.float32)
+    big = np.float32(np.finfo(np.float32).max)
+    idx = np.asarray(r.model_index)
+
+    def pick(store, name, default, shape, rms=False):
+        """`name` of each pixel's chosen model, shaped `shape` (a per-band value averaged to
+        one, RMS for standard errors, a single one repeated per band); `default` where the
+        chosen model has no such parameter."""
+        out = np.broadcast_to(np.asarray(default, np.float32), shape).copy()
+        for m, c in enumerate(r.candidates):
+            if name not in store[c]:
+                continue
+            v = np.asarray(store[c][name], np.float64)
+            if v.ndim == 2 and len(shape) == 1:
+                v = np.sqrt(np.mean(v**2, axis=1)) if rms else v.mean(axis=1)
+            elif v.ndim == 1 and len(shape) == 2:
+                v = np.repeat(v[:, None], shape[1], axis=1)
+            sel = idx == m
+            out[sel] = np.minimum(v[sel], big).astype(np.float32)
+        return out
+
+    chosen = lambda name, default, shape: pick(r.params, name, default, shape)  # noqa: E731
+    chosen_std = lambda name, shape: pick(r.std, name, big, shape, rms=True)  # noqa: E731
+    bshape = (P,) if settings.specular == "shared" else (P, B)
+
+    beta = chosen("specular", 0.0, bshape)
+    n_idx = chosen("refractive_index", REFRACTIVE_INDEX, (P,))
     chans = param_channels(r.candidates, tuple(f"b{i}" for i in range(B)))
     cols = []
     for c in r.candidates:
-        from silkjax.models import MODELS
-
         m = MODELS[c]
         for t in m.terms:
             cols.append(np.asarray(r.params[c][t.name], np.float32).reshape(P, -1))
@@ -198,9 +243,7 @@ def fit_tile_models(y, w, L, V, N, settings, refractive_index: float, confidence
     fibre = zeros
     if "anisotropic" in r.candidates:
         fibre = np.asarray(r.params["anisotropic"]["fibre_angle"], np.float32)
-    beta_std = chosen_std("specular", np.full(beta.shape, big))
-    if beta_std.ndim > beta.ndim:
-        beta_std = np.sqrt(np.mean(beta_std.astype(np.float64) ** 2, axis=-1)).astype(np.float32)
+    beta_std = chosen_std("specular", bshape)
     extra = {
         "model_index": np.asarray(r.model_index, np.float32),
         "params": params,
@@ -208,14 +251,14 @@ def fit_tile_models(y, w, L, V, N, settings, refractive_index: float, confidence
         "normal_std": np.asarray(r.normal_std, np.float32),
     }
     return FamilyFit(
-        diffuse=chosen("diffuse", np.zeros((P, B), np.float32)),
+        diffuse=chosen("diffuse", 0.0, (P, B)),
         specular=beta,
-        roughness=chosen("roughness", zeros),
+        roughness=chosen("roughness", 0.0, (P,)),
         refractive_index=n_idx,
-        diffuse_std=chosen_std("diffuse", np.full((P, B), big)),
+        diffuse_std=chosen_std("diffuse", (P, B)),
         specular_std=beta_std,
-        roughness_std=chosen_std("roughness", np.full(P, big)),
-        refractive_index_std=chosen_std("refractive_index", zeros),
+        roughness_std=chosen_std("roughness", (P,)),
+        refractive_index_std=pick(r.std, "refractive_index", 0.0, (P,), rms=True),
         rms=np.asarray(r.rms, np.float32),
         result=np.asarray(r.result),
         converged=np.asarray(r.converged),
