@@ -445,7 +445,7 @@ def main() -> int:
     os.makedirs(copy)
     os.makedirs(os.path.join(tmp, "no_mitsuba"))
     with open(os.path.join(tmp, "no_mitsuba", "mitsuba.py"), "w") as f:
-        f.write('raise ImportError("mitsuba hidden by benchmarks/mutation_check.py")\n')
+        f.write('raise ModuleNotFoundError("mitsuba hidden by benchmarks/mutation_check.py")\n')
     results: dict = {"mutations": []}
     try:
         unpack_head(copy)
