@@ -63,11 +63,12 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     from silkjax.colorimetry import WAVELENGTHS
     from silkjax.io.calibration import load_calibration
     from silkjax.io.images import write_exr
-    from silkjax.io.spectra import read_responses_csv, write_spectra_csv
+    from silkjax.io.spectra import check_responses, read_responses_csv, write_spectra_csv
 
     cal = load_calibration(args.calibration)
     if args.responses:
         resp = read_responses_csv(args.responses, cal.bands)
+        check_responses(resp, live_columns=False)
         S = np.asarray(spectral.estimate(cal, resp.values.astype(np.float32)))
         write_spectra_csv(args.out, resp.names, S, force=args.force)
         print(f"estimated {len(resp.names)} spectra -> {args.out}")

@@ -259,6 +259,17 @@ def test_spectra_refuses_uncorrected_input(percent_calibration, images, tmp_path
     assert not out.exists()
 
 
+def test_spectra_refuses_raw_patch_responses(percent_calibration, images, tmp_path, capsys):
+    r = read_responses_csv(images / "patches.csv")
+    from silkjax.io.spectra import write_responses_csv
+
+    write_responses_csv(tmp_path / "counts.csv", r.names, r.values * 65535, r.bands)
+    out = tmp_path / "s.csv"
+    rc = silk("spectra", "--calibration", percent_calibration, "--responses",
+              tmp_path / "counts.csv", "--out", out)  # fmt: skip
+    assert rc == 1 and "counts.csv: patch" in capsys.readouterr().err and not out.exists()
+
+
 # --- normals ------------------------------------------------------------------------------------
 
 

@@ -347,11 +347,12 @@ def check_reference(reference: SpectraTable) -> None:
     )
 
 
-def check_responses(responses: ResponsesTable) -> None:
+def check_responses(responses: ResponsesTable, *, live_columns: bool = True) -> None:
     """Check that chart responses are plausible white-normalised reflectance factors.
 
     Every value must lie in ``RESPONSE_RANGE`` (raw camera counts, percent or an overflowing
-    value do not), and no band may have one value for every patch (a dead or wrong column).
+    value do not), and, with `live_columns`, no band may have one value for every patch (a dead
+    or wrong column; a calibration needs every band to vary).
 
     **Raises:** :class:`DataError` naming the file, the patch and the band column.
     """
@@ -366,7 +367,7 @@ def check_responses(responses: ResponsesTable) -> None:
             f"responses must be white-normalised reflectance factors ({lo:g}..{hi:g}); "
             "subtract the dark frame and divide by the white reference's response",
         )
-    for b, name in enumerate(responses.bands):
+    for b, name in enumerate(responses.bands if live_columns else ()):
         col = v[:, b]
         if col.size and float(col.max() - col.min()) <= 1e-9 * max(1.0, float(np.abs(col).max())):
             raise DataError(
