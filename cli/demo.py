@@ -63,10 +63,8 @@ def run(out_dir: str, args) -> int:
         )
     # a folder an earlier demo wrote (a synthetic dataset/, fit/, recovery.json, nothing else)
     # is silkjax's own output: a second run replaces it
-    own = (
-        os.path.isfile(os.path.join(out_dir, "dataset", "truth", "simulation.json"))
-        and set(os.listdir(out_dir)) <= {"dataset", "fit", "recovery.json"}
-    )
+    marker = os.path.join(out_dir, "dataset", "truth", "simulation.json")
+    own = os.path.isfile(marker) and set(os.listdir(out_dir)) <= {"dataset", "fit", "recovery.json"}
     check_out_dir(out_dir, args.force or own)
     t0 = time.perf_counter()
     ds = os.path.join(out_dir, "dataset")
