@@ -4,7 +4,9 @@ A synthetic woven-silk capture (default 1024×1024 pixels, 24 views × 2 shots =
 plus 12 photometric-stereo, 12 ball, 2 chart, 2 white and 4 dark frames, 16-bit TIFF) is written
 by one process; `silkjax fit` runs on it in a second process, whose peak RSS is reported. The
 baseline measured in the same run is the I/O floor: the *scan* stage reads every frame once,
-so ``total / scan`` says how many read passes the whole fit costs. Recovery of the ground truth
+so ``total / scan`` says how many read passes the whole fit costs; and the fit kernel's own speed
+(per-tile solve time of a loaded tile, warm), so ``fit stage / kernel`` says how close the stage
+runs to it (the reader thread loads the next tile while one is fitted). Recovery of the ground truth
 is printed too (the numbers must stay within the dataset issue's targets at this size as well).
 
     ./dev bench pipeline [--size 1024] [--views 24]
@@ -49,6 +51,7 @@ def child_fit(dataset: str, out: str) -> None:
         json.dumps(
             {
                 "timings_s": s["timings_s"],
+                "fit_stage": s["fit_stage"],
                 "total_s": s["total_s"],
                 "peak_rss_gib": rss,
                 "valid_fraction": s["valid_fraction"],
@@ -110,6 +113,13 @@ def main() -> int:
         print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
     print(f"{'total':<12} {f['total_s']:8.1f} {f['total_s'] / scan:8.1f}")
     print(f"peak RSS of the fit process: {f['peak_rss_gib']:.2f} GiB")
+    fs = f["fit_stage"]
+    print(
+        f"fit stage: {fs['tiles_fitted']} tiles of {fs['tile_pixels']} px; kernel (normals, TS "
+        f"fit, spectra of a loaded tile, warm) {fs['kernel_px_per_s']:.0f} px/s, stage "
+        f"{fs['stage_px_per_s']:.0f} px/s = {fs['stage_over_kernel']:.2f} x kernel; waited "
+        f"{fs['reader_wait_s']:.1f} s for the reader thread"
+    )
     r = f["recovery"]
     print(
         f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
@@ -131,6 +141,7 @@ def main() -> int:
             "total_over_scan": f["total_s"] / scan,
             "peak_rss_gib": f["peak_rss_gib"],
             "pixels_per_s_fit_stage": args.size**2 / t["fit"],
+            "fit_stage": f["fit_stage"],
             "recovery": r,
         },
     )

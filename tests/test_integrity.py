@@ -423,3 +423,12 @@ def test_force_removes_an_earlier_runs_outputs(ds, synthetic_fit, tmp_path):
     with pytest.raises(Kill):
         fit_capture(ds, out, SETTINGS, force=True, checkpoint=kill_at("state"))
     assert sorted(os.listdir(out)) == [PARTIAL, "notes.txt"]
+    # a folder that holds no fit: --force writes into it but removes nothing of its own
+    other = tmp_path / "other"
+    (other / "previews").mkdir(parents=True)
+    (other / "previews" / "mine.png").write_bytes(b"png")
+    (other / "report.html").write_text("my report")
+    with pytest.raises(RuntimeError):
+        fit_capture(ds, other, SETTINGS, force=True, checkpoint=_raise_at("calibrate"))
+    assert sorted(os.listdir(other)) == ["previews", "report.html"]
+    assert (other / "previews" / "mine.png").is_file()

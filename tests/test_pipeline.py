@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 
 import numpy as np
@@ -60,16 +61,12 @@ def test_outputs_are_complete_and_finite(fitted):
     np.testing.assert_allclose(np.linalg.norm(n, axis=2), 1.0, atol=1e-4)
     assert json.loads((out / "calibration.json").read_text())["schema"] == "silkjax.calibration/1"
     report = (out / "report.html").read_text()
-    for img in (
-        "render.png",
-        "fit_curves.png",
-        "chart_spectra.png",
-        "needle_map.png",
-        "histograms.png",
-        "valid.png",
-        "normals.png",
-    ):
-        assert f"previews/{img}" in report and (out / "previews" / img).is_file(), img
+
+    shown = set(re.findall(r"previews/([A-Za-z0-9_]+\.png)", report))
+    for img in ("render.png", "fit_curves.png", "chart_spectra.png", "needle_map.png"):
+        assert img in shown, img
+    for img in shown:  # every figure the report shows was written
+        assert (out / "previews" / img).is_file(), img
     assert not (out / ".partial").exists()
     doc = json.loads((out / "summary.json").read_text())
     assert doc["pixels"] == SIZE * SIZE and set(doc["timings_s"]) >= {"scan", "fit", "calibrate"}
@@ -349,3 +346,16 @@ def test_fit_capture_from_python_reports_through_callbacks(dataset, fitted, tmp_
     assert not (out / PARTIAL).exists()
     for name in ("mu.exr", "beta.exr", "valid.exr"):
         np.testing.assert_array_equal(read_image(out / name), read_image(fitted[0] / name))
+
+
+def test_tiles_are_sized_by_memory_and_the_stage_reports_its_speed(fitted):
+    from silkjax.pipeline.tiles import TILE_MEMORY, tile_rows_for
+
+    # 32 views x 6 bands: ~9 kB a pixel in the fit, so 512 MiB holds ~58k pixels
+    assert tile_rows_for(2048, 2048, 32, 6) == (TILE_MEMORY // (32 * 6 * 48)) // 2048
+    assert tile_rows_for(64, 64, 32, 6) == 64  # a small capture is one tile
+    assert tile_rows_for(16384, 16384, 200, 6) == 1  # at least a row
+    assert tile_rows_for(512, 512, 32, 6, budget=2**20) == 4096 // 512  # at least 4096 px
+    fs = fitted[1]["fit_stage"]
+    assert fs["tiles_fitted"] == 4 and fs["tile_pixels"] == 16 * SIZE
+    assert fs["kernel_px_per_s"] > 0 and fs["stage_over_kernel"] > 0

@@ -8,6 +8,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 
 import numpy as np
@@ -21,7 +22,7 @@ from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
 from silkjax.pipeline.scan import plausibility, scan
 from silkjax.pipeline.settings import FitSettings
-from silkjax.pipeline.tiles import FitContext, fit_tile
+from silkjax.pipeline.tiles import FitContext, load_tile, solve_tile, tile_rows_for
 
 
 def _quiet(*_args) -> None:
@@ -97,6 +98,7 @@ def fit_capture(
     sdict = asdict(settings)
     state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)
     created = not os.path.exists(out)
+    before = set() if created else set(os.listdir(out))
     try:
         return _run(
             cap,
@@ -123,7 +125,12 @@ def fit_capture(
                 if created:
                     shutil.rmtree(out, ignore_errors=True)
                 else:
-                    _state.remove_outputs(out)
+                    for n in set(os.listdir(out)) - before:
+                        p = os.path.join(out, n)
+                        if os.path.isdir(p) and not os.path.islink(p):
+                            shutil.rmtree(p, ignore_errors=True)
+                        else:
+                            os.unlink(p)
         if isinstance(e, OSError) and (e.errno == errno.ENOSPC or "No space left" in str(e)):
             need = _space_needed(cap, settings)
             try:
@@ -139,6 +146,27 @@ def fit_capture(
                 "again"
             ) from None
         raise
+
+
+def _fit_stage_stats(solve_s, wait_s, tile_px, fit_s, pixels) -> dict:
+    """How close the fit stage runs to the speed of its kernel: per-tile solve time (the first
+    tile, which compiles, left out where there are more) against the stage's wall time."""
+    warm = solve_s[1:] if len(solve_s) > 1 else solve_s
+    kernel = tile_px / float(np.median(warm)) if warm else float("nan")
+    if len(solve_s) > 1:  # the first tile's compile left out of the stage too
+        stage = (pixels - tile_px) / max(fit_s - solve_s[0] - wait_s[0], 1e-9)
+    else:
+        stage = pixels / fit_s if fit_s > 0 and solve_s else float("nan")
+    return {
+        "tiles_fitted": len(solve_s),
+        "tile_pixels": tile_px,
+        "solve_s": float(np.sum(solve_s)),
+        "first_tile_solve_s": float(solve_s[0]) if solve_s else 0.0,
+        "reader_wait_s": float(np.sum(wait_s)),
+        "kernel_px_per_s": kernel,
+        "stage_px_per_s": stage,
+        "stage_over_kernel": stage / kernel if solve_s else float("nan"),
+    }
 
 
 def _space_needed(cap, settings) -> int:
@@ -166,6 +194,7 @@ def _run(
         return time.perf_counter()
 
     t = t_start
+    wall0 = time.time()
     sdict = asdict(settings)
     geoms = cap.sample_geometries()
     H, W = cap.height, cap.width
@@ -232,8 +261,7 @@ def _run(
     checkpoint("register")
 
     L, V = cap.sample_directions()
-    tile_rows = settings.tile_rows or max(1, 16384 // W)
-    tile_rows = min(tile_rows, H)
+    tile_rows = min(settings.tile_rows or tile_rows_for(W, H, len(geoms), len(cap.bands)), H)
     n_tiles = math.ceil(H / tile_rows)
     sample_pixels = [(int(H * fy), int(W * fx)) for fy in (0.3, 0.7) for fx in (0.23, 0.5, 0.77)]
     ctx = FitContext(
@@ -258,19 +286,35 @@ def _run(
         doc.update(tile_rows=tile_rows, tiles=n_tiles)
         _state.atomic_json(_state.state_path(out), doc)
     new = 0
-    with bars.bar(H * W, "fit", "px") as bar:
+    solve_s: list[float] = []  # per tile: normals, fit, spectra (the reads overlap them)
+    wait_s: list[float] = []  # per tile: waiting for the reader thread
+    todo = [i for i in range(n_tiles) if i not in done]
+    rows_of = lambda i: (i * tile_rows, min(H, (i + 1) * tile_rows))  # noqa: E731
+    with bars.bar(H * W, "fit", "px") as bar, ThreadPoolExecutor(1) as pool:
         bar.update(sum(min(tile_rows, H - i * tile_rows) * W for i in done))
-        for i in range(n_tiles):
-            if i in done:
-                continue
-            y0, y1 = i * tile_rows, min(H, (i + 1) * tile_rows)
-            res = fit_tile(cap, reader, ctx, y0, y1, settings)
-            _state.save_npz(os.path.join(tiles_dir, f"tile_{i:05d}.npz"), **res)
-            bar.update((y1 - y0) * W)
-            checkpoint(f"fit:{i}")
-            new += 1
-            if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
-                raise KeyboardInterrupt
+        # the reader thread reads and corrects the next tile while this one is fitted
+        load = lambda i: pool.submit(load_tile, cap, reader, ctx, *rows_of(i), settings)  # noqa: E731
+        pending = load(todo[0]) if todo else None
+        try:
+            for k, i in enumerate(todo):
+                tw = time.perf_counter()
+                inp = pending.result()
+                tw = time.perf_counter() - tw
+                pending = load(todo[k + 1]) if k + 1 < len(todo) else None
+                ts = time.perf_counter()
+                res = solve_tile(cap, ctx, inp, settings)
+                solve_s.append(time.perf_counter() - ts)
+                wait_s.append(tw)
+                _state.save_npz(os.path.join(tiles_dir, f"tile_{i:05d}.npz"), **res)
+                y0, y1 = rows_of(i)
+                bar.update((y1 - y0) * W)
+                checkpoint(f"fit:{i}")
+                new += 1
+                if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
+                    raise KeyboardInterrupt
+        finally:
+            if pending is not None:
+                pending.cancel()
     reader.close()
     t = stage("fit", t)
 
@@ -285,7 +329,15 @@ def _run(
     )
     t = stage("report", t)
     summary["timings_s"] = timings
+    summary["fit_stage"] = _fit_stage_stats(solve_s, wait_s, tile_rows * W, timings["fit"], H * W)
     summary["total_s"] = time.perf_counter() - t_start
+    # every file this run wrote (whatever the report adds): what --force removes next time
+    summary["written"] = sorted(
+        n
+        for n in os.listdir(out)
+        if n != _state.PARTIAL
+        and (n in _state.OUTPUTS or os.path.getmtime(os.path.join(out, n)) >= wall0 - 0.05)
+    ) + ["summary.json"]
     checkpoint("summary")
     _state.atomic_json(os.path.join(out, "summary.json"), summary)
     shutil.rmtree(os.path.join(out, _state.PARTIAL), ignore_errors=True)

@@ -78,14 +78,35 @@ def tiles_dir(out: str) -> str:
     return os.path.join(out, PARTIAL, "tiles")
 
 
+def is_fit_folder(out: str) -> bool:
+    """Whether `out` holds a silkjax fit (finished, or a run's partial state)."""
+    if os.path.isfile(os.path.join(out, "summary.json")) or os.path.isdir(
+        os.path.join(out, PARTIAL)
+    ):
+        return True
+    try:
+        with open(os.path.join(out, "maps.json")) as f:
+            return json.load(f).get("schema") == "silkjax.maps/1"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def remove_outputs(out: str) -> None:
     """Remove what a silkjax fit wrote into `out` (:data:`OUTPUTS`, those its summary.json lists,
-    the partial state, temporary files); anything else stays."""
+    the partial state, temporary files); anything else stays. A folder that holds no fit is
+    left alone."""
+    if not is_fit_folder(out):
+        return
     names = set(OUTPUTS)
     try:
         with open(os.path.join(out, "summary.json")) as f:
-            listed = json.load(f).get("outputs", [])
-        names |= {n.rstrip("/") for n in listed if isinstance(n, str) and "/" not in n.rstrip("/")}
+            doc = json.load(f)
+        listed = list(doc.get("outputs", [])) + list(doc.get("written", []))
+        names |= {
+            n.rstrip("/")
+            for n in listed
+            if isinstance(n, str) and "/" not in n.rstrip("/") and n.strip("./")  # no "..", no path
+        }
     except (OSError, ValueError, AttributeError):
         pass
     clean_debris(out)

@@ -3,6 +3,7 @@ of rows."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -64,12 +65,29 @@ class FitContext:
     settings: FitSettings
 
 
-def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettings) -> dict:
-    """Fit the rows ``y0:y1``; returns flat per-pixel arrays (numpy)."""
+@dataclass
+class TileInput:
+    """What :func:`load_tile` read for rows ``y0:y1`` (padded to the run's tile size
+    ``P_pad``): sample observations `y` and their weights `w` ``(P_pad, J, B)``,
+    photometric-stereo observations `Y` ``(P_pad, K, 3)`` and usable masks `Wt` ``(P_pad, K)``
+    (``None`` unless the normals are photometric), or given `normals` ``(P_pad, 3)``."""
+
+    y0: int
+    y1: int
+    y: np.ndarray
+    w: np.ndarray
+    Y: np.ndarray | None
+    Wt: np.ndarray | None
+    normals: np.ndarray | None
+
+
+def load_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettings) -> TileInput:
+    """Read and correct the rows ``y0:y1`` of every frame the fit uses (dark, white, exposure;
+    the comb shot translated with ``align``). Only I/O and NumPy: :func:`fit_capture` runs it in
+    a reader thread, one tile ahead of the fit."""
     import jax.numpy as jnp
 
-    from silkjax import fit, preprocess, spectral
-    from silkjax.colorimetry import spectra_to_xyz
+    from silkjax import preprocess
     from silkjax.io.images import read_image
 
     H, W = cap.height, cap.width
@@ -97,17 +115,77 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
                 )
             y[:P, j, 3 * si : 3 * si + 3] = v[inner].reshape(P, 3)
             w[:P, j, 3 * si : 3 * si + 3] = ok[inner].reshape(P, 3)
-    # normals: photometric stereo, then alternate with the fit (see `refine_normals`)
+    Y = Wt = N = None
+    if cap.normals == "photometric":
+        ps = cap.of("ps", "open")
+        Y = np.zeros((P_pad, len(ps), 3), np.float32)
+        Wt = np.zeros((P_pad, len(ps)), np.float32)
+        for k, f in enumerate(ps):
+            v, ok = reader.corrected(f, y0, y1, levels["open"][inner])
+            Y[:P, k] = v.reshape(P, 3)
+            Wt[:P, k] = ok.all(axis=2).reshape(P)
+    elif cap.normals != "flat":
+        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
+        n = read_image(cap.normals, rows=(y0, y1), channels=("N.x", "N.y", "N.z")).reshape(P, 3)
+        nn = np.linalg.norm(n, axis=1, keepdims=True)
+        if not np.all(np.isfinite(n)) or np.any(np.abs(nn - 1) > 1e-2):
+            bad = np.flatnonzero(~np.isfinite(nn[:, 0]) | (np.abs(nn[:, 0] - 1) > 1e-2))[0]
+            raise PipelineError(
+                f"{cap.normals}: not a unit normal at row {y0 + bad // W}, column {bad % W}"
+            )
+        N[:P] = n / nn
+    return TileInput(y0, y1, y, w, Y, Wt, N)
+
+
+def _spectra(cal, d, illuminant, cmfs):
+    """Basis coefficients ``(P, N)`` and CIE Y ``(P,)`` of the diffuse band values `d`
+    ``(P, B)``: one compiled program (:func:`_spectra_jit`)."""
+    import jax.numpy as jnp
+
+    from silkjax import spectral
+    from silkjax.colorimetry import spectra_to_xyz
+
+    coef = spectral.features(d, cal.degree) @ cal.weights.astype(jnp.float32)
+    S = spectral.estimate(cal, d)
+    return coef, spectra_to_xyz(S, illuminant, cmfs)[..., 1]
+
+
+@functools.cache
+def _spectra_jit():
+    import equinox as eqx
+
+    return eqx.filter_jit(_spectra)
+
+
+def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> dict:
+    """Normals, the Torrance–Sparrow fit, the bounds check and spectra of a loaded tile; returns
+    flat per-pixel arrays (NumPy) of its ``(y1 − y0) · W`` pixels."""
+    import jax.numpy as jnp
+
+    from silkjax import fit
+
+    W = cap.width
+    P_pad = ctx.tile_pixels
+    y0, y1, y, w = inp.y0, inp.y1, inp.y, inp.w
+    P = (y1 - y0) * W
     fit_n = (
         cap.fit_refractive_index
         if settings.fit_refractive_index is None
         else settings.fit_refractive_index
     )
-
-    def ts_fit(N):
-        if uses_family(settings):  # --model NAME|auto or --normals refine: silkjax.models
-            return fit_tile_models(y, w, ctx.L, ctx.V, N, settings, cap.refractive_index)
-        return fit.fit_torrance_sparrow(
+    ps_valid = np.ones(P_pad, bool)
+    albedo = np.zeros(P_pad, np.float32)
+    if inp.Y is not None:
+        N, ps_valid, albedo = ps_normals(inp.Y, inp.Wt, ctx.lights, settings.ps_method)
+    elif inp.normals is not None:
+        N = inp.normals
+    else:
+        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
+    if uses_family(settings):  # --model NAME|auto or --normals refine: silkjax.models
+        r = fit_tile_models(y, w, ctx.L, ctx.V, N, settings, cap.refractive_index)
+        N = r.normals
+    else:
+        r = fit.fit_torrance_sparrow(
             y,
             ctx.L,
             ctx.V,
@@ -120,38 +198,10 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
             max_steps=settings.max_steps,
             chunk_size=P_pad,
         )
-
-    ps_valid = np.ones(P_pad, bool)
-    albedo = np.zeros(P_pad, np.float32)
-    if cap.normals == "photometric":
-        ps = cap.of("ps", "open")
-        Y = np.zeros((P_pad, len(ps), 3), np.float32)
-        Wt = np.zeros((P_pad, len(ps)), np.float32)
-        for k, f in enumerate(ps):
-            v, ok = reader.corrected(f, y0, y1, levels["open"][inner])
-            Y[:P, k] = v.reshape(P, 3)
-            Wt[:P, k] = ok.all(axis=2).reshape(P)
-        N, ps_valid, albedo = ps_normals(Y, Wt, ctx.lights, settings.ps_method)
-        r = ts_fit(N)
-    elif cap.normals == "flat":
-        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
-        r = ts_fit(N)
-    else:
-        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
-        n = read_image(cap.normals, rows=(y0, y1), channels=("N.x", "N.y", "N.z")).reshape(P, 3)
-        nn = np.linalg.norm(n, axis=1, keepdims=True)
-        if not np.all(np.isfinite(n)) or np.any(np.abs(nn - 1) > 1e-2):
-            bad = np.flatnonzero(~np.isfinite(nn[:, 0]) | (np.abs(nn[:, 0] - 1) > 1e-2))[0]
-            raise PipelineError(
-                f"{cap.normals}: not a unit normal at row {y0 + bad // W}, column {bad % W}"
-            )
-        N[:P] = n / nn
-        r = ts_fit(N)
-    cal = ctx.calibration
     d = jnp.asarray(r.diffuse, jnp.float32)
-    coef = np.asarray(spectral.features(d, cal.degree) @ cal.weights.astype(jnp.float32))
-    S = spectral.estimate(cal, d)
-    alpha = np.asarray(spectra_to_xyz(S, ctx.illuminant, ctx.cmfs)[..., 1])
+    coef, alpha = (
+        np.asarray(a) for a in _spectra_jit()(ctx.calibration, d, ctx.illuminant, ctx.cmfs)
+    )
     valid = ps_valid & np.asarray(r.converged)
     result = np.asarray(r.result)
     ok = in_bounds(r.diffuse, r.specular, r.roughness, r.refractive_index, result)
@@ -172,7 +222,7 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
         "result": result,
         "num_used": r.num_used,
         "valid": valid,
-        "normals": getattr(r, "normals", N),
+        "normals": N,
         "ps_valid": ps_valid,
         "albedo": albedo,
         **getattr(r, "extra", {}),
@@ -184,3 +234,23 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
         p = (yy - y0) * W + xx
         out[f"obs{i}_y"], out[f"obs{i}_w"] = y[p], w[p]
     return out
+
+
+def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettings) -> dict:
+    """Fit the rows ``y0:y1``: :func:`load_tile` then :func:`solve_tile`."""
+    return solve_tile(cap, ctx, load_tile(cap, reader, ctx, y0, y1, settings), settings)
+
+
+TILE_MEMORY = 512 * 2**20
+"""Bytes a tile may take in the fit (observations, weights and the solver's Jacobians)."""
+
+
+def tile_rows_for(
+    width: int, height: int, views: int, bands: int, budget: int = TILE_MEMORY
+) -> int:
+    """Rows per tile so that a tile's fit stays within `budget` bytes: about
+    ``views · bands · 4 · 12`` bytes a pixel (observations and weights, the Jacobian and its
+    normal equations over the ~8 parameters), between 4096 and 262144 pixels a tile."""
+    per_px = views * bands * 4 * 12
+    px = min(262144, max(4096, budget // max(per_px, 1)))
+    return max(1, min(height, px // width))
