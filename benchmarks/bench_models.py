@@ -20,7 +20,7 @@ recovery per model, per-pixel model choice, and fit speed against a SciPy loop.
 
     .venv/bin/python benchmarks/bench_models.py [--pixels 100000] [--scipy-pixels 200] [--only rgl|synthetic|auto]
 
-Writes benchmarks/results/models.json.
+Writes benchmarks/results/models.json (models_PART.json with --only).
 """
 
 from __future__ import annotations
@@ -165,6 +165,12 @@ def synthetic(names, pixels: int, scipy_pixels: int) -> dict:
             "scipy_converged": ok / n,
         }
         row["speedup_vs_scipy"] = row["fits_per_s"] / row["scipy_fits_per_s"]
+        if name == "paper":  # the paper's own fast path (fit_torrance_sparrow), same data
+            fit_reflectance(y[:warm], L, V, N[:warm], model="paper")
+            t0 = time.perf_counter()
+            fit_reflectance(y, L, V, N, model="paper")
+            row["fast_path_fits_per_s"] = pixels / (time.perf_counter() - t0)
+            print(f"{'paper fast path':15s} {row['fast_path_fits_per_s']:9.0f} fits/s (fit_torrance_sparrow)")  # fmt: skip
         out[name] = row
         es = " ".join(f"{k}={v:.4f}" for k, v in err.items())
         print(f"{name:15s} conv={row['converged']:.4f} {row['fits_per_s']:9.0f} fits/s (scipy {row['scipy_fits_per_s']:6.1f}/s, x{row['speedup_vs_scipy']:.0f}) {es}", flush=True)  # fmt: skip
@@ -229,7 +235,7 @@ def main():
         result["synthetic"] = synthetic(names, args.pixels, args.scipy_pixels)
     if args.only in (None, "auto"):
         result["auto_mix"] = auto_mix(args.auto_pixels)
-    print("wrote", write_results("models", result))
+    print("wrote", write_results("models" if args.only is None else f"models_{args.only}", result))
 
 
 if __name__ == "__main__":

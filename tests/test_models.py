@@ -238,7 +238,8 @@ def test_a_pixels_fit_does_not_depend_on_its_batch(configs):
     perm = np.random.default_rng(0).permutation(P)
     a = fit_reflectance(y, L, V, N, model="ggx")
     b = fit_reflectance(y[perm], L, V, N[perm], model="ggx")
-    np.testing.assert_allclose(a.params["ggx"]["roughness"][perm], b.params["ggx"]["roughness"], rtol=1e-5)  # fmt: skip
+    # float32: reduction order may differ with the batch layout (rounding only)
+    np.testing.assert_allclose(a.params["ggx"]["roughness"][perm], b.params["ggx"]["roughness"], rtol=2e-4)  # fmt: skip
 
 
 def test_auto_picks_the_true_model_and_never_a_richer_one_without_data(configs):
