@@ -28,17 +28,21 @@ import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from cli.xla import tune_xla  # noqa: E402
-
-tune_xla()
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import resource  # noqa: E402
+import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 from _results import write_results  # noqa: E402
+
+BEST_FLAGS = "--xla_cpu_experimental_ynn_fusion_type="
+"""XLA:CPU without its experimental YNNPACK fusions: the fastest setting measured for the earlier
+kernels. Every row runs twice, with XLA's defaults (this process) and with these flags (a child
+process: XLA reads its flags once, before JAX starts)."""
 
 X0 = np.log([0.5, 0.3, 0.2])  # baselines' start: d, β, μ
 
@@ -64,7 +68,7 @@ def geometry_terms(L, V, N, y):
         jnp.asarray(y), L.astype(np.float32), V.astype(np.float32), N.astype(np.float32),
         None, 1.55, np.inf, 0.05, "gaussian",
     )  # fmt: skip
-    return [np.asarray(a) for a in (d.y[..., 0], d.w[..., 0], d.ci, d.t, d.s)]
+    return [np.asarray(a) for a in (d.y[0], d.w[0], d.ci, d.t, d.s)]
 
 
 def accuracy(d, b, mu, truth, ok):
@@ -229,8 +233,6 @@ def memory_generate(path, size, J=32, B=6):
 
 def memory_fit(path, J=32):
     """Fit the capture at ``path`` reading it chunk by chunk (NpyRows); print one JSON line."""
-    import json
-
     from silkjax import fit
     from silkjax import synthetic as syn
     from silkjax.io.arrays import NpyRows
@@ -258,9 +260,6 @@ def memory_fit(path, J=32):
 
 def memory_run(size):
     """Generate in one child process, fit in another; the fit's peak RSS is its own."""
-    import json
-    import subprocess
-
     me = os.path.abspath(__file__)
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([sys.executable, me, "--_generate", tmp, "--memory", str(size)], check=True)
@@ -271,6 +270,36 @@ def memory_run(size):
         return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def measure(args) -> dict:
+    """The method rows and the scaling table under this process's XLA flags."""
+    J = 32
+    L, V, N, y, truth = problem(args.pixels, J)
+    terms = geometry_terms(L, V, N, y)
+    rows = {}
+    rows["(a) scipy least_squares lm loop"] = run_scipy(terms, truth, args.scipy_pixels)
+    nb = min(args.baseline_pixels, args.pixels)
+    rows["(b) jaxopt LM vmapped"] = run_jaxopt(terms, truth, nb, args.repeat)
+    rows["(c) optimistix LM vmapped"] = run_optimistix(terms, truth, nb, args.repeat)
+    rows["(d) silkjax fit_torrance_sparrow"] = run_silkjax(
+        L, V, N, y, truth, args.repeat, chunk_size=args.chunk
+    )
+    scaling = []
+    if not args.no_scaling:
+        cases = [(10_000, 32, 1), (100_000, 32, 1), (1_000_000, 32, 1), (100_000, 16, 1),
+                 (100_000, 64, 1), (100_000, 32, 6)]  # fmt: skip
+        for P, Jn, B in cases:
+            P = min(P, args.max_scaling_pixels)
+            L2, V2, N2, y2, t2 = problem(P, Jn, B=B, seed=10 + B)
+            rate, comp, acc = run_silkjax(
+                L2, V2, N2, y2, t2, 1 if P >= 10**6 else args.repeat, chunk_size=args.chunk
+            )
+            scaling.append({"P": P, "J": Jn, "B": B, "fits_per_s": rate, "compile_s": comp, **acc})
+    return {
+        "methods": {k: {"fits_per_s": r, "compile_s": c, **a} for k, (r, c, a) in rows.items()},
+        "scaling": scaling,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pixels", type=int, default=100_000)
@@ -279,9 +308,12 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--memory", type=int, default=0, help="also run an N×N streamed fit")
     ap.add_argument("--no-scaling", action="store_true")
+    ap.add_argument("--max-scaling-pixels", type=int, default=1_000_000)
+    ap.add_argument("--chunk", type=int, default=16384, help="silkjax chunk_size (pixels)")
     ap.add_argument("--memory-only", action="store_true")
     ap.add_argument("--_generate", help=argparse.SUPPRESS)
     ap.add_argument("--_fit", help=argparse.SUPPRESS)
+    ap.add_argument("--_rows", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._generate:
         return memory_generate(args._generate, args.memory)
@@ -293,45 +325,58 @@ def main() -> None:
         write_results("fit_memory", m)
         return
 
+    if args._rows:
+        print(json.dumps(measure(args)))
+        return
     import jax
 
-    J = 32
-    L, V, N, y, truth = problem(args.pixels, J)
-    terms = geometry_terms(L, V, N, y)
-    rows = {}
-    rows["(a) scipy least_squares lm loop"] = run_scipy(terms, truth, args.scipy_pixels)
-    nb = min(args.baseline_pixels, args.pixels)
-    rows["(b) jaxopt LM vmapped"] = run_jaxopt(terms, truth, nb, args.repeat)
-    rows["(c) optimistix LM vmapped"] = run_optimistix(terms, truth, nb, args.repeat)
-    rows["(d) silkjax fit_torrance_sparrow"] = run_silkjax(L, V, N, y, truth, args.repeat)
+    default = measure(args)
+    child = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--_rows", *sys.argv[1:]],
+        env={**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + BEST_FLAGS).strip()},
+        check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    flagged = json.loads(child.stdout.strip().splitlines()[-1])
 
+    J = 32
     print(f"\nJ = {J}, B = 1, float32, {os.cpu_count()} CPUs, {jax.devices()[0]}")
-    print(f"{'method':36s} {'fits/s':>10s} {'compile s':>9s} {'conv':>6s} {'d err':>7s} {'β err':>7s} {'μ err':>7s}")  # fmt: skip
-    for name, (rate, comp, acc) in rows.items():
+    print(f"fits/s with XLA's default flags and with {BEST_FLAGS} (best flags), same run")
+    print(f"{'method':36s} {'default XLA flags':>17s} {'best flags':>10s} {'ratio':>6s} {'compile s':>9s} {'conv':>6s} {'d err':>7s} {'β err':>7s} {'μ err':>7s}")  # fmt: skip
+    for name, row in default["methods"].items():
+        rate, acc = row["fits_per_s"], row
+        best = flagged["methods"][name]["fits_per_s"]
         print(
-            f"{name:36s} {rate:10.0f} {comp:9.2f} {acc['converged']:6.3f} "
+            f"{name:36s} {rate:17.0f} {best:10.0f} {best / rate:6.2f} {row['compile_s']:9.2f} {acc['converged']:6.3f} "
             f"{acc['median_rel_err_d']:7.4f} {acc['median_rel_err_beta']:7.4f} {acc['median_rel_err_mu']:7.4f}"
         )
-    ours = rows["(d) silkjax fit_torrance_sparrow"][0]
-    best_jax = max(rows["(b) jaxopt LM vmapped"][0], rows["(c) optimistix LM vmapped"][0])
+    m = default["methods"]
+    ours = m["(d) silkjax fit_torrance_sparrow"]["fits_per_s"]
+    best_jax = max(
+        m["(b) jaxopt LM vmapped"]["fits_per_s"], m["(c) optimistix LM vmapped"]["fits_per_s"]
+    )
     ratios = {
-        "vs_scipy": ours / rows["(a) scipy least_squares lm loop"][0],
+        "vs_scipy": ours / m["(a) scipy least_squares lm loop"]["fits_per_s"],
         "vs_best_other_jax": ours / best_jax,
+        "best_flags_over_default": flagged["methods"]["(d) silkjax fit_torrance_sparrow"][
+            "fits_per_s"
+        ]
+        / ours,
     }
-    print(f"silkjax / scipy loop: {ratios['vs_scipy']:.0f}x;  silkjax / best other JAX: {ratios['vs_best_other_jax']:.1f}x")  # fmt: skip
-
-    scaling = []
-    if not args.no_scaling:
-        print(f"\nsilkjax scaling (B = 1, float32)\n{'P':>8s} {'J':>4s} {'fits/s':>10s} {'conv':>6s} {'μ err':>7s}")  # fmt: skip
-        for P, Jn in [(10_000, 32), (100_000, 32), (1_000_000, 32), (100_000, 16), (100_000, 64)]:
-            L2, V2, N2, y2, t2 = problem(P, Jn, seed=10)
-            rate, comp, acc = run_silkjax(L2, V2, N2, y2, t2, 1 if P >= 10**6 else args.repeat)
-            scaling.append({"P": P, "J": Jn, "fits_per_s": rate, "compile_s": comp, **acc})
-            print(f"{P:8d} {Jn:4d} {rate:10.0f} {acc['converged']:6.3f} {acc['median_rel_err_mu']:7.4f}")  # fmt: skip
-        L6, V6, N6, y6, t6 = problem(100_000, 32, B=6, seed=20)
-        rate, comp, acc = run_silkjax(L6, V6, N6, y6, t6, args.repeat)
-        print(f"B = 6 (shared β): {rate:.0f} fits/s")
-        scaling.append({"P": 100_000, "J": 32, "B": 6, "fits_per_s": rate})
+    print(f"silkjax / scipy loop: {ratios['vs_scipy']:.0f}x;  silkjax / best other JAX: {ratios['vs_best_other_jax']:.1f}x (default flags)")  # fmt: skip
+    if default["scaling"]:
+        print(f"\nsilkjax scaling (float32)\n{'P':>8s} {'J':>4s} {'B':>2s} {'default XLA flags':>17s} {'best flags':>10s} {'ratio':>6s} {'conv':>6s} {'μ err':>7s}")  # fmt: skip
+        for row, frow in zip(default["scaling"], flagged["scaling"]):
+            print(
+                f"{row['P']:8d} {row['J']:4d} {row['B']:2d} {row['fits_per_s']:17.0f} {frow['fits_per_s']:10.0f} "
+                f"{frow['fits_per_s'] / row['fits_per_s']:6.2f} {row['converged']:6.3f} {row['median_rel_err_mu']:7.4f}"
+            )  # fmt: skip
+    scaling = [
+        {**r, "best_flags_fits_per_s": f["fits_per_s"]}
+        for r, f in zip(default["scaling"], flagged["scaling"])
+    ]
+    methods = {
+        k: {**v, "best_flags_fits_per_s": flagged["methods"][k]["fits_per_s"]} for k, v in m.items()
+    }
 
     memory = None
     if args.memory:
@@ -346,7 +391,8 @@ def main() -> None:
             "B": 1,
             "dtype": "float32",
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "methods": {k: {"fits_per_s": r, "compile_s": c, **a} for k, (r, c, a) in rows.items()},
+            "best_flags": BEST_FLAGS,
+            "methods": methods,
             "ratios": ratios,
             "scaling": scaling,
             "memory": memory,

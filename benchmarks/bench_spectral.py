@@ -1,20 +1,26 @@
 """Spectral estimation throughput: silkjax.spectral.estimate vs plain NumPy, same run.
 
 A 4096×4096 six-band image (random reflectance factors) is turned into 61-sample spectra, in
-chunks of 2^20 pixels written into one preallocated (H·W, 61) float32 array (what `silkjax spectra`
-does), with the default calibration of the demo (rawtoaces chart, Nikon D5100 + comb filter).
-Prints a table; writes benchmarks/results/spectral.json.
+chunks written into one preallocated (H·W, 61) float32 array (what `silkjax spectra` does), with
+the default calibration of the demo (rawtoaces chart, Nikon D5100 + comb filter). The floor is
+the bytes that must move (responses in, spectra out) at this machine's copy bandwidth, measured
+in the same run. XLA's default flags (no XLA_FLAGS are set). Prints a table; writes
+benchmarks/results/spectral.json.
 
-    ./dev bench spectral [--size 4096] [--repeat 3]
+    ./dev bench spectral [--size 4096] [--repeat 3] [--chunk 16384]
 """
 
 from __future__ import annotations
 
-import argparse
-import time
+import os
 
-import numpy as np
-from _results import write_results
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI (cli/xla.py): fast small SVDs
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from _results import write_results  # noqa: E402
 
 
 def numpy_estimate(
@@ -32,7 +38,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=4096)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--chunk", type=int, default=1 << 20)
+    ap.add_argument("--chunk", type=int, default=1 << 14)
+    ap.add_argument("--big-chunk", type=int, default=1 << 20, help="second silkjax row")
     args = ap.parse_args()
 
     import itertools
@@ -60,7 +67,11 @@ def main() -> None:
     spectral.estimate(cal, img[:chunk]).block_until_ready()
     compile_s = time.perf_counter() - t0
 
-    def run_jax():
+    big_chunk = min(args.big_chunk, P)
+    spectral.estimate(cal, img[:big_chunk]).block_until_ready()
+
+    def run_jax(chunk=chunk):
+        # chunks small enough that each result is still in cache when it is copied out
         for s in range(0, P, chunk):
             out[s : s + chunk] = np.asarray(spectral.estimate(cal, img[s : s + chunk]))
 
@@ -79,7 +90,22 @@ def main() -> None:
             out[s : s + chunk] = ref[: len(part)]
 
     timings = {}
-    for name, fn in (("silkjax (jit, XLA:CPU)", run_jax), ("numpy", run_numpy)):
+    big = np.ones((P, 61), np.float32)  # copy bandwidth on an array the size of the result
+    bw_best = float("inf")
+    for _ in range(args.repeat):
+        t = time.perf_counter()
+        np.copyto(out, big)
+        bw_best = min(bw_best, time.perf_counter() - t)
+    bandwidth = 2 * big.nbytes / bw_best  # read + write
+    del big
+    moved = P * B * 4 + P * 61 * 4  # responses in, spectra out
+    floor_s = moved / bandwidth
+    paths = (
+        (f"silkjax ({chunk} px chunks)", run_jax),
+        (f"silkjax ({big_chunk} px chunks)", lambda: run_jax(big_chunk)),
+        ("numpy", run_numpy),
+    )
+    for name, fn in paths:
         best = float("inf")
         for _ in range(args.repeat):
             t = time.perf_counter()
@@ -96,10 +122,13 @@ def main() -> None:
         f"spectral estimation, {args.size}x{args.size} px x {B} bands -> 61 wavelengths, "
         f"degree {cal.degree}, {cal.n_basis} basis vectors, {jax.devices()[0].platform}"
     )
-    print(f"{'path':<24}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}")
+    print(f"{'path':<32}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}{'x floor':>9}")
     for name, t in timings.items():
-        print(f"{name:<24}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}")
-    print(f"compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}")
+        print(f"{name:<32}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}{t / floor_s:>9.2f}")
+    print(
+        f"memory floor {floor_s:.3f} s ({moved / 1e9:.2f} GB at {bandwidth / 1e9:.1f} GB/s copy "
+        f"bandwidth); compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}"
+    )
     res = {
         "benchmark": "spectral_estimate",
         "pixels": P,
@@ -110,6 +139,9 @@ def main() -> None:
         "seconds": timings,
         "mpx_per_s": {k: P / v / 1e6 for k, v in timings.items()},
         "ratio_vs_numpy": {k: base / v for k, v in timings.items()},
+        "floor_s": floor_s,
+        "copy_bandwidth_Bps": bandwidth,
+        "ratio_vs_floor": {k: v / floor_s for k, v in timings.items()},
         "compile_s": compile_s,
         "max_abs_diff": max_diff,
     }

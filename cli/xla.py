@@ -12,6 +12,12 @@ Persistent compilation cache: compiled programs are kept in the user's cache fol
 run, benchmark or test session does not recompile. It is set through JAX's own environment
 variables (``JAX_COMPILATION_CACHE_DIR``), which keeps ``silkjax --help`` free of a JAX import.
 A folder the user already chose is kept; ``SILKJAX_JAX_CACHE=0`` turns the cache off.
+
+BLAS threads: ``OPENBLAS_NUM_THREADS=1`` unless the user set it. JAX:CPU runs its small LAPACK
+calls (the SVDs of the spectral calibration's leave-one-out) through SciPy's OpenBLAS, whose
+threads spin against XLA's own thread pool: measured on the loaded 2-core machine, one
+190×61 SVD took 0.2-2 s with OpenBLAS threads and 0.7 ms without, the 190 leave-one-out SVDs
+65-133 s against 0.7 s (benchmarks/README.md). XLA's matmuls do not use OpenBLAS.
 """
 
 from __future__ import annotations
@@ -29,10 +35,14 @@ def cache_dir() -> Path:
 
 def tune_xla() -> bool:
     """Enable JAX's persistent compilation cache in :func:`cache_dir` (unless the user set
-    ``JAX_COMPILATION_CACHE_DIR`` or ``SILKJAX_JAX_CACHE=0``). Sets no XLA flags. Returns False
-    (and changes nothing) when JAX was already imported, since JAX reads these once."""
-    if os.environ.get("SILKJAX_JAX_CACHE") == "0" or "jax" in sys.modules:
+    ``JAX_COMPILATION_CACHE_DIR`` or ``SILKJAX_JAX_CACHE=0``) and one OpenBLAS thread (unless
+    ``OPENBLAS_NUM_THREADS`` is set). Sets no XLA flags. Returns False (and changes nothing)
+    when JAX was already imported, since these are read once."""
+    if "jax" in sys.modules:
         return False
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if os.environ.get("SILKJAX_JAX_CACHE") == "0":
+        return True
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         d = cache_dir()
         try:
