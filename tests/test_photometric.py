@@ -457,3 +457,35 @@ def test_height_integration_across_a_discontinuity_and_outliers():
         ps.height_from_normals(jnp.asarray(nb), jnp.zeros((H, W), bool), method="poisson")
     with pytest.raises(ValueError, match="`method` must be one of"):
         ps.height_from_normals(jnp.asarray(nb), method="magic")
+
+
+def test_grey_silk_has_no_chroma_and_robust_beats_trimmed():
+    """The synthetic woven silk's neutral variants (issue 17): no chroma, so the SUV projection
+    has no signal, and grey photometric stereo keeps the sheen's bias. Measured (64², the
+    simulator's 12 PS lights, noise-free): grey robust 9.75, trimmed 13.1, lstsq 12.8 deg."""
+    from silkjax import synthetic
+    from silkjax.io.synthetic import SimulationOptions, SyntheticScene, _direction
+
+    K = 12
+    L = np.array([_direction(35.0 if i % 2 == 0 else 55.0, -180.0 + 30.0 * i) for i in range(K)])
+    sc = SyntheticScene(SimulationOptions(32, 32, dye="grey"))
+    v = np.array([0.0, 0.0, 1.0])
+    Y = np.stack([synthetic.render_bands(sc.sample, sc.diffuse[..., :3], l, v) for l in L])
+    Y = Y.reshape(K, -1, 3).transpose(1, 0, 2).astype(np.float32)
+    _, chroma = ps.specular_free(jnp.asarray(Y))
+    assert float(jnp.max(chroma)) < 1e-4
+    gt = sc.sample.normals.reshape(-1, 3)
+    e = {
+        m: float(
+            jnp.mean(
+                ps.angular_error(
+                    ps.normals(
+                        jnp.asarray(Y.mean(2)), jnp.asarray(L, jnp.float32), method=m
+                    ).normals,
+                    gt,
+                )
+            )
+        )
+        for m in ps.METHODS
+    }
+    assert e["robust"] < e["trimmed"] and e["robust"] > 5.0, e
