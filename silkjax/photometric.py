@@ -52,7 +52,8 @@ class PSResult(eqx.Module):
       (``|residual| > 3σ``, :data:`OUTLIER_CUT`, σ the pixel's noise scale): highlights,
       cast shadows, other non-Lambertian readings. Computed the same way for every method.
     - `std_error` ``(P,)``: standard error of the normal's direction in radians,
-      ``(σ/ρ) · sqrt(tr G⁻¹ − nᵀ G⁻¹ n)`` with ``G = Σ w l lᵀ`` over the observations used
+      ``(s/ρ) · sqrt(tr G⁻¹ − nᵀ G⁻¹ n)``, ``s`` the `residual`, ``G = Σ w l lᵀ`` over the
+      observations used
       (noise only: a bias from unmodelled reflection is not in it).
     - `confidence` ``(P,)`` in [0, 1]: ``(1 − outlier_fraction) / (1 + (std_error / 2°)²)``;
       0 where not valid.
