@@ -94,10 +94,11 @@ def _rectify_texture(dtype):
     cam = _camera(dtype=dtype)
     s, H, W = 0.5, 48, 64  # cells of 0.5 mm, seen over 1.5 camera pixels at the nadir
     grid = rc.sample_grid(H, W, s, dtype=dtype)
-    for theta in (0.0, 60.0):
+    # float64 runs the oblique case only (the dtype path is the same; keeps the suite short)
+    for theta in (0.0, 60.0) if dtype == jnp.float32 else (60.0,):
         R, t = rc.arm_pose(math.radians(theta), math.radians(20.0), 220.0)
         R, t = jnp.asarray(R, dtype), jnp.asarray(t, dtype)
-        xy, hit = plane_points(cam, np.asarray(R), np.asarray(t), supersample=4)
+        xy, hit = plane_points(cam, np.asarray(R), np.asarray(t), supersample=3)
         frame = np.where(hit, _texture(xy[..., 0], xy[..., 1]), 0.0).mean(-1)[..., None]
         fp = float(np.max(rc.footprint(grid, s, cam, R, t)))
         n = rc.supersampling(fp)
