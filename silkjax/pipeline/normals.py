@@ -6,7 +6,7 @@ import numpy as np
 
 CHROMA_MIN = 0.125
 """Below this chroma (see :func:`silkjax.photometric.specular_free`) a pixel is too grey for
-the specular-free projection and gets robust grey photometric stereo instead. Chosen on
+the specular-free projection and gets trimmed grey photometric stereo instead. Chosen on
 synthetic data only (``benchmarks/choose_chroma_min.py``): spheres of random colours from grey
 to saturated with neutral Torrance–Sparrow highlights (weak, DiLiGenT-like, and silk-strong),
 16-bit/0.5 % and 8-bit/2 % noise, a 2 % white-balance error, 12 and 40 lights; 0.125 minimises
@@ -21,7 +21,9 @@ def ps_normals(Y: np.ndarray, Wt: np.ndarray, lights: np.ndarray, method: str):
     """Normals from the photometric-stereo observations ``Y (P, K, 3)`` with usable mask
     ``Wt (P, K)``. ``"suv"``: least squares on the specular-free SUV shading, refitted without
     the lights in each pixel's attached shadow, and robust grey photometric stereo where a pixel
-    is too grey (:data:`CHROMA_MIN`); ``"robust"``/``"lstsq"``: on the grey signal."""
+    is too grey (:data:`CHROMA_MIN`) — the ``"trimmed"`` solve, with which that threshold was
+    chosen; ``"robust"``/``"trimmed"``/``"lstsq"``: that method of
+    :func:`silkjax.photometric.normals` on the grey signal."""
     import jax.numpy as jnp
 
     from silkjax import photometric
@@ -31,7 +33,10 @@ def ps_normals(Y: np.ndarray, Wt: np.ndarray, lights: np.ndarray, method: str):
         jnp.asarray(Y.mean(axis=2)),
         L,
         weights=jnp.asarray(Wt),
-        method="robust" if method == "suv" else method,
+        # the grey fallback is the trimmed solve CHROMA_MIN was chosen with; the IRLS "robust"
+        # method is better on the ball and synthetic silk but worse on the real DiLiGenT cat
+        # (7.83 against 7.22 deg in this rule), so the pipeline keeps the measured one
+        method="trimmed" if method == "suv" else method,
     )
     if method != "suv":
         return np.asarray(grey.normals), np.asarray(grey.valid), np.asarray(grey.albedo)

@@ -15,7 +15,7 @@ class FitSettings:
     - `specular`: ``"shared"`` (one neutral β) or ``"per_band"``.
     - `fit_refractive_index`: fit n per pixel; ``None`` takes the dataset's ``[geometry]`` setting.
     - `align`: translate the comb shots onto the open shots by the measured median shift.
-    - `ps_method`: photometric stereo, ``"suv"``, ``"robust"`` or ``"lstsq"``.
+    - `ps_method`: photometric stereo, ``"suv"``, ``"robust"``, ``"trimmed"`` or ``"lstsq"``.
     - `max_steps`: Levenberg–Marquardt iteration limit.
     - `tile_rows`: rows per tile (``None``: about 16k pixels a tile).
     - `full_spectra`: also write ``spectra.exr`` with 61 channels.
