@@ -98,14 +98,14 @@ def features(responses: ArrayLike, degree: int = 1) -> Array:
     """Regression features of responses ``(..., B)``: ``[c_1 … c_B, 1]`` for ``degree=1``, plus
     the products ``c_i c_j`` (i ≤ j) for ``degree=2``. Returns ``(..., F)``."""
     c = jnp.asarray(responses)
-    parts = [c, jnp.ones(c.shape[:-1] + (1,), c.dtype)]
-    if degree == 2:
-        idx = list(itertools.combinations_with_replacement(range(c.shape[-1]), 2))
-        i = np.array([a for a, _ in idx])
-        j = np.array([b for _, b in idx])
-        parts.append(c[..., i] * c[..., j])
-    elif degree != 1:
+    if degree not in (1, 2):
         raise ValueError(f"features: `degree` must be 1 or 2, got {degree}")
+    # static column slices and elementwise products (no gather: XLA fuses them into one loop)
+    cols = [c[..., i : i + 1] for i in range(c.shape[-1])]
+    parts = [c, jnp.ones_like(c[..., :1])]
+    if degree == 2:
+        idx = itertools.combinations_with_replacement(range(c.shape[-1]), 2)
+        parts += [cols[i] * cols[j] for i, j in idx]
     return jnp.concatenate(parts, axis=-1)
 
 
@@ -132,7 +132,6 @@ def _penalty_mask(n_bands: int, degree: int, dtype) -> Array:
     return mask.at[n_bands].set(0.0)
 
 
-@functools.partial(jax.jit, static_argnames="n_max")
 def _fit_fold(X, R, w, noise_var, penalty, ridges, n_max):
     """Weighted PCA + ridge solutions for every ridge in one fold. Returns mean, V (61, n_max),
     and W (R, F, n_max)."""
@@ -152,7 +151,6 @@ def _fit_fold(X, R, w, noise_var, penalty, ridges, n_max):
     return m, V, jax.vmap(solve)(ridges)
 
 
-@functools.partial(jax.jit, static_argnames="n_max")
 def _loo(X, R, noise_var, penalty, ridges, n_max):
     """Exact LOO: per held-out patch i, the prediction error for every (ridge, N).
 
@@ -170,7 +168,7 @@ def _loo(X, R, noise_var, penalty, ridges, n_max):
         noise = jnp.cumsum(jnp.einsum("f,rfn->rn", noise_var, W**2), axis=1)
         return clean + noise, pred
 
-    return jax.lax.map(fold, jnp.arange(M))
+    return jax.vmap(fold)(jnp.arange(M))  # all folds at once (batched SVDs and solves)
 
 
 def calibrate(
@@ -241,16 +239,16 @@ def calibrate(
         fits, key=lambda f: float(f[1][f[2], f[3]])
     )
     lam = ridges[r_best]
-    d65 = colorimetry.illuminant("D65")
+    loo_rmse, loo_gfc, loo_de = _loo_metrics(pred, R)
     return SpectralCalibration(
         mean=m,
         basis=basis,
         weights=weights,
         noise_std=sigma,
         ridge=lam,
-        loo_rmse=jnp.mean(rmse(pred, R)),
-        loo_gfc=jnp.mean(gfc(pred, R)),
-        loo_delta_e=jnp.mean(delta_e00(pred, R, d65)),
+        loo_rmse=loo_rmse,
+        loo_gfc=loo_gfc,
+        loo_delta_e=loo_de,
         loo_rmse_noisy=table[r_best, k_best],
         loo_table=table.T,
         ridge_grid=ridges,
@@ -261,32 +259,41 @@ def calibrate(
 
 def _select(C, R, sigma, degree, ridges, n_basis, max_basis):
     """LOO over (ridge, N) for one feature degree; refit the best on all patches."""
-    M, B = C.shape
-    X = features(C, degree)
-    F = X.shape[1]
-    noise_var = _feature_noise(C, sigma, degree)
-    penalty = _penalty_mask(B, degree, C.dtype)
+    M, _ = C.shape
+    F = features(jnp.zeros((1, C.shape[1]), C.dtype), degree).shape[1]
     n_max = max_basis if max_basis is not None else min(M - 2, 61, F)
     n_max = max(1, min(n_max, M - 2, 61), n_basis or 0)
+    table, r_best, k_best, pred, m, V, W = _select_jit(
+        C, R, sigma, ridges, degree=degree, n_max=n_max, n_basis=n_basis
+    )
+    k = int(k_best)
+    return degree, table, int(r_best), k, pred, m, V[:, : k + 1], W[:, : k + 1]
+
+
+@functools.partial(jax.jit, static_argnames=("degree", "n_max", "n_basis"))
+def _select_jit(C, R, sigma, ridges, *, degree, n_max, n_basis):
+    """One compiled program per (shapes, degree, n_max): features, LOO table, choice, refit and
+    the chosen setting's LOO predictions (eager small ops would each compile on first use)."""
+    M, B = C.shape
+    X = features(C, degree)
+    noise_var = _feature_noise(C, sigma, degree)
+    penalty = _penalty_mask(B, degree, C.dtype)
     err2, preds = _loo(X, R, noise_var, penalty, ridges, n_max)
     table = jnp.mean(jnp.sqrt(err2 / 61.0), axis=0)  # (R, N): mean per-patch RMSE
     if n_basis is not None:
-        r_best, k_best = int(jnp.argmin(table[:, n_basis - 1])), n_basis - 1
+        r_best, k_best = jnp.argmin(table[:, n_basis - 1]), n_basis - 1
     else:
-        r_best, k_best = divmod(int(jnp.argmin(table)), table.shape[1])
+        r_best, k_best = jnp.divmod(jnp.argmin(table), table.shape[1])
     m, V, W = _fit_fold(
         X, R, jnp.ones((M,), C.dtype), noise_var, penalty, ridges[r_best][None], n_max
     )
-    return (
-        degree,
-        table,
-        r_best,
-        k_best,
-        preds[:, r_best, k_best],
-        m,
-        V[:, : k_best + 1],
-        W[0][:, : k_best + 1],
-    )
+    return table, r_best, k_best, preds[:, r_best, k_best], m, V, W[0]
+
+
+@jax.jit
+def _loo_metrics(pred: Array, R: Array) -> tuple[Array, Array, Array]:
+    d65 = colorimetry.illuminant("D65")
+    return jnp.mean(rmse(pred, R)), jnp.mean(gfc(pred, R)), jnp.mean(delta_e00(pred, R, d65))
 
 
 @jax.jit
@@ -308,12 +315,11 @@ def estimate(calibration: SpectralCalibration, responses: ArrayLike) -> Array:
         )
     dt = c.dtype if jnp.issubdtype(c.dtype, jnp.floating) else jnp.float32
     c = c.astype(dt)
-    mtx = (calibration.weights @ calibration.basis.T).astype(dt)  # (F, 61)
     B = calibration.n_bands
-    out = calibration.mean.astype(dt) + c @ mtx[:B] + mtx[B]
-    if calibration.degree == 2:
-        out = out + features(c, 2)[..., B + 1 :] @ mtx[B + 1 :]
-    return out
+    # one (..., F) x (F, 61) product: the mean spectrum rides on the intercept feature's row
+    mtx = calibration.weights @ calibration.basis.T  # (F, 61)
+    mtx = mtx.at[B].add(calibration.mean).astype(dt)
+    return features(c, calibration.degree) @ mtx
 
 
 def markov_covariance(rho: float = 0.98, n: int = 61) -> np.ndarray:
