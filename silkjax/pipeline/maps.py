@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from silkjax.io.images import RowWriter
+from silkjax.pipeline import reflection as _reflection
 
 NORMAL_AXES = "x right, y up, z out of the sample (towards a camera on its normal)"
 PREVIEW_MAX = 1024
@@ -75,12 +76,15 @@ def _map_files(cap, cal, settings) -> dict[str, tuple[tuple[str, ...], str]]:
             tuple(f"S{int(w)}" for w in WAVELENGTHS),
             "diffuse spectral reflectance alpha*S at 400..700 nm, 5 nm",
         )
+    files.update(_reflection.map_files(cap, settings))  # --model / --normals refine maps
     return files
 
 
 def _tile_channels(name: str, t: dict, cal) -> np.ndarray:
     P = t["alpha"].shape[0]
     col = lambda a: np.asarray(a, np.float32).reshape(P, -1)
+    if name in _reflection.MAP_NAMES:
+        return _reflection.tile_channels(name, t)
     if name == "diffuse.exr":
         return col(t["coefficients"])
     if name == "diffuse_bands.exr":
@@ -214,6 +218,7 @@ def write_maps(
                 "maps": {n: {"channels": list(ch), "content": d} for n, (ch, d) in files.items()},
                 "basis": "basis.csv (wavelength_nm, mean, basis vectors)",
                 "calibration": "calibration.json",
+                **_reflection.maps_json(settings),
             },
             f,
             indent=1,

@@ -22,6 +22,9 @@ NORMALS = ("photometric", "refine")
 """``--normals`` choices: the photometric-stereo (or given) normals as they are, or refined
 inside the reflection fit, started from them."""
 
+HELD_OUT_EVERY = 4
+"""The held-out check leaves every 4th view out of a refit (:func:`held_out_views`)."""
+
 NORMAL_PRIOR = 1e-2
 """Weight (per radian², in the fit's cost units: reflectance factor² summed over the
 observations) of the pull of a refined normal towards its start, times the photometric-stereo
@@ -160,14 +163,14 @@ def fit_tile_models(y, w, L, V, N, settings, refractive_index: float, confidence
         return _family_fit(r, settings, P, B)
 
     out = run(N)
-    if not refine:
-        return out
-    # a second start at the brightest view's half vector: where photometric stereo is tilted far
-    # (a grey silk's sheen), the highlight is outside the first start's basin; the lower
-    # residual of the two wins (the first start unless the second is better by 1 %)
-    alt = run(highlight_normals(y, w, L, V, N))
-    take = alt.rms < 0.99 * out.rms
-    return merge(out, alt, take)
+    if refine:
+        # a second start at the brightest view's half vector: where photometric stereo is tilted
+        # far (a grey silk's sheen), the highlight is outside the first start's basin; the lower
+        # residual of the two wins (the first start unless the second is better by 1 %)
+        alt = run(highlight_normals(y, w, L, V, N))
+        out = merge(out, alt, alt.rms < 0.99 * out.rms)
+    out.extra.update(held_out_check(y, w, L, V, out.normals, settings))
+    return out
 
 
 def highlight_normals(y, w, L, V, N) -> np.ndarray:
@@ -266,3 +269,180 @@ def _family_fit(r, settings, P: int, B: int) -> FamilyFit:
         normals=np.asarray(r.normals, np.float32),
         extra=extra,
     )
+
+
+# ----------------------------------------------------------------------------------------------
+# Held-out views and the model maps
+
+
+def held_out_views(J: int, folds: int = HELD_OUT_EVERY) -> np.ndarray:
+    """The views ``(J,)`` bool left out of the held-out check's fit: every `folds`-th view from
+    the last one down (``j ≡ J − 1 mod folds``), so a quarter of the views, spread over the
+    goniometric range, are predicted from the other three quarters."""
+    j = np.arange(J)
+    return (J - 1 - j) % folds == 0 if J >= 2 * folds else np.zeros(J, bool)
+
+
+def held_out_check(y, w, L, V, N, settings) -> dict:
+    """Refit the tile's chosen model(s) without the views of :func:`held_out_views` (the
+    normals as the full fit left them, fixed) and predict those views with
+    :func:`silkjax.fit.predict`: per pixel and held-out view, the RMS over bands of predicted
+    minus measured reflectance factor ``heldout_view`` ``(P, H)`` (0 where not usable) and its
+    number of usable bands ``heldout_count`` ``(P, H)``."""
+    from silkjax import fit
+
+    P, J, B = y.shape
+    held = held_out_views(J)
+    names = model_names(settings)
+    if not held.any():
+        return {
+            "heldout_view": np.zeros((P, 0), np.float32),
+            "heldout_count": np.zeros((P, 0), np.float32),
+        }
+    w_fit = np.where(held[None, :, None], 0.0, w).astype(np.float32)
+    r = fit.fit_reflectance(
+        y, L, V, N, model=names if len(names) > 1 else names[0], weights=w_fit,
+        max_steps=max(settings.max_steps, 100), chunk_size=P, paper_fast_path=False,
+    )  # fmt: skip
+    pred = fit.predict(r, np.asarray(L)[held], np.asarray(V)[held], chunk_size=P)
+    wh = np.asarray(w)[:, held] > 0
+    e2 = np.where(wh, (pred - np.asarray(y)[:, held]) ** 2, 0.0).sum(axis=2)
+    n = wh.sum(axis=2).astype(np.float32)
+    rms = np.sqrt(e2 / np.maximum(n, 1.0))
+    return {"heldout_view": np.where(n > 0, rms, 0.0).astype(np.float32), "heldout_count": n}
+
+
+MAP_NAMES = ("model.exr", "params.exr", "normal_std.exr", "heldout.exr", "fibre.exr")
+"""The model maps (:func:`map_files`)."""
+
+
+def map_files(cap, settings) -> dict[str, tuple[tuple[str, ...], str]]:
+    """The model maps of a run through the model family (none for the paper's default)."""
+    if not uses_family(settings):
+        return {}
+    names = model_names(settings)
+    J = len(cap.sample_geometries())
+    held = np.flatnonzero(held_out_views(J))
+    files = {
+        "model.exr": (
+            ("model",),
+            "index of each pixel's reflection model in maps.json 'models' (chosen per pixel "
+            "by held-out views when there are several)",
+        ),
+        "params.exr": (
+            param_channels(names, tuple(cap.bands)),
+            "every candidate model's fitted parameters (MODEL.PARAM, MODEL.PARAM.BAND for "
+            "per-band weights; maps.json 'model_params' gives units and ranges)",
+        ),
+        "normal_std.exr": (
+            ("normal_std",),
+            "standard error of the refined normal (radians; 0 when the normals are not refined)",
+        ),
+        "heldout.exr": (
+            ("rms",) + tuple(f"view{j}" for j in held),
+            "held-out check: the chosen model refitted without the views viewJ (every "
+            f"{HELD_OUT_EVERY}th) predicts them; RMS over bands of predicted minus measured "
+            "reflectance factor per view, and 'rms' over all of them (0 where not usable)",
+        ),
+    }
+    if "anisotropic" in names:
+        files["fibre.exr"] = (
+            ("fibre_angle",),
+            "fibre (tangent) direction of the anisotropic model, radians from the sample's x "
+            "axis in [0, pi); -1 where another model was chosen",
+        )
+    return files
+
+
+def tile_channels(name: str, t: dict) -> np.ndarray:
+    """The channels ``(P, C)`` of model map `name` from a fitted tile's arrays."""
+    P = t["alpha"].shape[0]
+    col = lambda a: np.asarray(a, np.float32).reshape(P, -1)  # noqa: E731
+    if name == "heldout.exr":
+        v, n = col(t["heldout_view"]), col(t["heldout_count"])
+        tot = np.sqrt(
+            (v**2 * n).sum(axis=1, keepdims=True) / np.maximum(n.sum(axis=1, keepdims=True), 1)
+        )
+        return np.concatenate([tot, v], axis=1)
+    key = {"model.exr": "model_index", "params.exr": "params", "normal_std.exr": "normal_std", "fibre.exr": "fibre"}[name]  # fmt: skip
+    big = np.finfo(np.float32).max
+    return np.clip(np.nan_to_num(col(t[key]), nan=0.0), -big, big)
+
+
+def maps_json(settings) -> dict:
+    """maps.json entries of a run through the model family."""
+    if not uses_family(settings):
+        return {"model": "paper", "normals_mode": settings.normals}
+    names = model_names(settings)
+    return {
+        "model": settings.model,
+        "models": list(names),
+        "model_params": param_units(names),
+        "normals_mode": settings.normals,
+        "heldout": f"every {HELD_OUT_EVERY}th view left out of a refit and predicted (heldout.exr)",
+    }
+
+
+def report_section(out: str, cap, settings) -> str:
+    """report.html's section on the models and the held-out check (figure
+    ``previews/heldout.png``: per-view error bars and the per-pixel map), read back from the
+    written maps; ``""`` for the paper's default run."""
+    import html
+    import os
+
+    from silkjax.io.images import read_image
+
+    if not uses_family(settings):
+        return ""
+    files = map_files(cap, settings)
+    names = model_names(settings)
+    ch = files["heldout.exr"][0]
+    ho = read_image(os.path.join(out, "heldout.exr"), channels=ch)
+    valid = read_image(os.path.join(out, "valid.exr"), channels=("valid",))[..., 0] > 0.5
+    idx = np.rint(read_image(os.path.join(out, "model.exr"), channels=("model",))[..., 0])
+    views = [c for c in ch if c != "rms"]
+    sel = valid & np.isfinite(ho[..., 0])
+    per_view = [float(np.sqrt(np.mean(ho[..., 1 + k][sel] ** 2))) if sel.any() else float("nan") for k in range(len(views))]  # fmt: skip
+    overall = float(np.sqrt(np.mean(ho[..., 0][sel] ** 2))) if sel.any() else float("nan")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    a.bar(range(len(views)), per_view, color="tab:blue")
+    a.set_xticks(range(len(views)), [v[4:] for v in views])
+    a.set_xlabel("held-out view (index in the dataset's sample views)")
+    a.set_ylabel("RMS predicted − measured (reflectance factor)")
+    a.set_title("held-out views, valid pixels")
+    m = b.imshow(np.where(valid, ho[..., 0], np.nan), cmap="magma")
+    b.set_title("held-out RMS per pixel (blank: not valid)")
+    b.set_axis_off()
+    fig.colorbar(m, ax=b, label="reflectance factor")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "previews", "heldout.png"), dpi=100)
+    plt.close(fig)
+    esc = html.escape
+    L, V = (np.asarray(x, np.float64) for x in cap.sample_directions())
+    deg = lambda d: np.degrees(np.arccos(np.clip(d[2], -1.0, 1.0)))  # noqa: E731
+    vrows = "".join(
+        f"<tr><td>{esc(v[4:])}</td><td>{deg(L[int(v[4:])]):.0f}°</td>"
+        f"<td>{deg(V[int(v[4:])]):.0f}°</td><td>{e:.4f}</td></tr>"
+        for v, e in zip(views, per_view)
+    )
+    mrows = "".join(
+        f"<tr><td>{esc(n)}</td><td>{100 * float(np.mean(idx[valid] == k)) if valid.any() else 0:.1f} %</td></tr>"
+        for k, n in enumerate(names)
+    )  # fmt: skip
+    return f"""<h2>Reflection models and the held-out check</h2>
+<p>Model: <code>{esc(settings.model)}</code>; normals: <code>{esc(settings.normals)}</code>
+(refined inside the reflection fit, started from photometric stereo, when “refine”). Pixels per
+chosen model (valid pixels; <code>model.exr</code>, parameters in <code>params.exr</code>):</p>
+<table><tr><th>model</th><th>pixels</th></tr>{mrows}</table>
+<p>Held-out check: every {HELD_OUT_EVERY}th view was left out of a refit of each pixel's chosen
+model (normals kept as the full fit left them) and predicted with <code>silkjax.fit.predict</code>.
+RMS of predicted minus measured reflectance factor over the valid pixels and bands:
+<b>{overall:.4f}</b> over all held-out views; per view below and as a map in
+<code>heldout.exr</code>.</p>
+<table><tr><th>view</th><th>light θ</th><th>camera θ</th><th>RMS</th></tr>{vrows}</table>
+<p><img src="previews/heldout.png" width="1100"></p>"""

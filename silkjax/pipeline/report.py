@@ -277,6 +277,7 @@ def write_report(
     out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx, checkpoint=None
 ) -> str:
     from silkjax.pipeline import plots
+    from silkjax.pipeline import reflection as _reflection
     from silkjax.pipeline.tables import calibration_table
 
     write_previews(out, maps.preview, cal, cap, ctx.settings)
@@ -404,6 +405,7 @@ map (the table above says what each code means and what to do).</p>
 {img("chart_spectra.png", 1100) if have_chart else "<p>calibration loaded from a file</p>"}
 <h2>Normals (cf. the paper's Fig. 7)</h2><p>{img("needle_map.png", 560)}{img("normals.png")}</p>
 <h2>Residual and parameter histograms</h2><p>{img("histograms.png", 1100)}</p>
+{_reflection.report_section(out, cap, settings)}
 <h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th></tr>{light_rows}</table>
 <h2>Most saturated frames</h2><table><tr><th>file</th><th>kind</th><th>saturated pixels</th></tr>{sat_rows}</table>
 </body></html>"""
