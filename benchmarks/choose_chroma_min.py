@@ -8,8 +8,9 @@ saturation runs from grey to strongly coloured, with a neutral Torrance–Sparro
 the synthetic capture's (0.5 % shot, 5e-4 read), saturation at 0.98 masked, and a 2 % per-band white-balance error (the highlight's colour
 is (1, 1, 1) only as well as the white reference normalises it). Two light sets: the
 synthetic capture's 12 PS lights (35°/55° alternating around the azimuth) and 40 random lights
-within 60°. Both methods are the pipeline's own code (:func:`silkjax.pipeline.ps_normals`: its
-"robust" path, and its "suv" path with the threshold at 0, so SUV wherever it is valid). The
+within 60°. Both methods are the pipeline's own code (:func:`silkjax.pipeline.ps_normals`'s
+"suv" rule with the threshold at +inf, i.e. its grey fallback everywhere, and at 0, i.e. SUV
+wherever it is valid). The
 error is binned by the *measured* chroma of :func:`silkjax.photometric.specular_free` (what the
 threshold sees). The chosen threshold is the lowest bin edge from which SUV's mean error stays at
 or below robust PS's in every higher bin, for every light set and seed.
@@ -86,7 +87,7 @@ def scene(L: np.ndarray, P: int, rng, beta_range=(0.05, 0.6), noise=(0.005, 5e-4
 
 
 def measure(L, P, seed, beta_range, noise):
-    """Per pixel: measured chroma, robust and SUV angular errors (degrees), both valid."""
+    """Per pixel: measured chroma, grey-fallback and SUV angular errors (degrees), both valid."""
     import jax.numpy as jnp
 
     import silkjax.pipeline.normals as pn
@@ -94,10 +95,11 @@ def measure(L, P, seed, beta_range, noise):
 
     rng = np.random.default_rng(seed)
     Y, Wt, N = scene(L, P, rng, beta_range, noise)
-    robust, valid_r, _ = pn.ps_normals(Y, Wt, L, "robust")
     saved = pn.CHROMA_MIN
-    pn.CHROMA_MIN = 0.0  # SUV wherever it is valid
     try:
+        pn.CHROMA_MIN = math.inf  # the rule's grey fallback everywhere
+        robust, valid_r, _ = pn.ps_normals(Y, Wt, L, "suv")
+        pn.CHROMA_MIN = 0.0  # SUV wherever it is valid
         suv, valid_s, _ = pn.ps_normals(Y, Wt, L, "suv")
     finally:
         pn.CHROMA_MIN = saved
