@@ -109,7 +109,7 @@ def _scipy_loop(model, y, L, V, N):
     pb = _Problem(model, jnp.asarray(y), jnp.ones((n, J, B), f32), jnp.asarray(N, f32), Lp, Vp, jnp.zeros(n, f32), opts)  # fmt: skip
     x0 = np.asarray(_start(pb), np.float64)
     n0 = jnp.asarray([0.0, 0.0, 1.0], f32)
-    args = lambda yy: (model, opts, yy, jnp.ones_like(yy), n0, jnp.asarray(L, f32), jnp.asarray(V, f32), 0.0)  # fmt: skip
+    args = lambda yy: (model, opts, yy, jnp.ones_like(yy), n0, jnp.asarray(L, f32), jnp.asarray(V, f32), 0.0, None)  # fmt: skip
     res = jax.jit(lambda x, yy: _residual_one(x, args(yy)))
     jac = jax.jit(jax.jacfwd(lambda x, yy: _residual_one(x, args(yy))))
     y0 = jnp.asarray(y[0])

@@ -253,6 +253,8 @@ def test_auto_picks_the_true_model_and_never_a_richer_one_without_data(configs):
     true = np.array(["ggx"] * (P // 2) + ["sheen"] * (P // 2))
     r = fit_reflectance(y, L, V, N, model=("ggx", "sheen"))
     assert np.mean(r.model == true) >= 0.9
+    assert r.chosen("specular").shape == (P, B) and r.chosen("sheen").shape == (P, B)
+    assert np.all(r.chosen("sheen")[r.model == "ggx"] == 0)
     # few views: 6 of 32 configurations usable
     w = np.zeros((P, J))
     w[:, ::6] = 1.0
@@ -267,8 +269,9 @@ def test_auto_picks_the_true_model_and_never_a_richer_one_without_data(configs):
 
 @pytest.mark.parametrize("name", ["paper", "ggx"])
 def test_refined_normals_are_corrected(name, configs):
-    """Given normals perturbed by 10-20 degrees: refined to <= 2 degrees mean error with 32
-    views; roughness and specular recovery no worse than with the true normals fixed."""
+    """Given normals perturbed by 10-20 degrees are refined to <= 2 degrees mean error with 32
+    views, with roughness and specular weight still within 5 % median error; with the true
+    normals given, refining them keeps that recovery within 15 % of the fixed-normal fit."""
     rng = np.random.default_rng(13)
     true_n = syn.tilted_normals(P, 0.3, seed=14)
     truth, x, y, L, V, N = _problem(name, configs, seed=15, normals=true_n)
@@ -280,10 +283,12 @@ def test_refined_normals_are_corrected(name, configs):
     err = np.degrees(np.arccos(np.clip(np.sum(ref.normals * true_n, -1), -1, 1)))
     assert np.mean(err) <= 2.0, np.mean(err)
     assert np.mean(ref.converged) >= 0.99
+    same = fit_reflectance(y, L, V, true_n, model=name, refine_normals=True, normal_weight=1e-4)
     for k in ("roughness", "specular"):
+        assert _rel(ref.params[name][k], truth[k]) <= 0.05
         e_fixed = _rel(fixed.params[name][k], truth[k])
-        e_ref = _rel(ref.params[name][k], truth[k])
-        assert e_ref <= e_fixed * 1.15 + 0.002, (k, e_ref, e_fixed)
+        e_same = _rel(same.params[name][k], truth[k])
+        assert e_same <= e_fixed * 1.15 + 0.002, (k, e_same, e_fixed)
 
 
 def test_bad_input_raises_clear_errors(configs):

@@ -22,6 +22,13 @@ sheen          GGX + Estevez–Kulla "Charlie" cloth sheen, per-band weights
 anisotropic    anisotropic GGX along a fitted per-pixel fibre direction
 ============== ============================================================================
 
+Options of the one fit: ``loss="linear"`` (least squares in ρ, the paper's) or ``"log"`` (in
+``log(1 + ρ)``); ``refine_normals=True`` makes the normal's two angles shared nonlinear parameters
+of every model, started from the given normals and regularised towards them by
+``normal_weight`` (issue 17); ``model="auto"`` or a tuple of names chooses per pixel by
+cross-validation over held-out configurations (:mod:`silkjax.models._fit`).
+:mod:`silkjax.models.simulate` renders synthetic pixels of any model with known truth.
+
 Public API: :func:`fit_reflectance`, :func:`predict` (also re-exported by :mod:`silkjax.fit`),
 :data:`MODELS`, :class:`Model`.
 """

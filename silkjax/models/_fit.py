@@ -115,20 +115,22 @@ class ReflectanceFit(eqx.Module):
     state_normals: dict
 
     def chosen(self, name: str) -> np.ndarray:
-        """Parameter `name` of each pixel's chosen model (0 where that model has no such
-        parameter)."""
-        out = None
-        for m, cand in enumerate(self.candidates):
-            if name not in self.params[cand]:
-                continue
-            v = np.asarray(self.params[cand][name])
-            if out is None or out.shape != v.shape:
-                out = np.zeros(v.shape, v.dtype) if out is None else out
-            sel = np.asarray(self.model_index) == m
-            if out.shape == v.shape:
-                out[sel] = v[sel]
-        if out is None:
+        """Parameter `name` of each pixel's chosen model: ``(P, B)`` if any candidate has it
+        per band (a neutral ``(P,)`` value is repeated over the bands), else ``(P,)``; 0 where
+        the pixel's model has no such parameter."""
+        idx = np.asarray(self.model_index)
+        vals = [
+            (m, np.asarray(self.params[c][name]))
+            for m, c in enumerate(self.candidates)
+            if name in self.params[c]
+        ]
+        if not vals:
             raise KeyError(f"ReflectanceFit.chosen: no candidate has a parameter {name!r}")
+        shape = max((v.shape for _, v in vals), key=len)
+        out = np.zeros(shape, vals[0][1].dtype)
+        for m, v in vals:
+            sel = idx == m
+            out[sel] = v[sel] if v.shape == shape else v[sel][:, None]
         return out
 
 
@@ -165,12 +167,15 @@ def resolve(model) -> tuple[Model, ...]:
 # Jitted chunk functions (one compile per model, options and chunk shape).
 
 
-@functools.partial(jax.jit, static_argnames=("folds", "cv"))
-def _prepare(y, L, V, N, w, sat, graz, folds: int, cv: str):
-    """Observation weights ``(P, J, B)`` and each configuration's fold ``(P, J)``."""
+@functools.partial(jax.jit, static_argnames=("folds", "cv", "refine"))
+def _prepare(y, L, V, N, w, sat, graz, folds: int, cv: str, refine: bool):
+    """Observation weights ``(P, J, B)`` and each configuration's fold ``(P, J)``. With refined
+    normals the grazing test is loosened by 0.5 (the normal may turn ~30°); the solver applies
+    the exact test at the current normal."""
     ci = jnp.einsum("pjc,pc->pj", L, N)
     cr = jnp.einsum("pjc,pc->pj", V, N)
-    usable = (ci >= graz) & (cr >= graz)
+    g = graz - 0.5 if refine else graz
+    usable = (ci >= g) & (cr >= g)
     finite = jnp.isfinite(y)
     w = jnp.where(jnp.isfinite(w), jnp.maximum(w, 0.0), 0.0) * jnp.ones_like(y)
     w = jnp.where(finite & usable[..., None] & (y < sat), w, 0.0)
@@ -185,9 +190,11 @@ def _prepare(y, L, V, N, w, sat, graz, folds: int, cv: str):
 
 
 @functools.partial(jax.jit, static_argnames=("model", "opts"))
-def _solve_chunk(model: Model, opts: SolveOptions, y, w, N, L, V, prior):
+def _solve_chunk(model: Model, opts: SolveOptions, y, w, N, L, V, prior, graz):
     used = jnp.sum(w > 0, axis=(1, 2)).astype(jnp.int32)
-    x, cost, var_l, var_s, steps, done, active, dof = solve(model, y, w, N, L, V, prior, used, opts)
+    x, cost, var_l, var_s, steps, done, active, dof = solve(
+        model, y, w, N, L, V, prior, used, opts, graz
+    )
     return dict(
         x=x, cost=cost, var_l=var_l, var_s=var_s, steps=steps, done=done, active=active,
         dof=dof, used=used, wsum=jnp.sum(w, axis=(1, 2)),
@@ -423,15 +430,15 @@ def fit_reflectance(
             w = load(weights, lo, hi)
             w = w[..., None] * jnp.ones((1, 1, B), dtype) if w.ndim == 2 else w
         pr = load(prior, lo, hi)
-        y, w, fold = _prepare(y, L, V, N, w, sat, graz, nf, cv)
+        y, w, fold = _prepare(y, L, V, N, w, sat, graz, nf, cv, bool(refine_normals))
         for mod in cands:
-            res = _solve_chunk(mod, opts, y, w, N, L, V, pr)
+            res = _solve_chunk(mod, opts, y, w, N, L, V, pr, graz)
             out = {k: np.asarray(v)[:n] for k, v in res.items()}
             if M > 1:
                 e2_all = []
                 for f in range(nf):
                     held = (fold == f)[:, :, None]
-                    rf = _solve_chunk(mod, opts, y, jnp.where(held, 0.0, w), N, L, V, pr)
+                    rf = _solve_chunk(mod, opts, y, jnp.where(held, 0.0, w), N, L, V, pr, graz)
                     e2_all.append(np.asarray(_fold_errors(mod, opts, rf["x"], N, L, V, y, jnp.where(held, w, 0.0)))[:n])  # fmt: skip
                 out["e2"] = np.sum(e2_all, axis=0)  # (n, J, B): each observation held out once
             for k, v in out.items():

@@ -221,11 +221,23 @@ def _loss(y, opts: SolveOptions):
 class _Problem:
     """Everything fixed during the fit of one chunk (a plain container, closed over)."""
 
-    def __init__(self, model, y, w, n0, l, v, prior, opts):
+    def __init__(self, model, y, w, n0, l, v, prior, opts, grazing=None):
         self.model, self.y, self.w, self.n0, self.l, self.v = model, y, w, n0, l, v
-        self.prior, self.opts = prior, opts
+        self.prior, self.opts, self.grazing = prior, opts, grazing
         self.gy = _loss(y, opts)
         self.B = y.shape[2]
+
+
+def _usable(pb: _Problem, w: Array, delta: Array | None) -> Array:
+    """With refined normals, observations count only where light and view are above `grazing`
+    at the current normal (the given one when `delta` is None)."""
+    if pb.grazing is None or not pb.opts.refine_normals:
+        return w
+    n = pb.n0 if delta is None else refined_normal(pb.n0, delta)
+    ci = jnp.einsum("pjc,pc->pj", pb.l, n)
+    cr = jnp.einsum("pjc,pc->pj", pb.v, n)
+    ok = (ci >= pb.grazing) & (cr >= pb.grazing)
+    return jnp.where(ok[..., None], w, 0.0)
 
 
 def _normal_equations(x: Array, pb: _Problem):
@@ -249,7 +261,7 @@ def _normal_equations(x: Array, pb: _Problem):
     else:
         g, gp = rho, jnp.ones_like(rho)
     r = g - pb.gy
-    w = pb.w
+    w = _usable(pb, pb.w, z[:, -2:] if refine else None)
     wr = w * r
     bt, st = model.band_terms, model.shared_terms
     Jl = jnp.stack([W[:, None, :, k] * T[:, :, None, k] for k in bt], -1) * gp[..., None]
@@ -329,7 +341,9 @@ def _lm_loop(x, lam, steps, stop, pb: _Problem, dof, until: int):
         accept = (cn <= cost) & jnp.isfinite(cn) & ~stop
         step_size = jnp.max(jnp.abs(xt - x), axis=-1)
         small = ~first & (step_size <= xtol)
-        flat = ~first & accept & (cost - cn <= ftol * cost / dof)
+        # a small decrease means convergence only for a Gauss–Newton-like step (a heavily
+        # damped step is short and decreases the cost little anywhere)
+        flat = ~first & accept & (cost - cn <= ftol * cost / dof) & (lam <= 1e-2)
 
         def pick(new, old):
             m = accept.reshape(accept.shape + (1,) * (new.ndim - 1))
@@ -357,7 +371,9 @@ def _lm_loop(x, lam, steps, stop, pb: _Problem, dof, until: int):
 
 
 def _sub(pb: _Problem, g: Array) -> _Problem:
-    return _Problem(pb.model, pb.y[g], pb.w[g], pb.n0[g], pb.l[g], pb.v[g], pb.prior[g], pb.opts)
+    return _Problem(
+        pb.model, pb.y[g], pb.w[g], pb.n0[g], pb.l[g], pb.v[g], pb.prior[g], pb.opts, pb.grazing
+    )
 
 
 def _lm_batched(x0: Array, pb: _Problem, active: Array, dof: Array):
@@ -392,10 +408,13 @@ def _lm_batched(x0: Array, pb: _Problem, active: Array, dof: Array):
 def _residual_one(x: Array, args) -> Array:
     """Readable per-pixel residuals (the optimistix reference): weighted ``g(ρ) − g(y)``,
     plus the normal prior."""
-    model, opts, y, w, n0, l, v, prior = args
+    model, opts, y, w, n0, l, v, prior, grazing = args
     B = y.shape[1]
     refine = opts.refine_normals
     u, sw, z = split(model, x[None], B, refine)
+    if refine and grazing is not None:
+        n = refined_normal(n0, z[0, -2:])
+        w = jnp.where(((l @ n >= grazing) & (v @ n >= grazing))[:, None], w, 0.0)
     T = terms_at(model, z[0], n0, l, v, refine)
     rho = T @ _weights_matrix(model, u, sw)[0].T
     r = (jnp.sqrt(w) * (_loss(rho, opts) - _loss(y, opts))).reshape(-1)
@@ -410,7 +429,7 @@ def _lm_optimistix(x0, pb: _Problem, active):
     solver = optx.LevenbergMarquardt(rtol=pb.opts.xtol, atol=1e-10)
 
     def one(x0, y, w, n0, l, v, prior):
-        args = (pb.model, pb.opts, y, w, n0, l, v, prior)
+        args = (pb.model, pb.opts, y, w, n0, l, v, prior, pb.grazing)
         sol = optx.least_squares(
             _residual_one, solver, x0, args, max_steps=pb.opts.max_steps, throw=False
         )
@@ -429,7 +448,7 @@ def start_grid(model: Model) -> np.ndarray:
 def _start(pb: _Problem) -> Array:
     """Variable-projection start ``x0 (P, k)`` (normal angles 0)."""
     model, opts, B = pb.model, pb.opts, pb.B
-    y, w = pb.y, pb.w
+    y, w = pb.y, _usable(pb, pb.w, None)
     P = y.shape[0]
     dt = y.dtype
     K = len(model.terms)
@@ -491,12 +510,14 @@ def _start(pb: _Problem) -> Array:
     return join(u, sw, z)
 
 
-def solve(model: Model, y, w, n0, l, v, prior, used, opts: SolveOptions):
+def solve(model: Model, y, w, n0, l, v, prior, used, opts: SolveOptions, grazing=None):
     """Fit one chunk. `y`, `w` ``(P, J, B)`` (w = 0 drops an observation), `n0` ``(P, 3)``,
-    `l`, `v` ``(P, J, 3)``, `prior` ``(P,)`` normal weight, `used` ``(P,)`` usable observations.
+    `l`, `v` ``(P, J, 3)``, `prior` ``(P,)`` normal weight, `used` ``(P,)`` usable observations,
+    `grazing`: with refined normals, the cosine below which an observation is dropped at the
+    current normal (`w` then holds every observation that may become usable).
 
     Returns ``(x, x0, cost, var_l, var_s, steps, converged, active, k)``."""
-    pb = _Problem(model, y, w, n0, l, v, prior, opts)
+    pb = _Problem(model, y, w, n0, l, v, prior, opts, grazing)
     B = y.shape[2]
     *_, k = layout(model, B, opts.refine_normals)
     active = used >= k + 1
