@@ -271,7 +271,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument(
         "--max-steps", type=int, default=50, help="Levenberg-Marquardt iteration limit (default 50)"
     )
-    f.add_argument("--tile-rows", type=int, help="rows per tile (default: about 16k pixels a tile)")
+    f.add_argument(
+        "--tile-rows", type=int, help="rows per tile (default: sized by memory, ~512 MiB a tile)"
+    )
     f.add_argument(
         "--full-spectra", action="store_true", help="also write spectra.exr with 61 channels"
     )

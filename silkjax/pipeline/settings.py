@@ -17,7 +17,7 @@ class FitSettings:
     - `align`: translate the comb shots onto the open shots by the measured median shift.
     - `ps_method`: photometric stereo, ``"suv"``, ``"robust"``, ``"trimmed"`` or ``"lstsq"``.
     - `max_steps`: Levenberg–Marquardt iteration limit.
-    - `tile_rows`: rows per tile (``None``: about 16k pixels a tile).
+    - `tile_rows`: rows per tile (``None``: sized by memory, :func:`silkjax.pipeline.tiles.tile_rows_for`).
     - `full_spectra`: also write ``spectra.exr`` with 61 channels.
     - `model`: reflection model, ``"paper"`` (the paper's fast path, following `distribution`
       and `specular`), a name of :data:`silkjax.models.MODELS`, several comma-separated, or
