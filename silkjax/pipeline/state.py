@@ -36,6 +36,7 @@ OUTPUTS = (
     "calibration.json",
     "report.html",
     "summary.json",
+    "colours.csv",
     "previews",
 )
 """Everything a fit writes into its output folder (besides ``.partial/``)."""
