@@ -46,8 +46,8 @@ def test_refined_normals_recover_the_truth(dyed_captures, tmp_path, dye):
     ps = _fit(cap, tmp_path / "ps")
     ref = _fit(cap, tmp_path / "refine", normals="refine")
     print(f"\n{dye}: photometric {ps['normal_error_mean_deg']:.2f} deg, refine {ref['normal_error_mean_deg']:.2f} deg; beta {ps['beta_rel_err_median']:.4f} -> {ref['beta_rel_err_median']:.4f}; mu {ps['mu_rel_err_median']:.4f} -> {ref['mu_rel_err_median']:.4f}")  # fmt: skip
-    # measured (32 px): photometric stereo 12.9 (white), 15.5-18.5 (grey), 11.8 deg (colour,
-    # SUV); refined 0.05 deg on each
+    # measured (32 px): photometric stereo 10.0 (white), 15.5 (grey), 11.8 deg (colour, SUV);
+    # refined 0.05 deg on each; beta/mu median errors 34-45 % / 65-129 % -> 0.3-0.4 % / 0.2 %
     assert ref["normal_error_mean_deg"] <= 2.0
     assert ref["normal_error_mean_deg"] <= ps["normal_error_mean_deg"] + 0.05
     assert ref["normal_error_p95_deg"] <= ps["normal_error_p95_deg"] + 0.1
