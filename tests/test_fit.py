@@ -36,8 +36,9 @@ def assert_same_fit(a, b, max_z=0.5, where=slice(None)):
 
 @pytest.fixture(scope="module")
 def recovery():
-    """10^5 pixels, 6 bands, 1 % noise, plus degenerate pixels at known places."""
-    P, B = 100_000, 6
+    """40 000 pixels (three chunks, the last one padded), 6 bands, 1 % noise, plus degenerate
+    pixels at known places."""
+    P, B = 40_000, 6
     truth = syn.draw_truth(P, B, seed=3)
     N = np.tile([0.0, 0.0, 1.0], (P, 1))
     y = syn.observations(truth, LIGHTS, VIEWS, N, noise=0.01, seed=4)
@@ -112,6 +113,17 @@ def small():
     return truth, y, N
 
 
+def _highlight_determined(r) -> np.ndarray:
+    """Pixels whose data determine the highlight: μ and the largest β known to better than
+    100 %. (Elsewhere the cost has a valley, e.g. a narrow spike fitted to one observation with
+    β → ∞, μ → 0, along which two optimisers may legitimately stop far apart.)"""
+    sp, ss = r.specular, r.specular_std
+    if sp.ndim == 2:
+        k = np.argmax(sp, axis=1)
+        sp, ss = sp[np.arange(len(k)), k], ss[np.arange(len(k)), k]
+    return (r.roughness_std < r.roughness) & (ss < sp)
+
+
 @pytest.mark.parametrize("specular", ["shared", "per_band"])
 def test_batched_matches_optimistix_pixel_by_pixel(small, specular):
     truth, y, N = small
@@ -121,6 +133,9 @@ def test_batched_matches_optimistix_pixel_by_pixel(small, specular):
     )
     both = a.converged & b.converged & (a.result == 0) & (b.result == 0)
     assert both.mean() >= 0.95
+    determined = both & _highlight_determined(a)
+    assert determined.sum() >= 0.97 * both.sum()  # 504 of 511 (per band), measured
+    both = determined
     for f in ("diffuse", "specular", "roughness"):
         pa, pb, sd = getattr(a, f)[both], getattr(b, f)[both], getattr(a, f + "_std")[both]
         # the two stopping rules agree to a small fraction of each parameter's standard error
