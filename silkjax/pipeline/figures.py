@@ -169,3 +169,30 @@ def illuminant_strip(path: str, renders: dict[str, np.ndarray], caption: str) ->
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def heights(path: str, normal_map: np.ndarray, valid: np.ndarray, *, step: int) -> None:
+    """Height from the fitted normals by Frankot–Chellappa and by the outlier-robust L1
+    integration (:func:`silkjax.photometric.height_from_normals`), side by side, with colour
+    bars in pixels of the full-size map (the preview is decimated by `step`)."""
+    import jax.numpy as jnp
+
+    from silkjax.photometric import height_from_normals
+
+    plt = _plt()
+    n = jnp.asarray(normal_map, jnp.float32)
+    conf = jnp.asarray(valid, jnp.float32)  # failed pixels are filled from their neighbours
+    maps = {
+        "Frankot–Chellappa": height_from_normals(n),
+        "L1 (robust to outliers and steps)": height_from_normals(n, method="l1", confidence=conf),
+    }
+    H, W = valid.shape
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5 * H / W + 0.8))
+    for ax, (name, h) in zip(axes, maps.items()):
+        im = ax.imshow(np.asarray(h) * step, cmap="cividis", interpolation="nearest")
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03).set_label("height (px)")
+        ax.set_title(f"height: {name}", fontsize=10)
+        ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

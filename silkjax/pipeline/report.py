@@ -313,6 +313,7 @@ def write_report(
         )
         figures.cluster_map(os.path.join(figs, "clusters.png"), sample, reference=colours.REFERENCE)
     _fig_illuminants(os.path.join(figs, "illuminants.png"), P, cal, cap, settings)
+    figures.heights(os.path.join(figs, "heights.png"), P["normals"], P["valid"], step=maps.step)
     have_curves = _fig_fit_curves(
         os.path.join(figs, "fit_curves.png"), maps, ctx, cap, ctx.settings
     )
@@ -404,6 +405,9 @@ map (the table above says what each code means and what to do).</p>
 <pre>{esc(calibration_table(cal))}</pre>
 {img("chart_spectra.png", 1100) if have_chart else "<p>calibration loaded from a file</p>"}
 <h2>Normals (cf. the paper's Fig. 7)</h2><p>{img("needle_map.png", 560)}{img("normals.png")}</p>
+<p>{img("heights.png", 1000)}<br>Height integrated from the normals (relative: the surface's
+relief, not its distance): Frankot–Chellappa, and an L1 integration that keeps outlier normals and
+height steps (thread edges) local.</p>
 <h2>Residual and parameter histograms</h2><p>{img("histograms.png", 1100)}</p>
 {_reflection.report_section(out, cap, settings)}
 <h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th></tr>{light_rows}</table>
