@@ -46,6 +46,15 @@ def _colour_lab(spectra, ill="D65"):
     return colour.XYZ_to_Lab(xyz, colour.XYZ_to_xy(white))
 
 
+def _x64():
+    """float64 for a comparison at 1e-9. JAX's caches can hand a program traced in float32
+    earlier in the process (e.g. by spectral.calibrate) to an eager call made inside
+    ``jax.enable_x64``, which then computes at float32 precision (measured: 2e-6 off after a
+    calibration, exact before): clear them first."""
+    jax.clear_caches()
+    return jax.enable_x64(True)
+
+
 @pytest.mark.parametrize("ill", ["D65", "A"])
 def test_spectral_delta_e00_matches_colour_science_on_random_spectra(ill):
     rng = np.random.default_rng(11)
@@ -55,7 +64,7 @@ def test_spectral_delta_e00_matches_colour_science_on_random_spectra(ill):
     E = datasets.illuminant(ill)
     for other in (b, c):
         ref = colour.delta_E(_colour_lab(a, ill), _colour_lab(other, ill), method="CIE 2000")
-        with jax.enable_x64(True):
+        with _x64():
             ours = np.asarray(
                 spectral.delta_e00(jnp.asarray(a), jnp.asarray(other), jnp.asarray(E))
             )
@@ -80,7 +89,7 @@ def test_rmse_and_gfc_reference_values():
     )
     rng = np.random.default_rng(2)
     a, b = _random_spectra(rng, 40), _random_spectra(rng, 40)
-    with jax.enable_x64(True):
+    with _x64():
         r = np.asarray(spectral.rmse(jnp.asarray(a), jnp.asarray(b)))
         g = np.asarray(spectral.gfc(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(r, np.sqrt(((a - b) ** 2).mean(axis=1)), rtol=1e-12)
@@ -97,7 +106,7 @@ def test_loo_metrics_equal_an_explicit_leave_one_out_loop():
         q, datasets.illuminant("D65"), jnp.stack([jnp.ones(61), camera.comb_filter()])
     )
     _, cc = datasets.colorchecker()
-    with jax.enable_x64(True):
+    with _x64():
         C = np.asarray(camera.responses(jnp.asarray(cc), jnp.asarray(system, jnp.float64)))
         cal = spectral.calibrate(jnp.asarray(C), jnp.asarray(cc))
         k, lam, deg = cal.n_basis, float(cal.ridge), cal.degree
