@@ -29,7 +29,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from cli.xla import tune_xla  # noqa: E402
+from silkjax_cli.xla import tune_xla  # noqa: E402
 
 tune_xla()
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cli.common import CLIError
+from silkjax_cli.common import CLIError
 
 # silkjax.io.camera_calibration's DEFAULT_MAX_RMS and DEFAULT_MIN_VIEWS (not imported here:
 # importing silkjax loads JAX, and `silkjax --help` must stay instant; a test pins them equal)

@@ -6,17 +6,17 @@ import argparse
 import os
 import sys
 
-from cli.common import CLIError
+from silkjax_cli.common import CLIError
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from rig.grbl import Grbl, GrblAlarm, GrblConnectionError, GrblError, GrblTimeout
-    from rig.session import Session, SessionError, read_plan
+    from silkjax_rig.grbl import Grbl, GrblAlarm, GrblConnectionError, GrblError, GrblTimeout
+    from silkjax_rig.session import Session, SessionError, read_plan
 
     if args.example:
-        from rig.plans import write_example_plan
+        from silkjax_rig.plans import write_example_plan
 
         try:
             path = write_example_plan(args.example, size=args.size)
@@ -57,7 +57,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
                     f"{s} shot for {scene.exposure[s]} s"
                 )
     if args.simulate:
-        from rig.sim import SimulatedGrbl
+        from silkjax_rig.sim import SimulatedGrbl
 
         sim = SimulatedGrbl(axes=plan.rig["axes"], speed_factor=args.sim_speed).start()
         port = sim.port
@@ -82,7 +82,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
             bar.clear()
             input(f"{message} (frame {frame.index + 1}: {frame.kind}), then press Enter ")
 
-    from rig.camera import Gphoto2Camera, SimulatedCamera
+    from silkjax_rig.camera import Gphoto2Camera, SimulatedCamera
 
     session = Session(
         plan,

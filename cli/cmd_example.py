@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cli.common import CLIError, busy
+from silkjax_cli.common import CLIError, busy
 
 EXAMPLES = ("calibrate", "spectra", "normals", "capture", "fit")
 BANDS = ("open.R", "open.G", "open.B", "comb.R", "comb.G", "comb.B")
@@ -170,7 +170,7 @@ def example_normals(d: str) -> list[str]:
 
 
 def example_capture(d: str) -> list[str]:
-    from rig.plans import write_example_plan
+    from silkjax_rig.plans import write_example_plan
 
     os.rmdir(d)  # write_example_plan makes it
     write_example_plan(d)  # 64x64 frames, as `silkjax capture --example`

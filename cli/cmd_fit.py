@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from cli.common import CLIError, check_out_dir, pair_arg, size_arg
+from silkjax_cli.common import CLIError, check_out_dir, pair_arg, size_arg
 
 
 class TqdmProgress:
@@ -115,7 +115,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from cli import demo
+    from silkjax_cli import demo
 
     if os.path.exists(args.out) and os.listdir(args.out):
         raise CLIError(f"{args.out}: exists and is not empty; a dataset is never overwritten")
@@ -129,23 +129,23 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from cli import demo
+    from silkjax_cli import demo
 
     return demo.run(args.out, args)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "spectral":
-        from cli import spectral_demo
+        from silkjax_cli import spectral_demo
 
         check_out_dir(args.out, args.force)
         return spectral_demo.run(args.out, force=args.force, camera=args.camera, shot=args.noise)
     import json
     import tempfile
 
-    from cli import demo
     from silkjax.pipeline import FitSettings, fit_capture
     from silkjax.pipeline.recovery import recovery, recovery_table
+    from silkjax_cli import demo
 
     weaves = ("satin", "twill") if args.weave == "all" else (args.weave,)
     cases = [(w, 6) for w in weaves] + [(weaves[0], 3)]  # plain RGB for comparison

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cli.common import CLIError, busy, check_out_dir
+from silkjax_cli.common import CLIError, busy, check_out_dir
 
 
 def cmd_normals(args: argparse.Namespace) -> int:

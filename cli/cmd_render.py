@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cli.common import CLIError, check_out, direction_arg
+from silkjax_cli.common import CLIError, check_out, direction_arg
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -91,7 +91,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from cli import view
+    from silkjax_cli import view
 
     return view.run(
         args.maps, width=args.width, frames=args.frames, screenshot=args.screenshot, keys=args.keys

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from cli.common import (
+from silkjax_cli.common import (
     CLIError,
     band_list,
     busy,

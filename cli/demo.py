@@ -47,15 +47,15 @@ def simulate(out: str, args, *, quiet: bool = False) -> dict:
 
 
 def run(out_dir: str, args) -> int:
-    from cli.cmd_fit import TqdmProgress
-    from cli.common import check_out_dir
     from silkjax.pipeline import FitSettings, fit_capture
     from silkjax.pipeline.recovery import recovery, recovery_table
     from silkjax.pipeline.tables import summary_table
+    from silkjax_cli.cmd_fit import TqdmProgress
+    from silkjax_cli.common import check_out_dir
 
     if getattr(args, "projection", "rectified") == "perspective":
-        from cli.common import CLIError
         from silkjax.io.rig import PERSPECTIVE_NOT_FITTED
+        from silkjax_cli.common import CLIError
 
         raise CLIError(
             f"--projection perspective: {PERSPECTIVE_NOT_FITTED}; `silkjax simulate "

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from cli.common import CLIError, check_out_dir  # noqa: F401  (re-exported: older imports)
+from silkjax_cli.common import CLIError, check_out_dir  # noqa: F401  (re-exported: older imports)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,14 +27,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"silkjax {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    from cli import cmd_capture, cmd_example, cmd_fit, cmd_normals, cmd_render, cmd_spectra
+    from silkjax_cli import cmd_capture, cmd_example, cmd_fit, cmd_normals, cmd_render, cmd_spectra
 
     cmd_spectra.register(sub)
     cmd_normals.register(sub)
     cmd_fit.register(sub)
     cmd_render.register(sub)
     cmd_capture.register(sub)
-    from cli import cmd_camera
+    from silkjax_cli import cmd_camera
 
     cmd_camera.register(sub)
     cmd_fit.register_bench(sub)
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    from cli.xla import tune_xla
+    from silkjax_cli.xla import tune_xla
 
     tune_xla()  # persistent compilation cache (no XLA flags); before the command imports JAX
     from silkjax.pipeline.errors import PipelineError

@@ -113,9 +113,9 @@ def plot(result: dict, path: str) -> None:
 def run(
     out_dir: str, *, force: bool = False, camera: str = "nikon5100", shot: float = 0.005
 ) -> int:
-    from cli.main import check_out_dir
     from silkjax.io.calibration import save_calibration
     from silkjax.pipeline.tables import table
+    from silkjax_cli.main import check_out_dir
 
     check_out_dir(out_dir, force)
     os.makedirs(out_dir, exist_ok=True)

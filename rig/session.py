@@ -291,7 +291,7 @@ def _sha256(path: str) -> str:
 
 class Session:
     """Execute `plan` into the dataset folder `out` with a connected-on-demand
-    :class:`rig.grbl.Grbl` and a camera (see the module docstring).
+    :class:`silkjax_rig.grbl.Grbl` and a camera (see the module docstring).
 
     **Arguments:** `grbl` (not yet opened); `camera` with ``capture(path, exposure_s=)``, or
     None for a motion-only dry run (every move made and verified, nothing written, `out`
@@ -459,7 +459,7 @@ class Session:
     def _connect(self, todo: list[PlannedFrame]) -> None:
         """Connect and check settings, check every target against the soft-limit travel, then
         home or verify: nothing moves before the whole plan is known to fit."""
-        from rig.grbl import GrblSettingsError, GrblStateError, GrblTravelError
+        from silkjax_rig.grbl import GrblSettingsError, GrblStateError, GrblTravelError
 
         r = self.plan.rig
         home = bool(r["home"])
@@ -488,8 +488,8 @@ class Session:
     def run(self, *, resume: bool = False) -> dict:
         """Capture every frame not yet journalled (or, without a camera, make and verify every
         move); returns a summary."""
-        from rig.camera import CameraError
-        from rig.grbl import (
+        from silkjax_rig.camera import CameraError
+        from silkjax_rig.grbl import (
             GrblAlarm,
             GrblConnectionError,
             GrblError,

@@ -1,4 +1,4 @@
-"""A simulated GRBL 1.1 controller on a pseudo-terminal, so the real driver (:mod:`rig.grbl`)
+"""A simulated GRBL 1.1 controller on a pseudo-terminal, so the real driver (:mod:`silkjax_rig.grbl`)
 can be tested and rehearsed without hardware.
 
 It behaves like a stock GRBL 1.1h (``gnea/grbl``, ``doc/markdown/interface.md``,

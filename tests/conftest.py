@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from cli.xla import tune_xla
+from silkjax_cli.xla import tune_xla
 
 tune_xla()  # persistent compilation cache, as the CLI has it (set before any test imports JAX)
 

@@ -129,7 +129,7 @@ def test_camera_json_round_trip_and_errors(tmp_path, shots):
 
 
 def test_cli_calibrate_camera(tmp_path, shots, capsys):
-    from cli.main import main
+    from silkjax_cli.main import main
 
     spec, cam, _, ims = shots
     paths = []
@@ -159,7 +159,7 @@ def test_cli_calibrate_camera(tmp_path, shots, capsys):
 
 
 def test_cli_defaults_match_library():
-    from cli import cmd_camera
+    from silkjax_cli import cmd_camera
 
     assert cmd_camera.DEFAULT_MAX_RMS == cc.DEFAULT_MAX_RMS
     assert cmd_camera.DEFAULT_MIN_VIEWS == cc.DEFAULT_MIN_VIEWS

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cli.main import main
 from silkjax import camera, datasets
 from silkjax.io.images import read_image, write_exr
 from silkjax.io.spectra import read_spectra_csv, write_responses_csv, write_spectra_csv
+from silkjax_cli.main import main
 
 BANDS = camera.band_names()
 
@@ -190,7 +190,7 @@ def test_calibrate_reader_error_exit_code(tmp_path):
         [
             sys.executable,
             "-m",
-            "cli.main",
+            "silkjax_cli.main",
             "calibrate",
             "--responses",
             str(tmp_path / "r.csv"),

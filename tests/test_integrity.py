@@ -19,11 +19,11 @@ import shutil
 import numpy as np
 import pytest
 
-from cli.main import main
 from silkjax.io.images import read_image, write_exr, write_image
 from silkjax.pipeline import FitSettings, PipelineError, fit_capture
 from silkjax.pipeline.state import PARTIAL, InputChanged
 from silkjax.pipeline.tiles import BOUNDS, OUT_OF_BOUNDS, in_bounds
+from silkjax_cli.main import main
 
 SIZE = 64
 SETTINGS = FitSettings(tile_rows=16)  # the suite's synthetic_fit: 4 tiles

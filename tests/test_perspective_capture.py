@@ -132,7 +132,7 @@ def test_rig_distant_lamp_and_rectified_refusals(capture, doc):
 
 
 def test_bad_camera_json_in_a_capture_and_fit_refuses(capture, tmp_path, capsys):
-    from cli.main import main
+    from silkjax_cli.main import main
 
     out, _ = capture
     ds = tmp_path / "ds"

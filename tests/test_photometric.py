@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cli.main import main
 from silkjax import photometric as ps
 from silkjax.io import DataError
 from silkjax.io.images import read_image, write_image
 from silkjax.io.ps import read_lights, read_ps_folder
+from silkjax_cli.main import main
 
 GREY = np.array([0.2989, 0.5870, 0.1140])  # MATLAB rgb2gray, as the DiLiGenT benchmark
 

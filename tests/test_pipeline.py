@@ -12,11 +12,11 @@ import shutil
 import numpy as np
 import pytest
 
-from cli.main import main
 from silkjax.io.images import read_image, write_exr, write_image
 from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 from silkjax.pipeline import FitSettings, PipelineError, fit_capture
 from silkjax.pipeline.recovery import THRESHOLDS, recovery
+from silkjax_cli.main import main
 
 SIZE = 64
 TILE_ROWS = 16  # 4 tiles: resuming is exercised

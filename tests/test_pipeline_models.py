@@ -9,10 +9,10 @@ import os
 import numpy as np
 import pytest
 
-from cli.main import main
 from silkjax.io.images import read_image
 from silkjax.pipeline import FitSettings, PipelineError, fit_capture
 from silkjax.pipeline.recovery import recovery
+from silkjax_cli.main import main
 
 SIZE = 32
 TILE_ROWS = 16

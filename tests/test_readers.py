@@ -9,10 +9,10 @@ import shutil
 import numpy as np
 import pytest
 
-from cli.cmd_example import example_calibrate, example_normals, example_spectra
-from cli.main import build_parser, main
 from silkjax.io import DataError
 from silkjax.io.spectra import read_responses_csv, read_spectra, write_spectra_csv
+from silkjax_cli.cmd_example import example_calibrate, example_normals, example_spectra
+from silkjax_cli.main import build_parser, main
 
 BANDS = "open.R,open.G,open.B,comb.R,comb.G,comb.B"
 

@@ -6,7 +6,7 @@ write the files its comment names after ``->``. The README states the fast varia
 derived mechanically from each line: ``--size 32`` in place of any ``--size N``, ``--frames 3
 --screenshot`` added to ``view`` (run under Xvfb), ``--simulate`` in place of ``--port PORT``.
 
-``silkjax`` lines run in-process (``cli.main.main``: the commands then share compiled kernels,
+``silkjax`` lines run in-process (``silkjax_cli.main.main``: the commands then share compiled kernels,
 which keeps the whole section within CI time); ``./dev`` lines and ``view`` run as real
 subprocesses from the temporary folder.
 """
@@ -111,7 +111,15 @@ def _run(line: Line, cwd: Path) -> tuple[str, str]:
         if shutil.which("xvfb-run") is None:
             return "skip", "xvfb-run not installed (./dev installs it when run as root)"
         p = subprocess.run(
-            ["xvfb-run", "-a", "-s", "-screen 0 640x480x24", sys.executable, "-m", "cli.main"]
+            [
+                "xvfb-run",
+                "-a",
+                "-s",
+                "-screen 0 640x480x24",
+                sys.executable,
+                "-m",
+                "silkjax_cli.main",
+            ]
             + argv[1:],
             cwd=cwd,
             capture_output=True,
@@ -121,7 +129,7 @@ def _run(line: Line, cwd: Path) -> tuple[str, str]:
         return ("ok", p.stdout) if p.returncode == 0 else ("fail", p.stderr[-2000:])
     if "--gpu" in argv and not _egl():
         return "skip", "no headless OpenGL (EGL); ./dev installs Mesa EGL when run as root"
-    from cli.main import main
+    from silkjax_cli.main import main
 
     try:
         rc = main(argv[1:])

@@ -119,8 +119,8 @@ def test_gpu_render_equals_the_reference_on_the_demo_maps(synthetic_fit, light, 
 
 
 def test_cli_render(synthetic_fit, tmp_path, capsys):
-    from cli.main import main
     from silkjax.io.images import read_image
+    from silkjax_cli.main import main
 
     out = tmp_path / "r.png"
     assert (
@@ -216,7 +216,7 @@ def test_cloth_mesh_render(synthetic_fit):
 
 
 def test_viewer_state():
-    from cli.view import ILLUMINANTS, SPACES, ViewerState
+    from silkjax_cli.view import ILLUMINANTS, SPACES, ViewerState
 
     s = ViewerState()
     s.drag(40, 20)
@@ -243,7 +243,7 @@ def test_viewer_window_under_a_virtual_display(synthetic_fit, tmp_path):
         pytest.skip("xvfb-run not installed (./dev installs it when run as root)")
     shot = tmp_path / "view.png"
     code = (
-        "import sys; from cli.main import main; "
+        "import sys; from silkjax_cli.main import main; "
         f"sys.exit(main(['view', {str(synthetic_fit[0])!r}, '--frames', '5', '--screenshot', "
         f"{str(shot)!r}, '--keys', 'CI']))"
     )

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
-from rig.grbl import (
+from silkjax_rig.grbl import (
     Grbl,
     GrblAlarm,
     GrblConnectionError,
@@ -29,7 +29,7 @@ from rig.grbl import (
     LineBuffer,
     parse_line,
 )
-from rig.sim import DEFAULT_SETTINGS, ZERO, SimulatedGrbl
+from silkjax_rig.sim import DEFAULT_SETTINGS, ZERO, SimulatedGrbl
 
 FAST = dict(speed_factor=50, late_ok_delay=0.2, reset_pause=0.2)
 ZERO3 = {a: ZERO[a] for a in "XYZ"}
@@ -113,7 +113,7 @@ def test_valid_lines_survive_interleaved_garbage_and_partial_reads(items, cuts):
 
 
 def test_gphoto2_camera_command_and_errors(tmp_path):
-    from rig.camera import CameraError, Gphoto2Camera
+    from silkjax_rig.camera import CameraError, Gphoto2Camera
 
     calls = []
 
@@ -138,7 +138,7 @@ def test_gphoto2_camera_command_and_errors(tmp_path):
 
 def test_rig_imports_no_jax():
     code = (
-        "import sys, rig.grbl, rig.sim, rig.session, rig.camera, rig.plans;"
+        "import sys, silkjax_rig.grbl, silkjax_rig.sim, silkjax_rig.session, silkjax_rig.camera, silkjax_rig.plans;"
         "print('jax' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -150,7 +150,7 @@ def test_rig_imports_no_jax():
 
 @pytest.fixture(scope="module")
 def small_plan(tmp_path_factory):
-    from rig.plans import write_example_plan
+    from silkjax_rig.plans import write_example_plan
 
     d = tmp_path_factory.mktemp("plan") / "p"
     return write_example_plan(str(d), size=32, half_vectors=(-12, 12), turntable=(0, 90))
@@ -159,9 +159,9 @@ def small_plan(tmp_path_factory):
 def run_session(
     plan_path, out, *, drop_after=None, resume=False, messages=None, sim_kw=None, setup=None
 ):
-    from rig.camera import SimulatedCamera
-    from rig.session import Session, read_plan
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene
+    from silkjax_rig.camera import SimulatedCamera
+    from silkjax_rig.session import Session, read_plan
 
     plan = read_plan(plan_path)
     scene = SyntheticScene(SimulationOptions(32, 32))
@@ -198,9 +198,9 @@ def journal(out):
 
 
 def test_full_plan_then_dropped_link_and_resume_give_the_same_dataset(small_plan, tmp_path):
-    from rig.session import SessionError
     from silkjax.io.capture import read_capture
     from silkjax.io.images import read_image
+    from silkjax_rig.session import SessionError
 
     a = str(tmp_path / "a")
     summary, taken = run_session(small_plan, a)
@@ -234,7 +234,7 @@ def test_full_plan_then_dropped_link_and_resume_give_the_same_dataset(small_plan
 
 
 def test_a_plan_beyond_the_travel_is_refused_before_anything_moves(small_plan, tmp_path):
-    from rig.session import SessionError
+    from silkjax_rig.session import SessionError
 
     # a turntable angle beyond the controller's travel [-360, 0] (zero -180)
     bad = copy_plan(small_plan, tmp_path, lambda t: t.replace("[[35, 0, -180]", "[[35, 0, -200]"))
@@ -246,7 +246,7 @@ def test_a_plan_beyond_the_travel_is_refused_before_anything_moves(small_plan, t
 
 
 def test_hard_limit_mid_plan_stops_with_a_consistent_journal_then_resume(small_plan, tmp_path):
-    from rig.session import SessionError
+    from silkjax_rig.session import SessionError
 
     out = str(tmp_path / "c")
     with pytest.raises(SessionError, match="ALARM:1.*homed again.*10 frames are captured"):
@@ -291,8 +291,8 @@ def test_reconnect_honours_home_false(small_plan, tmp_path):
 
 
 def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys):
-    from cli.main import main
     from silkjax.pipeline.recovery import THRESHOLDS, recovery
+    from silkjax_cli.main import main
 
     plan_dir = tmp_path / "plan"
     assert main(["capture", "--example", str(plan_dir)]) == 0
@@ -309,10 +309,10 @@ def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys):
 
 
 def test_filter_on_an_axis_and_camera_failure(small_plan, tmp_path):
-    from rig.camera import CameraError, SimulatedCamera
-    from rig.session import Session, SessionError, read_plan
     from silkjax.io.capture import read_capture
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene
+    from silkjax_rig.camera import CameraError, SimulatedCamera
+    from silkjax_rig.session import Session, SessionError, read_plan
 
     text = open(small_plan).read()
     text = text.replace('axes = "XYZ"', 'axes = "XYZA"').replace('filter = "servo"', 'filter = "A"')
@@ -381,8 +381,8 @@ def test_automatic_reconnect_finishes_the_plan(small_plan, tmp_path):
 def test_capture_port_dry_run_and_failed_connect(small_plan, tmp_path, capsys):
     """Defect 6: a real port with no (or a simulated) camera; a port that does not open
     leaves no output folder."""
-    from cli.main import main
     from silkjax.io.capture import read_capture
+    from silkjax_cli.main import main
 
     with SimulatedGrbl(**FAST) as sim:
         argv = ["capture", small_plan, "--port", sim.port, "--yes", "--quiet"]
@@ -497,7 +497,7 @@ def test_random_interleavings_never_mispair_a_reply_nor_move_blind(ops):
 def test_home_false_on_an_alarmed_controller_needs_confirmation(small_plan, tmp_path):
     """A dry run (no camera) of a plan without homing on a controller that starts in alarm:
     refused with what to do, nothing written; with the user's confirmation it runs."""
-    from rig.session import Session, SessionError, read_plan
+    from silkjax_rig.session import Session, SessionError, read_plan
 
     p = copy_plan(small_plan, tmp_path, lambda t: t.replace("home = true", "home = false"))
     plan = read_plan(p)

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from rig.grbl import (
+from silkjax_rig.grbl import (
     ALARMS,
     Grbl,
     GrblAlarm,
@@ -20,7 +20,7 @@ from rig.grbl import (
     GrblTimeout,
     GrblTravelError,
 )
-from rig.sim import DEFAULT_SETTINGS, ZERO, SimulatedGrbl
+from silkjax_rig.sim import DEFAULT_SETTINGS, ZERO, SimulatedGrbl
 
 FAST = dict(speed_factor=50, late_ok_delay=0.3, reset_pause=0.3)
 
@@ -415,7 +415,7 @@ def test_line_by_line_a_banner_discards_what_waits_and_costs_the_position():
 
 
 def test_parse_line_kinds():
-    from rig.grbl import parse_line
+    from silkjax_rig.grbl import parse_line
 
     m = parse_line("<Idle|WPos:1.000,2.000,3.000|FS:0,0|WCO:-1.000,0.000,5.500>")
     assert m.kind == "status" and m.status.wpos == (1, 2, 3) and m.status.wco == (-1, 0, 5.5)
