@@ -341,17 +341,35 @@ class Session:
             lines = f.read().splitlines()
         if not lines:
             return done
-        head = json.loads(lines[0])
+        try:
+            head = json.loads(lines[0])
+        except json.JSONDecodeError as e:
+            raise SessionError(
+                f"{path}:1: the journal's header is not JSON ({e.msg}); this folder was not "
+                "written by silkjax capture, or its journal is damaged: capture into a new folder"
+            ) from None
+        if not isinstance(head, dict) or "plan" not in head:
+            raise SessionError(
+                f"{path}:1: the journal's header has no 'plan' digest; capture into a new folder"
+            )
         if head.get("plan") != self.plan.digest:
             raise SessionError(
                 f"{self.out}: was captured with another plan (journal {head.get('plan')}, this "
                 f"plan {self.plan.digest}); use a new folder"
             )
-        for ln in lines[1:]:
+        for n, ln in enumerate(lines[1:], start=2):
             try:
                 rec = json.loads(ln)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash: that frame is retaken
+            missing = [
+                k for k in ("index", "file", "sha256") if not isinstance(rec, dict) or k not in rec
+            ]
+            if missing or not isinstance(rec.get("index"), int):
+                raise SessionError(
+                    f"{path}:{n}: journal record without {', '.join(missing) or 'an integer index'}"
+                    "; remove that line to retake its frame, or capture into a new folder"
+                )
             done[int(rec["index"])] = rec
         return done
 

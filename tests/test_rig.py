@@ -510,3 +510,29 @@ def test_home_false_on_an_alarmed_controller_needs_confirmation(small_plan, tmp_
         summary = s.run()
         assert summary["moved"] == summary["frames"] and summary["taken"] == 0
         assert "$X" in sim.lines_received and "$H" not in sim.lines_received
+
+
+def test_damaged_journal_is_one_clear_error(small_plan, tmp_path):
+    """Issue 18 item 6: a malformed journal record or a garbage header stops a resume with the
+    journal's file and line named (no KeyError, no bare JSON decoder message); a last line cut
+    by a crash is still retaken silently."""
+    from silkjax_rig.session import JOURNAL, Session, SessionError, read_plan
+
+    plan = read_plan(small_plan)
+    out = tmp_path / "cap"
+    out.mkdir()
+    s = Session(plan, str(out), None, None, echo=lambda m: None)
+    head = json.dumps({"plan": plan.digest})
+    good = json.dumps({"index": 0, "file": "images/a.tif", "sha256": "0" * 64})
+    cases = {
+        "{not json": r"capture-journal\.jsonl:1: the journal's header is not JSON",
+        "[1, 2]": r":1: the journal's header has no 'plan' digest",
+        f'{head}\n{{"index": 3, "sha256": "x"}}': r":2: journal record without file",
+        f'{head}\n{good}\n{{"index": "7", "file": "f", "sha256": "x"}}': r":3: .*integer index",
+    }
+    for text, message in cases.items():
+        (out / JOURNAL).write_text(text + "\n")
+        with pytest.raises(SessionError, match=message):
+            s._journal()
+    (out / JOURNAL).write_text(f'{head}\n{good}\n{{"index": 1, "fi')  # cut by a crash
+    assert list(s._journal()) == [0]
