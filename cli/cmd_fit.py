@@ -68,7 +68,7 @@ def _settings(args: argparse.Namespace):
         distribution=args.distribution,
         specular=args.specular,
         fit_refractive_index=args.fit_refractive_index,
-        align=args.align,
+        align={"on": True, "off": False}.get(args.align, args.align),
         ps_method=args.ps_method,
         max_steps=args.max_steps,
         tile_rows=args.tile_rows,
@@ -258,8 +258,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     f.add_argument(
         "--align",
-        action="store_true",
-        help="translate the comb shots onto the open shots by the measured shift",
+        nargs="?",
+        const="on",
+        default="auto",
+        choices=("auto", "on", "off"),
+        help="translate the comb shots onto the open shots by the measured shift: auto (default) "
+        "when it exceeds 0.25 px, on (also a bare --align) or off",
     )
     f.add_argument(
         "--ps-method",

@@ -140,12 +140,18 @@ def test_comb_shift_is_measured_and_aligned(shifted, fitted, tmp_path):
     s = fit_capture(shifted, out, FitSettings(tile_rows=TILE_ROWS, align=True), echo=lines.append)
     np.testing.assert_allclose(s["registration"]["median_shift_px"], [0.6, -0.4], atol=0.1)
     assert any("comb shot offset from open: dy=+0.6" in x and "aligned" in x for x in lines)
+    # the default, align="auto", aligns this 0.6 px offset (above 0.25 px) and nothing else
+    out3 = tmp_path / "auto"
+    auto = fit_capture(shifted, out3, FitSettings(tile_rows=TILE_ROWS), echo=lambda m: None)
+    assert auto["registration"]["aligned"] and not fitted[1]["registration"]["aligned"]
+    for name in ("beta.exr", "diffuse.exr"):
+        np.testing.assert_array_equal(read_image(out3 / name), read_image(out / name))
     aligned = recovery(str(shifted), str(out))
     # the misregistration costs colour accuracy at thread edges; --align gives it back
     out2 = tmp_path / "not_aligned"
     lines2: list[str] = []
-    fit_capture(shifted, out2, SETTINGS, echo=lines2.append)
-    assert any("pass --align to correct it" in x for x in lines2)
+    fit_capture(shifted, out2, FitSettings(tile_rows=TILE_ROWS, align=False), echo=lines2.append)
+    assert any("pass --align on to correct it" in x for x in lines2)
     raw = recovery(str(shifted), str(out2))
     assert aligned["delta_e00_mean"] < 0.7 * raw["delta_e00_mean"], (aligned, raw)
     assert aligned["mu_rel_err_median"] < raw["mu_rel_err_median"]

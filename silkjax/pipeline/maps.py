@@ -280,7 +280,8 @@ def summarise(cap, maps, lights, reg, timings, settings) -> dict:
         },
         "registration": {
             "median_shift_px": np.asarray(reg.median).tolist(),
-            "aligned": settings.align,
+            "aligned": bool(reg.aligned),
+            "align_setting": settings.align,
         },
         "outputs": maps.files
         + ["basis.csv", "maps.json", "calibration.json", "report.html", "previews/"],

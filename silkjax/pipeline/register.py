@@ -9,10 +9,13 @@ import numpy as np
 
 @dataclass
 class Registration:
-    """**Fields:** `shifts` per sample view ``(J, 2)`` (dy, dx pixels) and their `median` ``(2,)``."""
+    """**Fields:** `shifts` per sample view ``(J, 2)`` (dy, dx pixels), their `median` ``(2,)``,
+    and whether the fit translates the comb shots by it (`aligned`, set by the run from
+    :attr:`silkjax.pipeline.settings.FitSettings.align`)."""
 
     shifts: np.ndarray
     median: np.ndarray
+    aligned: bool = False
 
 
 def register(cap, crops: dict) -> Registration:

@@ -21,7 +21,7 @@ from silkjax.pipeline.lights import calibrate_lights
 from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
 from silkjax.pipeline.scan import plausibility, scan
-from silkjax.pipeline.settings import FitSettings
+from silkjax.pipeline.settings import ALIGN_AUTO_PX, FitSettings, aligns
 from silkjax.pipeline.tiles import FitContext, load_tile, solve_tile, tile_rows_for
 
 
@@ -93,6 +93,10 @@ def fit_capture(
     accepted = check_accept(accept)
     t0 = time.perf_counter()
     cap = read_capture(dataset)
+    try:
+        aligns(settings.align, (0.0, 0.0))  # a bad value stops before anything is written
+    except ValueError as e:
+        raise PipelineError(str(e)) from None
     check_settings(settings, cap.refractive_index, cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index)  # fmt: skip
     pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
     sdict = asdict(settings)
@@ -249,13 +253,16 @@ def _run(
     checkpoint("lights")
     reg = register(cap, sc.crops)
     med = reg.median
+    reg.aligned = "comb" in cap.shots and aligns(settings.align, med)
     reg_note = ""
     if "comb" in cap.shots:
         reg_note = f"comb shot offset from open: dy={med[0]:+.2f}, dx={med[1]:+.2f} px (median of {len(geoms)} views)"
-        if np.abs(med).max() > 0.25 and not settings.align:
-            reg_note += "; pass --align to correct it"
-        elif settings.align:
-            reg_note += "; aligned"
+        if reg.aligned:
+            reg_note += (
+                f"; aligned (above {ALIGN_AUTO_PX} px)" if settings.align == "auto" else "; aligned"
+            )
+        elif np.abs(med).max() > ALIGN_AUTO_PX:
+            reg_note += "; pass --align on to correct it"
         echo(reg_note)
     t = stage("register", t)
     checkpoint("register")
@@ -266,7 +273,7 @@ def _run(
     sample_pixels = [(int(H * fy), int(W * fx)) for fy in (0.3, 0.7) for fx in (0.23, 0.5, 0.77)]
     ctx = FitContext(
         tile_pixels=tile_rows * W,
-        shift=np.asarray(med, np.float32),
+        shift=np.asarray(med, np.float32) if reg.aligned else None,
         geometries=geoms,
         L=L,
         V=V,

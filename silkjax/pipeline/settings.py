@@ -4,6 +4,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+ALIGN_AUTO_PX = 0.25
+"""``align="auto"`` translates the comb shots when their median offset from the open shots
+exceeds this many pixels on either axis. Below it the resampling's blur at the threads' edges
+costs about what the misregistration does; above it the misregistration dominates (a 0.6 px
+offset doubles the mean ΔE00 of the synthetic satin, a 1.2 px one takes β from 10.7 to 8.1)."""
+
+
+def aligns(align: bool | str, median_shift) -> bool:
+    """Whether the comb shots are translated, for the `align` setting and the measured median
+    shift ``(dy, dx)`` in pixels."""
+    if align == "auto":
+        return bool(max(abs(float(median_shift[0])), abs(float(median_shift[1]))) > ALIGN_AUTO_PX)
+    if isinstance(align, bool):
+        return align
+    raise ValueError(f"FitSettings: `align` must be 'auto', True or False, got {align!r}")
+
 
 @dataclass(frozen=True)
 class FitSettings:
@@ -14,7 +30,9 @@ class FitSettings:
     - `distribution`: facet distribution, ``"gaussian"`` (the paper's), ``"beckmann"`` or ``"ggx"``.
     - `specular`: ``"shared"`` (one neutral β) or ``"per_band"``.
     - `fit_refractive_index`: fit n per pixel; ``None`` takes the dataset's ``[geometry]`` setting.
-    - `align`: translate the comb shots onto the open shots by the measured median shift.
+    - `align`: translate the comb shots onto the open shots by the measured median shift:
+      ``"auto"`` (default) when that shift exceeds :data:`ALIGN_AUTO_PX` on either axis,
+      ``True`` always, ``False`` never.
     - `ps_method`: photometric stereo, ``"suv"``, ``"robust"``, ``"trimmed"`` or ``"lstsq"``.
     - `max_steps`: Levenberg–Marquardt iteration limit.
     - `tile_rows`: rows per tile (``None``: sized by memory, :func:`silkjax.pipeline.tiles.tile_rows_for`).
@@ -29,7 +47,7 @@ class FitSettings:
     distribution: str = "gaussian"
     specular: str = "shared"
     fit_refractive_index: bool | None = None
-    align: bool = False
+    align: bool | str = "auto"
     ps_method: str = "suv"
     max_steps: int = 50
     tile_rows: int | None = None

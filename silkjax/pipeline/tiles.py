@@ -45,15 +45,15 @@ def in_bounds(diffuse, beta, mu, n, result) -> np.ndarray:
 class FitContext:
     """What every tile of a run shares.
 
-    **Fields:** `tile_pixels` (padded pixels a tile, fixed: one compiled program), `shift` of the
-    comb shot ``(2,)``, the sample view `geometries`, light and view directions `L`, `V`
+    **Fields:** `tile_pixels` (padded pixels a tile, fixed: one compiled program), `shift` the comb
+    shots are translated by ``(2,)`` (None: not aligned), the sample view `geometries`, light and view directions `L`, `V`
     ``(J, 3)``, the photometric-stereo `lights` ``(K, 3)``, the spectral `calibration`, the
     `illuminant` spectrum ``(W,)`` and `cmfs` ``(W, 3)``, the report's `sample_pixels`
     (row, column) and the `settings`.
     """
 
     tile_pixels: int
-    shift: np.ndarray
+    shift: np.ndarray | None
     geometries: list
     L: np.ndarray
     V: np.ndarray
@@ -92,7 +92,7 @@ def load_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSetti
 
     H, W = cap.height, cap.width
     P_pad = ctx.tile_pixels
-    shift = ctx.shift if settings.align else None
+    shift = ctx.shift
     halo = int(math.ceil(abs(shift).max())) + 1 if shift is not None else 0
     r0, r1 = max(0, y0 - halo), min(H, y1 + halo)
     inner = slice(y0 - r0, y0 - r0 + (y1 - y0))
