@@ -46,28 +46,44 @@ def _colour_lab(spectra, ill="D65"):
     return colour.XYZ_to_Lab(xyz, colour.XYZ_to_xy(white))
 
 
-def _x64():
-    """float64 for a comparison at 1e-9. JAX's caches can hand a program traced in float32
-    earlier in the process (e.g. by spectral.calibrate) to an eager call made inside
-    ``jax.enable_x64``, which then computes at float32 precision (measured: 2e-6 off after a
-    calibration, exact before): clear them first."""
-    jax.clear_caches()
-    return jax.enable_x64(True)
+_F64 = """
+import sys, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+from silkjax import datasets, spectral
+a, others, ill, out = np.load(sys.argv[1]), np.load(sys.argv[2]), sys.argv[3], sys.argv[4]
+E = jnp.asarray(datasets.illuminant(ill))
+np.save(out, np.stack([np.asarray(spectral.delta_e00(jnp.asarray(a), jnp.asarray(o), E)) for o in others]))
+"""
+
+
+def _delta_e00_float64(tmp_path, a, others, ill):
+    """spectral.delta_e00 in float64, computed in a fresh process with x64 on from the start.
+    Inside this process a `jax.enable_x64` block can be handed programs traced in float32 by
+    earlier tests (measured: 2e-6 off after a spectral.calibrate, exact before), and clearing
+    JAX's caches to avoid that broke later float32 renders (RuntimeProgramInputMismatch)."""
+    import subprocess
+    import sys
+
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "o.npy", np.stack(others))
+    out = tmp_path / "de.npy"
+    subprocess.run(
+        [sys.executable, "-c", _F64, tmp_path / "a.npy", tmp_path / "o.npy", ill, out], check=True
+    )
+    return np.load(out)
 
 
 @pytest.mark.parametrize("ill", ["D65", "A"])
-def test_spectral_delta_e00_matches_colour_science_on_random_spectra(ill):
+def test_spectral_delta_e00_matches_colour_science_on_random_spectra(ill, tmp_path):
     rng = np.random.default_rng(11)
     a = _random_spectra(rng, 60)
     b = np.clip(a + rng.normal(0, 0.03, a.shape), 0.0, 1.0)  # nearby spectra
     c = _random_spectra(rng, 60)  # unrelated spectra: large differences
     E = datasets.illuminant(ill)
-    for other in (b, c):
+    ours64 = _delta_e00_float64(tmp_path, a, (b, c), ill)
+    for other, ours in zip((b, c), ours64):
         ref = colour.delta_E(_colour_lab(a, ill), _colour_lab(other, ill), method="CIE 2000")
-        with _x64():
-            ours = np.asarray(
-                spectral.delta_e00(jnp.asarray(a), jnp.asarray(other), jnp.asarray(E))
-            )
         np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
         ours32 = np.asarray(
             spectral.delta_e00(jnp.asarray(a, jnp.float32), jnp.asarray(other, jnp.float32), E)
@@ -89,7 +105,7 @@ def test_rmse_and_gfc_reference_values():
     )
     rng = np.random.default_rng(2)
     a, b = _random_spectra(rng, 40), _random_spectra(rng, 40)
-    with _x64():
+    with jax.enable_x64(True):
         r = np.asarray(spectral.rmse(jnp.asarray(a), jnp.asarray(b)))
         g = np.asarray(spectral.gfc(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(r, np.sqrt(((a - b) ** 2).mean(axis=1)), rtol=1e-12)
@@ -106,7 +122,7 @@ def test_loo_metrics_equal_an_explicit_leave_one_out_loop():
         q, datasets.illuminant("D65"), jnp.stack([jnp.ones(61), camera.comb_filter()])
     )
     _, cc = datasets.colorchecker()
-    with _x64():
+    with jax.enable_x64(True):
         C = np.asarray(camera.responses(jnp.asarray(cc), jnp.asarray(system, jnp.float64)))
         cal = spectral.calibrate(jnp.asarray(C), jnp.asarray(cc))
         k, lam, deg = cal.n_basis, float(cal.ridge), cal.degree
