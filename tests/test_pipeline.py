@@ -342,7 +342,7 @@ def test_fit_capture_from_python_reports_through_callbacks(dataset, fitted, tmp_
     cap = capsys.readouterr()
     assert cap.out == "" and cap.err == ""  # the library never prints
     stages = [c[0] for c in calls]
-    for s in ("scan", "fit", "write maps"):
+    for s in ("scan", "calibrate", "fit", "write maps", "report"):
         assert s in stages, stages
         last = [c for c in calls if c[0] == s][-1]
         assert last[1] == last[2], last  # every stage reports its end

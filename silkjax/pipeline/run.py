@@ -234,7 +234,9 @@ def _run(
     plausibility(cap, sc.frames, accept)
     t = stage("scan", t)
 
-    chart = calibrate_chart(cap, reader, reference=pre.reference, accept=accept)
+    with bars.bar(1, "calibrate", "stage") as cbar:  # one step: the bar shows its elapsed time
+        chart = calibrate_chart(cap, reader, reference=pre.reference, accept=accept)
+        cbar.update(1)
     cal = chart.calibration
     save_calibration(os.path.join(out, "calibration.json"), cal, force=True)
     echo(
@@ -331,9 +333,16 @@ def _run(
     t = stage("write maps", t)
     summary = _maps.summarise(cap, maps, lights, reg, timings, settings)
     summary["registration_note"] = reg_note
-    _report.write_report(
-        out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx, checkpoint
-    )
+    with bars.bar(3, "report", "step") as rbar:  # previews, figures, the page
+
+        def report_step(name: str) -> None:
+            rbar.update(1)
+            checkpoint(name)
+
+        _report.write_report(
+            out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx, report_step
+        )
+        rbar.update(1)
     t = stage("report", t)
     summary["timings_s"] = timings
     summary["fit_stage"] = _fit_stage_stats(solve_s, wait_s, tile_rows * W, timings["fit"], H * W)
