@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import colour
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -73,9 +72,24 @@ def test_chromatic_adaptation_options_and_float64():
     np.testing.assert_allclose(a, b, atol=1e-4)  # a grey stays grey under either transform
     # (coloured patches, where the transforms differ, are compared with colour-science's Bradford
     # and CAT02 in tests/test_adaptation_reference.py)
-    with jax.enable_x64(True):
-        m64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), flat(np.full((1, 2, 61), 0.5)))
-        assert render.render(m64, UP, UP, E65, CMFS).dtype == jnp.float64
+    # float64 in a fresh process with x64 on from the start: inside the suite a jax.enable_x64
+    # block can be handed render's float32 executable (RuntimeProgramInputMismatch)
+    code = (
+        "import jax; jax.config.update('jax_enable_x64', True)\n"
+        "import numpy as np, jax.numpy as jnp\n"
+        "from silkjax import datasets, render\n"
+        "P = 2; up = np.array([0.0, 0.0, 1.0])\n"
+        "m = render.RenderMaps(jnp.full((1, P, 61), 0.5), jnp.zeros((1, P)), jnp.full((1, P), 0.2),"
+        " jnp.full((1, P), 1.55), jnp.tile(jnp.asarray(up), (1, P, 1)))\n"
+        "rgb = render.render(m, up, up, datasets.illuminant('D65'), datasets.cmfs())\n"
+        "print(rgb.dtype, float(rgb.min()), float(rgb.max()))\n"
+    )
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    dtype, lo, hi = out.stdout.split()
+    assert dtype == "float64" and 0.0 < float(lo) <= float(hi) < 1.0  # a mid grey, encoded
     with pytest.raises(ValueError, match="`space` must be one of"):
         render.display_matrix(jnp.ones(3), space="rec2020")
 
