@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from silkjax.fit import RESULTS as _TS_RESULTS  # defined before silkjax.fit imports this
 from silkjax.models._base import Model
 from silkjax.models._solver import (
     SolveOptions,
@@ -50,26 +51,14 @@ from silkjax.models._solver import (
 __all__ = ["RESULTS", "ReflectanceFit", "fit_reflectance", "predict", "AUTO_CANDIDATES"]
 
 
-class RESULTS:
-    """Per-pixel result codes (``ReflectanceFit.result``); the same codes as
-    :class:`silkjax.fit.RESULTS`."""
+class RESULTS(_TS_RESULTS):
+    """Per-pixel result codes (``ReflectanceFit.result``): the codes of
+    :class:`silkjax.fit.RESULTS`, with the no-highlight message worded for any model."""
 
-    successful = 0
-    max_steps_reached = 1
-    too_few_observations = 2
-    no_highlight = 3
-    messages = (
-        "converged",
-        "not converged within max_steps: raise max_steps, or weight out outlying observations",
-        "fewer usable observations than parameters + 1 (saturated, shadowed, grazing or "
-        "non-finite ones are dropped): add configurations, raise `saturation` or lower `grazing`",
+    messages = _TS_RESULTS.messages[:3] + (
         "converged without a specular highlight: the specular weights are ~0 so the lobe's "
         "shape is not determined (its standard errors say so); the diffuse values are valid",
     )
-
-    @classmethod
-    def message(cls, code: int) -> str:
-        return cls.messages[int(code)]
 
 
 AUTO_CANDIDATES = ("paper", "paper_per_band", "ggx", "ggx_fresnel", "ggx2", "sheen")
