@@ -147,11 +147,26 @@ def test_wiener_with_known_sensitivities(system):
 
 
 def test_metrics():
+    """rmse and gfc against values worked by hand (delta_e00 is checked against colour-science
+    in test_metrics_reference)."""
     a = jnp.linspace(0.1, 0.9, 61)
-    assert float(spectral.rmse(a, a)) == 0.0
+    # differences +0.03 on 20 samples, -0.01 on 41: sqrt((20*9e-4 + 41*1e-4)/61)
+    d = jnp.where(jnp.arange(61) < 20, 0.03, -0.01)
+    assert float(spectral.rmse(a + d, a)) == pytest.approx(
+        ((20 * 9e-4 + 41e-4) / 61) ** 0.5, rel=1e-4
+    )
+    # per-row over the last axis: a batch (2, 61) gives two values
+    assert spectral.rmse(jnp.stack([a, a + 0.02]), a).shape == (2,)
+    assert float(spectral.rmse(jnp.stack([a, a + 0.02]), a)[1]) == pytest.approx(0.02, rel=1e-4)
+    # gfc is scale-free, 0 for orthogonal spectra, cos of the angle otherwise
     assert float(spectral.gfc(a, 2 * a)) == pytest.approx(1.0, abs=1e-6)
-    assert float(spectral.rmse(a, a + 0.01)) == pytest.approx(0.01, rel=1e-4)
+    e0 = jnp.zeros(61).at[:30].set(1.0)
+    e1 = jnp.zeros(61).at[30:].set(1.0)
+    assert float(spectral.gfc(e0, e1)) == pytest.approx(0.0, abs=1e-7)
+    half = jnp.zeros(61).at[15:45].set(1.0)  # overlaps e0 on 15 of its 30 samples
+    assert float(spectral.gfc(e0, half)) == pytest.approx(15 / 30, rel=1e-5)
     assert float(spectral.delta_e00(a, a)) == 0.0
+    assert float(spectral.delta_e00(a, 0.9 * a)) > 0.5  # a 10 % darker grey ramp is visible
 
 
 def test_bad_input_errors(rawtoaces_to_colorchecker):
