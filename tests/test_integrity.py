@@ -432,3 +432,25 @@ def test_force_removes_an_earlier_runs_outputs(ds, synthetic_fit, tmp_path):
         fit_capture(ds, other, SETTINGS, force=True, checkpoint=_raise_at("calibrate"))
     assert sorted(os.listdir(other)) == ["previews", "report.html"]
     assert (other / "previews" / "mine.png").is_file()
+
+
+def test_ball_frames_of_swapped_lights(ds, tmp_path):
+    """Two ball shots listed under each other's light angles: each light found on the ball is far
+    further from its frames.csv angles than the ball's size allows; accepted, the run goes on."""
+    r = rows(ds)
+    ball = [k for k, x in enumerate(r) if x[1] == "ball" and x[2] == "open"]
+
+    def direction(x):
+        t, p = np.radians(float(x[3])), np.radians(float(x[4]))
+        return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+
+    a = ball[0]
+    b = min(ball[1:], key=lambda k: direction(r[k]) @ direction(r[a]))  # the most different
+    r[a][0], r[b][0] = r[b][0], r[a][0]
+    write_rows(ds, r)
+    msg = fails(
+        ds, tmp_path / "o", "from frames.csv's angles", "locates it to about", "--accept lights"
+    )
+    assert r[a][0] in msg or r[b][0] in msg, msg
+    with pytest.raises(Kill):
+        fit_capture(ds, tmp_path / "a", SETTINGS, accept=["lights"], checkpoint=kill_at("lights"))

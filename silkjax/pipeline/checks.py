@@ -22,6 +22,7 @@ ACCEPTABLE = {
     "encoding": "frames of another bit depth or encoding than the others",
     "exposure": "a frame whose level does not match its exposure_s",
     "chart": "a chart calibration with an implausible leave-one-out error (wrong corners)",
+    "lights": "a light found on the mirrored ball far from frames.csv's angles for the ball's size",
 }
 """Names of the plausibility checks an explicit option may accept, and what each refuses."""
 

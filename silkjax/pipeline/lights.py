@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -20,17 +20,42 @@ class Lights:
     - `nominal`: the directions of frames.csv's angles ``(K, 3)``.
     - `source`: ``"mirrored ball"``, ``"nominal angles"`` or ``"none"`` (no PS frames).
     - `deviation_deg`: angle between `lights` and `nominal` per light (degrees).
+    - `precision_deg`: how well the ball locates each light (degrees): a one-pixel error in the
+      highlight's position on a ball of radius ``r`` px moves the light by ``2 / (r cos(θ/2))``
+      rad (θ the nominal light's angle from the camera); empty without a ball.
     """
 
     lights: np.ndarray
     nominal: np.ndarray
     source: str
     deviation_deg: list[float]
+    precision_deg: list[float] = field(default_factory=list)
 
 
-def calibrate_lights(cap, reader: FrameReader, *, mask: np.ndarray | None = None) -> Lights:
+DEVIATION_MIN_DEG = 10.0
+"""The lights stage stops when a light found on the ball is further than
+``max(DEVIATION_MIN_DEG, DEVIATION_SIGMAS · precision)`` from frames.csv's angles."""
+DEVIATION_SIGMAS = 3.0
+
+
+def ball_precision_deg(radius_px: float, nominal: np.ndarray) -> np.ndarray:
+    """Angular precision (degrees) of lights located on a mirrored ball of `radius_px` pixels,
+    per nominal light direction ``(K, 3)`` (camera along +z): a one-pixel error in the
+    highlight's position tilts the ball normal ``n = (L + v)/‖L + v‖`` by ``1 / (r n_z)`` rad and
+    the reflected light by twice that."""
+    n_z = np.sqrt(np.clip((1.0 + nominal[:, 2]) / 2.0, 1e-6, 1.0))  # cos(θ/2)
+    return np.degrees(2.0 / (max(radius_px, 1e-6) * n_z))
+
+
+def calibrate_lights(
+    cap, reader: FrameReader, *, mask: np.ndarray | None = None, accept=frozenset()
+) -> Lights:
     """Light directions of the photometric-stereo frames: from the mirrored ball, else nominal.
-    `mask` is the ball's mask ``(H, W)`` bool when already read (it is read otherwise)."""
+    `mask` is the ball's mask ``(H, W)`` bool when already read (it is read otherwise).
+
+    Stops (:class:`PipelineError`, naming the ball frame) when a light found on the ball is
+    implausibly far from frames.csv's angles for the ball's size (see
+    :data:`DEVIATION_MIN_DEG`), unless `accept` holds ``"lights"``."""
     from silkjax import geometry, photometric
     from silkjax.io.images import read_image
 
@@ -61,4 +86,20 @@ def calibrate_lights(cap, reader: FrameReader, *, mask: np.ndarray | None = None
     imgs = np.stack([reader.raw(balls[f.light_angles], y0, y1)[:, x0:x1].mean(axis=2) for f in ps])
     L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
     dev = np.degrees(np.arccos(np.clip(np.sum(L * nominal, axis=1), -1, 1)))
-    return Lights(L, nominal, "mirrored ball", dev.tolist())
+    radius = photometric.fit_circle(m[y0:y1, x0:x1])[2]
+    prec = ball_precision_deg(radius, nominal)
+    limit = np.maximum(DEVIATION_MIN_DEG, DEVIATION_SIGMAS * prec)
+    bad = np.flatnonzero(dev > limit)
+    if bad.size and "lights" not in accept:
+        from silkjax.pipeline.checks import hint
+
+        k = int(bad[np.argmax(dev[bad] - limit[bad])])
+        f = balls[ps[k].light_angles]
+        raise PipelineError(
+            f"{f.path}: the light found on the mirrored ball is {dev[k]:.1f} deg from frames.csv's "
+            f"angles (theta_l {ps[k].theta_l:g}, phi_l {ps[k].phi_l:g} deg); a ball of radius "
+            f"{radius:.0f} px locates it to about {prec[k]:.1f} deg, so more than {limit[k]:.0f} "
+            f"deg means wrong angles in frames.csv, a lamp that moved or a wrong ball mask "
+            f"({bad.size} of {len(ps)} lights are that far) {hint('lights')}"
+        )
+    return Lights(L, nominal, "mirrored ball", dev.tolist(), prec.tolist())

@@ -277,6 +277,7 @@ def summarise(cap, maps, lights, reg, timings, settings) -> dict:
         "lights": {
             "source": lights.source,
             "deviation_from_nominal_deg": lights.deviation_deg,
+            "ball_precision_deg": lights.precision_deg,
         },
         "registration": {
             "median_shift_px": np.asarray(reg.median).tolist(),

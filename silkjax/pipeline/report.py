@@ -347,7 +347,13 @@ def write_report(
         for i, n in enumerate(RESULT_NAMES)
     )
     light_rows = "".join(
-        f"<tr><td>{k}</td><td>{d:.2f}</td></tr>" for k, d in enumerate(lights.deviation_deg)
+        f"<tr><td>{k}</td><td>{d:.2f}</td><td>{p}</td></tr>"
+        for k, (d, p) in enumerate(
+            zip(
+                lights.deviation_deg,
+                [f"{p:.1f}" for p in lights.precision_deg] or ["–"] * len(lights.deviation_deg),
+            )
+        )
     )
     sat = sorted(scan.frames.values(), key=lambda r: -r["saturated_fraction"])[:8]
     sat_rows = "".join(
@@ -410,7 +416,7 @@ relief, not its distance): Frankot–Chellappa, and an L1 integration that keeps
 height steps (thread edges) local.</p>
 <h2>Residual and parameter histograms</h2><p>{img("histograms.png", 1100)}</p>
 {_reflection.report_section(out, cap, settings)}
-<h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th></tr>{light_rows}</table>
+<h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th><th>ball's precision (deg, 1 px)</th></tr>{light_rows}</table>
 <h2>Most saturated frames</h2><table><tr><th>file</th><th>kind</th><th>saturated pixels</th></tr>{sat_rows}</table>
 </body></html>"""
     path = os.path.join(out, "report.html")

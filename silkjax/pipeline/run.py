@@ -233,6 +233,15 @@ def _run(
         _state.check_frames(out, doc, sc.hashes)  # a changed frame first: it explains the rest
     plausibility(cap, sc.frames, accept)
     t = stage("scan", t)
+    rect = None
+    if cap.rig is not None:  # a perspective capture: register and rectify before any fitting
+        from silkjax.pipeline.rectification import rectify_stage
+
+        rect = rectify_stage(cap, out, settings, bars, echo=echo, checkpoint=checkpoint)
+        cap, reader = rect.cap, rect.reader  # from here on: the rectified grid
+        H, W = cap.height, cap.width
+        t = stage("rectify", t)
+        checkpoint("rectify")
 
     with bars.bar(1, "calibrate", "stage") as cbar:  # one step: the bar shows its elapsed time
         chart = calibrate_chart(cap, reader, reference=pre.reference, accept=accept)
@@ -245,7 +254,7 @@ def _run(
     )
     t = stage("calibrate", t)
     checkpoint("calibrate")
-    lights = calibrate_lights(cap, reader, mask=pre.ball_mask)
+    lights = calibrate_lights(cap, reader, mask=pre.ball_mask, accept=accept)
     if lights.source == "mirrored ball":
         echo(
             f"lights from the mirrored ball: {len(lights.lights)} directions, "
@@ -255,7 +264,9 @@ def _run(
     checkpoint("lights")
     reg = register(cap, sc.crops)
     med = reg.median
-    reg.aligned = "comb" in cap.shots and aligns(settings.align, med)
+    # perspective: both shots of a view are rectified with the same measured pose, so the comb
+    # shot is not translated on the grid (its camera-pixel offset is reported)
+    reg.aligned = "comb" in cap.shots and aligns(settings.align, med) and rect is None
     reg_note = ""
     if "comb" in cap.shots:
         reg_note = f"comb shot offset from open: dy={med[0]:+.2f}, dx={med[1]:+.2f} px (median of {len(geoms)} views)"
@@ -270,6 +281,10 @@ def _run(
     checkpoint("register")
 
     L, V = cap.sample_directions()
+    if rect is not None and not rect.distant:
+        from silkjax.pipeline.rectification import mean_directions
+
+        L, V = mean_directions(rect, geoms)  # the per-pixel ones go to each tile
     tile_rows = min(settings.tile_rows or tile_rows_for(W, H, len(geoms), len(cap.bands)), H)
     n_tiles = math.ceil(H / tile_rows)
     sample_pixels = [(int(H * fy), int(W * fx)) for fy in (0.3, 0.7) for fx in (0.23, 0.5, 0.77)]
@@ -302,7 +317,14 @@ def _run(
     with bars.bar(H * W, "fit", "px") as bar, ThreadPoolExecutor(1) as pool:
         bar.update(sum(min(tile_rows, H - i * tile_rows) * W for i in done))
         # the reader thread reads and corrects the next tile while this one is fitted
-        load = lambda i: pool.submit(load_tile, cap, reader, ctx, *rows_of(i), settings)  # noqa: E731
+        if rect is None:
+            load = lambda i: pool.submit(load_tile, cap, reader, ctx, *rows_of(i), settings)  # noqa: E731
+        else:
+            from silkjax.pipeline.rectification import load_tile_directions
+
+            load = lambda i: pool.submit(  # noqa: E731
+                load_tile_directions, rect, cap, ctx, *rows_of(i), settings
+            )
         pending = load(todo[0]) if todo else None
         try:
             for k, i in enumerate(todo):
@@ -311,7 +333,11 @@ def _run(
                 tw = time.perf_counter() - tw
                 pending = load(todo[k + 1]) if k + 1 < len(todo) else None
                 ts = time.perf_counter()
-                res = solve_tile(cap, ctx, inp, settings)
+                if rect is None:
+                    res = solve_tile(cap, ctx, inp, settings)
+                else:  # the tile's own (P, J, 3) directions
+                    inp, tctx = inp
+                    res = solve_tile(cap, tctx, inp, settings)
                 solve_s.append(time.perf_counter() - ts)
                 wait_s.append(tw)
                 _state.save_npz(os.path.join(tiles_dir, f"tile_{i:05d}.npz"), **res)
@@ -333,6 +359,8 @@ def _run(
     t = stage("write maps", t)
     summary = _maps.summarise(cap, maps, lights, reg, timings, settings)
     summary["registration_note"] = reg_note
+    if rect is not None:
+        summary["rectification"] = rect.summary()
     with bars.bar(3, "report", "step") as rbar:  # previews, figures, the page
 
         def report_step(name: str) -> None:
@@ -340,7 +368,7 @@ def _run(
             checkpoint(name)
 
         _report.write_report(
-            out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx, report_step
+            out, cap, cal, chart.chart, maps, lights, reg, sc, summary, ctx, report_step, rect=rect
         )
         rbar.update(1)
     t = stage("report", t)
