@@ -6,6 +6,14 @@ CIE XYZ -> chromatic adaptation -> display RGB.
 and Display P3) with CAT02 or Bradford, converted with the display's primaries and encoded with
 its transfer function (sRGB's for both).
 
+Maps fitted through the model family (``silkjax fit --model NAME|auto``: ``model.exr``,
+``params.exr``) render every model of :mod:`silkjax.models` with the models' own ``evaluate``
+functions: per pixel ``ρ(λ) = T_0 S(λ) + Σ_k w_k T_k`` with ``T`` the chosen model's terms at the
+light and view (``T_0`` the diffuse ``cos θi``), ``S`` the diffuse spectrum and ``w_k`` the other
+terms' weights, averaged over the camera's bands (so a coloured highlight renders neutral, at
+its mean weight, as β does for the paper's per-band fit). The anisotropic model's fibre angle
+turns the frame's reference tangent (the map's x axis projected into the tangent plane).
+
 This module computes the spectral product per pixel (61 samples) as the reference. Because eq. 1
 is linear in S(λ) and E(λ), with S in a k-vector basis the integral collapses to a 3×(k+1)
 matrix per illuminant (:func:`basis_xyz`); the GPU renderer (:mod:`silkjax.viewer`) uses that,
@@ -25,12 +33,16 @@ from jax.typing import ArrayLike
 
 from silkjax.colorimetry import MATRIX_XYZ_TO_SRGB, chromatic_adaptation_matrix, srgb_encode
 from silkjax.geometry import geometry
+from silkjax.models import MODELS, make_frame
 from silkjax.reflectance import spectral_radiance
 
 __all__ = [
     "DISPLAYS",
     "DISPLAY_WHITE",
     "RenderMaps",
+    "FAMILY_THETA",
+    "FAMILY_WEIGHTS",
+    "pack_family",
     "basis_xyz",
     "render_xyz",
     "display_matrix",
@@ -55,6 +67,55 @@ DISPLAY_WHITE = np.array([0.95045593, 1.0, 1.08905775])
 """XYZ of the displays' D65 white point (x, y = 0.3127, 0.3290), Y = 1."""
 
 
+FAMILY_THETA = 3
+"""Shared nonlinear parameters a model of the family may have for rendering (θ, in order)."""
+FAMILY_WEIGHTS = 2
+"""Linear terms besides the diffuse one a model of the family may have for rendering."""
+
+
+def pack_family(
+    models: tuple[str, ...] | list[str],
+    channels: tuple[str, ...] | list[str],
+    params: np.ndarray,
+    index: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's chosen model's parameters from a fit's ``params.exr``: `models` the
+    candidates' names, `channels` ``params.exr``'s (``MODEL.PARAM``, ``MODEL.TERM.BAND``),
+    `params` ``(H, W, C)``, `index` ``(H, W)`` into `models`.
+
+    **Returns:** ``theta (H, W, FAMILY_THETA)`` (the model's ``params`` in order, 0 padded) and
+    ``weights (H, W, FAMILY_WEIGHTS)`` (its non-diffuse terms' weights, averaged over bands), NumPy
+    float32."""
+    ch = {c: i for i, c in enumerate(channels)}
+    p = np.asarray(params, np.float64)
+    idx = np.asarray(index)
+    theta = np.zeros(idx.shape + (FAMILY_THETA,))
+    weights = np.zeros(idx.shape + (FAMILY_WEIGHTS,))
+    for k, name in enumerate(models):
+        if name not in MODELS:
+            raise ValueError(f"pack_family: unknown model {name!r} (not in silkjax.models.MODELS)")
+        m = MODELS[name]
+        if m.terms[0].name != "diffuse" or len(m.terms) - 1 > FAMILY_WEIGHTS:
+            raise ValueError(f"pack_family: model {name!r} does not fit the renderer's layout")
+        if len(m.params) > FAMILY_THETA:
+            raise ValueError(f"pack_family: model {name!r} has more than {FAMILY_THETA} parameters")
+        sel = idx == k
+        if not sel.any():
+            continue
+
+        def cols(prefix: str) -> list[int]:
+            out = [i for c, i in ch.items() if c == prefix or c.startswith(prefix + ".")]
+            if not out:
+                raise ValueError(f"pack_family: params.exr has no channel {prefix!r}")
+            return out
+
+        for j, t in enumerate(m.terms[1:]):
+            weights[..., j][sel] = p[..., cols(f"{name}.{t.name}")].mean(axis=-1)[sel]
+        for j, q in enumerate(m.params):
+            theta[..., j][sel] = p[..., cols(f"{name}.{q.name}")[0]][sel]
+    return theta.astype(np.float32), weights.astype(np.float32)
+
+
 class RenderMaps(eqx.Module):
     """Maps to render, image-shaped ``(H, W, ...)`` (rows down; normals x right, y up, z out).
 
@@ -64,7 +125,11 @@ class RenderMaps(eqx.Module):
     - `specular` β ``(H, W)``, `roughness` μ ``(H, W)``, `refractive_index` n ``(H, W)``;
     - `normals` ``(H, W, 3)`` unit vectors;
     - `distribution` (static): the facet distribution the maps were fitted with;
-    - `shadowing` (static): ``"v-cavity"`` (the paper's G, what the fit uses) or ``"smith"``.
+    - `shadowing` (static): ``"v-cavity"`` (the paper's G, what the fit uses) or ``"smith"``;
+    - for maps of the model family: `models` (static) the candidates' names, `model` ``(H, W)``
+      int32 each pixel's index into them, `theta` ``(H, W, FAMILY_THETA)`` and `weights`
+      ``(H, W, FAMILY_WEIGHTS)`` from :func:`pack_family`; then `specular`, `roughness` and
+      `refractive_index` are not used.
     """
 
     diffuse: Array
@@ -76,11 +141,26 @@ class RenderMaps(eqx.Module):
     basis: Array | None = None
     distribution: str = eqx.field(static=True, default="gaussian")
     shadowing: str = eqx.field(static=True, default="v-cavity")
+    model: Array | None = None
+    theta: Array | None = None
+    weights: Array | None = None
+    models: tuple[str, ...] = eqx.field(static=True, default=())
 
     @classmethod
     def from_maps(cls, maps: dict, *, shadowing: str = "v-cavity") -> RenderMaps:
-        """From the dict of :func:`silkjax.io.maps.read_maps` (float32 arrays)."""
+        """From the dict of :func:`silkjax.io.maps.read_maps` (float32 arrays; its
+        ``model_maps`` when the fit went through the model family)."""
         f = lambda k: jnp.asarray(maps[k], jnp.float32)  # noqa: E731
+        fam = {}
+        mm = maps.get("model_maps")
+        if mm is not None:
+            theta, weights = pack_family(mm["models"], mm["channels"], mm["params"], mm["model"])
+            fam = dict(
+                model=jnp.asarray(mm["model"], jnp.int32),
+                theta=jnp.asarray(theta),
+                weights=jnp.asarray(weights),
+                models=tuple(mm["models"]),
+            )
         return cls(
             f("coefficients"),
             f("beta"),
@@ -91,6 +171,7 @@ class RenderMaps(eqx.Module):
             f("basis"),
             distribution=maps["distribution"],
             shadowing=shadowing,
+            **fam,
         )
 
     def spectra(self) -> Array:
@@ -125,8 +206,14 @@ def render_xyz(
     """
     N = jnp.asarray(maps.normals)
     dt = N.dtype
-    g = geometry(N, jnp.asarray(light, dt), jnp.asarray(view, dt))
     E = jnp.asarray(illuminant, dt)
+    if maps.models:
+        cm = jnp.asarray(cmfs, dt)
+        norm = jnp.sum(E * cm[:, 1])
+        diffuse, spec = family_terms(maps, jnp.asarray(light, dt), jnp.asarray(view, dt))
+        S = maps.spectra().astype(dt)
+        return diffuse[..., None] * ((S * E) @ cm / norm) + spec[..., None] * (E @ cm / norm)
+    g = geometry(N, jnp.asarray(light, dt), jnp.asarray(view, dt))
     C = spectral_radiance(
         g,
         jnp.ones(N.shape[:-1], dt),
@@ -140,6 +227,32 @@ def render_xyz(
     )
     cm = jnp.asarray(cmfs, dt)
     return C @ cm / jnp.sum(E * cm[:, 1])
+
+
+def family_terms(maps: RenderMaps, light: Array, view: Array) -> tuple[Array, Array]:
+    """For maps of the model family: the diffuse term ``T_0`` and the specular sum
+    ``Σ_k w_k T_k`` ``(H, W)`` of each pixel's model at `light`, `view` ``(3,)``, from the
+    models' own ``evaluate`` (every candidate evaluated, each pixel's chosen one kept)."""
+    N = jnp.asarray(maps.normals)
+    dt = N.dtype
+    shape = N.shape[:-1]
+    n = N.reshape(-1, 3)
+    th = jnp.asarray(maps.theta, dt).reshape(-1, FAMILY_THETA)
+    w = jnp.asarray(maps.weights, dt).reshape(-1, FAMILY_WEIGHTS)
+    idx = jnp.asarray(maps.model).reshape(-1)
+    lam = jnp.zeros(n.shape[0], dt)
+    spec = jnp.zeros(n.shape[0], dt)
+    for k, name in enumerate(maps.models):
+        m = MODELS[name]
+
+        def one(n_, th_, m=m):
+            return m.evaluate(th_[: len(m.params)], make_frame(n_, light[None], view[None]))[0]
+
+        T = jax.vmap(one)(n, th)  # (P, K)
+        s = jnp.sum(T[:, 1:] * w[:, : T.shape[1] - 1], axis=1)
+        lam = jnp.where(idx == k, T[:, 0], lam)
+        spec = jnp.where(idx == k, s, spec)
+    return lam.reshape(shape), spec.reshape(shape)
 
 
 def display_matrix(

@@ -42,6 +42,9 @@ uniform vec3 white;         // XYZ of the illuminant, Y = 1
 uniform mat3 to_rgb;        // scene XYZ -> linear display RGB
 uniform int dist;           // 0 gaussian, 1 beckmann, 2 ggx
 uniform int encode;
+uniform int family;         // 1: the model family's maps (fam0, fam1), 0: beta, mu, n
+uniform sampler2D fam0;     // model id (FAMILY_IDS), theta (3)
+uniform sampler2D fam1;     // band-mean weights of the non-diffuse terms (2)
 
 const float PI = 3.14159265358979;
 
@@ -75,24 +78,191 @@ float srgb(float x) {
     return x <= 0.0031308 ? 12.92 * x : 1.055 * pow(max(x, 1e-12), 1.0 / 2.4) - 0.055;
 }
 
-vec3 shade(vec2 t, vec3 N, vec3 Lv, vec3 Vv) {
-    vec3 p = texture(params, t).xyz;
-    vec3 s = Lv + Vv;
-    float ls = length(s);
-    vec3 H = ls > 1e-12 ? s / ls : vec3(0.0, 0.0, 1.0);
-    float ci = dot(N, Lv), cr = dot(N, Vv), cnh = dot(N, H), clh = clamp(dot(Lv, H), 0.0, 1.0);
-    bool lit = ci > 0.0 && cr > 0.0;
+// ---- the model family (silkjax.models): one function per model, each returning its terms
+// (T0 the diffuse cos(theta_i), T1, T2) for the frame (n, t, b) and directions l, v, as the
+// model's evaluate does in JAX (same clamps and guards)
+
+float safe_sqrt(float a) { return a > 1e-30 ? sqrt(a) : 0.0; }
+
+float ggx_d(float cnh, float a) {
+    float a2 = a * a, c = clamp(cnh, 0.0, 1.0);
+    float q = c * c * (a2 - 1.0) + 1.0;
+    return cnh > 0.0 ? a2 / (PI * q * q) : 0.0;
+}
+
+float gtr_d(float cnh, float a, float g) {
+    float a2 = a * a, c = clamp(cnh, 0.0, 1.0);
+    float t = 1.0 + (a2 - 1.0) * c * c;
+    float norm = (g - 1.0) * (a2 - 1.0) / (PI * (1.0 - pow(a2, 1.0 - g)));
+    return cnh > 0.0 ? norm / pow(t, g) : 0.0;
+}
+
+float beckmann_d(float cnh, float a) {
+    float c = clamp(cnh, 1e-6, 1.0), c2 = c * c, a2 = a * a;
+    return cnh > 0.0 ? exp(-(1.0 - c2) / (c2 * a2)) / (PI * a2 * c2 * c2) : 0.0;
+}
+
+float smith_ggx_g1(float cv, float a) {
+    float c = clamp(cv, 1e-6, 1.0);
+    float t2 = (1.0 - c * c) / (c * c);
+    return cv > 0.0 ? 2.0 / (1.0 + sqrt(1.0 + a * a * t2)) : 0.0;
+}
+
+float smith_beckmann_g1(float cv, float a) {
+    float c = clamp(cv, 1e-6, 1.0);
+    float tn = safe_sqrt(1.0 - c * c) / c;
+    float x = 1.0 / max(a * tn, 1e-6);
+    float g = x >= 1.6 ? 1.0 : (3.535 * x + 2.181 * x * x) / (1.0 + 2.276 * x + 2.577 * x * x);
+    return cv > 0.0 ? g : 0.0;
+}
+
+float smith_aniso_g1(vec3 w, float ax, float ay) {  // w in (t, b, n) components
+    float c = clamp(w.z, 1e-6, 1.0);
+    float a2t2 = (ax * ax * w.x * w.x + ay * ay * w.y * w.y) / (c * c);
+    return w.z > 0.0 ? 2.0 / (1.0 + sqrt(1.0 + a2t2)) : 0.0;
+}
+
+float ggx_aniso_d(vec3 h, float ax, float ay) {
+    float q = (h.x / ax) * (h.x / ax) + (h.y / ay) * (h.y / ay) + h.z * h.z;
+    return h.z > 0.0 ? 1.0 / (PI * ax * ay * q * q) : 0.0;
+}
+
+float charlie_d(float cnh, float r) {
+    float c = clamp(cnh, 0.0, 1.0);
+    float s2 = max(1.0 - c * c, 1e-12);
+    return cnh > 0.0 ? (2.0 + 1.0 / r) * pow(s2, 0.5 / r) / (2.0 * PI) : 0.0;
+}
+
+float schlick_weight(float clh, float p) {
+    return pow(clamp(1.0 - clamp(clh, 0.0, 1.0), 1e-12, 1.0), p);
+}
+
+struct Obs { float ci, cr, ch, cd; bool lit; vec3 h; };
+
+Obs observe(vec3 n, vec3 l, vec3 v) {
+    Obs o;
+    vec3 s = l + v;
+    float q = dot(s, s);
+    o.h = q > 1e-24 ? s / sqrt(q) : n;
+    o.ci = dot(l, n);
+    o.cr = dot(v, n);
+    o.ch = dot(o.h, n);
+    o.cd = clamp(dot(l, o.h), 0.0, 1.0);
+    o.lit = o.ci > 0.0 && o.cr > 0.0;
+    return o;
+}
+
+float rfactor(float x, Obs o) { return o.lit ? PI * x / (4.0 * o.cr) : 0.0; }
+float lambert(Obs o) { return o.lit ? o.ci : 0.0; }
+
+float ggx_lobe(Obs o, float a, float n) {
+    float g = smith_ggx_g1(o.ci, a) * smith_ggx_g1(o.cr, a);
+    return rfactor(fresnel(o.cd, n) * ggx_d(o.ch, a) * g, o);
+}
+
+vec3 m_paper(Obs o, vec4 th) {  // paper, paper_per_band: Gaussian D, V-cavity G, n = 1.55
     float spec = 0.0;
-    if (lit) {
-        float k = 2.0 * max(cnh, 0.0) / max(clh, 1e-6);
-        float g_over_cr = min(min(1.0 / cr, k), k * ci / cr);
-        spec = p.x * fresnel(clh, p.z) * g_over_cr * facets(cnh, p.y);
+    if (o.lit) {
+        float k = 2.0 * max(o.ch, 0.0) / max(o.cd, 1e-6);
+        float g_over_cr = min(min(1.0 / o.cr, k), k * o.ci / o.cr);
+        float ch = clamp(o.ch, -1.0, 1.0);
+        float phi = atan(safe_sqrt(1.0 - ch * ch), o.ch);
+        spec = fresnel(o.cd, 1.55) * g_over_cr * exp(-(phi / th.x) * (phi / th.x));
     }
+    return vec3(lambert(o), spec, 0.0);
+}
+
+vec3 m_beckmann(Obs o, vec4 th) {
+    float a = th.x;
+    float g = smith_beckmann_g1(o.ci, a) * smith_beckmann_g1(o.cr, a);
+    return vec3(lambert(o), rfactor(fresnel(o.cd, 1.55) * beckmann_d(o.ch, a) * g, o), 0.0);
+}
+
+vec3 m_ggx(Obs o, vec4 th) { return vec3(lambert(o), ggx_lobe(o, th.x, 1.55), 0.0); }
+
+vec3 m_ggx_ior(Obs o, vec4 th) { return vec3(lambert(o), ggx_lobe(o, th.x, th.y), 0.0); }
+
+vec3 m_gtr(Obs o, vec4 th) {
+    float a = th.x;
+    float g = smith_ggx_g1(o.ci, a) * smith_ggx_g1(o.cr, a);
+    return vec3(lambert(o), rfactor(fresnel(o.cd, 1.55) * gtr_d(o.ch, a, th.y) * g, o), 0.0);
+}
+
+vec3 m_ggx_fresnel(Obs o, vec4 th) {
+    float a = th.x;
+    float lobe = rfactor(ggx_d(o.ch, a) * smith_ggx_g1(o.ci, a) * smith_ggx_g1(o.cr, a), o);
+    float s = schlick_weight(o.cd, th.y);
+    return vec3(lambert(o), (1.0 - s) * lobe, s * lobe);
+}
+
+vec3 m_ggx2(Obs o, vec4 th) {
+    return vec3(lambert(o), ggx_lobe(o, th.x, 1.55), ggx_lobe(o, th.x * th.y, 1.55));
+}
+
+vec3 m_sheen(Obs o, vec4 th) {
+    float ci = o.lit ? o.ci : 1.0, cr = o.lit ? o.cr : 1.0;
+    float vis = 1.0 / (4.0 * (ci + cr - ci * cr));
+    float sheen = o.lit ? PI * charlie_d(o.ch, th.y) * vis * ci : 0.0;
+    return vec3(lambert(o), ggx_lobe(o, th.x, 1.55), sheen);
+}
+
+vec3 m_anisotropic(vec3 n, vec3 t, vec3 b, vec3 l, vec3 v, Obs o, vec4 th) {
+    float c = cos(th.z), s = sin(th.z);
+    vec3 tf = c * t + s * b, bf = c * b - s * t;
+    float ax = th.x, ay = th.x * th.y;
+    vec3 hc = vec3(dot(o.h, tf), dot(o.h, bf), dot(o.h, n));
+    float D = ggx_aniso_d(hc, ax, ay);
+    float g = smith_aniso_g1(vec3(dot(l, tf), dot(l, bf), dot(l, n)), ax, ay)
+            * smith_aniso_g1(vec3(dot(v, tf), dot(v, bf), dot(v, n)), ax, ay);
+    return vec3(lambert(o), rfactor(fresnel(o.cd, 1.55) * D * g, o), 0.0);
+}
+
+// ids as in silkjax.viewer.FAMILY_IDS
+vec3 family_terms(int id, vec3 n, vec3 l, vec3 v, vec4 th) {
+    vec3 ex = vec3(1.0, 0.0, 0.0), ey = vec3(0.0, 1.0, 0.0);
+    vec3 ref = abs(n.x) < 0.9 ? ex : ey;
+    vec3 t = ref - dot(ref, n) * n;
+    t = t / sqrt(max(dot(t, t), 1e-30));
+    vec3 b = cross(n, t);
+    Obs o = observe(n, l, v);
+    if (id == 0 || id == 1) return m_paper(o, th);
+    if (id == 2) return m_beckmann(o, th);
+    if (id == 3) return m_ggx(o, th);
+    if (id == 4) return m_ggx_ior(o, th);
+    if (id == 5) return m_gtr(o, th);
+    if (id == 6) return m_ggx_fresnel(o, th);
+    if (id == 7) return m_ggx2(o, th);
+    if (id == 8) return m_sheen(o, th);
+    if (id == 9) return m_anisotropic(n, t, b, l, v, o, th);
+    return vec3(0.0);
+}
+
+vec3 shade(vec2 t, vec3 N, vec3 Lv, vec3 Vv) {
     vec4 c0 = texture(coef0, t), c1 = texture(coef1, t), c2 = texture(coef2, t);
     float c[12] = float[12](c0.x, c0.y, c0.z, c0.w, c1.x, c1.y, c1.z, c1.w, c2.x, c2.y, c2.z, c2.w);
     vec3 diffuse = M[0];
     for (int i = 0; i < nbasis; ++i) diffuse += c[i] * M[i + 1];
-    vec3 xyz = (lit ? ci : 0.0) * diffuse + spec * white;
+    vec3 xyz;
+    if (family == 1) {
+        vec4 f0 = texture(fam0, t);   // model id, theta 0..2
+        vec4 f1 = texture(fam1, t);   // non-diffuse weights
+        vec3 T = family_terms(int(f0.x + 0.5), N, Lv, Vv, vec4(f0.yzw, 0.0));
+        xyz = T.x * diffuse + (T.y * f1.x + T.z * f1.y) * white;
+    } else {
+        vec3 p = texture(params, t).xyz;
+        vec3 s = Lv + Vv;
+        float ls = length(s);
+        vec3 H = ls > 1e-12 ? s / ls : vec3(0.0, 0.0, 1.0);
+        float ci = dot(N, Lv), cr = dot(N, Vv), cnh = dot(N, H), clh = clamp(dot(Lv, H), 0.0, 1.0);
+        bool lit = ci > 0.0 && cr > 0.0;
+        float spec = 0.0;
+        if (lit) {
+            float k = 2.0 * max(cnh, 0.0) / max(clh, 1e-6);
+            float g_over_cr = min(min(1.0 / cr, k), k * ci / cr);
+            spec = p.x * fresnel(clh, p.z) * g_over_cr * facets(cnh, p.y);
+        }
+        xyz = (lit ? ci : 0.0) * diffuse + spec * white;
+    }
     vec3 rgb = to_rgb * xyz;
     if (encode == 1) rgb = vec3(srgb(rgb.r), srgb(rgb.g), srgb(rgb.b));
     return rgb;
@@ -149,15 +319,34 @@ in vec3 T;
 in vec3 Ns;
 out vec4 color;
 void main() {
-    vec3 n = texture(normals, uv).xyz;        // in the cloth's tangent frame
-    vec3 B = cross(Ns, T);
-    vec3 N = normalize(n.x * T + n.y * B + n.z * Ns);
-    color = vec4(shade(uv, N, L, normalize(eye - world)), 1.0);
+    // shade in the cloth's tangent frame (T along the map's x axis, Ns its normal): the map's
+    // normal as it is, light and view turned into that frame, so the fibre directions of the
+    // anisotropic model (measured from the map's x axis) follow the drape
+    vec3 Nc = normalize(Ns);
+    vec3 Tc = normalize(T - dot(T, Nc) * Nc);
+    vec3 Bc = cross(Nc, Tc);
+    mat3 to_local = transpose(mat3(Tc, Bc, Nc));
+    vec3 Vw = normalize(eye - world);
+    color = vec4(shade(uv, texture(normals, uv).xyz, to_local * L, to_local * Vw), 1.0);
 }
 """
 )
 
 _DISTRIBUTIONS = {"gaussian": 0, "beckmann": 1, "ggx": 2}
+
+FAMILY_IDS = {
+    "paper": 0,
+    "paper_per_band": 1,
+    "beckmann": 2,
+    "ggx": 3,
+    "ggx_ior": 4,
+    "gtr": 5,
+    "ggx_fresnel": 6,
+    "ggx2": 7,
+    "sheen": 8,
+    "anisotropic": 9,
+}
+"""The shader's id of each model of :mod:`silkjax.models` (its branch in ``family_terms``)."""
 
 
 class GPURenderer:
@@ -166,7 +355,10 @@ class GPURenderer:
     **Arguments:** `coefficients` ``(H, W, N)`` (N ≤ :data:`MAX_BASIS`) with `mean` ``(61,)``
     and `basis` ``(61, N)``; `specular` β, `roughness` μ, `refractive_index` n ``(H, W)``;
     `normals` ``(H, W, 3)``; `distribution`; `ctx` an existing moderngl context (default: a
-    headless one through EGL).
+    headless one through EGL). For maps of the model family, `family` is ``(models, model,
+    theta, weights)``: the candidates' names, each pixel's index into them ``(H, W)`` and
+    :func:`silkjax.render.pack_family`'s ``theta`` and ``weights`` (then β, μ, n are not
+    used).
     """
 
     def __init__(
@@ -181,6 +373,7 @@ class GPURenderer:
         *,
         distribution: str = "gaussian",
         height: np.ndarray | None = None,
+        family: tuple | None = None,
         ctx=None,
     ):
         import moderngl
@@ -214,14 +407,29 @@ class GPURenderer:
         self._tex.append(self._texture(np.asarray(normals, np.float32)))
         hmap = np.zeros((H, W), np.float32) if height is None else np.asarray(height, np.float32)
         self._tex.append(self._texture(hmap[..., None], linear=True))
+        fam0 = np.zeros((H, W, 4), np.float32)
+        fam1 = np.zeros((H, W, 4), np.float32)
+        if family is not None:
+            models, index, theta, weights = family
+            unknown = [m for m in models if m not in FAMILY_IDS]
+            if unknown:
+                raise ValueError(f"GPURenderer: no shader for model {unknown[0]!r}")
+            ids = np.asarray([FAMILY_IDS[m] for m in models], np.float32)
+            fam0[..., 0] = ids[np.asarray(index, np.int64)]
+            fam0[..., 1:] = np.asarray(theta, np.float32)
+            fam1[..., :2] = np.asarray(weights, np.float32)
+        self._tex.append(self._texture(fam0))
+        self._tex.append(self._texture(fam1))
         self.prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         self.mesh_prog = ctx.program(vertex_shader=_MESH_VERTEX, fragment_shader=_MESH_FRAGMENT)
         for prog in (self.prog, self.mesh_prog):
-            for i, name in enumerate(("coef0", "coef1", "coef2", "params", "normals", "heightmap")):
+            names = ("coef0", "coef1", "coef2", "params", "normals", "heightmap", "fam0", "fam1")
+            for i, name in enumerate(names):
                 if name in prog:
                     prog[name].value = i
             prog["nbasis"].value = Nb
             prog["dist"].value = _DISTRIBUTIONS[distribution]
+            prog["family"].value = int(family is not None)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
         self._vbo = ctx.buffer(quad.tobytes())
         self._vao = ctx.vertex_array(self.prog, [(self._vbo, "2f", "pos")])
@@ -246,8 +454,15 @@ class GPURenderer:
 
     @classmethod
     def from_maps(cls, maps: dict, **kw) -> GPURenderer:
-        """A renderer for the dict of :func:`silkjax.io.maps.read_maps` (keyword arguments such
-        as `height` and `ctx` pass through)."""
+        """A renderer for the dict of :func:`silkjax.io.maps.read_maps` (its ``model_maps``
+        when the fit went through the model family; keyword arguments such as `height` and
+        `ctx` pass through)."""
+        mm = maps.get("model_maps")
+        if mm is not None and "family" not in kw:
+            from silkjax.render import pack_family
+
+            theta, weights = pack_family(mm["models"], mm["channels"], mm["params"], mm["model"])
+            kw["family"] = (tuple(mm["models"]), mm["model"], theta, weights)
         return cls(
             maps["coefficients"],
             maps["mean"],

@@ -143,3 +143,122 @@ def test_cloth_mesh_centre_pixel_equals_the_reference(drape):
     ref = np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False))[0, 0]
     centre = img[n // 2 - 1 : n // 2 + 1, n // 2 - 1 : n // 2 + 1].reshape(-1, 3)
     np.testing.assert_allclose(centre, np.broadcast_to(ref, centre.shape), rtol=2e-3, atol=2e-4)
+
+
+# ----------------------------------------------------------------------------------------------
+# The model family (silkjax.models): every model's GLSL function against the model's own
+# evaluate (through silkjax.render), on maps laid out as `silkjax fit --model` writes them.
+
+FAMILY_RANGES = {  # (lower, upper) of each shared parameter, as the tests draw them
+    "paper": [(0.1, 0.5)],
+    "paper_per_band": [(0.1, 0.5)],
+    "beckmann": [(0.08, 0.5)],
+    "ggx": [(0.05, 0.45)],
+    "ggx_ior": [(0.05, 0.45), (1.2, 2.2)],
+    "gtr": [(0.05, 0.45), (1.5, 4.0)],
+    "ggx_fresnel": [(0.05, 0.45), (2.0, 8.0)],
+    "ggx2": [(0.05, 0.3), (1.5, 5.0)],
+    "sheen": [(0.05, 0.45), (0.2, 0.9)],
+    "anisotropic": [(0.05, 0.3), (1.5, 8.0), (0.0, np.pi)],
+}
+BANDS = ("b0", "b1", "b2")
+
+
+def family_maps(models: tuple[str, ...], seed: int = 5) -> dict:
+    """Maps of `_maps` plus ``model_maps`` for `models` (each pixel's model drawn among them),
+    ``params.exr``'s channels as the fit stage names them."""
+    from silkjax.models import MODELS
+    from silkjax.pipeline.reflection import param_channels
+
+    rng = np.random.default_rng(seed)
+    m = _maps("gaussian")
+    chans = param_channels(models, BANDS)
+    cols = []
+    for name in models:
+        model = MODELS[name]
+        for t in model.terms:
+            lo, hi = (0.2, 0.8) if t.name == "diffuse" else (0.1, 0.9)
+            cols.append(rng.uniform(lo, hi, (H, W, len(BANDS) if t.per_band else 1)))
+        for lo, hi in FAMILY_RANGES[name]:
+            cols.append(rng.uniform(lo, hi, (H, W, 1)))
+    params = np.concatenate(cols, axis=-1).astype(np.float32)
+    assert params.shape[-1] == len(chans)
+    m["model_maps"] = {
+        "models": list(models),
+        "model": rng.integers(0, len(models), (H, W)).astype(np.int32),
+        "channels": list(chans),
+        "params": params,
+    }
+    return m
+
+
+def test_every_registered_model_has_a_shader_and_test_ranges():
+    from silkjax.models import MODELS
+    from silkjax.viewer import FAMILY_IDS
+
+    assert set(FAMILY_IDS) == set(MODELS) == set(FAMILY_RANGES)
+    for name, model in MODELS.items():
+        assert len(FAMILY_RANGES[name]) == len(model.params), name
+
+
+def _compare_family(m: dict, what: str) -> None:
+    from silkjax.viewer import GPURenderer
+
+    ref_maps = render.RenderMaps.from_maps(m)
+    no_spec = render.RenderMaps.from_maps({**m, "model_maps": None})
+    no_spec = render.RenderMaps(
+        ref_maps.diffuse, ref_maps.specular, ref_maps.roughness, ref_maps.refractive_index,
+        ref_maps.normals, ref_maps.mean, ref_maps.basis, model=ref_maps.model,
+        theta=ref_maps.theta, weights=0 * ref_maps.weights, models=ref_maps.models,
+    )  # fmt: skip
+    g = GPURenderer.from_maps(m)
+    seen = []
+    try:
+        for (light, view), ill in zip(VIEWS, ["D65", "A", "F11", "D65", "A", "D65"]):
+            L, V = d_vec(*light), d_vec(*view)
+            E = datasets.illuminant(ill)
+            ref = np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False))
+            diffuse = np.asarray(render.render(no_spec, L, V, E, CMFS, encode=False))
+            gpu = g.render(L, V, E, CMFS, encode=False)
+            assert np.all(np.isfinite(ref)) and np.all(np.isfinite(gpu))
+            np.testing.assert_allclose(
+                gpu, ref, rtol=1e-3, atol=1e-4, err_msg=f"{what} {light} {view}"
+            )
+            seen.append((np.abs(ref - diffuse).max(axis=-1) > 0.01).mean())
+            enc = g.render(L, V, E, CMFS, space="display-p3")
+            ref_enc = np.asarray(render.render(ref_maps, L, V, E, CMFS, space="display-p3"))
+            assert np.abs(np.round(enc * 255) - np.round(ref_enc * 255)).max() <= 1, (what, light)
+    finally:
+        g.release()
+    # the model's lobes are visible in these views, so a shader bug in them cannot hide
+    assert np.mean(seen) > 0.05, (what, seen)
+
+
+@pytest.mark.parametrize("name", list(FAMILY_RANGES))
+def test_gpu_renders_each_model_as_its_evaluate_does(name):
+    _compare_family(family_maps((name,)), name)
+
+
+def test_gpu_renders_a_per_pixel_choice_of_every_model():
+    """One map, each pixel's model drawn among all ten (as ``--model`` with several
+    candidates writes them)."""
+    _compare_family(family_maps(tuple(FAMILY_RANGES), seed=9), "mixed")
+
+
+def test_family_paper_renders_as_the_paper_path():
+    """The paper's model through the family (its evaluate) equals the renderer's own
+    Torrance–Sparrow path (eq. 1) for the same β, μ and n = 1.55."""
+    m = family_maps(("paper",))
+    mm = m["model_maps"]
+    theta, weights = render.pack_family(mm["models"], mm["channels"], mm["params"], mm["model"])
+    legacy = {**m, "beta": weights[..., 0], "mu": theta[..., 0], "n": np.full((H, W), 1.55)}
+    legacy.pop("model_maps")
+    a = render.RenderMaps.from_maps(m)
+    b = render.RenderMaps.from_maps(legacy)
+    for light, view in VIEWS:
+        L, V = d_vec(*light), d_vec(*view)
+        np.testing.assert_allclose(
+            np.asarray(render.render_xyz(a, L, V, datasets.illuminant("D65"), CMFS)),
+            np.asarray(render.render_xyz(b, L, V, datasets.illuminant("D65"), CMFS)),
+            rtol=1e-5, atol=1e-6,
+        )  # fmt: skip
