@@ -25,6 +25,7 @@ import numpy as np
 from silkjax.io import rig as _rig
 from silkjax.io.errors import DataError
 from silkjax.io.images import image_info, read_image
+from silkjax.io.raw import is_raw, raw_info
 from silkjax.io.text import read_text
 
 __all__ = [
@@ -42,6 +43,8 @@ SCHEMA = "silkjax.capture/1"
 KINDS = ("sample", "dark", "white", "ball", "ps", "chart")
 SHOTS = ("open", "comb")
 COLUMNS = ("file", "kind", "shot", "theta_l", "phi_l", "theta_v", "phi_v", "exposure_s")
+OPTIONAL_COLUMNS = ("iso",)
+"""Columns frames.csv may have besides :data:`COLUMNS`."""
 CHANNELS = ("R", "G", "B")
 EXPOSURE_RANGE = (1e-7, 1e5)
 """Plausible exposure times in seconds (outside them a value is a typo and float32 arithmetic
@@ -77,6 +80,9 @@ class Frame:
     theta_v: float
     phi_v: float
     exposure_s: float
+    iso: float | None = None
+    """The ISO speed (frames.csv's optional ``iso`` column, else a RAW file's metadata; None
+    when neither gives it)."""
 
     @property
     def light_angles(self) -> tuple[float, float]:
@@ -361,10 +367,15 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             raise DataError(
                 fpath, f"header lacks column(s) {missing}; expected {list(COLUMNS)}", line=1
             )
-        unknown = [c for c in header if c not in COLUMNS]
+        unknown = [c for c in header if c not in COLUMNS + OPTIONAL_COLUMNS]
         if unknown:
-            raise DataError(fpath, f"unknown column(s) {unknown}; expected {list(COLUMNS)}", line=1)
-        col = {c: header.index(c) for c in COLUMNS}
+            raise DataError(
+                fpath,
+                f"unknown column(s) {unknown}; expected {list(COLUMNS)} (optional: "
+                f"{', '.join(OPTIONAL_COLUMNS)})",
+                line=1,
+            )
+        col = {c: header.index(c) for c in COLUMNS + OPTIONAL_COLUMNS if c in header}
         for line, row in enumerate(reader, start=2):
             if not row or all(not x.strip() for x in row):
                 continue
@@ -372,7 +383,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
                 raise DataError(
                     fpath, f"{len(row)} fields, the header has {len(header)}", line=line
                 )
-            get = lambda c, row=row: row[col[c]].strip()
+            get = lambda c, row=row: row[col[c]].strip() if c in col else ""
             kind = get("kind")
             if kind not in KINDS:
                 raise DataError(
@@ -408,8 +419,41 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             pl = _angle(get("phi_l"), "phi_l", -360, 360, fpath, line, opt_l)
             tv = _angle(get("theta_v"), "theta_v", 0, 90, fpath, line, opt_v)
             pv = _angle(get("phi_v"), "phi_v", -360, 360, fpath, line, opt_v)
+            meta = (
+                raw_info(full) if is_raw(full) and not (get("exposure_s") and get("iso")) else None
+            )
+            if not get("exposure_s"):
+                # a RAW file carries its exposure time; other images need the column
+                if meta is None:
+                    raise DataError(
+                        fpath,
+                        f"column 'exposure_s' is empty and '{rel}' is not a RAW file (whose "
+                        "metadata would give it): give the exposure time in seconds",
+                        line=line,
+                    )
+                if meta.exposure_s is None:
+                    raise DataError(
+                        fpath,
+                        f"column 'exposure_s' is empty and the RAW file '{rel}' has no exposure "
+                        "time in its metadata: give it in seconds",
+                        line=line,
+                    )
+            iso = None
+            if get("iso"):
+                try:
+                    iso = float(get("iso"))
+                except ValueError:
+                    raise DataError(
+                        fpath, f"column 'iso' = {get('iso')!r}: not a number", line=line
+                    ) from None
+                if not (math.isfinite(iso) and iso > 0):
+                    raise DataError(
+                        fpath, f"column 'iso' = {iso:g}: must be a positive ISO speed", line=line
+                    )
+            elif meta is not None:
+                iso = meta.iso
             try:
-                t = float(get("exposure_s"))
+                t = float(get("exposure_s") or meta.exposure_s)
             except ValueError:
                 raise DataError(
                     fpath, f"column 'exposure_s' = {get('exposure_s')!r}: not a number", line=line
@@ -427,9 +471,22 @@ def read_capture(folder: str | os.PathLike) -> Capture:
                     f"{EXPOSURE_RANGE[0]:g} to {EXPOSURE_RANGE[1]:g} s)",
                     line=line,
                 )
-            frames.append(Frame(line, rel, full, kind, shot, tl, pl, tv, pv, t))
+            frames.append(Frame(line, rel, full, kind, shot, tl, pl, tv, pv, t, iso))
     if not frames:
         raise DataError(fpath, "lists no frames")
+    # silkjax scales the frames by exposure time only: a gain that differs between them would
+    # bias every level silently
+    with_iso = [f for f in frames if f.iso is not None]
+    for fr in with_iso[1:]:
+        if not math.isclose(fr.iso, with_iso[0].iso, rel_tol=1e-6):
+            f0 = with_iso[0]
+            raise DataError(
+                fpath,
+                f"'{fr.file}' is at ISO {fr.iso:g}, but '{f0.file}' (line {f0.line}) at ISO "
+                f"{f0.iso:g}: all frames must share one ISO (levels are scaled by exposure_s "
+                "only)",
+                line=fr.line,
+            )
 
     # images: one size, RGB
     W = H = None

@@ -4,7 +4,11 @@ Pixel values come back as float32 ``(H, W, C)``, top row first:
 
 - float formats (EXR, float TIFF) as stored;
 - 16-bit integer images scaled to [0, 1] and taken as linear (raw-derived captures);
-- 8-bit images taken as sRGB-encoded and linearised, unless ``colorspace="linear"``.
+- 8-bit images taken as sRGB-encoded and linearised, unless ``colorspace="linear"``;
+- camera RAW files (by extension: ``.dng``, ``.cr2``, ``.cr3``, ``.nef``, ``.arw`` …, see
+  :data:`silkjax.io.raw.RAW_EXTENSIONS`) through rawpy/LibRaw (:func:`silkjax.io.raw.read_raw`):
+  linear camera RGB, ``(counts − black) / (white − black)``, no white balance, the stated
+  `demosaic`; channels R, G, B.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import os
 import numpy as np
 
 from silkjax.io.errors import DataError, refuse_overwrite
+from silkjax.io.raw import is_raw
 
 __all__ = [
     "ImageInfo",
@@ -59,9 +64,20 @@ def _open(path: str):
     return inp
 
 
-def image_info(path: str | os.PathLike) -> ImageInfo:
-    """Read an image's header only: size, channel names and pixel format."""
+RAW_FORMAT = "raw"
+"""The :attr:`ImageInfo.format` of a camera RAW file."""
+RAW_CHANNELS = ("R", "G", "B")
+
+
+def image_info(path: str | os.PathLike, *, demosaic: str = "linear") -> ImageInfo:
+    """Read an image's header only: size, channel names and pixel format (``"raw"`` for a camera
+    RAW file, whose size is that of :func:`read_image` with the same `demosaic`)."""
     path = os.fspath(path)
+    if is_raw(path):
+        from silkjax.io.raw import raw_info
+
+        ri = raw_info(path, demosaic=demosaic)
+        return ImageInfo(path, ri.width, ri.height, RAW_CHANNELS, RAW_FORMAT)
     inp = _open(path)
     try:
         spec = inp.spec()
@@ -80,6 +96,7 @@ def read_image(
     colorspace: str = "auto",
     rows: tuple[int, int] | None = None,
     channels: tuple[str, ...] | list[str] | None = None,
+    demosaic: str = "linear",
 ) -> np.ndarray:
     """Read an image as linear float32 ``(H, W, C)``.
 
@@ -90,7 +107,10 @@ def read_image(
 
     - `path`: the image file.
     - `colorspace`: ``"auto"`` (8-bit → sRGB-decoded, others linear), ``"linear"`` or ``"srgb"``.
-    - `rows`: ``(y_begin, y_end)`` to read a band of scanlines only (large captures).
+    - `rows`: ``(y_begin, y_end)`` to read a band of scanlines only (large captures; a RAW
+      file is decoded whole, then cut).
+    - `demosaic`: for camera RAW files, ``"linear"`` or ``"half"`` (see
+      :func:`silkjax.io.raw.read_raw`); RAW values are always linear.
     """
     import OpenImageIO as oiio
 
@@ -99,6 +119,8 @@ def read_image(
             f"read_image: `colorspace` must be 'auto', 'linear' or 'srgb', got {colorspace!r}"
         )
     path = os.fspath(path)
+    if is_raw(path):
+        return _read_raw_image(path, rows, channels, demosaic)
     inp = _open(path)
     try:
         spec = inp.spec()
@@ -126,6 +148,28 @@ def read_image(
     if colorspace == "srgb" or (colorspace == "auto" and eight_bit):
         px = _srgb_to_linear(px)
     return px
+
+
+def _pick(path: str, px: np.ndarray, names, channels) -> np.ndarray:
+    if channels is None:
+        return px
+    names = list(names)
+    missing = [c for c in channels if c not in names]
+    if missing:
+        raise DataError(path, f"channels {missing} not in the image (it has {names})")
+    return px[:, :, [names.index(c) for c in channels]]
+
+
+def _read_raw_image(path: str, rows, channels, demosaic: str) -> np.ndarray:
+    from silkjax.io.raw import read_raw
+
+    px = read_raw(path, demosaic=demosaic).rgb
+    if rows is not None:
+        y0, y1 = rows
+        if not 0 <= y0 < y1 <= px.shape[0]:
+            raise DataError(path, f"rows {rows} outside the image's 0..{px.shape[0]}")
+        px = px[y0:y1]
+    return _pick(path, px, RAW_CHANNELS, channels)
 
 
 def _write(
@@ -284,6 +328,11 @@ class RowReader:
     Opening a compressed TIFF and reading rows near its bottom decodes every strip above them;
     keeping the file open and reading forward decodes each strip once. Values follow
     :func:`read_image` (linear float32, 8-bit taken as sRGB unless ``colorspace="linear"``).
+
+    A camera RAW file cannot be decoded by rows: it is decoded whole (with `demosaic`) at the
+    first :meth:`read` into a 16-bit temporary file mapped in memory (deleted at
+    :meth:`close`), so that many open RAW frames do not all stay in memory, and rows are served
+    from there.
     """
 
     def __init__(
@@ -292,10 +341,20 @@ class RowReader:
         *,
         channels: tuple[str, ...] | list[str] | None = None,
         colorspace: str = "auto",
+        demosaic: str = "linear",
     ):
         import OpenImageIO as oiio
 
         self.path = os.fspath(path)
+        self._inp = None
+        self._raw = None
+        self._tmp = None
+        if is_raw(self.path):
+            info = image_info(self.path, demosaic=demosaic)
+            self.width, self.height, self._demosaic = info.width, info.height, demosaic
+            self._raw_channels = channels
+            _pick(self.path, np.zeros((1, 1, 3), np.float32), RAW_CHANNELS, channels)
+            return
         self._inp = _open(self.path)
         spec = self._inp.spec()
         self.width, self.height, self._nch = spec.width, spec.height, spec.nchannels
@@ -316,6 +375,8 @@ class RowReader:
 
         if not 0 <= y0 < y1 <= self.height:
             raise DataError(self.path, f"rows {(y0, y1)} outside the image's 0..{self.height}")
+        if self._inp is None:
+            return self._read_raw(y0, y1)
         px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, 0, self._nch, oiio.FLOAT)
         if px is None:
             raise DataError(self.path, f"cannot read pixels: {self._inp.geterror()}")
@@ -324,10 +385,37 @@ class RowReader:
             px = px[:, :, self._index]
         return _srgb_to_linear(px) if self._srgb else px
 
+    def _read_raw(self, y0: int, y1: int) -> np.ndarray:
+        if self._raw is None:
+            import tempfile
+
+            from silkjax.io.raw import read_raw
+
+            rgb = read_raw(self.path, demosaic=self._demosaic).rgb
+            if rgb.shape[:2] != (self.height, self.width):
+                raise DataError(
+                    self.path,
+                    f"decoded {rgb.shape[1]}x{rgb.shape[0]}, its header said "
+                    f"{self.width}x{self.height}",
+                )
+            self._tmp = tempfile.TemporaryFile(prefix="silkjax-raw-")
+            self._raw = np.memmap(self._tmp, np.uint16, "w+", shape=rgb.shape)
+            # read_raw's values are LibRaw's 16-bit output / 65535: stored back exactly
+            self._raw[:] = np.rint(rgb * np.float32(65535.0)).astype(np.uint16)
+            del rgb
+        px = np.asarray(self._raw[y0:y1], np.float32) / np.float32(65535.0)
+        return _pick(self.path, px, RAW_CHANNELS, self._raw_channels)
+
     def close(self) -> None:
         if self._inp is not None:
             self._inp.close()
             self._inp = None
+        if self._raw is not None:
+            del self._raw
+            self._raw = None
+        if self._tmp is not None:
+            self._tmp.close()
+            self._tmp = None
 
     def __del__(self):  # pragma: no cover - interpreter shutdown order
         try:
