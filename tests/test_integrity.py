@@ -454,3 +454,17 @@ def test_ball_frames_of_swapped_lights(ds, tmp_path):
     assert r[a][0] in msg or r[b][0] in msg, msg
     with pytest.raises(Kill):
         fit_capture(ds, tmp_path / "a", SETTINGS, accept=["lights"], checkpoint=kill_at("lights"))
+
+
+def test_space_estimate_counts_the_model_family_maps(synthetic_capture):
+    """The disk-space estimate of the 'no space left' message grows by the model maps' channels."""
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline.reflection import map_files
+    from silkjax.pipeline.run import _space_needed
+
+    cap = read_capture(synthetic_capture)
+    paper = _space_needed(cap, FitSettings())
+    auto = _space_needed(cap, FitSettings(model="auto"))
+    channels = sum(len(c) for c, _ in map_files(cap, FitSettings(model="auto")).values())
+    assert channels > 10
+    assert auto - paper == 2 * 4 * channels * SIZE * SIZE

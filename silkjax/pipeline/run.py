@@ -174,9 +174,13 @@ def _fit_stage_stats(solve_s, wait_s, tile_px, fit_s, pixels) -> dict:
 
 
 def _space_needed(cap, settings) -> int:
-    """Bytes a fit writes: its tiles, its maps and previews (an estimate)."""
+    """Bytes a fit writes: its tiles, its maps and previews (an estimate). The model family's
+    maps (:func:`silkjax.pipeline.reflection.map_files`) count twice, as tiles and as maps."""
+    from silkjax.pipeline.reflection import map_files
+
     B = len(cap.bands)
-    per_px = 4 * ((3 * B + 22) + (2 * B + 22) + (61 if settings.full_spectra else 0))
+    family = sum(len(channels) for channels, _ in map_files(cap, settings).values())
+    per_px = 4 * ((3 * B + 22) + (2 * B + 22) + (61 if settings.full_spectra else 0) + 2 * family)
     return cap.height * cap.width * per_px + 20 * 2**20
 
 
