@@ -11,6 +11,7 @@ from silkjax_cli.common import CLIError
 # importing silkjax loads JAX, and `silkjax --help` must stay instant; a test pins them equal)
 DEFAULT_MAX_RMS = 1.0
 DEFAULT_MIN_VIEWS = 6
+IMAGE_EXTENSIONS = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg", ".dng")
 
 
 def cmd_calibrate_camera(args: argparse.Namespace) -> int:
@@ -29,8 +30,23 @@ def cmd_calibrate_camera(args: argparse.Namespace) -> int:
         raise CLIError(f"{out}: folder {parent} does not exist")
     if args.min_views < 3:
         raise CLIError(f"--min-views {args.min_views}: at least 3 views are needed")
+    paths = []
+    for p in args.images:  # a folder stands for the images in it
+        if os.path.isdir(p):
+            found = sorted(
+                os.path.join(p, f)
+                for f in os.listdir(p)
+                if os.path.splitext(f)[1].lower() in IMAGE_EXTENSIONS
+            )
+            if not found:
+                raise CLIError(
+                    f"{p}: a folder with no board images ({', '.join(IMAGE_EXTENSIONS)})"
+                )
+            paths += found
+        else:
+            paths.append(p)
     images = []
-    for p in args.images:
+    for p in paths:
         try:
             im = read_image(p, colorspace="linear")
         except (OSError, RuntimeError) as e:
@@ -68,7 +84,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "reprojection errors, and write camera.json (schema silkjax.camera/1) for a capture's "
         "[camera] calibration. Refuses too few usable views or an RMS above --max-rms.",
     )
-    c.add_argument("images", nargs="+", help="board images (any format silkjax reads)")
+    c.add_argument(
+        "images",
+        nargs="+",
+        help="board images (any format silkjax reads), or folders of them (their .png, .tif, "
+        ".exr, .jpg files)",
+    )
     c.add_argument(
         "--board",
         required=True,

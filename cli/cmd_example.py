@@ -14,7 +14,10 @@ reads from a real measurement:
   16-bit PNGs, ``mask.png``, ``filenames.txt``, ``light_directions.txt``,
   ``light_intensities.txt``) and ``ball/``, a mirrored ball under the same lights;
 - ``capture``: a capture plan for the simulated rig (``plan.toml`` and the files it names);
-- ``fit``: a small synthetic capture dataset (``capture.toml``, ``frames.csv``, images).
+- ``fit``: a small synthetic capture dataset (``capture.toml``, ``frames.csv``, images);
+- ``calibrate-camera``: 12 shots ``board_XX.png`` of a ChArUco board through the simulated
+  rig's 50 mm lens (Brown–Conrady distortion, noise) at random poses, as the perspective simulator
+  writes them into a capture's ``calibration/`` (the board's spec is in the printed command).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import os
 
 from silkjax_cli.common import CLIError, busy
 
-EXAMPLES = ("calibrate", "spectra", "normals", "capture", "fit")
+EXAMPLES = ("calibrate", "spectra", "normals", "capture", "fit", "calibrate-camera")
 BANDS = ("open.R", "open.G", "open.B", "comb.R", "comb.G", "comb.B")
 NOISE = 0.004
 EXPOSURE = {"open": 0.02, "comb": 0.05}  # seconds, frames and white references alike
@@ -184,6 +187,24 @@ def example_fit(d: str) -> list[str]:
     return [f"silkjax fit {d} --out my-fit"]
 
 
+def example_calibrate_camera(d: str) -> list[str]:
+    import numpy as np
+
+    from silkjax.io.images import write_image
+    from silkjax.io.perspective import calibration_poses, render_board_shot, subpixel_rays
+    from silkjax.io.perspective_sim import Rig
+    from silkjax.io.synthetic import SimulationOptions
+
+    rig = Rig(SimulationOptions(64, 64, projection="perspective"))
+    n = int(rig.settings["calibration_shots"])
+    rays = subpixel_rays(rig.camera, 3)
+    for i, (R, t) in enumerate(calibration_poses(rig.board, rig.camera, n, seed=5)):
+        img = render_board_shot(rig.board, rig.camera, R, t, noise=0.003, seed=i, rays=rays)
+        write_image(os.path.join(d, f"board_{i:02d}.png"), img.astype(np.float32), bits=16)
+    spec = rig.board.text()
+    return [f"silkjax calibrate-camera {d} --board {spec} --out camera.json"]
+
+
 def cmd_example(args: argparse.Namespace) -> int:
     d = args.dir or f"example-{args.name}"
     if os.path.exists(d) and (not os.path.isdir(d) or os.listdir(d)):
@@ -191,7 +212,7 @@ def cmd_example(args: argparse.Namespace) -> int:
     parent = os.path.dirname(os.path.abspath(d))
     if not os.path.isdir(parent):
         raise CLIError(f"{d}: folder {parent} does not exist")
-    make = globals()[f"example_{args.name}"]
+    make = globals()[f"example_{args.name.replace('-', '_')}"]
     os.makedirs(d, exist_ok=True)
     try:
         with busy(f"writing the {args.name} example into {d}"):
@@ -217,7 +238,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "chart responses and reference spectra; spectra: corrected open/comb images, the same "
         "as raw frames with dark and white frames, patch responses and a chart; normals: "
         "a photometric-stereo folder and a mirrored-ball folder; capture: a capture plan for "
-        "the simulated rig; fit: a small capture dataset.",
+        "the simulated rig; fit: a small capture dataset; calibrate-camera: ChArUco board "
+        "shots through a simulated lens.",
     )
     e.add_argument("name", choices=EXAMPLES, help="the command to write an input for")
     e.add_argument("dir", nargs="?", help="new folder to write it into (default ./example-NAME)")
