@@ -255,10 +255,82 @@ def test_family_paper_renders_as_the_paper_path():
     legacy.pop("model_maps")
     a = render.RenderMaps.from_maps(m)
     b = render.RenderMaps.from_maps(legacy)
+    E = datasets.illuminant("D65")
     for light, view in VIEWS:
         L, V = d_vec(*light), d_vec(*view)
         np.testing.assert_allclose(
-            np.asarray(render.render_xyz(a, L, V, datasets.illuminant("D65"), CMFS)),
-            np.asarray(render.render_xyz(b, L, V, datasets.illuminant("D65"), CMFS)),
-            rtol=1e-5, atol=1e-6,
-        )  # fmt: skip
+            np.asarray(render.render(a, L, V, E, CMFS, encode=False)),
+            np.asarray(render.render(b, L, V, E, CMFS, encode=False)),
+            rtol=1e-5,
+            atol=1e-6,
+        )
+
+
+def _uniform_aniso(n: int, normal, psi: float) -> dict:
+    from silkjax.pipeline.reflection import param_channels
+
+    chans = param_channels(("anisotropic",), BANDS)
+    vals = {"diffuse": 0.3, "specular": 0.6, "roughness": 0.1, "elongation": 4.0}
+    row = [vals.get(c.split(".")[1], psi) for c in chans]
+    return {
+        "coefficients": np.full((n, n, 1), 0.4, np.float32),
+        "mean": np.full(61, 0.05),
+        "basis": np.linspace(0.0, 0.2, 61)[:, None],
+        "beta": np.zeros((n, n), np.float32),
+        "mu": np.full((n, n), 0.3, np.float32),
+        "n": np.full((n, n), 1.55, np.float32),
+        "normals": np.tile(np.float32(normal), (n, n, 1)),
+        "distribution": "gaussian",
+        "model_maps": {
+            "models": ["anisotropic"],
+            "model": np.zeros((n, n), np.int32),
+            "channels": list(chans),
+            "params": np.tile(np.float32(row), (n, n, 1)),
+        },
+    }
+
+
+@pytest.mark.parametrize("drape", [0.0, 0.1])
+def test_draped_cloth_anisotropic_sheen_follows_the_tangent_frame(drape):
+    """The anisotropic model on the cloth: the map's normal (tilted) and fibre angle are in the
+    cloth's tangent frame (T along the map's x axis, turned by the drape), so the centre pixels
+    equal the JAX reference for the light and view turned into that frame; and the sheen is
+    anisotropic: the fibre turned by 90° changes the draped image."""
+    from silkjax.viewer import GPURenderer
+
+    n = 32
+    normal = np.array([0.2, -0.6, 1.0]) / np.linalg.norm([0.2, -0.6, 1.0])
+    slope = 4 * np.pi * drape * np.cos(4 * np.pi / (2 * (n - 1)))
+    T = np.array([1.0, 0.0, slope]) / np.hypot(1.0, slope)
+    Ns = np.array([-slope, 0.0, 1.0]) / np.hypot(slope, 1.0)
+    R = np.stack([T, np.cross(Ns, T), Ns])  # world -> cloth tangent frame at the centre
+    # light and view near the mirror direction of the map's normal in that frame (the sheen
+    # is seen), given to the renderer in world coordinates
+    u = np.cross(normal, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(normal, u)
+    unit = lambda a: a / np.linalg.norm(a)  # noqa: E731
+    L_loc, V_loc = unit(normal + 0.3 * u + 0.12 * w), unit(normal - 0.3 * u + 0.12 * w)
+    L, V = R.T @ L_loc, R.T @ V_loc
+    E = datasets.illuminant("D65")
+    imgs = []
+    for psi in (0.6, 0.6 + np.pi / 2):
+        m = _uniform_aniso(n, normal, psi)
+        g = GPURenderer.from_maps(m)
+        try:
+            imgs.append(g.render_mesh(L, V, E, CMFS, encode=False, drape=drape, folds=2.0))
+        finally:
+            g.release()
+    ref_maps = render.RenderMaps.from_maps(_uniform_aniso(n, normal, 0.6))
+    ref = np.asarray(render.render(ref_maps, L_loc, V_loc, E, CMFS, encode=False))[0, 0]
+    # the four pixels about the image centre see the cloth at views 0.3° apart (the lobe is
+    # sharp): their mean is the centre's value to second order
+    centre = imgs[0][n // 2 - 1 : n // 2 + 1, n // 2 - 1 : n // 2 + 1].reshape(-1, 3).mean(axis=0)
+    np.testing.assert_allclose(centre, ref, rtol=2e-3, atol=2e-4)
+    # the sheen is seen and depends on the fibre: the check above can fail
+    turned = render.RenderMaps.from_maps(_uniform_aniso(n, normal, 0.6 + np.pi / 2))
+    other = np.asarray(render.render(turned, L_loc, V_loc, E, CMFS, encode=False))[0, 0]
+    assert np.abs(other - ref).max() > 0.05 * np.abs(ref).max(), (ref, other)
+    on = [(img.sum(axis=2) > 0) for img in imgs]
+    diff = np.abs(imgs[0] - imgs[1]).sum(axis=2)[on[0] & on[1]]
+    assert np.all(np.isfinite(imgs[0])) and diff.mean() > 0.02, diff.mean()
