@@ -83,8 +83,10 @@ def cmd_render(args: argparse.Namespace) -> int:
             metadata=meta,
             force=args.force,
         )
+    mm = m.get("model_maps")
+    models = f", models {'/'.join(mm['models'])}" if mm else ""
     print(
-        f"rendered {img.shape[1]}x{img.shape[0]} under {args.illuminant} ({space}, "
+        f"rendered {img.shape[1]}x{img.shape[0]} under {args.illuminant} ({space}{models}, "
         f"{'linear' if linear else 'encoded'}, {'GPU' if args.gpu else 'JAX reference'}) -> {args.out}"
     )
     return 0
@@ -105,7 +107,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="render fitted maps under a light, illuminant and display",
         description="Render the maps of `silkjax fit` (eq. 1 -> CIE XYZ -> chromatic adaptation -> "
         "display RGB) under an illuminant (by name or a spectrum CSV) for a light and a view "
-        "direction in degrees; PNG for a display, EXR for linear sRGB. --gpu uses the moderngl "
+        "direction in degrees; PNG for a display, EXR for linear sRGB. Maps of `silkjax fit "
+        "--model` render each pixel's model (model.exr, params.exr). --gpu uses the moderngl "
         "renderer (headless EGL).",
     )
     r.add_argument("maps", help="output folder of silkjax fit")

@@ -273,3 +273,67 @@ def test_viewer_window_under_a_virtual_display(synthetic_fit, tmp_path):
 
     img = read_image(shot, colorspace="linear")
     assert img.shape[2] == 3 and img.max() > 0.05
+
+
+def _with_model_maps(src, dst, models, *, bad_index=False):
+    """A copy of the fit folder `src` with the model maps a ``--model`` fit writes
+    (``model.exr``, ``params.exr``, maps.json's ``models``), every pixel's model drawn among
+    `models` and its parameters within the test ranges of test_render_gpu_views."""
+    import json
+    import shutil
+
+    from test_render_gpu_views import FAMILY_RANGES
+
+    from silkjax.io.images import write_exr
+    from silkjax.models import MODELS
+    from silkjax.pipeline.reflection import param_channels
+
+    shutil.copytree(src, dst)
+    doc = json.loads((dst / "maps.json").read_text())
+    H, W = read_maps(src)["mu"].shape
+    bands = ("b0", "b1", "b2")
+    rng = np.random.default_rng(1)
+    cols = []
+    for name in models:
+        for t in MODELS[name].terms:
+            cols.append(rng.uniform(0.1, 0.6, (H, W, len(bands) if t.per_band else 1)))
+        cols += [rng.uniform(lo, hi, (H, W, 1)) for lo, hi in FAMILY_RANGES[name]]
+    chans = param_channels(models, bands)
+    idx = rng.integers(0, len(models), (H, W)).astype(np.float32)
+    if bad_index:
+        idx[3, 5] = len(models)
+    write_exr(dst / "model.exr", idx[..., None], ["model"])
+    write_exr(dst / "params.exr", np.concatenate(cols, axis=-1).astype(np.float32), list(chans))
+    doc["maps"]["model.exr"] = {"channels": ["model"], "content": "model index"}
+    doc["maps"]["params.exr"] = {"channels": list(chans), "content": "parameters"}
+    doc["models"] = list(models)
+    (dst / "maps.json").write_text(json.dumps(doc))
+    return dst
+
+
+def test_cli_render_of_model_family_maps(synthetic_fit, tmp_path, capsys):
+    """`silkjax render` of a ``--model`` fit's maps: JAX reference and --gpu agree to 1/255,
+    the models' lobes change the image against the paper's maps, a bad model.exr is one line."""
+    from silkjax.io.images import read_image
+    from silkjax_cli.main import main
+
+    models = ("paper", "ggx_fresnel", "sheen", "anisotropic")
+    fam = _with_model_maps(synthetic_fit[0], tmp_path / "fam", models)
+    m = read_maps(fam)
+    assert m["model_maps"]["models"] == list(models)
+    imgs = {}
+    for gpu in (False, True):
+        out = tmp_path / f"r{int(gpu)}.exr"
+        args = ["render", str(fam), "--light", "40,30", "--view", "35,200", "--out", str(out)]
+        assert main(args + ["--space", "linear"] + (["--gpu"] if gpu else [])) == 0
+        imgs[gpu] = read_image(out, channels=["R", "G", "B"])
+    np.testing.assert_allclose(imgs[True], imgs[False], rtol=1e-3, atol=1e-4)
+    paper = tmp_path / "paper.exr"
+    args = ["render", str(synthetic_fit[0]), "--light", "40,30", "--view", "35,200"]
+    assert main(args + ["--space", "linear", "--out", str(paper)]) == 0
+    assert np.abs(read_image(paper, channels=["R", "G", "B"]) - imgs[False]).mean() > 0.01
+    bad = _with_model_maps(synthetic_fit[0], tmp_path / "bad", models, bad_index=True)
+    capsys.readouterr()
+    assert main(["render", str(bad), "--out", str(tmp_path / "x.png")]) == 1
+    err = capsys.readouterr().err
+    assert "model.exr" in err and "outside 0..3" in err and not (tmp_path / "x.png").exists()
