@@ -40,7 +40,7 @@ def main() -> None:
 
     from silkjax.fit import fit_torrance_sparrow
     from silkjax.io.capture import read_capture
-    from silkjax.io.rectify_capture import Rectifier
+    from silkjax.io.rectify_capture import Rectifier, measure_lamp_profile
     from silkjax.io.synthetic import SimulationOptions, read_truth, write_synthetic_capture
     from silkjax.rectify import rotation_angle_deg
 
@@ -69,6 +69,8 @@ def main() -> None:
     res = {}
     for distant in (False, True):
         rec = Rectifier(cap, distant=distant)
+        if not distant:  # the capture does not state the lamp's profile: measure it
+            rec.profile = measure_lamp_profile(rec) or rec.profile
         Y = np.zeros((P, J, 3 * len(cap.shots)), np.float32)
         Wt = np.zeros((P, J), np.float32)
         L = np.zeros((P, J, 3), np.float32)

@@ -10,6 +10,7 @@ runs to it (the reader thread loads the next tile while one is fitted). Recovery
 is printed too (the numbers must stay within the dataset issue's targets at this size as well).
 
     ./dev bench pipeline [--size 1024] [--views 24]
+    ./dev bench pipeline --perspective [--size 128] [--views 24]   # the perspective row
 
 Writes benchmarks/results/pipeline.json.
 """
@@ -61,13 +62,124 @@ def child_fit(dataset: str, out: str) -> None:
     )
 
 
+# --- the perspective row: a camera-image capture, rectification cost as x the scan -----------
+
+
+def child_generate_perspective(path: str, size: int, views: int) -> None:
+    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+    t = time.perf_counter()
+    o = SimulationOptions(size, size, views=views, projection="perspective")
+    s = write_synthetic_capture(path, o)
+    print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
+
+
+def child_fit_perspective(dataset: str, out: str) -> None:
+    from silkjax.pipeline import fit_capture
+    from silkjax.pipeline.recovery import recovery
+
+    s = fit_capture(dataset, out)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    r = recovery(dataset, out)
+    print(
+        json.dumps(
+            {
+                "timings_s": s["timings_s"],
+                "rectification": s["rectification"],
+                "total_s": s["total_s"],
+                "peak_rss_gib": rss,
+                "recovery": r,
+            }
+        )
+    )
+
+
+def perspective_row(size: int, views: int) -> int:
+    """Simulate a perspective capture (``--perspective``: 50 mm lens, lamp at 110 mm, ArUco
+    frame) and fit it; prints the rectify stage (registration of every frame, the lamp profile,
+    resampling) as x the scan of the same run, and writes results/pipeline_perspective.json."""
+    me = os.path.abspath(__file__)
+    with tempfile.TemporaryDirectory() as tmp:
+        ds, out = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
+        common = ["--size", str(size), "--views", str(views), "--perspective"]
+        gen = subprocess.run(
+            [sys.executable, me, "--_generate", ds, "x", *common],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        g = json.loads(gen.stdout.strip().splitlines()[-1])
+        fit = subprocess.run(
+            [sys.executable, me, "--_fit", ds, out, *common],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        f = json.loads(fit.stdout.strip().splitlines()[-1])
+    t, rs = f["timings_s"], f["rectification"]
+    scan = t["scan"]
+    print(
+        f"perspective: {size}x{size} grid, {views} views x 2 shots, {g['frames']} camera "
+        f"frames; simulated in {g['seconds']:.0f} s"
+    )
+    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8}")
+    for k, v in t.items():
+        print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
+    print(f"{'total':<12} {f['total_s']:8.1f} {f['total_s'] / scan:8.1f}")
+    sub = rs["seconds"]
+    print(
+        "rectify stage: "
+        + ", ".join(f"{k} {v:.1f} s ({v / scan:.1f} x scan)" for k, v in sub.items())
+        + f"; {rs['frames_registered']} frames, marker reprojection median "
+        f"{rs['reprojection_median_px']:.3f} px, theta_i spread up to "
+        f"{rs['theta_i_spread_deg_max']:.1f} deg"
+    )
+    r = f["recovery"]
+    print(
+        f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
+        f"beta {100 * r['beta_rel_err_median']:.2f} %, mu {100 * r['mu_rel_err_median']:.2f} %"
+    )
+    sys.path.insert(0, os.path.dirname(me))
+    from _results import write_results
+
+    path = write_results(
+        "pipeline_perspective",
+        {
+            "size": size,
+            "views": views,
+            "frames": g["frames"],
+            "timings_s": t,
+            "rectify_over_scan": t["rectify"] / scan,
+            "rectification": rs,
+            "total_s": f["total_s"],
+            "peak_rss_gib": f["peak_rss_gib"],
+            "recovery": r,
+        },
+    )
+    print(f"wrote {path}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--_generate", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_fit", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--perspective",
+        action="store_true",
+        help="the perspective row: a camera-image capture (rectification cost as x the scan)",
+    )
     args = ap.parse_args()
+    if args.perspective:  # the perspective row (perspective_row)
+        if args._generate:
+            child_generate_perspective(args._generate[0], args.size, args.views)
+            return 0
+        if args._fit:
+            child_fit_perspective(*args._fit)
+            return 0
+        return perspective_row(args.size, args.views)
     if args._generate:
         child_generate(args._generate[0], args.size, args.views)
         return 0

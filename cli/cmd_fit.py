@@ -75,14 +75,11 @@ def _settings(args: argparse.Namespace):
         full_spectra=args.full_spectra,
         model=args.model,
         normals=args.normals,
+        distant=getattr(args, "distant", False),
     )
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from silkjax.io.rig import PERSPECTIVE_NOT_FITTED, is_perspective
-
-    if is_perspective(args.dataset):
-        raise CLIError(f"{args.dataset}/capture.toml: {PERSPECTIVE_NOT_FITTED}")
     from silkjax.pipeline import PARTIAL, fit_capture
     from silkjax.pipeline.tables import summary_table
 
@@ -301,6 +298,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=(),
         metavar="CHECK[,CHECK]",
         help="go on despite these plausibility checks: " + ", ".join(ACCEPTABLE),
+    )
+    f.add_argument(
+        "--distant",
+        action="store_true",
+        help="perspective captures: one light and view direction per frame and no irradiance "
+        "correction (the distant-light / orthographic approximation; default: each rectified "
+        "pixel's own directions, 1/r^2 and the lamp's measured profile)",
     )
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=cmd_fit)

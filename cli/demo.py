@@ -53,14 +53,6 @@ def run(out_dir: str, args) -> int:
     from silkjax_cli.cmd_fit import TqdmProgress
     from silkjax_cli.common import check_out_dir
 
-    if getattr(args, "projection", "rectified") == "perspective":
-        from silkjax.io.rig import PERSPECTIVE_NOT_FITTED
-        from silkjax_cli.common import CLIError
-
-        raise CLIError(
-            f"--projection perspective: {PERSPECTIVE_NOT_FITTED}; `silkjax simulate "
-            "--projection perspective` writes such a capture"
-        )
     # a folder an earlier demo wrote (a synthetic dataset/, fit/, recovery.json, nothing else)
     # is silkjax's own output: a second run replaces it
     marker = os.path.join(out_dir, "dataset", "truth", "simulation.json")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 
 import numpy as np
@@ -17,15 +16,18 @@ from silkjax.io.capture import read_capture  # noqa: E402
 from silkjax.io.errors import DataError  # noqa: E402
 from silkjax.io.rig import read_rig  # noqa: E402
 
-RIG = {"calibration_shots": 8}
+RIG = {"calibration_shots": 8, "marker_mm": 9.0}
+"""A small rig (a 360x240 frame, 9 mm markers: ~22 px, found up to the 70 deg view) so the
+whole file shares one simulation and two fits."""
+VIEWS, PS = 12, 6
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def capture(tmp_path_factory):
     from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 
     out = tmp_path_factory.mktemp("perspective") / "capture"
-    o = SimulationOptions(64, 64, views=6, ps_lights=4, projection="perspective", rig=RIG)
+    o = SimulationOptions(64, 64, views=VIEWS, ps_lights=PS, projection="perspective", rig=RIG)
     summary = write_synthetic_capture(out, o)
     return out, summary
 
@@ -48,7 +50,7 @@ def test_perspective_capture_reads_and_matches_its_rig(capture):
     assert len(list((out / "calibration").glob("board_*.png"))) == 8
     assert not (out / "ball_mask.png").exists() and not cap.of("ball")
     poses = json.loads((out / "truth" / "rig.json").read_text())["poses"]
-    assert len(poses) == 1 + 6  # the nadir (white, chart, ps) and six views
+    assert len(poses) == 1 + VIEWS  # the nadir (white, chart, ps) and the views
 
 
 def test_perspective_frames_show_perspective_and_falloff(capture):
@@ -131,20 +133,13 @@ def test_rig_distant_lamp_and_rectified_refusals(capture, doc):
     assert read_rig({"geometry": {}}, str(out), src, (64, 64)) is None
 
 
-def test_bad_camera_json_in_a_capture_and_fit_refuses(capture, tmp_path, capsys):
-    from silkjax_cli.main import main
-
+def test_bad_camera_json_in_a_capture(capture, tmp_path):
     out, _ = capture
     ds = tmp_path / "ds"
     shutil.copytree(out, ds)
     (ds / "camera.json").write_text("{garbage")
     with pytest.raises(DataError, match=r"camera\.json: not valid JSON"):
         read_capture(ds)
-    # the fit refuses a perspective capture (no rectification stage yet), writes nothing
-    assert main(["fit", str(out), "--out", str(tmp_path / "fit")]) == 1
-    err = capsys.readouterr().err
-    assert "projection = 'perspective'" in err and len(err.strip().splitlines()) == 1
-    assert not os.path.exists(tmp_path / "fit")
 
 
 def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture):
@@ -155,7 +150,7 @@ def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture
     import jax.numpy as jnp
 
     from silkjax.geometry import geometry
-    from silkjax.io.rectify_capture import Rectifier
+    from silkjax.io.rectify_capture import Rectifier, measure_lamp_profile
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene, read_truth
     from silkjax.reflectance import band_reflectance
 
@@ -164,8 +159,9 @@ def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture
     truth = read_truth(out)
     diffuse = SyntheticScene(SimulationOptions(64, 64)).diffuse[..., :3]
     near, far = Rectifier(cap), Rectifier(cap, distant=True)
+    near.profile = measure_lamp_profile(near)
     e_near, e_far = [], []
-    for g in cap.sample_geometries():
+    for g in cap.sample_geometries()[:6]:
         f = g["open"]
         v, d = near.view(f), far.view(f)
         assert v.source == "markers" and v.usable.mean() > 0.95
@@ -190,3 +186,114 @@ def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture
         e_far.append(np.median(np.abs(d.rho - ref)[m] / ref[m]))
     assert np.median(e_near) < 0.1, e_near
     assert np.median(e_near) < 0.75 * np.median(e_far), (e_near, e_far)
+
+
+def test_lamp_profile_is_measured_from_the_white_frames(capture):
+    """capture.toml does not state the lamp's profile (the simulator's is cos^1, in
+    truth/rig.json): the ratio of the white frames under two lamp positions measures it."""
+    import tomllib
+
+    from silkjax.io.rectify_capture import Rectifier, measure_lamp_profile
+
+    out, _ = capture
+    with open(out / "capture.toml", "rb") as f:
+        assert "lamp_profile_exponent" not in tomllib.load(f)["geometry"]
+    m = json.loads((out / "truth" / "rig.json").read_text())["settings"]["lamp_profile_exponent"]
+    assert m == 1.0
+    p = measure_lamp_profile(Rectifier(read_capture(out)))
+    assert p is not None and p.source == "measured" and len(p.frames) == 2
+    psi = np.radians(np.arange(0.0, 31.0, 5.0))
+    np.testing.assert_allclose(p(psi), np.cos(psi) ** m, atol=0.01)
+    assert abs(float(p(np.radians(25.0))) - 1.0) > 0.05  # an isotropic lamp would fail this
+
+
+def _fit(capture, tmp_path_factory, **kw):
+    from silkjax.pipeline import FitSettings, fit_capture
+    from silkjax.pipeline.recovery import recovery
+
+    out, _ = capture
+    fit_dir = tmp_path_factory.mktemp("pfit") / "fit"
+    summary = fit_capture(out, fit_dir, FitSettings(**kw))
+    return fit_dir, summary, recovery(str(out), str(fit_dir))
+
+
+@pytest.fixture(scope="session")
+def fitted(capture, tmp_path_factory):
+    return _fit(capture, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def fitted_distant(capture, tmp_path_factory, fitted):
+    return _fit(capture, tmp_path_factory, distant=True)
+
+
+def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitted_distant):
+    """`silkjax fit` on the perspective capture: registration, rectification, per-pixel
+    directions and irradiance, then the fit; maps against the truth grid. Measured (64x64, 12
+    views, 360x240 frames, loaded machine): per-pixel dE00 4.9, normals 5.7 deg, beta 21 %,
+    mu 20 %; distant 6.7, 14.2 deg, 24 %, 35 %. The tolerances sit between the two (the
+    absolute figures are limited by the 2 camera px per grid cell: neighbouring threads mix)."""
+    fit_dir, summary, r = fitted
+    _, _, d = fitted_distant
+    rs = summary["rectification"]
+    assert rs["frames_registered"] == 2 + PS + 2 * VIEWS and not rs["distant"]
+    assert rs["reprojection_median_px"] <= 0.2
+    assert rs["theta_i_spread_deg_max"] > 5 and rs["theta_r_spread_deg_max"] > 5
+    assert rs["lamp_profile"]["source"] == "measured"
+    assert r["pixels"] == 64 * 64 and r["valid_fraction"] > 0.85
+    assert r["normal_error_mean_deg"] <= 8.0 < d["normal_error_mean_deg"], (r, d)
+    assert r["mu_rel_err_median"] <= 0.27 < d["mu_rel_err_median"], (r, d)
+    assert r["delta_e00_mean"] <= 5.8 < d["delta_e00_mean"], (r, d)
+    assert r["beta_rel_err_median"] <= 0.3 and r["beta_rel_err_median"] < d["beta_rel_err_median"]
+    report = (fit_dir / "report.html").read_text()
+    assert "Perspective capture: registration and rectification" in report
+    for png in ("markers.png", "reprojection.png"):
+        assert (fit_dir / "previews" / png).is_file() and png in report
+    assert not (fit_dir / ".partial").exists()
+
+
+def _broken(capture, tmp_path, edit):
+    out, _ = capture
+    ds = tmp_path / "ds"
+    shutil.copytree(out, ds, ignore=shutil.ignore_patterns("calibration", "truth"))
+    edit(ds)
+    return ds
+
+
+def _fit_fails(ds, tmp_path, capsys):
+    from silkjax_cli.main import main
+
+    fit_dir = tmp_path / "fit"
+    assert main(["fit", str(ds), "--out", str(fit_dir), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert not fit_dir.exists()
+    return err
+
+
+def test_a_frame_without_its_markers_stops_the_run_naming_it(capture, tmp_path, capsys):
+    from silkjax.io.images import read_image, write_image
+
+    def hide(ds):
+        p = ds / "images" / "view_003_open.tif"
+        img = read_image(p)
+        img[:] = np.median(img)  # a frame where the holder's markers cannot be seen
+        write_image(p, img.astype(np.float32), bits=16, force=True)
+
+    err = _fit_fails(_broken(capture, tmp_path, hide), tmp_path, capsys)
+    assert "view_003_open.tif" in err and "holder markers" in err, err
+    assert len(err.splitlines()) == 1
+
+
+def test_a_wrong_arm_angle_stops_the_run_naming_the_frame(capture, tmp_path, capsys):
+    def wrong(ds):
+        rows = (ds / "frames.csv").read_text().splitlines()
+        for k, line in enumerate(rows):
+            if line.startswith("images/view_002_"):  # both shots: the arm position
+                f = line.split(",")
+                f[5] = f"{float(f[5]) + 6:g}"  # theta_v off by 6 deg
+                rows[k] = ",".join(f)
+        (ds / "frames.csv").write_text("\n".join(rows) + "\n")
+
+    err = _fit_fails(_broken(capture, tmp_path, wrong), tmp_path, capsys)
+    assert "view_002_open.tif" in err and "differs from the arm's" in err, err
+    assert len(err.splitlines()) == 1

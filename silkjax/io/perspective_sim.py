@@ -14,7 +14,9 @@ highlight, the foreshortening and the marker edges are integrated as a sensor do
 (in camera coordinates), dark level, shot and read noise, clipping and 16-bit quantisation are
 as in the rectified simulator.
 
-Frames: dark, white (a white card covering the whole field, lamp on the normal), chart (the
+Frames: dark, white (a white card covering the whole field, lamp on the normal; for the open
+shot also with the lamp at the :data:`PROFILE_WHITES` angles, from which the fit measures the
+lamp's angular profile: ``capture.toml`` does not state it), chart (the
 chart in the window), photometric stereo (camera on the normal), the goniometric sample views,
 and ``calibration/board_XX.png``: shots of a ChArUco board from which the simulator calibrates
 the camera (:func:`silkjax.io.camera_calibration.calibrate`) into ``camera.json``, as a user
@@ -76,6 +78,11 @@ RIG_DEFAULTS = {
 """
 
 
+PROFILE_WHITES = ((35.0, 0.0), (35.0, 90.0))
+"""Light angles (θl, φl) of the extra white frames (open shot, camera on the normal) from which
+the fit measures the lamp's angular profile (:func:`silkjax.io.rectify_capture.measure_lamp_profile`)."""
+
+
 class Rig:
     """The resolved simulated rig of a :class:`~silkjax.io.synthetic.SimulationOptions`."""
 
@@ -130,7 +137,8 @@ class Rig:
                 "mm_per_px": self.mm_per_px,
                 "camera_distance_mm": self.camera_distance,
                 "lamp_distance_mm": self.lamp_distance,
-                "lamp_profile_exponent": self.profile,
+                # the lamp's profile is not stated: the fit measures it from the white frames
+                # (the true exponent is in truth/rig.json)
             },
             "markers": self.layout.as_manifest(),
         }
@@ -336,6 +344,10 @@ def write_perspective_capture(
             plan.append(("dark", shot, (nan, nan, nan, nan), f"dark_{shot}_{i}"))
     for shot in shots:
         plan.append(("white", shot, (0.0, 0.0, 0.0, 0.0), f"white_{shot}"))
+    # the white card under the lamp off the normal: with the frame above, the lamp's angular
+    # profile is measured (the flat field cancels in their ratio)
+    for th, ph in PROFILE_WHITES:
+        plan.append(("white", "open", (th, ph, 0.0, 0.0), f"white_open_l{th:02.0f}_{ph:03.0f}"))
     for shot in shots:
         plan.append(("chart", shot, (45.0, 0.0, 0.0, 0.0), f"chart_{shot}"))
     K = o.ps_lights

@@ -9,7 +9,9 @@ A capture whose frames are camera images (not yet rectified to the sample) says 
 - ``[geometry] camera_distance_mm``: the camera centre's distance from the sample origin (the
   camera arm's radius: with the arm angles it gives each frame's nominal pose);
 - ``[geometry] lamp_distance_mm`` (a number, or ``"distant"`` for a lamp at infinity) and
-  ``lamp_profile_exponent`` (the lamp's ``cos^m`` beam, 0 = isotropic);
+  optionally ``lamp_profile_exponent`` (the lamp's ``cos^m`` beam, 0 = isotropic; used only
+  when the white frames cannot measure the profile: white frames from one camera position
+  under two lamp positions, :func:`silkjax.io.rectify_capture.measure_lamp_profile`);
 - ``[markers]`` (optional): the ArUco marker frame around the sample window — ``layout =
   "frame"``, ``dictionary``, ``size_mm``, ``window_mm = [w, h]``, ``per_side``, ``first_id``,
   ``gap_mm``, and the tolerances ``pose_tolerance_deg`` / ``pose_tolerance_mm`` between the pose
@@ -238,10 +240,3 @@ def is_perspective(dataset: str | os.PathLike) -> bool:
         return False
     geo = doc.get("geometry")
     return isinstance(geo, dict) and geo.get("projection") == "perspective"
-
-
-PERSPECTIVE_NOT_FITTED = (
-    "[geometry] projection = 'perspective': this silkjax validates and simulates camera "
-    "captures but does not rectify them for the fit yet (silkjax.rectify has the kernels); fit "
-    "a rectified capture"
-)

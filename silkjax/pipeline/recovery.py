@@ -51,7 +51,7 @@ def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
     }
     L, V = (jnp.asarray(a) for a in cap.sample_directions())
     parts: dict[str, list] = {k: [] for k in ("de", "nerr", "rb", "rm", "valid", "seen")}
-    H = cap.height
+    H = cap.height if cap.rig is None else cap.rig.grid[1]  # perspective: the rectified grid
     for y0 in range(0, H, band_rows):
         y1 = min(H, y0 + band_rows)
         t = rd["truth"].read(y0, y1).reshape(-1, len(TRUTH_CHANNELS))

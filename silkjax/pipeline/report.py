@@ -274,7 +274,7 @@ def _fig_illuminants(path, P, cal, cap, settings) -> None:
 
 
 def write_report(
-    out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx, checkpoint=None
+    out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx, checkpoint=None, *, rect=None
 ) -> str:
     from silkjax.pipeline import plots
     from silkjax.pipeline import reflection as _reflection
@@ -388,6 +388,11 @@ after the eye has adapted (CAT02) — above about 1–2 a viewer sees the change
 <p>{img("colours.png", 1100)}</p><p>{img("clusters.png", 360)}</p>"""
     else:
         colour_html = "<p>No valid pixel: no colours to report.</p>"
+    perspective_html = ""
+    if rect is not None:  # a perspective capture: registration and rectification
+        from silkjax.pipeline.rectification import report_section
+
+        perspective_html = report_section(out, rect)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>silkjax fit: {esc(cap.name)}</title>
 <style>body{{font-family:sans-serif;max-width:1300px;margin:auto}} td,th{{padding:2px 10px}}
 table{{border-collapse:collapse}} tr:nth-child(even){{background:#f3f3f3}} img{{margin:4px}}</style></head><body>
@@ -416,6 +421,7 @@ relief, not its distance): Frankot–Chellappa, and an L1 integration that keeps
 height steps (thread edges) local.</p>
 <h2>Residual and parameter histograms</h2><p>{img("histograms.png", 1100)}</p>
 {_reflection.report_section(out, cap, settings)}
+{perspective_html}
 <h2>Lights</h2><p>Source: {esc(lights.source)}.</p><table><tr><th>light</th><th>deviation from nominal (deg)</th><th>ball's precision (deg, 1 px)</th></tr>{light_rows}</table>
 <h2>Most saturated frames</h2><table><tr><th>file</th><th>kind</th><th>saturated pixels</th></tr>{sat_rows}</table>
 </body></html>"""

@@ -42,6 +42,11 @@ class FitSettings:
       ``"auto"`` (chosen per pixel by held-out views; :mod:`silkjax.pipeline.reflection`).
     - `normals`: ``"photometric"`` (the photometric-stereo or given normals) or ``"refine"``
       (refined inside the reflection fit, started from them).
+    - `distant`: perspective captures (``[geometry] projection = "perspective"``) only: one
+      light and view direction per frame and no per-pixel irradiance correction (the
+      distant-light / orthographic approximation, for rigs that approximate it); default
+      False: each rectified pixel's own directions, ``1/r²`` and the lamp's measured profile
+      (:mod:`silkjax.pipeline.rectification`). Rectified captures are always distant.
     """
 
     distribution: str = "gaussian"
@@ -54,3 +59,4 @@ class FitSettings:
     full_spectra: bool = False
     model: str = "paper"
     normals: str = "photometric"
+    distant: bool = False
