@@ -9,6 +9,7 @@ saturating observations. Everything is seeded: the same arguments give the same 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -16,6 +17,10 @@ from silkjax.geometry import geometry
 from silkjax.reflectance import band_reflectance
 
 __all__ = ["Truth", "configurations", "draw_truth", "observations", "tilted_normals"]
+
+REFLECTIONS = ("paper", "anisotropic")
+"""Reflection of :func:`woven_sample`: the paper's Torrance–Sparrow (the reproducible default) or
+the family's anisotropic GGX lobe along the warp and weft fibres (:mod:`silkjax.models`)."""
 
 
 class Truth(eqx.Module):
@@ -173,6 +178,13 @@ class WovenSample(eqx.Module):
     - `specular` β, `roughness` μ (Gaussian, radians) ``(H, W)``; `refractive_index` ``(H, W)``.
     - `normals` ``(H, W, 3)`` unit vectors.
     - `dyes` ``(2, 61)`` warp and weft reflectance spectra; `dye_names` their names (static).
+    - `reflection` (static): ``"paper"`` (β, μ of the paper's model) or ``"anisotropic"``: the
+      anisotropic model of :mod:`silkjax.models` with `specular` its neutral weight k (the same
+      in every band), `roughness` its GGX width α along the fibre, `elongation` ``(H, W)`` e
+      and `fibre_angle` ``(H, W)`` ψ ∈ [0, π): each thread's axis (warp: down the image, weft:
+      across) projected into the tangent plane, measured from the frame's reference tangent as
+      the model defines it (the image x axis projected into the tangent plane). None for
+      ``"paper"``.
     """
 
     thread: np.ndarray
@@ -183,6 +195,9 @@ class WovenSample(eqx.Module):
     normals: np.ndarray
     dyes: np.ndarray
     dye_names: tuple[str, ...] = eqx.field(static=True, default=("warp", "weft"))
+    elongation: np.ndarray | None = None
+    fibre_angle: np.ndarray | None = None
+    reflection: str = eqx.field(static=True, default="paper")
 
     def diffuse_spectra(self, rows: slice = slice(None)) -> np.ndarray:
         """Diffuse spectral reflectance ``alpha · dyes[thread]``, ``(h, W, 61)`` for `rows`."""
@@ -236,6 +251,9 @@ def woven_sample(
     max_tilt: float = 0.55,
     bend: float = 0.35,
     seed: int = 0,
+    reflection: str = "paper",
+    warp_sheen: tuple[float, float, float] = (0.35, 0.06, 5.0),
+    weft_sheen: tuple[float, float, float] = (0.25, 0.12, 3.0),
 ) -> WovenSample:
     """A woven silk sample with thread-shaped normals and spatially varying α, β, μ.
 
@@ -250,7 +268,10 @@ def woven_sample(
     **Arguments:** `height`, `width` in pixels; `dyes` ``(2, 61)`` reflectances of warp and weft
     (default: :data:`DEFAULT_DYES` from colour-science); `dye` ``"colour"`` (those dyes) or
     ``"white"``/``"grey"``: both threads spectrally flat at :data:`NEUTRAL_DYES` (no chroma, so the
-    specular-free SUV projection has no signal); `seed` fixes everything random.
+    specular-free SUV projection has no signal); `seed` fixes everything random;
+    `reflection` ``"paper"`` (the default, unchanged) or ``"anisotropic"``: then β, μ are replaced
+    by the anisotropic model's ``(k, α, e)`` from `warp_sheen` and `weft_sheen` (modulated by the
+    same smooth fields: ±20 % k, ±15 % α) and each pixel's fibre angle follows its thread.
 
     **Returns:** :class:`WovenSample`.
     """
@@ -275,6 +296,10 @@ def woven_sample(
             raise ValueError(
                 f"woven_sample: dyes {dye_names} not among the CIE 2017 samples"
             ) from None
+    if reflection not in REFLECTIONS:
+        raise ValueError(
+            f"woven_sample: `reflection` must be one of {REFLECTIONS}, got {reflection!r}"
+        )
     dyes = np.asarray(dyes, np.float64)
     if dyes.shape != (2, 61):
         raise ValueError(f"woven_sample: `dyes` must have shape (2, 61), got {dyes.shape}")
@@ -310,8 +335,17 @@ def woven_sample(
     alpha = (0.7 + 0.3 * (1 - across**2)) * (1 + np.where(up, per_thread[0][wi], per_thread[1][pj]))
     fb = _smooth_field(rng, height, width, 4)
     fm = _smooth_field(rng, height, width, 4)
-    beta = np.where(up, warp[0], weft[0]) * (1 + 0.2 * fb)
-    mu = np.where(up, warp[1], weft[1]) * (1 + 0.15 * fm)
+    extra = {}
+    if reflection == "anisotropic":
+        beta = np.where(up, warp_sheen[0], weft_sheen[0]) * (1 + 0.2 * fb)
+        mu = np.where(up, warp_sheen[1], weft_sheen[1]) * (1 + 0.15 * fm)
+        elong = np.where(up, warp_sheen[2], weft_sheen[2]) * np.ones((height, width))
+        # thread axes in normal axes (y up): warp down the image, weft across (sign free, mod π)
+        axis = np.where(up[..., None], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0])
+        extra = dict(elongation=elong, fibre_angle=fibre_angles(n, axis), reflection="anisotropic")
+    else:
+        beta = np.where(up, warp[0], weft[0]) * (1 + 0.2 * fb)
+        mu = np.where(up, warp[1], weft[1]) * (1 + 0.15 * fm)
     return WovenSample(
         thread=thread,
         alpha=alpha.astype(np.float64),
@@ -321,7 +355,21 @@ def woven_sample(
         normals=n,
         dyes=dyes,
         dye_names=tuple(dye_names),
+        **extra,
     )
+
+
+def fibre_angles(normals: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Angle ψ ∈ [0, π) ``(...)`` of the direction `axis` ``(..., 3)`` projected into the
+    tangent plane of unit `normals` ``(..., 3)``, from the reference tangent of
+    :mod:`silkjax.models` (the x axis projected into that plane; ``b = n × t``)."""
+    from silkjax.models._base import tangent_basis
+
+    n = np.asarray(normals, np.float64)
+    t, b = (np.asarray(x, np.float64) for x in tangent_basis(jnp.asarray(n)))
+    a = np.asarray(axis, np.float64)
+    a = a - np.sum(a * n, axis=-1, keepdims=True) * n
+    return np.mod(np.arctan2(np.sum(a * b, -1), np.sum(a * t, -1)), np.pi)
 
 
 def render_bands(
@@ -334,7 +382,21 @@ def render_bands(
 ) -> np.ndarray:
     """White-normalised band values ``(H, W, B)`` of the sample lit from `light` and seen from
     `view` (unit vectors ``(3,)``, distant light and camera), with `diffuse_bands` ``(H, W, B)``
-    from :meth:`WovenSample.diffuse_bands`. The highlight is neutral (same β in every band)."""
+    from :meth:`WovenSample.diffuse_bands`. The highlight is neutral (same β in every band).
+    An ``"anisotropic"`` sample is rendered with the anisotropic model's own ``evaluate``
+    (:mod:`silkjax.models.anisotropic`)."""
+    if sample.reflection == "anisotropic":
+        theta = np.stack([sample.roughness, sample.elongation, sample.fibre_angle], axis=-1)
+        T = np.asarray(
+            _anisotropic_terms(
+                jnp.asarray(sample.normals, jnp.float32).reshape(-1, 3),
+                jnp.asarray(theta, jnp.float32).reshape(-1, 3),
+                jnp.asarray(light, jnp.float32),
+                jnp.asarray(view, jnp.float32),
+            ),
+            np.float64,
+        ).reshape(sample.normals.shape[:-1] + (2,))
+        return diffuse_bands * T[..., :1] + (sample.specular * T[..., 1])[..., None]
     g = geometry(jnp.asarray(sample.normals), jnp.asarray(light), jnp.asarray(view))
     rho = band_reflectance(
         g,
@@ -345,6 +407,17 @@ def render_bands(
         distribution=distribution,
     )
     return np.asarray(rho, np.float64)
+
+
+@jax.jit
+def _anisotropic_terms(n, theta, light, view):
+    """The anisotropic model's terms ``(P, 2)`` of pixels ``n (P, 3)``, ``theta (P, 3)``."""
+    from silkjax.models import MODELS, make_frame
+
+    m = MODELS["anisotropic"]
+    return jax.vmap(lambda n_, t_: m.evaluate(t_, make_frame(n_, light[None], view[None]))[0])(
+        n, theta
+    )
 
 
 def mirror_ball(

@@ -26,6 +26,10 @@ from silkjax.io.spectra import write_spectra_csv
 __all__ = ["SimulationOptions", "SyntheticScene", "write_synthetic_capture", "read_truth"]
 
 TRUTH_CHANNELS = ("alpha", "beta", "mu", "n", "N.x", "N.y", "N.z", "thread")
+SHEEN_CHANNELS = ("specular", "roughness", "elongation", "fibre_angle")
+"""Channels of ``truth/sheen.exr`` (an ``"anisotropic"`` sample): the anisotropic model's k,
+α, e and fibre angle ψ (radians in [0, π), from the image x axis projected into the tangent
+plane; :mod:`silkjax.models.anisotropic`)."""
 
 
 class SimulationOptions:
@@ -53,6 +57,7 @@ class SimulationOptions:
         seed: int = 0,
         projection: str = "rectified",
         rig: dict | None = None,
+        reflection: str = "paper",
     ):
         if bands not in (3, 6):
             raise ValueError(
@@ -79,6 +84,20 @@ class SimulationOptions:
                 f"got {projection!r}"
             )
         self.projection, self.rig = projection, dict(rig or {})
+        # "paper" (the paper's Torrance–Sparrow, the reproducible default) or "anisotropic"
+        # (warp and weft fibre directions, the family's anisotropic sheen)
+        from silkjax.synthetic import REFLECTIONS
+
+        if reflection not in REFLECTIONS:
+            raise ValueError(
+                f"SimulationOptions: `reflection` must be one of {REFLECTIONS}, got {reflection!r}"
+            )
+        if reflection != "paper" and projection != "rectified":
+            raise ValueError(
+                "SimulationOptions: `reflection` 'anisotropic' is simulated for the rectified "
+                "projection only"
+            )
+        self.reflection = reflection
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -147,8 +166,9 @@ class SyntheticScene:
         self.fixed_pattern = rng.uniform(0, 1, (H, W, 3))
         self.shots = ("open", "comb") if o.bands == 6 else ("open",)
         self.sample = synthetic.woven_sample(
-            H, W, weave=o.weave, pitch=o.pitch, dye=o.dye, seed=o.seed
-        )
+            H, W, weave=o.weave, pitch=o.pitch, dye=o.dye, seed=o.seed,
+            reflection=getattr(o, "reflection", "paper"),
+        )  # fmt: skip
         self.diffuse = self.sample.diffuse_bands(self.system)
         self.chart_names, self.chart_spectra = datasets.colorchecker()
         chart_bands = np.asarray(
@@ -238,7 +258,8 @@ class SyntheticScene:
         o, sample = self.options, self.sample
         return {
             "sample": {
-                "name": f"synthetic {o.weave} silk ({sample.dye_names[0]} warp, {sample.dye_names[1]} weft)"
+                "name": f"synthetic {o.weave} silk ({sample.dye_names[0]} warp, {sample.dye_names[1]} weft"
+                + (", anisotropic sheen)" if sample.reflection == "anisotropic" else ")")
             },
             "camera": {
                 "bands": [f"{s}.{c}" for s in self.shots for c in "RGB"],
@@ -288,6 +309,11 @@ class SyntheticScene:
         ).astype(np.float32)
         write_exr(os.path.join(out, "truth", "truth.exr"), truth, TRUTH_CHANNELS)
         write_spectra_csv(os.path.join(out, "truth", "dyes.csv"), ("warp", "weft"), sample.dyes)
+        if sample.reflection == "anisotropic":
+            sheen = np.stack(
+                [sample.specular, sample.roughness, sample.elongation, sample.fibre_angle], -1
+            ).astype(np.float32)
+            write_exr(os.path.join(out, "truth", "sheen.exr"), sheen, SHEEN_CHANNELS)
         if ps_lights is not None:
             np.savetxt(
                 os.path.join(out, "truth", "ps_lights.txt"),
@@ -389,12 +415,20 @@ def write_synthetic_capture(
         "sample_views": o.views,
         "exposure_s": exposure,
         "dyes": list(scene.sample.dye_names),
+        "reflection": scene.sample.reflection,
         "truth": {
             "maps": "truth/truth.exr",
             "channels": list(TRUTH_CHANNELS),
             "diffuse_spectra": "alpha * dyes.csv[thread] (thread 0 = warp, 1 = weft)",
         },
     }
+    if scene.sample.reflection == "anisotropic":
+        summary["truth"]["sheen"] = {
+            "maps": "truth/sheen.exr",
+            "channels": list(SHEEN_CHANNELS),
+            "model": "silkjax.models anisotropic (beta = specular k, mu = GGX roughness alpha "
+            "in truth.exr; neutral: the same k in every band)",
+        }
     with open(os.path.join(out, "truth", "simulation.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary
@@ -403,7 +437,9 @@ def write_synthetic_capture(
 def read_truth(dataset: str | os.PathLike) -> dict:
     """Ground truth of a synthetic dataset: maps ``alpha, beta, mu, n`` ``(H, W)``, ``normals``
     ``(H, W, 3)``, ``thread`` ``(H, W)`` int, ``dyes`` ``(2, 61)``, ``diffuse`` spectra
-    ``(H, W, 61)``."""
+    ``(H, W, 61)``, ``reflection`` (``"paper"`` or ``"anisotropic"``); for an anisotropic
+    sample also ``specular``, ``roughness``, ``elongation``, ``fibre_angle`` ``(H, W)`` of
+    ``truth/sheen.exr``."""
     from silkjax.io.errors import DataError
     from silkjax.io.images import read_image
     from silkjax.io.spectra import read_spectra_csv
@@ -414,7 +450,7 @@ def read_truth(dataset: str | os.PathLike) -> dict:
     m = read_image(os.path.join(d, "truth.exr"), channels=TRUTH_CHANNELS)
     dyes = read_spectra_csv(os.path.join(d, "dyes.csv")).values
     thread = np.rint(m[..., 7]).astype(int)
-    return {
+    out = {
         "alpha": m[..., 0],
         "beta": m[..., 1],
         "mu": m[..., 2],
@@ -423,4 +459,10 @@ def read_truth(dataset: str | os.PathLike) -> dict:
         "thread": thread,
         "dyes": dyes,
         "diffuse": m[..., 0, None] * dyes[thread],
+        "reflection": "paper",
     }
+    sheen = os.path.join(d, "sheen.exr")
+    if os.path.isfile(sheen):
+        v = read_image(sheen, channels=SHEEN_CHANNELS)
+        out.update({c: v[..., i] for i, c in enumerate(SHEEN_CHANNELS)}, reflection="anisotropic")
+    return out
