@@ -212,6 +212,9 @@ class _Data(eqx.Module):
     clh: Array  # (P, J) cos θH (for a fitted n)
     n0: Array  # (P,) refractive index (start / fixed)
     cc: tuple[Array, ...]  # B × (P,) Σ_j w ci² (parameter-free Gauss–Newton entry of d_b)
+    cy: tuple[Array, ...]  # B × (P,) Σ_j w ci y (parameter-free part of the d_b gradient)
+    W: Array | None  # (P, J) Σ_b w_b (None for B = 1: it is w)
+    wy: Array | None  # (P, J) Σ_b w_b y_b (None for B = 1: computed where it is used)
 
 
 def _sizes(B: int, opts: FitOptions) -> tuple[int, int]:
@@ -259,6 +262,8 @@ def _normal_equations(x: tuple[Array, ...], data: _Data, opts: FitOptions):
     r = [d[b][:, None] * data.ci + bb(b) * q - data.y[b] for b in range(B)]
     wr = [data.w[b] * r[b] for b in range(B)]
     cost = _sum_j(sum(wr[b] * r[b] for b in range(B)))
+    if not per_band:
+        return (cost,) + _shared_blocks(d, beta[0], u, data)
     w_bb = sum(data.w[b] * bb(b) * bb(b) for b in range(B))  # Σ_b w_b β_b²
     r_bb = sum(wr[b] * bb(b) for b in range(B))  # Σ_b β_b w_b r_b
     ns = len(u)
@@ -293,6 +298,37 @@ def _normal_equations(x: tuple[Array, ...], data: _Data, opts: FitOptions):
             C.append([[d[b] * be * _sum_j(wc * uk) for uk in u]])
             gl.append([d[b] * _sum_j(wr[b] * data.ci)])
     return cost, A, C, Dm, gl, gs
+
+
+def _shared_blocks(d: list[Array], beta: Array, u: list[Array], data: _Data):
+    """The arrow blocks of a shared β (``u[0] = q``), with the gradient from the linear
+    identities ``r_b = d_b ci + β q − y_b``::
+
+        Σ w_b r_b ci      = d_b cc_b + β Σ w_b ci q − cy_b
+        Σ_b β w_b r_b u_k = β Σ_b d_b Σ w_b ci u_k + β² Σ W q u_k − β Σ wy u_k
+
+    so the gradient costs ``ns`` reductions (``Σ wy u_k``) instead of ``B + ns``, and the
+    shared block one ``(P, J)`` weight ``W = Σ_b w_b`` instead of B. (Rounding in the
+    cancellation is ~1e-7 of the terms: ~1e-4 standard errors in the step at 1 % noise.)"""
+    B = len(d)
+    W = data.w[0] if data.W is None else data.W
+    wy = data.w[0] * data.y[0] if data.wy is None else data.wy
+    ns = len(u)
+    b2 = beta * beta
+    Dm = [[None] * ns for _ in range(ns)]
+    for k in range(ns):
+        wu = W * u[k]
+        for m in range(k, ns):
+            Dm[k][m] = Dm[m][k] = b2 * _sum_j(wu * u[m])
+    cu = [[_sum_j(data.w[b] * data.ci * uk) for uk in u] for b in range(B)]
+    yu = [_sum_j(wy * uk) for uk in u]
+    A = [[[d[b] * d[b] * data.cc[b]]] for b in range(B)]
+    C = [[[d[b] * beta * cu[b][k] for k in range(ns)]] for b in range(B)]
+    gl = [[d[b] * (d[b] * data.cc[b] + beta * cu[b][0] - data.cy[b])] for b in range(B)]
+    gs = [
+        beta * sum(d[b] * cu[b][k] for b in range(B)) + Dm[0][k] - beta * yu[k] for k in range(ns)
+    ]
+    return A, C, Dm, gl, gs
 
 
 def _damp(M, lam):
@@ -392,12 +428,12 @@ def _start(data: _Data, opts: FitOptions) -> list[Array]:
     grid = jnp.asarray(sorted(opts.roughness_grid), dt)
     cc = data.cc
     wc = [w[b] * ci for b in range(B)]
-    cy = [_sum_j(wc[b] * y[b]) for b in range(B)]
+    cy = data.cy
     # cost up to the constant Σ w y²: d² cc − 2 d cy − 2 β qy + 2 d β cq + β² qq, per band
     per_band = opts.specular == "per_band"
     if not per_band:
-        W = sum(w)
-        wy = sum(w[b] * y[b] for b in range(B))
+        W = w[0] if data.W is None else data.W
+        wy = w[0] * y[0] if data.wy is None else data.wy
 
     def one(mu):
         D, _ = _dist_eval(data.t, mu, opts.distribution)
@@ -498,7 +534,8 @@ def _step(A, C, Dm, gl, gs, lam, opts: FitOptions):
 
 def _lm_loop(x, lam, steps, stop, data: _Data, dof: Array, opts: FitOptions, until: int):
     """LM iterations on all given pixels until fewer than `until` are still running (or none),
-    each pixel at most ``opts.max_steps`` steps in total. Returns ``(x, lam, steps, stop, conv)``.
+    each pixel at most ``opts.max_steps`` steps in total. Returns ``(x, lam, steps, stop, conv,
+    ne)`` with ``ne = (cost, A, C, Dm)`` the normal equations at the returned ``x``.
 
     Each iteration evaluates the model once (at the trial point) and solves for the next step
     at once, so that a pixel whose next step predicts a negligible decrease stops without
@@ -539,12 +576,13 @@ def _lm_loop(x, lam, steps, stop, data: _Data, dof: Array, opts: FitOptions, unt
         return x, cost, A, C, Dm, gl, gs, step, pred, lam, stop, conv, steps
 
     state = (x, cost, A, C, Dm, gl, gs, step, pred, lam, stop, conv, steps)
-    x, *_, lam, stop, conv, steps = jax.lax.while_loop(cond, body, state)
-    return x, lam, steps, stop, conv
+    x, cost, A, C, Dm, _, _, _, _, lam, stop, conv, steps = jax.lax.while_loop(cond, body, state)
+    return x, lam, steps, stop, conv, (cost, A, C, Dm)
 
 
 def _lm_batched(x0: list[Array], data: _Data, active: Array, dof: Array, opts: FitOptions):
-    """Pixel-batched LM with per-pixel accept/reject; returns ``(x, steps, converged)``.
+    """Pixel-batched LM with per-pixel accept/reject; returns ``(x, steps, converged, ne)``
+    with ``ne = (cost, A, C, Dm)`` at ``x`` (for the standard errors: no second evaluation).
 
     A pixel stops when its step is below `xtol`, or when an accepted step lowered the cost by
     less than ``ftol · σ²`` (σ² = cost/dof, the residual variance): the parameters then sit within
@@ -567,21 +605,22 @@ def _lm_batched(x0: list[Array], data: _Data, active: Array, dof: Array, opts: F
     for level, cap in enumerate(sizes):
         until = sizes[level + 1] if level + 1 < len(sizes) else 0
         if level == 0:
-            x, lam, steps, stop, conv = _lm_loop(x, lam, steps, stop, data, dof, opts, until)
+            x, lam, steps, stop, conv, ne = _lm_loop(x, lam, steps, stop, data, dof, opts, until)
             continue
         (idx,) = jnp.nonzero(~stop, size=cap, fill_value=P)
         real = idx < P
         g = jnp.minimum(idx, P - 1)
         take = lambda a, g=g: a[g]
         sub = jax.tree_util.tree_map(take, data)
-        xs, ls, ss, st, cs = _lm_loop(
+        xs, ls, ss, st, cs, nes = _lm_loop(
             [take(v) for v in x], lam[g], steps[g], stop[g] | ~real, sub, dof[g], opts, until
         )
         put = lambda a, v, idx=idx: a.at[idx].set(v, mode="drop")
         x = [put(a, v) for a, v in zip(x, xs)]
+        ne = jax.tree_util.tree_map(put, ne, nes)
         lam, steps = put(lam, ls), put(steps, ss)
         stop, conv = put(stop, st | ~real), put(conv, cs | conv[g])
-    return x, steps, conv | ~active
+    return x, steps, conv | ~active, ne
 
 
 def _residual_one(x: Array, args) -> Array:
@@ -675,7 +714,10 @@ def prepare(
     gf = jnp.where(F > 0, s / jnp.where(F > 0, F, 1.0), 0.0)
     used = sum(_sum_j((wb > 0).astype(jnp.int32)) for wb in ws)
     cc = tuple(_sum_j(wb * ci * ci) for wb in ws)
-    return _Data(tuple(ys), tuple(ws), ci, t, s, gf, g.cos_lh, n0, cc), used
+    cy = tuple(_sum_j(wb * ci * yb) for wb, yb in zip(ws, ys))
+    W = sum(ws) if B > 1 else None
+    wy = sum(wb * yb for wb, yb in zip(ws, ys)) if B > 1 else None
+    return _Data(tuple(ys), tuple(ws), ci, t, s, gf, g.cos_lh, n0, cc, cy, W, wy), used
 
 
 def _check_options(opts: FitOptions) -> None:
@@ -766,12 +808,14 @@ def _fit(
     active = used >= k + 1
     x0 = _start(data, opts)
     if opts.method == "batched":
-        x, steps, done = _lm_batched(x0, data, active, jnp.maximum(used - k, 1).astype(dt), opts)
-        x = [jnp.where(active, a, b) for a, b in zip(x, x0)]
+        # inactive pixels never move: x and the normal equations stay those of x0
+        x, steps, done, (cost, A, C, Dm) = _lm_batched(
+            x0, data, active, jnp.maximum(used - k, 1).astype(dt), opts
+        )
     else:
         xs, steps, done = _lm_optimistix(jnp.stack(x0, axis=-1), data, active, opts)
         x = [xs[:, i] for i in range(k)]
-    cost, A, C, Dm, _, _ = _normal_equations(x, data, opts)
+        cost, A, C, Dm, _, _ = _normal_equations(x, data, opts)
     var_log = jnp.stack(_covariance_diag(A, C, Dm, opts), axis=-1)
     x = jnp.stack(x, axis=-1)
     p = jnp.exp(x)  # natural parameters; d/dx = p (and n − 1 for n = 1 + exp(x))
