@@ -71,3 +71,188 @@ def test_raw_bad_input(tmp_path):
         read_raw(p, demosaic="ahd")
     with pytest.raises(ValueError, match="even height and width"):
         write_dng(tmp_path / "odd.dng", np.zeros((3, 4)))
+
+
+def test_linear_dng_is_read_as_stored(tmp_path):
+    """A linear (already demosaiced) DNG: (counts − black) / (white − black), no demosaic."""
+    from silkjax.io.images import RowReader, image_info, read_image
+
+    rng = np.random.default_rng(0)
+    v = rng.uniform(0, 1, (24, 30, 3))
+    p = tmp_path / "lin.dng"
+    write_dng(p, 1024 + v * (65535 - 1024), black_level=1024, white_level=65535, iso=100)
+    r = read_raw(p)
+    assert r.pattern == "" and r.rgb.shape == (24, 30, 3) and r.iso == 100
+    # 0.5 count in the file plus LibRaw's rounding to 16 bits
+    np.testing.assert_allclose(r.rgb, v, atol=2.5e-5)
+    # the image readers route RAW files by extension, in any case and channel order
+    q = tmp_path / "LIN.DNG"
+    q.write_bytes(p.read_bytes())
+    info = image_info(q)
+    assert (info.width, info.height, info.channels, info.format) == (30, 24, ("R", "G", "B"), "raw")
+    np.testing.assert_array_equal(read_image(q), r.rgb)
+    np.testing.assert_array_equal(
+        read_image(q, rows=(5, 9), channels=["B", "R"]), r.rgb[5:9, :, [2, 0]]
+    )
+    rr = RowReader(q, channels=("R", "G", "B"))
+    try:
+        assert (rr.width, rr.height) == (30, 24)
+        got = np.concatenate([rr.read(0, 10), rr.read(10, 24)])
+    finally:
+        rr.close()
+    np.testing.assert_array_equal(got, r.rgb)
+    with pytest.raises(DataError, match=r"LIN\.DNG: rows \(20, 30\) outside"):
+        read_image(q, rows=(20, 30))
+    with pytest.raises(DataError, match=r"channels \['N.x'\] not in the image"):
+        RowReader(q, channels=("N.x",))
+
+
+def test_image_readers_name_an_unreadable_raw(tmp_path):
+    from silkjax.io.images import RowReader, image_info, read_image
+
+    bad = tmp_path / "frame.nef"
+    bad.write_bytes(b"\0" * 4096)
+    for f in (image_info, read_image, RowReader):
+        with pytest.raises(DataError, match=r"frame\.nef: not a RAW file LibRaw can read") as e:
+            f(bad)
+        assert "\n" not in str(e.value)
+    with pytest.raises(DataError, match=r"missing\.arw: RAW file not found"):
+        image_info(tmp_path / "missing.arw")
+
+
+# --- RAW frames in a capture ------------------------------------------------------------
+
+RAW_BLACK, RAW_WHITE = 1024, 65535
+
+
+def _to_dng_capture(src, dst, *, exposure_in_csv: bool) -> None:
+    """Copy capture `src` to `dst` with every frame a linear DNG: counts = black + value ×
+    (white − black), the exposure time in the DNG's metadata (and in frames.csv only if
+    `exposure_in_csv`)."""
+    import csv
+    import shutil
+
+    from silkjax.io.images import read_image
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("images", "frames.csv", "truth"))
+    (dst / "images").mkdir()
+    with open(src / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        v = read_image(src / r["file"], colorspace="linear")[..., :3]
+        r["file"] = r["file"].rsplit(".", 1)[0] + ".dng"
+        t = float(r["exposure_s"])
+        write_dng(
+            dst / r["file"],
+            RAW_BLACK + v * (RAW_WHITE - RAW_BLACK),
+            black_level=RAW_BLACK,
+            white_level=RAW_WHITE,
+            exposure_s=t,
+            iso=100,
+        )
+        if not exposure_in_csv:
+            r["exposure_s"] = ""
+    with open(dst / "frames.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+@pytest.fixture(scope="module")
+def dng_capture(synthetic_capture, tmp_path_factory):
+    d = tmp_path_factory.mktemp("dng") / "satin_dng"
+    _to_dng_capture(synthetic_capture, d, exposure_in_csv=False)
+    return d
+
+
+def test_capture_exposure_and_iso_from_raw_metadata(synthetic_capture, dng_capture):
+    from silkjax.io.capture import read_capture
+
+    ref = read_capture(synthetic_capture)
+    cap = read_capture(dng_capture)
+    assert (cap.width, cap.height) == (ref.width, ref.height)
+    assert set(cap.formats.values()) == {"raw"}
+    # frames.csv leaves exposure_s empty: every frame's comes from its metadata
+    assert [f.exposure_s for f in cap.frames] == [f.exposure_s for f in ref.frames]
+    assert {f.iso for f in cap.frames} == {100.0}
+    assert len(cap.dark_for(cap.of("sample")[0])) == len(ref.dark_for(ref.of("sample")[0]))
+
+
+def _edit_frames(src, dst, edit) -> None:
+    import shutil
+
+    shutil.copytree(src, dst, symlinks=True)
+    text = (dst / "frames.csv").read_text()
+    (dst / "frames.csv").write_text(edit(text))
+
+
+def test_capture_raw_bad_input(dng_capture, tmp_path):
+    from silkjax.io.capture import read_capture
+
+    # a RAW frame without exposure in its metadata and an empty exposure_s column
+    d = tmp_path / "noexp"
+    _edit_frames(dng_capture, d, lambda t: t)
+    first = (d / "frames.csv").read_text().splitlines()[1].split(",")[0]
+    (d / first).unlink()
+    write_dng(d / first, np.full((64, 64, 3), 2000.0), black_level=RAW_BLACK, white_level=RAW_WHITE)
+    with pytest.raises(
+        DataError,
+        match=rf"frames\.csv:2: column 'exposure_s' is empty and the RAW file '{first}' has no "
+        "exposure time in its metadata",
+    ):
+        read_capture(d)
+    # an empty exposure_s for a file that is not RAW
+    d = tmp_path / "tif"
+    _edit_frames(dng_capture, d, lambda t: t.replace(first, first[:-4] + ".tif", 1))
+    (d / first).rename(d / (first[:-4] + ".tif"))
+    with pytest.raises(
+        DataError, match=r"frames\.csv:2: column 'exposure_s' is empty and .* is not a RAW file"
+    ):
+        read_capture(d)
+    # an unreadable RAW frame is named
+    d = tmp_path / "bad"
+    _edit_frames(dng_capture, d, lambda t: t)
+    (d / first).write_bytes(b"not a raw" * 100)
+    with pytest.raises(DataError, match=r"dark_open_0\.dng: not a RAW file LibRaw can read"):
+        read_capture(d)
+    # frames at different ISO speeds (the column overrides the metadata)
+    d = tmp_path / "iso"
+    lines = (dng_capture / "frames.csv").read_text().splitlines()
+    lines = [lines[0] + ",iso"] + [x + "," for x in lines[1:]]
+    lines[3] = lines[3] + "400"
+    _edit_frames(dng_capture, d, lambda t: "\n".join(lines) + "\n")
+    with pytest.raises(
+        DataError,
+        match=r"frames\.csv:4: .* is at ISO 400, but .* at ISO 100: all frames must share one ISO",
+    ):
+        read_capture(d)
+    lines[3] = lines[3][:-3] + "-5"
+    (d / "frames.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"frames\.csv:4: column 'iso' = -5: must be a positive"):
+        read_capture(d)
+
+
+def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, tmp_path):
+    """`silkjax fit` on the capture's frames as linear DNGs (exposure from the metadata only)
+    gives the maps of the 16-bit TIFF capture, within what the re-quantisation moves them."""
+    from conftest import SYNTHETIC_TILE_ROWS
+
+    from silkjax.io.images import read_image
+    from silkjax.pipeline import FitSettings, fit_capture
+
+    ref, _, _ = synthetic_fit
+    out = tmp_path / "fit"
+    fit_capture(dng_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lambda s: None)
+    valid = read_image(out / "valid.exr", channels=("valid",))[..., 0] > 0.5
+    valid_ref = read_image(ref / "valid.exr", channels=("valid",))[..., 0] > 0.5
+    assert (valid == valid_ref).mean() > 0.99
+    both = valid & valid_ref
+    # the DNGs re-quantise each frame (≤ 2.5e-5 of full scale, ~1.5 16-bit steps): the
+    # maps move by ~1e-4 relative (median), a few 1e-3 at the worst pixels
+    for name in ("beta.exr", "mu.exr", "diffuse_bands.exr"):
+        a, b = read_image(out / name)[both], read_image(ref / name)[both]
+        rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-3)
+        assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 1e-2, name
+    n, m = read_image(out / "normals.exr")[both], read_image(ref / "normals.exr")[both]
+    ang = np.degrees(np.arccos(np.clip((n * m).sum(-1), -1, 1)))
+    assert np.percentile(ang, 99) < 0.2
