@@ -317,3 +317,39 @@ def test_natural_parameters_stay_in_range():
         for i, p in enumerate(m.params):
             if p.transform != "angle":
                 assert p.lower <= th[0, i] <= p.upper and p.lower <= th[1, i] <= p.upper
+
+
+def test_selection_rule_is_float64_and_paired_by_configuration():
+    """`_select` (the per-pixel choice from cross-validated errors): float32 errors near the
+    float32 maximum, inf and NaN give no overflow warning and no NaN; a richer candidate
+    better on every configuration wins, one better only by noise does not; an inactive one is
+    never chosen; equal sizes go to the lower error."""
+    import warnings
+
+    from silkjax.models._fit import _select
+
+    rng = np.random.default_rng(0)
+    Pp, Jj, Bb = 6, 24, 3
+    base = rng.uniform(0.5, 1.5, (Pp, 1, Jj, Bb))
+    e2 = np.repeat(base, 3, axis=1).astype(np.float32)  # candidates 0 (small), 1, 2 (rich)
+    e2[0, 2] *= 0.5  # pixel 0: the rich one is better everywhere
+    e2[1, 2] *= 1.0 + 0.3 * rng.standard_normal((Jj, Bb))  # pixel 1: noise only
+    e2[1, 2] -= 0.02 * e2[1, 0]  # ... slightly lower on average
+    e2[2, 0] = np.finfo(np.float32).max  # pixel 2: the small one blew up; 1 is better than 2
+    e2[2, 1, 0, 0], e2[2, 2] = np.inf, 0.5 * e2[2, 2]
+    e2[3, 1, :, 0] = np.nan
+    e2[4, 2] *= 0.1  # pixel 4: the rich one is best but inactive
+    e2[5, 1] *= 0.9  # pixel 5: candidates 1 and 2 have the same size: the lower error wins
+    e2[5, 2] *= 0.8
+    held = np.ones((Pp, Jj, Bb), bool)
+    active = np.ones((Pp, 3), bool)
+    active[4, 2] = False
+    size = np.array([5, 7, 7])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        choice, score = _select(e2, held, active, size, 1.0)
+    assert choice.tolist() == [2, 0, 2, 0, 0, 2]
+    assert np.all(~np.isnan(score)) and np.isinf(score[4, 2])
+    # nothing scored (all held out observations missing): the simplest, scores inf
+    c0, s0 = _select(e2, np.zeros_like(held), active, size, 1.0)
+    assert np.all(c0 == 0) and np.all(np.isinf(s0))

@@ -9,16 +9,21 @@ the inner blocks are interpolations; ``cv="interleaved"`` deals them as ``j mod 
 candidate is fitted with one fold left out and predicts it, for every fold; its score is the
 mean squared held-out error in the fit's loss units. Per pixel, candidates are ranked by their
 number of parameters, and the *simplest* candidate whose held-out error is not significantly
-worse than the best one's wins (its paired per-observation excess over the best is at most
-`select_se` standard errors; ties in size go to the lower score). So a richer model is chosen only
-where the held-out views show that it predicts better; where the data cannot tell (few views, no
+worse than the best one's wins: its mean paired excess over the best is at most `select_se`
+standard errors, paired per configuration (a view/light pair, its bands summed: bands share the
+lobe's misfit) *or* per observation, whichever accepts (the more cautious of the two tests of
+"the richer model predicts better"); ties in size go to the lower score (:func:`_select`, float64
+throughout). A candidate takes part only where every fold's fit had at least twice as many
+observations as the candidate has parameters. So a richer model is chosen only where the
+held-out views show that it predicts better; where the data cannot tell (few views, no
 highlight, a highlight the simpler model already describes), the simpler model stays.
 
 Measured on the 111 materials of ``rgl_textiles.npz`` and ``merl_dense.npz`` (fit on the 32
 goniometer-like configurations, judged on the 3968 others; benchmarks/README.md): the grazing
 folds with ``select_se = 1`` chose models whose held-out logrms averaged 0.032 on the 11 RGL
-materials (the best candidate per material: 0.031; interleaved folds: 0.039) and 0.218 on MERL
-(interleaved: 0.227).
+materials (the best candidate per material: 0.031; interleaved folds: 0.039) and 0.222 on MERL
+(best candidate: 0.149). On a synthetic mix of the six ``auto`` candidates (128 px each, J = 32,
+1 % noise) the true model is chosen on 95 % of pixels.
 """
 
 from __future__ import annotations
@@ -248,6 +253,60 @@ def _check_units(where, name, a) -> None:
         )
 
 
+def _select(
+    e2: np.ndarray, held: np.ndarray, active: np.ndarray, size: np.ndarray, select_se: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel model choice from cross-validated errors (NumPy, float64 throughout).
+
+    **Arguments:** `e2` ``(P, M, J, B)`` squared held-out errors of each candidate (every
+    observation held out once; loss units), `held` ``(P, J, B)`` the observations that were
+    scored, `active` ``(P, M)`` whether the candidate could be fitted, `size` ``(M,)`` the
+    candidates' numbers of parameters, `select_se` the margin in standard errors.
+
+    The unit of the paired comparison is the *configuration* (a view/light pair, its bands
+    summed): one configuration's bands share the lobe's misfit, so treating them as independent
+    observations would shrink the standard error by up to √B and let a richer model through on
+    noise. Per pixel the best candidate has the lowest mean error; a candidate is acceptable if
+    its mean paired excess over the best is at most `select_se` standard errors of that excess
+    (sample variance over the scored configurations); the smallest acceptable candidate wins,
+    ties in size going to the lower error.
+
+    **Returns:** ``(choice (P,) int8, score (P, M) float64)``, `score` the mean squared held-out
+    error per scored observation (``inf`` where a candidate is inactive or no observation was
+    scored).
+    """
+    e2 = np.where(np.isfinite(e2), np.asarray(e2, np.float64), 1e30)
+    held = np.asarray(held, bool)
+    E = np.sum(np.where(held[:, None], e2, 0.0), axis=-1)  # (P, M, J): per configuration
+    unit = np.any(held, axis=-1)  # (P, J): configurations scored
+    nobs = np.sum(held, axis=(1, 2))
+    ok_px = nobs > 0
+    score = np.where(
+        np.asarray(active, bool) & ok_px[:, None],
+        np.sum(E, axis=-1) / np.maximum(nobs, 1)[:, None],
+        np.inf,
+    )
+    P, M = score.shape
+    best = np.argmin(score, axis=1)
+
+    def within(d, mask):  # mean paired excess <= select_se standard errors, over `mask` units
+        n = np.maximum(np.sum(mask, axis=-1), 1)[:, None]
+        mean = np.sum(np.where(mask[:, None], d, 0.0), axis=-1) / n
+        dev = np.where(mask[:, None], d - mean[..., None], 0.0)
+        var = np.sum(dev * dev, axis=-1) / np.maximum(n - 1, 1)
+        return mean <= select_se * np.sqrt(var / n) * (1.0 + 1e-9) + 1e-300
+
+    pick = lambda a: np.take_along_axis(a, best[:, None, None], axis=1)
+    eo = np.where(held[:, None], e2, 0.0).reshape(P, M, -1)  # (P, M, J*B): per observation
+    ok = np.isfinite(score) & (
+        within(E - pick(E), unit) | within(eo - pick(eo), held.reshape(P, -1))
+    )
+    ok[np.arange(P), best] = True
+    order = np.argsort(np.argsort(np.where(np.isfinite(score), score, np.inf), axis=1), axis=1)
+    rank = np.where(ok, np.asarray(size)[None, :] * float(M + 1) + order, np.inf)
+    return np.argmin(rank, axis=1).astype(np.int8), score
+
+
 def _params_of(model: Model, x, var_l, var_s, cost, dof, B, refine, dtype):
     """Natural parameters and standard errors of one candidate (NumPy)."""
     big = np.finfo(dtype).max
@@ -391,7 +450,7 @@ def fit_reflectance(
     nf = folds if len(cands) > 1 else 1
     M = len(cands)
     store: dict[str, dict[str, np.ndarray]] = {m.name: {} for m in cands}
-    score = np.zeros((P, M), np.float64)
+    score = np.zeros((P, M), np.float64)  # 0 when one model is fitted
 
     def load(a, lo, hi, fill=0.0, vec=False):
         part = np.asarray(a[lo:hi], dtype)
@@ -424,12 +483,15 @@ def fit_reflectance(
             res = _solve_chunk(mod, opts, y, w, N, L, V, pr, graz)
             out = {k: np.asarray(v)[:n] for k, v in res.items()}
             if M > 1:
-                e2_all = []
+                e2_all, fold_used = [], []
                 for f in range(nf):
                     held = (fold == f)[:, :, None]
                     rf = _solve_chunk(mod, opts, y, jnp.where(held, 0.0, w), N, L, V, pr, graz)
                     e2_all.append(np.asarray(_fold_errors(mod, opts, rf["x"], N, L, V, y, jnp.where(held, w, 0.0)))[:n])  # fmt: skip
+                    fold_used.append(np.where(np.asarray(rf["active"]), np.asarray(rf["used"]), 0)[:n])  # fmt: skip
                 out["e2"] = np.sum(e2_all, axis=0)  # (n, J, B): each observation held out once
+                out["fold_used"] = np.min(fold_used, axis=0)  # (n,): the fewest a fold fit had
+                out["held"] = np.asarray(w > 0)[:n]  # (n, J, B): the observations scored
             for k, v in out.items():
                 if k not in store[mod.name]:
                     store[mod.name][k] = np.empty((P,) + v.shape[1:], v.dtype)
@@ -439,23 +501,14 @@ def fit_reflectance(
 
     # selection
     if M > 1:
-        for m, mod in enumerate(cands):
-            st = store[mod.name]
-            e2 = st["e2"].reshape(P, -1)
-            score[:, m] = np.where(st["active"], e2.mean(axis=1), np.inf)
-        best = np.argmin(score, axis=1)
-        e2s = np.stack([store[m.name]["e2"].reshape(P, -1) for m in cands], axis=1)  # (P, M, O)
-        eb = np.take_along_axis(e2s, best[:, None, None], axis=1)
-        diff = e2s - eb
-        nobs = np.maximum(np.sum(e2s[:, :1] > 0, axis=-1), 1)  # observations held out
-        se = np.sqrt(np.maximum(diff.var(axis=-1), 0.0) / nobs)
-        ok = np.isfinite(score) & (diff.mean(axis=-1) <= select_se * se + 1e-12)
-        ok[np.arange(P), best] = True
-        size = np.array([m.num_parameters(B) for m in cands])
-        rank = np.where(
-            ok, size[None, :] * 1e6 + np.argsort(np.argsort(score, axis=1), axis=1), np.inf
-        )
-        choice = np.argmin(rank, axis=1).astype(np.int8)  # the simplest acceptable, then the best
+        e2s = np.stack([store[m.name]["e2"] for m in cands], axis=1)  # (P, M, J, B)
+        active = np.stack([store[m.name]["active"] for m in cands], axis=1)
+        size = np.array([layout(m, B, bool(refine_normals))[-1] for m in cands])
+        # a candidate is determined by the data only if every fold's fit had at least twice as
+        # many observations as the candidate has parameters (few views: the simpler one stays)
+        used = np.stack([store[m.name]["fold_used"] for m in cands], axis=1)
+        active = active & (used >= 2 * size[None, :])
+        choice, score = _select(e2s, store[cands[0].name]["held"], active, size, select_se)
     else:
         choice = np.zeros(P, np.int8)
 
