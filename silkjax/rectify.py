@@ -43,6 +43,7 @@ __all__ = [
     "footprint",
     "supersampling",
     "rectify",
+    "KERNELS",
     "view_directions",
     "point_light",
 ]
@@ -222,6 +223,70 @@ def supersampling(max_footprint: float, *, limit: int = 8) -> int:
     return int(min(limit, max(2, math.ceil(max_footprint))))
 
 
+KERNELS = ("area", "bilinear")
+"""How :func:`rectify` reads the camera frame: ``"area"`` (the default) integrates the frame
+exactly over each sub-cell's share of the cell's footprint, each camera pixel taken as its own
+mean over its square (with a slope-limited linear part, so that linear shading stays linear);
+``"bilinear"`` reads it bilinearly at the sub-cell centres (a tent filter one pixel wide on top
+of the pixels' own box: it blurs the cell into its neighbours)."""
+
+
+def _minmod(a: Array, b: Array) -> Array:
+    return jnp.where(a * b > 0, jnp.sign(a) * jnp.minimum(jnp.abs(a), jnp.abs(b)), 0.0)
+
+
+def _slopes(image: Array) -> tuple[Array, Array]:
+    """Per-pixel slopes along x (columns) and y (rows) of `image` ``(Hc, Wc, C)``: the
+    smaller of the one-sided differences, 0 where they disagree in sign (minmod; 0 at the
+    frame's edge)."""
+    du = jnp.diff(image, axis=1)
+    dv = jnp.diff(image, axis=0)
+    zu = jnp.zeros_like(image[:, :1])
+    zv = jnp.zeros_like(image[:1])
+    su = _minmod(jnp.concatenate([zu, du], axis=1), jnp.concatenate([du, zu], axis=1))
+    sv = _minmod(jnp.concatenate([zv, dv], axis=0), jnp.concatenate([dv, zv], axis=0))
+    return su, sv
+
+
+def _area(image: Array, slopes: tuple[Array, Array], uv: Array, half: Array) -> Array:
+    """The mean of `image` ``(Hc, Wc, C)`` over the rectangles centred at `uv` ``(..., 2)``
+    with half-sides `half` ``(..., 2)`` (each clipped to one pixel: a rectangle then covers at
+    most 3 × 3 pixels; outside the frame the edge pixels repeat).
+
+    Inside its square (pixel ``(r, c)`` covers ``[c − ½, c + ½] × [r − ½, r + ½]``) the frame
+    is taken as linear with the pixel's value as its mean and the limited `slopes`
+    (:func:`_slopes`): a constant where the frame steps (a cell's edge), the ramp where it is
+    smooth, so that the mean over any rectangle reproduces both piecewise-constant cells and
+    linear shading."""
+    Hc, Wc = image.shape[0], image.shape[1]
+    su, sv = slopes
+    h = jnp.clip(half, 1e-6, 1.0)
+    lo, hi = uv - h, uv + h
+    first = jnp.floor(lo + 0.5)  # the pixel holding the rectangle's lower edge
+
+    def overlap(axis: int) -> tuple[list[Array], list[Array]]:
+        w, m = [], []
+        for a in range(3):
+            c = first[..., axis] + a
+            a0 = jnp.maximum(lo[..., axis], c - 0.5)
+            a1 = jnp.minimum(hi[..., axis], c + 0.5)
+            w.append(jnp.clip(a1 - a0, 0.0, None))
+            m.append(0.5 * (a0 + a1) - c)  # the overlap's centre, from the pixel's centre
+        return w, m
+
+    (wu, mu), (wv, mv) = overlap(0), overlap(1)
+    cols = [jnp.clip(first[..., 0].astype(jnp.int32) + a, 0, Wc - 1) for a in range(3)]
+    rows = [jnp.clip(first[..., 1].astype(jnp.int32) + b, 0, Hc - 1) for b in range(3)]
+    total = 0.0
+    for b in range(3):
+        for a in range(3):
+            r, c = rows[b], cols[a]
+            v = image[r, c] + su[r, c] * mu[a][..., None] + sv[r, c] * mv[b][..., None]
+            total = total + v * (wu[a] * wv[b])[..., None]
+    norm = (wu[0] + wu[1] + wu[2]) * (wv[0] + wv[1] + wv[2])
+    return total / norm[..., None]
+
+
 def _bilinear(image: Array, uv: Array) -> tuple[Array, Array]:
     """Bilinear samples of `image` ``(Hc, Wc, C)`` at pixel positions ``(..., 2)``, and whether
     each position lies inside the image (within half a pixel of the outer pixel centres)."""
@@ -251,19 +316,27 @@ def rectify(
     translation: ArrayLike,
     *,
     supersample: int = 2,
+    kernel: str = "area",
 ) -> tuple[Array, Array]:
     """Resample a camera frame onto the rectified grid with area (box) anti-aliasing.
 
-    Each grid cell is sampled at ``supersample × supersample`` points spread evenly over its
-    area *on the sample plane*; each point is projected through the camera and read bilinearly,
-    and the cell takes the mean of the points that land inside the frame. The points' images
-    follow the cell's foreshortened, perspective footprint, so choosing `supersample` from the
-    largest :func:`footprint` (:func:`supersampling`) keeps the samples ≤ 1 camera pixel apart:
-    the cell's value is its area average at any obliquity.
+    Each grid cell is split into ``supersample × supersample`` sub-cells *on the sample plane*;
+    each sub-cell's centre is projected through the camera and the frame is read there, and the
+    cell takes the mean of the sub-cells that land inside the frame. With ``kernel="area"`` (the
+    default) a sub-cell reads the exact mean of the frame (each camera pixel constant over its
+    square) over its footprint: the rectangle of the sub-cell's projected area, centred on its
+    image, sized from the cell's local projection (perspective and distortion). The cell's
+    value is then the area average of what the camera recorded over the cell's footprint, with
+    no blur beyond the camera pixels' own: a camera pixel straddling the cell's edge counts
+    with the fraction of it inside. ``kernel="bilinear"`` reads the frame bilinearly at the
+    sub-cell centres (the earlier behaviour; its one-pixel tent filter smears a narrow
+    highlight into the neighbouring cells). Choosing `supersample` from the largest
+    :func:`footprint` (:func:`supersampling`) keeps the sub-cells ≤ 1 camera pixel apart.
 
     **Arguments:** `image` ``(Hc, Wc, C)`` camera frame; `grid` ``(H, W, 3)`` sample-plane
     points (:func:`sample_grid`); `mm_per_px` the grid spacing; `camera`, `rotation`,
-    `translation` the calibrated camera and its pose; `supersample` (keyword, static).
+    `translation` the calibrated camera and its pose; `supersample` (keyword, static); `kernel`
+    (keyword, static) one of :data:`KERNELS`.
 
     **Returns:** ``(rectified (H, W, C), coverage (H, W))``, coverage the fraction of the
     cell's samples inside the frame and in front of the camera (0 = not seen: the value is 0).
@@ -277,8 +350,24 @@ def rectify(
     n = int(supersample)
     if n < 1:
         raise ValueError(f"rectify: `supersample` must be >= 1, got {n}")
+    if kernel not in KERNELS:
+        raise ValueError(f"rectify: `kernel` must be one of {KERNELS}, got {kernel!r}")
     s = jnp.asarray(mm_per_px, img.dtype)
     offs = (jnp.arange(n, dtype=img.dtype) + 0.5) / n - 0.5
+    half = None
+    if kernel == "area":
+        # the cell's projected edge vectors (camera pixels); a sub-cell's footprint is 1/n of
+        # them: their bounding rectangle, scaled to the sub-cell's projected area
+        p = lambda X: project(X, camera, rotation, translation)[0]
+        ex = jnp.asarray([0.5, 0.0, 0.0], img.dtype) * s
+        ey = jnp.asarray([0.0, 0.5, 0.0], img.dtype) * s
+        a = p(G + ex) - p(G - ex)
+        b = p(G + ey) - p(G - ey)
+        box = jnp.abs(a) + jnp.abs(b)
+        area = jnp.abs(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
+        scale = jnp.sqrt(area / jnp.maximum(box[..., 0] * box[..., 1], 1e-30))
+        half = box * (scale / (2 * n))[..., None]
+        slopes = _slopes(img)
 
     def body(k, acc):
         total, count = acc
@@ -287,6 +376,8 @@ def rectify(
         X = G + jnp.stack([ox, oy, jnp.zeros_like(ox)])
         uv, depth = project(X, camera, rotation, translation)
         val, inside = _bilinear(img, uv)
+        if half is not None:
+            val = _area(img, slopes, uv, half)
         ok = inside & (depth > 0)
         return total + jnp.where(ok[..., None], val, 0.0), count + ok.astype(img.dtype)
 

@@ -157,3 +157,87 @@ def test_rectify_bad_shapes():
         rc.rectify(jnp.zeros((10, 10)), rc.sample_grid(4, 4, 1.0), 1.0, cam, R, t)
     with pytest.raises(ValueError, match=r"`grid` must have shape \(H, W, 3\)"):
         rc.rectify(jnp.zeros((10, 10, 3)), jnp.zeros((4, 4, 2)), 1.0, cam, R, t)
+
+
+def _cells_frame(cam, R, t, values, s, supersample=8):
+    """A camera frame of a sample whose grid cells (spacing `s` mm) each have one value
+    (`values` ``(H, W)``), every camera pixel the exact mean over its square (`supersample`²
+    sub-pixels), holder 0 around."""
+    from silkjax.io.perspective import plane_points
+
+    H, W = values.shape
+    xy, hit = plane_points(cam, np.asarray(R), np.asarray(t), supersample=supersample)
+    col = np.floor(xy[..., 0] / s + W / 2).astype(int)
+    row = np.floor(-xy[..., 1] / s + H / 2).astype(int)
+    inside = hit & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    v = np.where(inside, values[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)], 0.0)
+    return v.mean(-1)[..., None]
+
+
+def test_area_kernel_reproduces_sub_pixel_cells_without_shift():
+    """Cells of exactly 2 × 2 camera pixels at the nadir, pixel edges on cell edges: the area
+    kernel gives every cell its own value (nothing of its neighbours, no half-pixel shift);
+    the bilinear kernel mixes a fifth of the neighbours in."""
+    D, f = 200.0, 1000.0  # camera pixel = D / f = 0.2 mm on the sample
+    cam = rc.PinholeCamera(
+        jnp.asarray([[f, 0, 63.5], [0, f, 47.5], [0, 0, 1]], jnp.float32),
+        jnp.zeros(5, jnp.float32),
+        128,
+        96,
+    )
+    R, t = rc.arm_pose(0.0, 0.0, D)
+    s, H, W = 2 * D / f, 40, 56
+    rng = np.random.default_rng(3)
+    values = rng.uniform(0.1, 1.0, (H, W))
+    frame = _cells_frame(cam, R, t, values, s)
+    grid = rc.sample_grid(H, W, s)
+    n = rc.supersampling(float(np.max(rc.footprint(grid, s, cam, R, t))))
+    area, cov = rc.rectify(jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n)
+    assert np.all(np.asarray(cov) == 1)
+    np.testing.assert_allclose(np.asarray(area)[..., 0], values, atol=1e-5)
+    lin, _ = rc.rectify(
+        jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n, kernel="bilinear"
+    )
+    assert np.median(np.abs(np.asarray(lin)[..., 0] - values)) > 0.03
+    with pytest.raises(ValueError, match="`kernel` must be one of"):
+        rc.rectify(jnp.asarray(frame), grid, s, cam, R, t, kernel="lanczos")
+
+
+@pytest.mark.parametrize("theta", [0.0, 60.0])
+def test_area_kernel_on_oblique_cells_only_blurs_by_the_camera_pixels(theta):
+    """Random cells seen obliquely through a distorting lens: the area kernel's error is the
+    camera pixels' own blur (the cells' mean over each cell footprint through the pixel box,
+    its median error below nine tenths of the bilinear kernel's; a linear ramp is reproduced at
+    the cell centres with no bias (no shift of the sampling positions)."""
+    from silkjax.io.perspective import plane_points
+
+    cam = _camera()
+    s, H, W = 0.5, 32, 40  # 1.5 camera pixels per cell at the nadir
+    R, t = rc.arm_pose(math.radians(theta), math.radians(20.0), 220.0)
+    R, t = jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)
+    grid = rc.sample_grid(H, W, s)
+    n = rc.supersampling(float(np.max(rc.footprint(grid, s, cam, R, t))))
+    g = np.asarray(grid, np.float64)
+    # a steep ramp: half a camera pixel (≥ 0.17 mm) of shift would move it by ≥ 0.02
+    xy, hit = plane_points(cam, np.asarray(R), np.asarray(t), supersample=8)
+    ramp = lambda x, y: 0.5 + 0.12 * x - 0.07 * y
+    frame = np.where(hit, ramp(xy[..., 0], xy[..., 1]), 0.0).mean(-1)[..., None]
+    out, cov = rc.rectify(jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n)
+    ok = np.asarray(cov) == 1
+    assert ok.mean() > 0.95
+    err = (np.asarray(out)[..., 0] - ramp(g[..., 0], g[..., 1]))[ok]
+    # no bias (a shift moves every cell the same way), and the slope-limited pixels keep the
+    # ramp linear (a pure box reconstruction's staircase is off by up to 0.01 here)
+    assert abs(err.mean()) < 1e-4, err.mean()
+    assert np.abs(err).max() < 1e-3, np.abs(err).max()
+    # sub-pixel cells
+    rng = np.random.default_rng(5)
+    values = rng.uniform(0.1, 1.0, (H, W))
+    frame = _cells_frame(cam, R, t, values, s)
+    a, _ = rc.rectify(jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n)
+    b, _ = rc.rectify(
+        jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n, kernel="bilinear"
+    )
+    ea = np.abs(np.asarray(a)[..., 0] - values)[ok]
+    eb = np.abs(np.asarray(b)[..., 0] - values)[ok]
+    assert np.median(ea) < 0.9 * np.median(eb)
