@@ -8,9 +8,10 @@ caller (``image.reshape(-1, K)``); maps come back in the same pixel order.
 
 Lambertian model ``y_k = ρ · max(n·l_k, 0)``: ``N' = Y L⁺``, ``N = N'/‖N'‖``, ``ρ = ‖N'‖``.
 Methods of :func:`normals`: ``"lstsq"`` (the source paper's least squares), ``"trimmed"`` (rank
-trimming of the darkest and brightest observations, silkjax's robust method before issue 17) and
-``"robust"`` (iteratively reweighted least squares with an attached-shadow model and Tukey's
-biweight on the residuals, see :func:`normals`).
+trimming of the darkest and brightest observations, silkjax's robust method before issue 17),
+``"irls"`` (iteratively reweighted least squares with an attached-shadow model and Tukey's
+biweight on the residuals) and ``"robust"`` (the same IRLS that also fits each pixel's shading
+curve, a smooth departure from Lambert's cosine, and divides it out; see :func:`normals`).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ class PSResult(eqx.Module):
     confidence: Array
 
 
-METHODS = ("lstsq", "trimmed", "robust")
+METHODS = ("lstsq", "trimmed", "irls", "robust")
 """Methods of :func:`normals`."""
 
 ROBUST_THRESHOLD = 1.5
@@ -93,6 +94,33 @@ synthetic scenes (an earlier 21-scene set, cut 3 with the weighted scale: 0.0 an
 ROBUST_ITERATIONS = 8
 """Reweighting steps of ``method="robust"`` (the same earlier synthetic set: 3 steps +0.4 deg,
 5 +0.15, 12 -0.06 against 8)."""
+
+ROBUST_CURVE = 1.0
+"""Bound on the shading-curve parameter ``a`` of ``method="robust"``: ``y ≈ ρ f(s)``,
+``f(s) = s (1 + a (s − 1))``, ``s = n·l`` (``a > 0``: darker than Lambert at low ``n·l`` and
+brighter near the normal, as a broad glossy lobe, a rough or Fresnel-weighted diffuse; ``a < 0``
+the reverse). ``|a| ≤ 1`` is exactly the range where ``f`` stays non-negative and increasing on
+[0, 1], so 1 is the largest physical bound. Chosen with :data:`ROBUST_CURVE_FROM` on SYNTHETIC
+scenes only (``benchmarks/choose_ps_robust.py``, the 24 scenes of :data:`ROBUST_THRESHOLD`):
+mean error 2.31 deg at bound 1 from step 2, 2.40 at bound 0.5, 2.52 at 0.25, 2.79 without the
+curve (the IRLS of ``method="irls"``); the DiLiGenT objects the tests use were not used to
+choose it."""
+
+ROBUST_CURVE_FROM = 2
+"""Reweighting step of ``method="robust"`` from which the shading curve is fitted: the first
+steps are plain biweight IRLS, so that the curve does not absorb the attached-shadow bias of the
+least-squares start. Synthetic scenes (as :data:`ROBUST_CURVE`, bound 1): from step 1 2.26
+deg, 2 2.31, 3 2.38, 4 2.44; from step 0 or 1 the curve locks some normals near the biased
+start instead: noise-free Lambertian spheres with attached shadows (12 lights,
+``tests/test_photometric.py``) keep errors up to 4.4 deg on 152 of 2000 pixels from step 1, none
+above 0.04 deg from step 2, so 2 is the earliest step that recovers exact Lambertian data."""
+
+STOP_WEIGHT = 1e-3
+STOP_GAIN = 1e-4
+"""The reweighting of ``"irls"``/``"robust"`` stops before `iterations` steps once a step moves
+no weight in a block of pixels by more than :data:`STOP_WEIGHT` and no shading-curve gain by
+more than :data:`STOP_GAIN` (changes that move a normal by well under 0.01 deg): clean blocks
+take 2–4 steps, blocks with highlights or cast shadows usually all of them."""
 
 OUTLIER_CUT = 3.0
 """Residual, in units of the pixel's noise scale σ (the RMS residual of the observations used,
@@ -139,16 +167,35 @@ def _trimmed_weights(y: Array, usable: Array, low: float, high: float) -> Array:
     return w
 
 
+def _shade(x: Array, L: Array) -> Array:
+    """``x_p · l_pk`` ``(P, K)`` for ``x (P, 3)`` and shared lights ``(K, 3)`` (one matmul) or
+    per-pixel lights ``(P, K, 3)`` (elementwise over (P, K), no reduction over a third axis)."""
+    if L.ndim == 2:
+        return x @ L.T
+    return x[:, 0:1] * L[..., 0] + x[:, 1:2] * L[..., 1] + x[:, 2:3] * L[..., 2]
+
+
 def _gram(w: Array, L: Array) -> Array:
-    """``Σ_k w_pk l_k l_kᵀ`` as the six upper-triangle entries ``(P, 6)`` (one matmul)."""
+    """``Σ_k w_pk l_k l_kᵀ`` as the six upper-triangle entries ``(P, 6)`` (one matmul for shared
+    lights ``(K, 3)``; six (P, K) reductions for per-pixel lights ``(P, K, 3)``)."""
     i, j = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)
-    return w @ (L[:, i] * L[:, j])
+    if L.ndim == 2:
+        return w @ (L[:, i] * L[:, j])
+    return jnp.stack([jnp.sum(w * L[..., a] * L[..., b], axis=-1) for a, b in zip(i, j)], -1)
+
+
+def _back(v: Array, L: Array) -> Array:
+    """``Σ_k v_pk l_pk`` ``(P, 3)`` for ``v (P, K)`` and shared or per-pixel lights."""
+    if L.ndim == 2:
+        return v @ L
+    return jnp.stack([jnp.sum(v * L[..., m], axis=-1) for m in range(3)], -1)
 
 
 def _wsolve(grey: Array, L: Array, w: Array) -> tuple[Array, Array, Array]:
-    """Weighted least squares per pixel: ``(x (P, 3), det (P,), gram (P, 6))``."""
+    """Weighted least squares per pixel: ``(x (P, 3), det (P,), gram (P, 6))``; lights
+    ``(K, 3)`` or ``(P, K, 3)``."""
     g = _gram(w, L)
-    r = (w * grey) @ L
+    r = _back(w * grey, L)
     (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[:, m] for m in range(6)))
     safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
     x0 = (A * r[:, 0] + Bc * r[:, 1] + C * r[:, 2]) / safe
@@ -174,26 +221,78 @@ def _truncated_rms(c: float) -> float:
 
 
 def _irls(
-    grey: Array, L: Array, usable: Array, threshold: float, shadow: float, iterations: int
-) -> Array:
+    grey: Array,
+    L: Array,
+    usable: Array,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    curve: float = 0.0,
+    curve_from: int = 0,
+) -> tuple[Array, Array]:
     """Iteratively reweighted least squares, Tukey's biweight on the residual in units of the
     pixel's RMS residual, observations in predicted attached shadow left out; started from
-    least squares on every usable observation. Returns the final weights ``(P, K)``."""
-    tiny = jnp.asarray(jnp.finfo(grey.dtype).tiny, grey.dtype)
+    least squares on every usable observation. With `curve` > 0, from step `curve_from` on,
+    each step also fits the pixel's shading curve ``y ≈ ρ s (1 + a (s − 1))`` (``s = n·l`` of
+    the current normal, ``|a| ≤ curve``; two linear unknowns ``ρ``, ``ρa``, weighted by the
+    step's weights) and divides it out of the observations the next solve sees (the gain
+    ``1 / (1 + a (s − 1))``). Returns the final weights and gains ``(P, K)``."""
+    dtype = grey.dtype
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
     kappa = _truncated_rms(threshold)
 
-    def step(_, w):
-        x, _, _ = _wsolve(grey, L, w)
-        pred = x @ L.T  # ρ n·l
+    def step(i, w, gain):
+        yc = grey * gain
+        x, _, _ = _wsolve(yc, L, w)
+        pred = _shade(x, L)  # ρ n·l
         rho = jnp.linalg.norm(x, axis=-1)
-        r = grey - pred
+        r = yc - pred
         sigma = _rms(jnp.where(w > 0, usable, 0.0), r, 1e-3 * rho + tiny, 3) / kappa
         u = r / (threshold * sigma[:, None])
         tukey = jnp.square(jnp.maximum(1.0 - u * u, 0.0))
         lit = pred > shadow * rho[:, None]
-        return usable * jnp.where(lit, tukey, 0.0)
+        w = usable * jnp.where(lit, tukey, 0.0)
+        if curve > 0:
+            sh = jnp.clip(pred / jnp.where(rho > 0, rho, 1.0)[:, None], 0.0, 1.0)
+            b = sh * (sh - 1.0)
+            ws, wb = w * sh, w * b
+            # the five sums over K as one matmul against a block of ones (XLA:CPU runs small
+            # matmuls faster than reductions fed by products)
+            K = grey.shape[-1]
+            cat = jnp.concatenate([ws * sh, ws * b, wb * b, ws * grey, wb * grey], axis=-1)
+            ones = jnp.repeat(jnp.eye(5, dtype=dtype), K, axis=0)  # (5K, 5)
+            m = cat @ ones
+            a11, a12, a22, r1, r2 = (m[:, i] for i in range(5))
+            det = a11 * a22 - a12 * a12
+            good = (det > 1e-6 * a11 * a22) & (a11 > 0)
+            safe = jnp.where(good, det, 1.0)
+            rho_c = (a22 * r1 - a12 * r2) / safe
+            rho_a = (a11 * r2 - a12 * r1) / safe
+            a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
+            a = jnp.clip(a, -curve, curve)
+            new_gain = 1.0 / jnp.maximum(1.0 + a[:, None] * (sh - 1.0), 0.05)
+            gain = jnp.where(i >= curve_from, new_gain, gain)
+        return w, gain
 
-    return jax.lax.fori_loop(0, iterations, step, usable)
+    # stop early once a step changes no weight by more than STOP_WEIGHT and no gain by more than
+    # STOP_GAIN anywhere in the block (after the curve has been fitted at least once)
+    first = curve_from + 1 if curve > 0 else 1
+
+    def cond(c):
+        i, _, _, change = c
+        return (i < iterations) & ((i <= first) | (change > 0))
+
+    def body(c):
+        i, w, gain, _ = c
+        w2, gain2 = step(i, w, gain)
+        moved = (jnp.max(jnp.abs(w2 - w)) > STOP_WEIGHT) | (
+            jnp.max(jnp.abs(gain2 - gain)) > STOP_GAIN
+        )
+        return i + 1, w2, gain2, moved.astype(jnp.int32)
+
+    one = jnp.ones_like(grey)
+    _, w, gain, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), usable, one, jnp.int32(1)))
+    return w, gain
 
 
 def _check_lights(L: np.ndarray, where: str) -> None:
@@ -215,6 +314,30 @@ def _check_lights(L: np.ndarray, where: str) -> None:
         )
 
 
+def _check_pixel_lights(L: np.ndarray, where: str) -> None:
+    """:func:`_check_lights` for per-pixel light directions ``(P, K, 3)``: every pixel's K
+    directions finite, non-zero and not coplanar (the smallest eigenvalue of the pixel's
+    ``Σ l lᵀ / K``, unit directions, against the largest); names the first bad pixels."""
+    fin = np.all(np.isfinite(L), axis=(1, 2))
+    if not np.all(fin):
+        bad = np.flatnonzero(~fin)[:5].tolist()
+        raise ValueError(f"{where}: per-pixel `lights` of pixels {bad} are not finite")
+    norm = np.linalg.norm(L, axis=-1)
+    if np.any(norm < 1e-6):
+        bad = np.flatnonzero(np.any(norm < 1e-6, axis=1))[:5].tolist()
+        raise ValueError(f"{where}: per-pixel `lights` of pixels {bad} hold zero vectors")
+    U = L / norm[..., None]
+    ev = np.linalg.eigvalsh(np.einsum("pki,pkj->pij", U, U) / L.shape[1])
+    flat = np.sqrt(np.maximum(ev[:, 0], 0.0)) < 1e-3 * np.sqrt(ev[:, 2])
+    if np.any(flat):
+        bad = np.flatnonzero(flat)
+        raise ValueError(
+            f"{where}: the {L.shape[1]} per-pixel light directions of {bad.size} pixels "
+            f"(first {bad[:5].tolist()}) are coplanar: photometric stereo needs at least 3 "
+            "lights that do not lie in one plane through the origin"
+        )
+
+
 def normals(
     intensities: ArrayLike,
     lights: ArrayLike,
@@ -227,6 +350,8 @@ def normals(
     threshold: float = ROBUST_THRESHOLD,
     shadow: float = ROBUST_SHADOW,
     iterations: int = ROBUST_ITERATIONS,
+    curve: float = ROBUST_CURVE,
+    curve_from: int = ROBUST_CURVE_FROM,
     min_observations: int = 3,
 ) -> PSResult:
     """Per-pixel normals and albedo by Lambertian photometric stereo.
@@ -235,8 +360,10 @@ def normals(
 
     - `intensities`: ``(P, K)`` grey or ``(P, K, B)`` multi-band observations, linear, already
       divided by each light's intensity. Non-finite entries are left out (weight 0).
-    - `lights`: unit light directions ``(K, 3)`` (towards the light; x right, y up, z to camera),
-      ``K ≥ 3`` and not coplanar.
+    - `lights`: unit light directions ``(K, 3)`` shared by all pixels (towards the light; x
+      right, y up, z to camera), ``K ≥ 3`` and not coplanar; or ``(P, K, 3)``, each pixel's own
+      directions (a near lamp seen from different surface points); every method works with
+      either, per pixel.
     - `weights`: optional ``(P, K)`` observation weights (0 drops a shadowed, saturated or
       specular observation). Without weights and with ``method="lstsq"`` one shared
       pseudo-inverse serves all pixels; otherwise every pixel gets its own weighted 3×3 solve
@@ -245,18 +372,29 @@ def normals(
         - ``"lstsq"``: least squares (the source paper's method);
         - ``"trimmed"``: per pixel, drop the darkest `drop_dark` and the brightest `drop_bright`
           fraction of the observations (by a partial selection), then least squares;
-        - ``"robust"``: iteratively reweighted least squares. Started from least squares on
+        - ``"irls"``: iteratively reweighted least squares. Started from least squares on
           every usable observation; each of `iterations` steps leaves out the observations in
           the current normal's attached shadow (``n·l ≤ shadow``) and weights the others by
           Tukey's biweight ``(1 − (r / (threshold·σ))²)²`` (0 beyond), ``r`` the Lambertian
           residual and σ the pixel's RMS residual over the observations the previous step
           used, so highlights and cast shadows get weight 0 and the cut tightens as the fit
-          improves. No order
-          statistics. Hyper-parameters were chosen on synthetic data only
-          (:data:`ROBUST_THRESHOLD`).
+          improves. No order statistics.
+        - ``"robust"`` (issue 17): ``"irls"`` with a smooth attached-shadow and low-frequency
+          reflectance model. From step `curve_from` on, each step also fits the pixel's
+          shading curve ``y ≈ ρ s (1 + a (s − 1))`` (``s = n·l`` of the current normal, two
+          linear unknowns by weighted least squares, ``|a| ≤ curve``) and divides it out of
+          the observations before the next Lambertian solve: a broad glossy lobe or a diffuse
+          darker than Lambert towards the terminator (rough, Fresnel-weighted) no longer tilts
+          the normal, while sparse highlights and cast shadows are still cut by the biweight.
+          Residuals, outlier fractions and the confidence are those of the linearised
+          observations. All hyper-parameters were chosen on synthetic data only
+          (:data:`ROBUST_THRESHOLD`, :data:`ROBUST_CURVE`).
       Combined with `weights` when both are given.
     - `band_weights`: ``(B,)`` weights turning multi-band observations into the grey signal that
       determines the normal (default: equal); the albedo is then fitted per band.
+    - `threshold`, `shadow`, `iterations`: biweight cut (units of σ), attached-shadow cut and
+      reweighting steps of ``"irls"``/``"robust"``; `curve` (in [0, 1]) and `curve_from`: the
+      shading-curve bound and first step of ``"robust"`` (``curve=0`` gives ``"irls"``).
     - `min_observations`: pixels with fewer usable observations are not valid.
 
     **Returns:** :class:`PSResult`. Every output is finite; invalid pixels get normal
@@ -269,7 +407,12 @@ def normals(
     multiple images", Opt. Eng. 19(1), 1980 (least squares). P. W. Holland, R. E. Welsch,
     "Robust regression using iteratively reweighted least-squares", Comm. Stat. 6(9), 1977, and
     A. E. Beaton, J. W. Tukey, "The fitting of power series ...", Technometrics 16(2), 1974
-    (biweight). Robust photometric stereo as outlier rejection: S. Ikehata, D. Wipf, Y.
+    (biweight). A per-pixel monotone shading curve as the departure from Lambert: S. Ikehata,
+    K. Aizawa, "Photometric stereo using constrained bivariate regression for general isotropic
+    surfaces", CVPR 2014 (here its one-parameter quadratic, inside the IRLS); Y. Mukaigawa,
+    Y. Ishii, T. Shakunaga, "Analysis of photometric factors based on photometric
+    linearization", JOSA A 24(10), 2007 (dividing a fitted reflectance factor out before a
+    linear solve). Robust photometric stereo as outlier rejection: S. Ikehata, D. Wipf, Y.
     Matsushita, K. Aizawa, "Robust photometric stereo using sparse regression", CVPR 2012; L.
     Wu et al., "Robust photometric stereo via low-rank matrix completion and recovery", ACCV
     2010.
@@ -279,9 +422,11 @@ def normals(
         raise ValueError(
             f"normals: `intensities` must have shape (P, K) or (P, K, B), got {y.shape}"
         )
-    if jnp.shape(lights) != (y.shape[1], 3):
+    if jnp.shape(lights) not in ((y.shape[1], 3), (y.shape[0], y.shape[1], 3)):
         raise ValueError(
-            f"normals: `lights` must have shape ({y.shape[1]}, 3) to match intensities {y.shape}, got {jnp.shape(lights)}"
+            f"normals: `lights` must have shape ({y.shape[1]}, 3) (shared) or "
+            f"({y.shape[0]}, {y.shape[1]}, 3) (per pixel) to match intensities {y.shape}, got "
+            f"{jnp.shape(lights)}"
         )
     if method not in METHODS:
         raise ValueError(f"normals: `method` must be one of {METHODS}, got {method!r}")
@@ -289,12 +434,20 @@ def normals(
         raise ValueError(
             f"normals: photometric stereo needs at least 3 lights, got K = {y.shape[1]}"
         )
+    if not 0.0 <= curve <= 1.0 or curve_from < 0 or iterations < 1:
+        raise ValueError(
+            "normals: `curve` must be in [0, 1], `curve_from` >= 0 and `iterations` >= 1, got "
+            f"{curve}, {curve_from}, {iterations}"
+        )
     if y.shape[0] == 0:
         raise ValueError(
             "normals: no pixels (P = 0): the mask or the valid observations select nothing"
         )
     if not isinstance(lights, jax.core.Tracer):
-        _check_lights(np.asarray(lights, np.float64), "normals")
+        if len(jnp.shape(lights)) == 2:
+            _check_lights(np.asarray(lights, np.float64), "normals")
+        else:
+            _check_pixel_lights(np.asarray(lights, np.float64), "normals")
     return _normals(
         y,
         lights,
@@ -306,6 +459,8 @@ def normals(
         threshold=threshold,
         shadow=shadow,
         iterations=iterations,
+        curve=curve,
+        curve_from=curve_from,
         min_observations=min_observations,
     )
 
@@ -329,12 +484,15 @@ def _normals(
     threshold: float,
     shadow: float,
     iterations: int,
+    curve: float,
+    curve_from: int,
     min_observations: int,
 ) -> PSResult:
     if not jnp.issubdtype(y.dtype, jnp.floating):
         y = y.astype(jnp.float32)
     L = jnp.asarray(lights, y.dtype)
     L = L / jnp.linalg.norm(L, axis=-1, keepdims=True)
+    per_pixel = L.ndim == 3
     multi = y.ndim == 3
     if multi:
         bw = (
@@ -354,11 +512,13 @@ def _normals(
         usable = jnp.where(jnp.isfinite(w_in), jnp.maximum(w_in, 0.0), 0.0) * finite
     else:
         usable = finite.astype(y.dtype)
-    shared = method == "lstsq" and weights is None
-    pinv = jnp.linalg.pinv(L)  # (3, K)
+    shared = method == "lstsq" and weights is None and not per_pixel
+    pinv = None if per_pixel else jnp.linalg.pinv(L)  # (3, K)
 
     def block(args):
         g_, u_ = args[0], args[1]
+        gain = None
+        L = args[-1] if per_pixel else L_shared
         if shared:
             # one pseudo-inverse for the block; a non-finite observation needs per-pixel solves
             x, det, gram = jax.lax.cond(
@@ -371,11 +531,15 @@ def _normals(
             elif method == "trimmed":
                 wk = _trimmed_weights(g_, u_, drop_dark, drop_bright)
             else:
-                wk = _irls(g_, L, u_, threshold, shadow, iterations)
+                c = curve if method == "robust" else 0.0
+                wk, gain = _irls(g_, L, u_, threshold, shadow, iterations, c, curve_from)
+                g_ = g_ * gain
             x, det, gram = _wsolve(g_, L, wk)
         out = _finish(g_, L, u_, wk, x, det, gram, threshold, shadow, min_observations)
         if multi:
             yb = jnp.where(jnp.isfinite(args[2]), args[2], 0.0)
+            if gain is not None:
+                yb = yb * gain[..., None]
             num = jnp.einsum("pk,pk,pkb->pb", wk, out[-1], yb)
             den = jnp.sum(wk * out[-1] ** 2, axis=-1)[:, None]
             albedo = jnp.where(out[3][:, None], num / jnp.where(den > 0, den, 1.0), 0.0)
@@ -392,7 +556,12 @@ def _normals(
         a = jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
         return a.reshape((nb, c) + a.shape[1:])
 
-    args = (split(grey), split(usable)) + ((split(y),) if multi else ())
+    L_shared = L
+    args = (
+        (split(grey), split(usable))
+        + ((split(y),) if multi else ())
+        + ((split(L),) if per_pixel else ())
+    )
     res = jax.lax.map(block, args)
     n, albedo, residual, ok, used, frac, std, conf = (
         r.reshape((nb * c,) + r.shape[2:])[:P] for r in res
@@ -423,7 +592,7 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
         n_raw / jnp.where(rho > 0, rho, 1.0)[:, None],
         jnp.array([0.0, 0.0, 1.0], dtype),
     )
-    shading = n @ L.T  # (P, K)
+    shading = _shade(n, L)  # (P, K)
     r = grey - rho[:, None] * shading
     res = jnp.sqrt(jnp.sum(wk * r**2, axis=-1) / jnp.maximum(jnp.sum(wk, axis=-1), 1.0))
     # diagnostics, the same for every method

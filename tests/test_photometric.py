@@ -38,25 +38,27 @@ def _errors(Y, L, gt):
 
 
 def test_diligent_ball_methods(data_dir):
-    """lstsq matches DiLiGenT's published baseline (4.10 deg); the robust IRLS (hyper-parameters
-    chosen on synthetic data only) beats both lstsq and the trimmed method. Measured: lstsq
-    4.17, trimmed 2.34, robust 2.00."""
+    """lstsq matches DiLiGenT's published baseline (4.10 deg); the robust method (IRLS with the
+    shading curve, hyper-parameters chosen on synthetic data only) beats both lstsq and the
+    trimmed method (issue 17). Measured: lstsq 4.17, trimmed 2.34, irls 2.00, robust 1.96."""
     Y, L, gt = _diligent(data_dir, "DiLiGenT_ballPNG_16bit")
     e = _errors(Y, L, gt)
     assert abs(e["lstsq"] - 4.10) <= 0.2, e
     assert e["robust"] < e["trimmed"] < e["lstsq"], e
+    assert e["irls"] < e["trimmed"], e
     assert e["robust"] <= 2.2, e
 
 
 def test_diligent_cat_methods(data_dir):
-    """Both robust methods beat lstsq on the cat. Measured: lstsq 8.76, trimmed 7.02, robust
-    7.64: the IRLS does NOT beat the trimmed method here (it loses on the front-facing pixels,
-    n_z > 0.85: 9.4 against 7.5 deg, where the cat's diffuse is not Lambertian at low n·l);
-    the method was not tuned on this object."""
+    """The robust method beats lstsq and the trimmed method on the cat too (issue 17); the plain
+    IRLS did not (it lost on the front-facing pixels, where the cat's broad gloss makes the
+    shading depart smoothly from Lambert's cosine: the shading curve models that). Not tuned on
+    this object. Measured: lstsq 8.76, trimmed 7.02, irls 7.65, robust 6.71."""
     Y, L, gt = _diligent(data_dir, "DiLiGenT_crop8bit_catPNG")
     e = _errors(Y, L, gt)
     assert e["lstsq"] <= 9.0, e
-    assert e["trimmed"] < e["lstsq"] and e["robust"] < e["lstsq"], e
+    assert e["robust"] < e["trimmed"] < e["lstsq"], e
+    assert e["irls"] < e["lstsq"], e
 
 
 def test_uw_chrome_ball_lights(data_dir):
@@ -461,8 +463,10 @@ def test_height_integration_across_a_discontinuity_and_outliers():
 
 def test_grey_silk_has_no_chroma_and_robust_beats_trimmed():
     """The synthetic woven silk's neutral variants (issue 17): no chroma, so the SUV projection
-    has no signal, and grey photometric stereo keeps the sheen's bias. Measured (64², the
-    simulator's 12 PS lights, noise-free): grey robust 9.75, trimmed 13.1, lstsq 12.8 deg."""
+    has no signal, and grey photometric stereo keeps part of the sheen's bias (the reflection
+    fit's --normals refine removes the rest). The shading curve of the robust method takes out
+    most of it. Measured (32², the simulator's 12 PS lights, noise-free): lstsq 12.6, trimmed
+    12.6, irls 9.09, robust 4.53 deg."""
     from silkjax import synthetic
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene, _direction
 
@@ -488,4 +492,124 @@ def test_grey_silk_has_no_chroma_and_robust_beats_trimmed():
         )
         for m in ps.METHODS
     }
-    assert e["robust"] < e["trimmed"] and e["robust"] > 5.0, e
+    assert e["robust"] < e["irls"] < e["trimmed"], e
+    assert e["robust"] > 2.0, e  # still biased: what --normals refine is for
+
+
+# ---- per-pixel lights, confidence into the refine prior (issue 17) ---------------------------
+
+
+def _near_lamp_scene(P=600, K=12, seed=21):
+    """Points of a 2x2 patch (z = 0) under K point lamps at 1.5-2.5 patch half-widths: each
+    point sees each lamp from its own direction. Lambertian, noise-free, light fall-off already
+    divided out (the caller's job)."""
+    rng = np.random.default_rng(seed)
+    X = np.column_stack([rng.uniform(-1, 1, (P, 2)), np.zeros(P)])
+    lamps = _lights(K, rng, np.radians(50)) * rng.uniform(1.5, 2.5, (K, 1))
+    Lp = lamps[None] - X[:, None]
+    Lp /= np.linalg.norm(Lp, axis=-1, keepdims=True)
+    N = _normals(P, rng)
+    N = N + np.array([0, 0, 2.0])  # within ~30 deg of the view: few attached shadows
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    Y = rng.uniform(0.2, 0.9, (P, 1)) * np.maximum(np.einsum("pc,pkc->pk", N, Lp), 0)
+    return Y.astype(np.float32), Lp.astype(np.float32), N
+
+
+def test_per_pixel_lights_equal_shared_lights_when_all_the_same():
+    Y, L, N, _ = _specular_scene(600, 12, 17)
+    Lp = np.broadcast_to(L, (600, 12, 3)).copy()
+    for m in ("lstsq", "robust"):  # trimmed and irls share these per-pixel solves
+        a = ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m)
+        b = ps.normals(jnp.asarray(Y), jnp.asarray(Lp), method=m)
+        np.testing.assert_allclose(np.asarray(b.normals), np.asarray(a.normals), atol=2e-4)
+        np.testing.assert_allclose(np.asarray(b.confidence), np.asarray(a.confidence), atol=2e-3)
+        np.testing.assert_array_equal(np.asarray(b.valid), np.asarray(a.valid))
+
+
+def test_near_lamp_needs_per_pixel_lights():
+    """A near lamp: per-pixel directions recover the normals exactly with every method, the
+    mean directions shared by all pixels do not (measured: 3-5 deg mean)."""
+    Y, Lp, N = _near_lamp_scene()
+    shared = Lp.mean(axis=0)
+    shared /= np.linalg.norm(shared, axis=1, keepdims=True)
+    for m in ("lstsq", "robust"):
+        r = ps.normals(jnp.asarray(Y), jnp.asarray(Lp), method=m)
+        e = np.asarray(ps.angular_error(r.normals, N))
+        assert np.all(np.asarray(r.valid)) and e.max() < 0.1, (m, e.max())
+        s = ps.normals(jnp.asarray(Y), jnp.asarray(shared), method=m)
+        assert float(jnp.mean(ps.angular_error(s.normals, N))) > 2.0, m
+    # the pipeline's entry point takes them too, and returns the confidence
+    from silkjax.pipeline import ps_normals
+
+    Y3 = np.repeat(Y[:, :, None], 3, axis=2)
+    Wt = np.ones(Y.shape, np.float32)
+    # grey observations: SUV has no chroma, the trimmed grey fallback gives the normals
+    n, valid, albedo, conf = ps_normals(Y3, Wt, Lp, "suv", return_confidence=True)
+    assert np.asarray(ps.angular_error(jnp.asarray(n), N)).max() < 0.1
+    assert conf.shape == (Y.shape[0],) and np.all((conf > 0.5) & (conf <= 1))
+    assert len(ps_normals(Y3, Wt, Lp, "suv")) == 3  # the three-entry form is kept
+
+
+def test_per_pixel_lights_bad_input():
+    Y, Lp, _ = _near_lamp_scene(P=20)
+    with pytest.raises(ValueError, match=r"`lights` must have shape \(12, 3\) \(shared\) or"):
+        ps.normals(jnp.asarray(Y), jnp.asarray(Lp[:5]))
+    flat = Lp.copy()
+    flat[3, :, 2] = 0.0  # pixel 3's lights all in the image plane
+    with pytest.raises(ValueError, match=r"per-pixel light directions of 1 pixels \(first \[3\]\)"):
+        ps.normals(jnp.asarray(Y), jnp.asarray(flat), method="robust")
+    bad = Lp.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(ValueError, match=r"pixels \[7\] are not finite"):
+        ps.normals(jnp.asarray(Y), jnp.asarray(bad))
+    with pytest.raises(ValueError, match="`curve` must be in"):
+        ps.normals(jnp.asarray(Y), jnp.asarray(Lp), method="robust", curve=2.0)
+
+
+def test_tile_passes_the_ps_confidence_to_the_refine_prior(monkeypatch):
+    """solve_tile hands photometric stereo's confidence to the reflection fit, which scales the
+    normal prior by it: a pixel of low confidence is pulled less towards its PS normal."""
+    from types import SimpleNamespace
+
+    from silkjax import fit
+    from silkjax.pipeline import FitSettings, reflection, tiles
+
+    Y, L, N, _ = _specular_scene(64, 12, 23)
+    Y[:8] += np.where(np.arange(12) < 4, 0.5, 0.0).astype(np.float32)  # 8 pixels: bad readings
+    P, J = Y.shape[0], 5
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_models(y, w, Lf, V, N0, settings, n, confidence=None):
+        seen["confidence"] = confidence
+        raise Stop
+
+    monkeypatch.setattr(tiles, "fit_tile_models", fake_models)
+    inp = SimpleNamespace(
+        y0=0, y1=1, y=np.ones((P, J, 3), np.float32), w=np.ones((P, J, 3), np.float32),
+        Y=np.repeat(Y[:, :, None], 3, axis=2), Wt=np.ones((P, 12), np.float32), normals=None,
+    )  # fmt: skip
+    cap = SimpleNamespace(width=P, fit_refractive_index=False, refractive_index=1.5)
+    ctx = SimpleNamespace(tile_pixels=P, lights=L, L=np.zeros((J, 3)), V=np.zeros((J, 3)))
+    settings = FitSettings(normals="refine", ps_method="robust")
+    with pytest.raises(Stop):
+        tiles.solve_tile(cap, ctx, inp, settings)
+    conf = seen["confidence"]
+    expect = ps.normals(jnp.asarray(Y), jnp.asarray(L), weights=jnp.ones((P, 12)), method="robust")
+    np.testing.assert_allclose(conf, np.asarray(expect.confidence), atol=1e-4)
+    assert conf[:8].mean() < conf[8:].mean() - 0.1
+    # ... and the reflection fit's normal prior is proportional to it
+    captured = {}
+
+    def fake_fit(*a, **kw):
+        captured["normal_weight"] = np.asarray(kw["normal_weight"])
+        raise Stop
+
+    monkeypatch.setattr(fit, "fit_reflectance", fake_fit)
+    with pytest.raises(Stop):
+        reflection.fit_tile_models(inp.y, inp.w, ctx.L, ctx.V, N, settings, 1.5, conf)
+    wt = captured["normal_weight"]
+    np.testing.assert_allclose(wt, reflection.NORMAL_PRIOR * np.clip(conf, 1e-3, 1), rtol=1e-6)
+    assert wt[:8].mean() < wt[8:].mean()

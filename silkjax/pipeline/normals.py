@@ -17,13 +17,26 @@ best, 2.28 and 7.05). The synthetic silk dyes are at 0.28-0.42, where SUV remove
 bias."""
 
 
-def ps_normals(Y: np.ndarray, Wt: np.ndarray, lights: np.ndarray, method: str):
+def ps_normals(
+    Y: np.ndarray,
+    Wt: np.ndarray,
+    lights: np.ndarray,
+    method: str,
+    *,
+    return_confidence: bool = False,
+):
     """Normals from the photometric-stereo observations ``Y (P, K, 3)`` with usable mask
-    ``Wt (P, K)``. ``"suv"``: least squares on the specular-free SUV shading, refitted without
-    the lights in each pixel's attached shadow, and robust grey photometric stereo where a pixel
-    is too grey (:data:`CHROMA_MIN`) — the ``"trimmed"`` solve, with which that threshold was
-    chosen; ``"robust"``/``"trimmed"``/``"lstsq"``: that method of
-    :func:`silkjax.photometric.normals` on the grey signal."""
+    ``Wt (P, K)`` and light directions `lights` ``(K, 3)`` shared by all pixels or ``(P, K, 3)``
+    per pixel (a near lamp). ``"suv"``: least squares on the specular-free SUV shading,
+    refitted without the lights in each pixel's attached shadow, and robust grey photometric
+    stereo where a pixel is too grey (:data:`CHROMA_MIN`) — the ``"trimmed"`` solve, with which
+    that threshold was chosen; ``"robust"``/``"irls"``/``"trimmed"``/``"lstsq"``: that method of
+    :func:`silkjax.photometric.normals` on the grey signal.
+
+    Returns ``(normals (P, 3), valid (P,), albedo (P,))``, and with `return_confidence` a fourth
+    entry, the photometric-stereo confidence ``(P,)`` in [0, 1]
+    (:attr:`silkjax.photometric.PSResult.confidence` of the solve each pixel's normal came
+    from; 0 where not valid)."""
     import jax.numpy as jnp
 
     from silkjax import photometric
@@ -33,18 +46,24 @@ def ps_normals(Y: np.ndarray, Wt: np.ndarray, lights: np.ndarray, method: str):
         jnp.asarray(Y.mean(axis=2)),
         L,
         weights=jnp.asarray(Wt),
-        # the grey fallback is the trimmed solve CHROMA_MIN was chosen with; the IRLS "robust"
-        # method is better on the ball and synthetic silk but worse on the real DiLiGenT cat
-        # (7.83 against 7.22 deg in this rule), so the pipeline keeps the measured one
+        # the grey fallback is the trimmed solve CHROMA_MIN was chosen with
         method="trimmed" if method == "suv" else method,
     )
     if method != "suv":
-        return np.asarray(grey.normals), np.asarray(grey.valid), np.asarray(grey.albedo)
+        out = (np.asarray(grey.normals), np.asarray(grey.valid), np.asarray(grey.albedo))
+        return out + (np.asarray(grey.confidence),) if return_confidence else out
     shade, chroma = photometric.specular_free(jnp.asarray(Y))
     suv = photometric.normals(shade, L, weights=jnp.asarray(Wt), method="lstsq")
     # attached shadows: drop the lights below 5 deg above each pixel's first-pass horizon, refit
-    lit = (np.asarray(suv.normals) @ np.asarray(L).T) > np.sin(np.radians(5.0))
+    Ln = np.asarray(L)
+    n1 = np.asarray(suv.normals)
+    shading = n1 @ Ln.T if Ln.ndim == 2 else np.einsum("pc,pkc->pk", n1, Ln)
+    lit = shading > np.sin(np.radians(5.0))
     suv = photometric.normals(shade, L, weights=jnp.asarray(Wt * lit), method="lstsq")
     use = np.asarray(chroma >= CHROMA_MIN) & np.asarray(suv.valid)
     N = np.where(use[:, None], np.asarray(suv.normals), np.asarray(grey.normals))
-    return N.astype(np.float32), np.asarray(grey.valid) | use, np.asarray(grey.albedo)
+    out = (N.astype(np.float32), np.asarray(grey.valid) | use, np.asarray(grey.albedo))
+    if not return_confidence:
+        return out
+    conf = np.where(use, np.asarray(suv.confidence), np.asarray(grey.confidence))
+    return out + (conf.astype(np.float32),)

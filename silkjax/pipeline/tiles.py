@@ -175,14 +175,17 @@ def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> d
     )
     ps_valid = np.ones(P_pad, bool)
     albedo = np.zeros(P_pad, np.float32)
+    confidence = None  # photometric-stereo confidence: the refine prior's per-pixel weight
     if inp.Y is not None:
-        N, ps_valid, albedo = ps_normals(inp.Y, inp.Wt, ctx.lights, settings.ps_method)
+        N, ps_valid, albedo, confidence = ps_normals(
+            inp.Y, inp.Wt, ctx.lights, settings.ps_method, return_confidence=True
+        )
     elif inp.normals is not None:
         N = inp.normals
     else:
         N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
     if uses_family(settings):  # --model NAME|auto or --normals refine: silkjax.models
-        r = fit_tile_models(y, w, ctx.L, ctx.V, N, settings, cap.refractive_index)
+        r = fit_tile_models(y, w, ctx.L, ctx.V, N, settings, cap.refractive_index, confidence)
         N = r.normals
     else:
         r = fit.fit_torrance_sparrow(
