@@ -83,13 +83,22 @@ def test_chromatic_adaptation_options_and_float64():
         " jnp.full((1, P), 1.55), jnp.tile(jnp.asarray(up), (1, P, 1)))\n"
         "rgb = render.render(m, up, up, datasets.illuminant('D65'), datasets.cmfs())\n"
         "print(rgb.dtype, float(rgb.min()), float(rgb.max()))\n"
+        # the model family's path (the anisotropic model's evaluate) in float64 too
+        "f = render.RenderMaps(m.diffuse, m.specular, m.roughness, m.refractive_index, m.normals,"
+        " model=jnp.zeros((1, P), jnp.int32), theta=jnp.tile(jnp.asarray([0.2, 3.0, 0.5]), (1, P, 1)),"
+        " weights=jnp.full((1, P, 2), 0.3), models=('anisotropic',))\n"
+        "l = np.array([0.3, 0.0, 0.954]); v = np.array([-0.3, 0.1, 0.949])\n"
+        "x = render.render(f, l / np.linalg.norm(l), v / np.linalg.norm(v), datasets.illuminant('D65'),"
+        " datasets.cmfs(), encode=False)\n"
+        "print(x.dtype, bool(np.all(np.isfinite(np.asarray(x)))), float(x.max()))\n"
     )
     import subprocess
     import sys
 
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    dtype, lo, hi = out.stdout.split()
+    dtype, lo, hi, fdtype, finite, fmax = out.stdout.split()
     assert dtype == "float64" and 0.0 < float(lo) <= float(hi) < 1.0  # a mid grey, encoded
+    assert fdtype == "float64" and finite == "True" and float(fmax) > 0.1
     with pytest.raises(ValueError, match="`space` must be one of"):
         render.display_matrix(jnp.ones(3), space="rec2020")
 
