@@ -230,9 +230,13 @@ def fitted_distant(capture, tmp_path_factory, fitted):
 def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitted_distant):
     """`silkjax fit` on the perspective capture: registration, rectification, per-pixel
     directions and irradiance, then the fit; maps against the truth grid. Measured (64x64, 12
-    views, 360x240 frames, loaded machine): per-pixel dE00 4.9, normals 5.7 deg, beta 21 %,
-    mu 20 %; distant 6.7, 14.2 deg, 24 %, 35 %. The tolerances sit between the two (the
-    absolute figures are limited by the 2 camera px per grid cell: neighbouring threads mix)."""
+    views, 360x240 frames): per-pixel directions with per-pixel photometric-stereo lights dE00
+    2.1, normals 1.7 deg, beta 7.4 %, mu 4.1 %; with each PS frame's mean lamp direction (a
+    ps_normals without (P, K, 3) lights) 4.9, 5.7 deg, 21 %, 20 %; the distant setting 6.7,
+    14.2 deg, 24 %, 35 %. The tolerances sit between per-pixel and distant; the absolute figures
+    are limited by the 2 camera px per grid cell (neighbouring threads mix)."""
+    from silkjax.pipeline.rectification import ps_per_pixel
+
     fit_dir, summary, r = fitted
     _, _, d = fitted_distant
     rs = summary["rectification"]
@@ -241,10 +245,18 @@ def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitte
     assert rs["theta_i_spread_deg_max"] > 5 and rs["theta_r_spread_deg_max"] > 5
     assert rs["lamp_profile"]["source"] == "measured"
     assert r["pixels"] == 64 * 64 and r["valid_fraction"] > 0.85
-    assert r["normal_error_mean_deg"] <= 8.0 < d["normal_error_mean_deg"], (r, d)
-    assert r["mu_rel_err_median"] <= 0.27 < d["mu_rel_err_median"], (r, d)
-    assert r["delta_e00_mean"] <= 5.8 < d["delta_e00_mean"], (r, d)
-    assert r["beta_rel_err_median"] <= 0.3 and r["beta_rel_err_median"] < d["beta_rel_err_median"]
+    if ps_per_pixel():
+        tol = {"normal_error_mean_deg": 2.5, "mu_rel_err_median": 0.07}
+        tol |= {"beta_rel_err_median": 0.12, "delta_e00_mean": 3.0}
+    else:
+        tol = {"normal_error_mean_deg": 8.0, "mu_rel_err_median": 0.27}
+        tol |= {"beta_rel_err_median": 0.3, "delta_e00_mean": 5.8}
+    for k, t in tol.items():
+        assert r[k] <= t, (k, r[k], t)
+    # the distant / orthographic setting fails the same tolerances
+    for k in ("normal_error_mean_deg", "mu_rel_err_median", "delta_e00_mean"):
+        assert d[k] > tol[k], (k, d[k], tol[k])
+    assert d["beta_rel_err_median"] > r["beta_rel_err_median"]
     report = (fit_dir / "report.html").read_text()
     assert "Perspective capture: registration and rectification" in report
     for png in ("markers.png", "reprojection.png"):

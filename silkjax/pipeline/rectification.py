@@ -81,6 +81,7 @@ class Rectification:
                 (f["theta_r_spread_deg"] for f in self.frames), default=0
             ),
             "seconds": self.seconds,
+            "ps_lights": "per pixel" if ps_per_pixel() else "per frame (mean over the tile)",
         }
 
 
@@ -319,10 +320,13 @@ def mean_directions(rect: Rectification, geometries: list) -> tuple[np.ndarray, 
     return out[0], out[1]
 
 
-PS_PER_PIXEL = False
-"""Whether :func:`silkjax.pipeline.normals.ps_normals` is given each pixel's own lamp
-directions ``(P, K, 3)``; False: each photometric-stereo frame's mean direction over the grid
-``(K, 3)`` (until ``ps_normals`` accepts per-pixel lights)."""
+def ps_per_pixel() -> bool:
+    """Whether :func:`silkjax.pipeline.normals.ps_normals` takes each pixel's own lamp
+    directions ``(P, K, 3)`` (its docstring says so); otherwise the photometric-stereo frames get
+    their mean direction over the tile ``(K, 3)``."""
+    from silkjax.pipeline.normals import ps_normals
+
+    return "(P, K, 3)" in (ps_normals.__doc__ or "")
 
 
 def load_tile_directions(rect: Rectification, cap, ctx, y0: int, y1: int, settings):
@@ -338,7 +342,7 @@ def load_tile_directions(rect: Rectification, cap, ctx, y0: int, y1: int, settin
     L, V, Lps = tile_directions(rect, ctx.geometries, ps, y0, y1, ctx.tile_pixels)
     lights = ctx.lights
     if Lps is not None:
-        if PS_PER_PIXEL:
+        if ps_per_pixel():
             lights = Lps
         else:
             P = (y1 - y0) * cap.width
