@@ -201,48 +201,68 @@ def test_every_registered_model_has_a_shader_and_test_ranges():
         assert len(FAMILY_RANGES[name]) == len(model.params), name
 
 
-def _compare_family(m: dict, what: str) -> None:
+@pytest.fixture(scope="module")
+def family_renders():
+    """One map, each pixel's model drawn among all ten (as ``--model`` with several candidates
+    writes them), rendered by the GPU and the JAX reference in every view (one compiled
+    reference for all models): ``(model index (H, W), names, [per-view dicts])``."""
     from silkjax.viewer import GPURenderer
 
+    m = family_maps(tuple(FAMILY_RANGES), seed=9)
     ref_maps = render.RenderMaps.from_maps(m)
-    no_spec = render.RenderMaps.from_maps({**m, "model_maps": None})
     no_spec = render.RenderMaps(
         ref_maps.diffuse, ref_maps.specular, ref_maps.roughness, ref_maps.refractive_index,
         ref_maps.normals, ref_maps.mean, ref_maps.basis, model=ref_maps.model,
         theta=ref_maps.theta, weights=0 * ref_maps.weights, models=ref_maps.models,
     )  # fmt: skip
     g = GPURenderer.from_maps(m)
-    seen = []
+    out = []
     try:
         for (light, view), ill in zip(VIEWS, ["D65", "A", "F11", "D65", "A", "D65"]):
             L, V = d_vec(*light), d_vec(*view)
             E = datasets.illuminant(ill)
-            ref = np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False))
-            diffuse = np.asarray(render.render(no_spec, L, V, E, CMFS, encode=False))
-            gpu = g.render(L, V, E, CMFS, encode=False)
-            assert np.all(np.isfinite(ref)) and np.all(np.isfinite(gpu))
-            np.testing.assert_allclose(
-                gpu, ref, rtol=1e-3, atol=1e-4, err_msg=f"{what} {light} {view}"
+            out.append(
+                {
+                    "what": (light, view),
+                    "ref": np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False)),
+                    "diffuse": np.asarray(render.render(no_spec, L, V, E, CMFS, encode=False)),
+                    "gpu": g.render(L, V, E, CMFS, encode=False),
+                    "enc": g.render(L, V, E, CMFS, space="display-p3"),
+                    "ref_enc": np.asarray(
+                        render.render(ref_maps, L, V, E, CMFS, space="display-p3")
+                    ),
+                }
             )
-            seen.append((np.abs(ref - diffuse).max(axis=-1) > 0.01).mean())
-            enc = g.render(L, V, E, CMFS, space="display-p3")
-            ref_enc = np.asarray(render.render(ref_maps, L, V, E, CMFS, space="display-p3"))
-            assert np.abs(np.round(enc * 255) - np.round(ref_enc * 255)).max() <= 1, (what, light)
     finally:
         g.release()
-    # the model's lobes are visible in these views, so a shader bug in them cannot hide
-    assert np.mean(seen) > 0.05, (what, seen)
+    return m["model_maps"]["model"], list(FAMILY_RANGES), out
 
 
 @pytest.mark.parametrize("name", list(FAMILY_RANGES))
-def test_gpu_renders_each_model_as_its_evaluate_does(name):
-    _compare_family(family_maps((name,)), name)
+def test_gpu_renders_each_model_as_its_evaluate_does(family_renders, name):
+    """Each model's GLSL function against the model's own evaluate, on that model's pixels of
+    the mixed map: linear RGB within 0.1 % + 1e-4, encoded within 1/255, the lobes seen."""
+    index, names, views = family_renders
+    sel = index == names.index(name)
+    assert sel.sum() >= 40
+    seen = []
+    for v in views:
+        ref, gpu = v["ref"][sel], v["gpu"][sel]
+        assert np.all(np.isfinite(ref)) and np.all(np.isfinite(gpu))
+        np.testing.assert_allclose(gpu, ref, rtol=1e-3, atol=1e-4, err_msg=f"{name} {v['what']}")
+        q = lambda x: np.round(x[sel] * 255)  # noqa: E731
+        assert np.abs(q(v["enc"]) - q(v["ref_enc"])).max() <= 1, (name, v["what"])
+        seen.append((np.abs(ref - v["diffuse"][sel]).max(axis=-1) > 0.01).mean())
+    # the model's lobes are visible in these views, so a shader bug in them cannot hide
+    assert np.mean(seen) > 0.05, (name, seen)
 
 
-def test_gpu_renders_a_per_pixel_choice_of_every_model():
-    """One map, each pixel's model drawn among all ten (as ``--model`` with several
-    candidates writes them)."""
-    _compare_family(family_maps(tuple(FAMILY_RANGES), seed=9), "mixed")
+def test_gpu_renders_a_per_pixel_choice_of_every_model(family_renders):
+    """The whole mixed map (every model, chosen per pixel) as one image."""
+    _, _, views = family_renders
+    for v in views:
+        np.testing.assert_allclose(v["gpu"], v["ref"], rtol=1e-3, atol=1e-4)
+        assert np.abs(np.round(v["enc"] * 255) - np.round(v["ref_enc"] * 255)).max() <= 1
 
 
 def test_family_paper_renders_as_the_paper_path():
