@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 from _results import write_results  # noqa: E402
 
 DATA = Path(os.environ.get("SILKJAX_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-FIT_OPTIONS = dict(loss="log", cv="grazing", select_se=1.0)
+FIT_OPTIONS = dict(loss="log", cv="grazing", select_se=1.0, select_gain=0.1)
 """The settings of the `auto` row (documented in benchmarks/README.md with the measurement that
 chose them)."""
 

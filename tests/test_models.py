@@ -307,6 +307,8 @@ def test_bad_input_raises_clear_errors(configs):
         fit_reflectance(y, L, V, N, loss="l1")
     with pytest.raises(ValueError, match="`folds` must be within"):
         fit_reflectance(y, L, V, N, model=("ggx", "sheen"), folds=1)
+    with pytest.raises(ValueError, match="`select_se` and `select_gain` must be >= 0"):
+        fit_reflectance(y, L, V, N, model=("ggx", "sheen"), select_gain=-0.1)
     with pytest.raises(ValueError, match="`normal_weight` must be >= 0"):
         fit_reflectance(y, L, V, N, refine_normals=True, normal_weight=-1.0)
 
@@ -350,6 +352,10 @@ def test_selection_rule_is_float64_and_paired_by_configuration():
         choice, score = _select(e2, held, active, size, 1.0)
     assert choice.tolist() == [2, 0, 2, 0, 0, 2]
     assert np.all(~np.isnan(score)) and np.isinf(score[4, 2])
+    # a gain below `min_gain` does not count: pixel 5's 0.8x goes back to the simplest, pixel
+    # 0's 0.5x stays
+    c10, _ = _select(e2, held, active, size, 1.0, min_gain=0.3)
+    assert c10.tolist() == [2, 0, 2, 0, 0, 0]
     # nothing scored (all held out observations missing): the simplest, scores inf
     c0, s0 = _select(e2, np.zeros_like(held), active, size, 1.0)
     assert np.all(c0 == 0) and np.all(np.isinf(s0))

@@ -12,7 +12,8 @@ number of parameters, and the *simplest* candidate whose held-out error is not s
 worse than the best one's wins: its mean paired excess over the best is at most `select_se`
 standard errors, paired per configuration (a view/light pair, its bands summed: bands share the
 lobe's misfit) *or* per observation, whichever accepts (the more cautious of the two tests of
-"the richer model predicts better"); ties in size go to the lower score (:func:`_select`, float64
+"the richer model predicts better"), or its mean error is within ``1 + select_gain`` (10 %) of
+the best one's (a gain too small to matter); ties in size go to the lower score (:func:`_select`, float64
 throughout). A candidate takes part only where every fold's fit had at least twice as many
 observations as the candidate has parameters. So a richer model is chosen only where the
 held-out views show that it predicts better; where the data cannot tell (few views, no
@@ -254,14 +255,21 @@ def _check_units(where, name, a) -> None:
 
 
 def _select(
-    e2: np.ndarray, held: np.ndarray, active: np.ndarray, size: np.ndarray, select_se: float
+    e2: np.ndarray,
+    held: np.ndarray,
+    active: np.ndarray,
+    size: np.ndarray,
+    select_se: float,
+    min_gain: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel model choice from cross-validated errors (NumPy, float64 throughout).
 
     **Arguments:** `e2` ``(P, M, J, B)`` squared held-out errors of each candidate (every
     observation held out once; loss units), `held` ``(P, J, B)`` the observations that were
     scored, `active` ``(P, M)`` whether the candidate could be fitted, `size` ``(M,)`` the
-    candidates' numbers of parameters, `select_se` the margin in standard errors.
+    candidates' numbers of parameters, `select_se` the margin in standard errors, `min_gain`
+    the smallest relative reduction of the mean held-out error that counts (a candidate within
+    ``(1 + min_gain)`` times the best one's error is acceptable whatever the standard errors).
 
     The unit of the paired comparison is the *configuration* (a view/light pair, its bands
     summed): one configuration's bands share the lobe's misfit, so treating them as independent
@@ -298,8 +306,11 @@ def _select(
 
     pick = lambda a: np.take_along_axis(a, best[:, None, None], axis=1)
     eo = np.where(held[:, None], e2, 0.0).reshape(P, M, -1)  # (P, M, J*B): per observation
+    sb = np.take_along_axis(score, best[:, None], axis=1)
     ok = np.isfinite(score) & (
-        within(E - pick(E), unit) | within(eo - pick(eo), held.reshape(P, -1))
+        within(E - pick(E), unit)
+        | within(eo - pick(eo), held.reshape(P, -1))
+        | (score <= (1.0 + min_gain) * sb)
     )
     ok[np.arange(P), best] = True
     order = np.argsort(np.argsort(np.where(np.isfinite(score), score, np.inf), axis=1), axis=1)
@@ -367,6 +378,7 @@ def fit_reflectance(
     folds: int = 4,
     cv: str = "grazing",
     select_se: float = 1.0,
+    select_gain: float = 0.1,
     chunk_size: int = 4096,
     paper_fast_path: bool = True,
     progress: Callable[[int, int], None] | None = None,
@@ -397,6 +409,8 @@ def fit_reflectance(
     - `folds`, `cv`, `select_se`: cross-validation folds, their layout (``"grazing"`` or
       ``"interleaved"``, see the module docstring) and the selection margin (standard errors)
       when several candidates are given.
+    - `select_gain`: a richer candidate must also predict the held-out views at least this
+      much better (relative mean squared error: 0.1 = 10 %) than a simpler one to replace it.
     - `chunk_size`: pixels per compiled call (the tail is padded: one compile for any P).
     - `paper_fast_path`: fit ``model="paper"`` (linear loss, fixed normals, batched) by
       :func:`silkjax.fit.fit_torrance_sparrow`; False uses the generic solver (a test pins the
@@ -420,6 +434,10 @@ def fit_reflectance(
     P, J, B = y_shape
     if cv not in ("interleaved", "grazing"):
         raise ValueError(f"{where}: `cv` must be 'interleaved' or 'grazing', got {cv!r}")
+    if not select_gain >= 0 or not select_se >= 0:
+        raise ValueError(
+            f"{where}: `select_se` and `select_gain` must be >= 0, got {select_se} and {select_gain}"
+        )
     if len(cands) > 1 and not 2 <= folds <= J:
         raise ValueError(f"{where}: `folds` must be within [2, J={J}], got {folds}")
     dtype = np.dtype(getattr(intensities, "dtype", np.float32))
@@ -508,7 +526,9 @@ def fit_reflectance(
         # many observations as the candidate has parameters (few views: the simpler one stays)
         used = np.stack([store[m.name]["fold_used"] for m in cands], axis=1)
         active = active & (used >= 2 * size[None, :])
-        choice, score = _select(e2s, store[cands[0].name]["held"], active, size, select_se)
+        choice, score = _select(
+            e2s, store[cands[0].name]["held"], active, size, select_se, select_gain
+        )
     else:
         choice = np.zeros(P, np.int8)
 
