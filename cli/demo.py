@@ -4,7 +4,9 @@ Simulates a capture of a woven silk sample (:mod:`silkjax.io.synthetic`: satin b
 crimson warp and a gold weft from measured reflectances, a Nikon D5100's sensitivities with
 silkjax's comb filter under D65, noise, saturation, chart, white, dark, mirrored-ball and
 photometric-stereo frames) into ``DIR/dataset``, runs ``silkjax fit`` on it into ``DIR/fit``,
-and prints how well the fit recovers the ground truth (``DIR/recovery.json``).
+and prints how well the fit recovers the ground truth (``DIR/recovery.json``). With
+``--projection perspective`` the frames are camera images of a simulated rig
+(:mod:`silkjax.io.perspective_sim`), which the fit registers and rectifies first.
 """
 
 from __future__ import annotations
@@ -70,7 +72,12 @@ def run(out_dir: str, args) -> int:
     print(
         f"simulating a {args.size[1]}x{args.size[0]} {args.weave} silk sample: {args.views} views "
         f"x 2 shots ({args.camera}, comb filter, {args.illuminant}), {args.ps_lights} "
-        "photometric-stereo lights, chart, white, dark and mirrored-ball frames ..."
+        "photometric-stereo lights, chart, white, dark and "
+        + (
+            "mirrored-ball frames ..."
+            if getattr(args, "projection", "rectified") != "perspective"
+            else "ChArUco calibration frames, through a 50 mm lens on the arm (perspective) ..."
+        )
     )
     sim = simulate(ds, args)
     t_sim = time.perf_counter() - t0
