@@ -24,7 +24,7 @@ goniometer-like configurations, judged on the 3968 others; benchmarks/README.md)
 folds with ``select_se = 1`` chose models whose held-out logrms averaged 0.032 on the 11 RGL
 materials (the best candidate per material: 0.031; interleaved folds: 0.039) and 0.222 on MERL
 (best candidate: 0.149). On a synthetic mix of the six ``auto`` candidates (128 px each, J = 32,
-1 % noise) the true model is chosen on 95 % of pixels.
+1 % noise) the true model is chosen on 96 % of pixels.
 """
 
 from __future__ import annotations
