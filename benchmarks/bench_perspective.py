@@ -11,7 +11,9 @@
    measured in this run.
 4. Fits the Torrance–Sparrow model to both (``silkjax.fit.fit_torrance_sparrow`` with the true
    normals, so the comparison isolates the directions; photometric stereo is not involved):
-   median relative error of β and μ and the diffuse error, per-pixel vs distant.
+   median relative error of β and μ, per-pixel vs distant; per-pixel also with the earlier
+   bilinear resampling kernel (``silkjax.rectify.rectify(kernel="bilinear")``) against the
+   default area kernel, on the same frames.
 
 Writes benchmarks/results/perspective.json.
 
@@ -66,8 +68,15 @@ def main() -> None:
     geoms = cap.sample_geometries()
     H, W = cap.rig.grid[1], cap.rig.grid[0]
     P, J = H * W, len(geoms)
+    import functools
+
+    import silkjax.rectify as rc
+
+    default_rectify = rc.rectify
     res = {}
-    for distant in (False, True):
+    for distant, kernel in ((False, "area"), (True, "area"), (False, "bilinear")):
+        # the Rectifier calls silkjax.rectify.rectify with its default kernel
+        rc.rectify = functools.partial(default_rectify, kernel=kernel)
         rec = Rectifier(cap, distant=distant)
         if not distant:  # the capture does not state the lamp's profile: measure it
             rec.profile = measure_lamp_profile(rec) or rec.profile
@@ -87,7 +96,7 @@ def main() -> None:
                 ok &= v.usable
                 if shot == "open":
                     L[:, j], V[:, j] = v.light.reshape(P, 3), v.view.reshape(P, 3)
-                    if not distant:
+                    if not distant and kernel == "area":
                         reproj.append(v.reprojection_px)
                         Rt, _ = poses[(f.theta_v, f.phi_v)]
                         rot_err.append(
@@ -120,7 +129,7 @@ def main() -> None:
         rel = lambda x, t, m=valid: float(
             np.median(np.abs(np.asarray(x).reshape(P)[m] - t[m]) / t[m])
         )
-        name = "distant" if distant else "per-pixel"
+        name = "distant" if distant else "per-pixel" + ("" if kernel == "area" else " bilinear")
         res[name] = {
             "beta_median_rel_err": rel(r.specular, beta_t),
             "mu_median_rel_err": rel(r.roughness, mu_t),
@@ -129,10 +138,11 @@ def main() -> None:
             "rectify_s_per_frame": float(np.median(t_rect)),
             "read_correct_s_per_frame": t_read,
         }
-        if not distant:
+        if not distant and kernel == "area":
             res[name]["marker_reprojection_median_px"] = float(np.median(reproj))
             res[name]["marker_reprojection_max_frame_px"] = float(np.max(reproj))
             res[name]["pose_rotation_err_deg_max"] = float(np.max(rot_err))
+    rc.rectify = default_rectify
     out = {
         "size": a.size,
         "views": J,
@@ -160,10 +170,10 @@ def main() -> None:
         f"rectification {pp['rectify_s_per_frame']:.2f} s/frame = {ratio:.1f}x reading and "
         f"correcting the frame ({pp['read_correct_s_per_frame']:.2f} s)"
     )
-    print(f"{'directions':<12} {'beta med rel':>13} {'mu med rel':>11} {'valid':>7}")
+    print(f"{'directions':<20} {'beta med rel':>13} {'mu med rel':>11} {'valid':>7}")
     for k, v in res.items():
         print(
-            f"{k:<12} {v['beta_median_rel_err']:13.3f} {v['mu_median_rel_err']:11.3f} "
+            f"{k:<20} {v['beta_median_rel_err']:13.3f} {v['mu_median_rel_err']:11.3f} "
             f"{v['valid_fraction']:7.3f}"
         )
     out["rectify_x_read"] = ratio
