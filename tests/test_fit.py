@@ -252,3 +252,50 @@ def test_bad_input_raises_clear_errors(small):
         fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, specular="coloured")
     with pytest.raises(ValueError, match="`refractive_index` must be > 1"):
         fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, refractive_index=0.9)
+
+
+@pytest.mark.parametrize("fit_n", [False, True])
+def test_normal_equations_gradient_is_the_cost_gradient(small, fit_n):
+    """The kernel's gradient (shared β, from the residual's linear identities) and Gauss–Newton
+    blocks equal autodiff of the cost, with per-band weights that differ (saturation)."""
+    import jax.numpy as jnp
+
+    truth, y, N = small
+    y = np.asarray(y[:64], np.float32)
+    opts = fit.FitOptions(fit_refractive_index=fit_n, roughness_grid=(0.1,))
+    data, _ = fit.prepare(
+        jnp.asarray(y), LIGHTS.astype(np.float32), VIEWS.astype(np.float32),
+        N[:64].astype(np.float32), None, 1.55, np.float32(0.5), np.float32(0.05), "gaussian",
+    )  # fmt: skip
+    B = y.shape[2]
+    assert not np.array_equal(np.asarray(data.w[0]), np.asarray(data.w[1]))  # saturation differs
+    rng = np.random.default_rng(0)
+    x = [jnp.asarray(np.log(v), jnp.float32) for v in rng.uniform(0.1, 0.6, (B + 2 + fit_n, 64))]
+    cost, A, C, Dm, gl, gs = fit._normal_equations(x, data, opts)
+    grad = jax.grad(lambda x: 0.5 * jnp.sum(fit._normal_equations(x, data, opts)[0]))(x)
+    got = [gl[b][0] for b in range(B)] + list(gs)
+    for g, a in zip(got, grad):
+        np.testing.assert_allclose(g, a, rtol=2e-3, atol=2e-4 * float(jnp.max(jnp.abs(a))))
+
+    # Gauss–Newton entries against JᵀJ of the residual Jacobian (log-parameter columns)
+    def res(x):
+        d, beta, mu = jnp.exp(jnp.stack(x[:B])), jnp.exp(x[B]), jnp.exp(x[B + 1])
+        D, _ = fit._dist_eval(data.t, mu[:, None], "gaussian")
+        s = data.s
+        if fit_n:
+            s = fit.fresnel(data.clh, 1.0 + jnp.exp(x[B + 2])[:, None]) * data.gf
+        return [jnp.sqrt(data.w[b]) * (d[b][:, None] * data.ci + beta[:, None] * s * D - data.y[b]) for b in range(B)]  # fmt: skip
+
+    # pixels are independent: the jvp along one parameter of every pixel is that column of
+    # each pixel's Jacobian, (B, P, J)
+    unit = lambda k: [jnp.ones_like(v) if i == k else jnp.zeros_like(v) for i, v in enumerate(x)]
+    cols = [jnp.stack(jax.jvp(res, (x,), (unit(k),))[1]) for k in range(len(x))]
+    shared = [B + i for i in range(len(Dm))]
+    for i, ki in enumerate(shared):
+        for j, kj in enumerate(shared):
+            ref = jnp.sum(cols[ki] * cols[kj], axis=(0, 2))
+            np.testing.assert_allclose(Dm[i][j], ref, rtol=2e-3, atol=1e-6 * float(jnp.max(ref)))
+    for b in range(B):
+        for j, kj in enumerate(shared):
+            ref = jnp.sum(cols[b] * cols[kj], axis=(0, 2))
+            np.testing.assert_allclose(C[b][0][j], ref, rtol=2e-3, atol=1e-6 * float(jnp.max(jnp.abs(ref))))  # fmt: skip
