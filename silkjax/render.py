@@ -85,7 +85,8 @@ def pack_family(
 
     **Returns:** ``theta (H, W, FAMILY_THETA)`` (the model's ``params`` in order, 0 padded) and
     ``weights (H, W, FAMILY_WEIGHTS)`` (its non-diffuse terms' weights, averaged over bands), NumPy
-    float32."""
+    float32; parameters are clipped to their stated ranges and NaN replaced (never a NaN
+    pixel)."""
     ch = {c: i for i, c in enumerate(channels)}
     p = np.asarray(params, np.float64)
     idx = np.asarray(index)
@@ -112,7 +113,13 @@ def pack_family(
         for j, t in enumerate(m.terms[1:]):
             weights[..., j][sel] = p[..., cols(f"{name}.{t.name}")].mean(axis=-1)[sel]
         for j, q in enumerate(m.params):
-            theta[..., j][sel] = p[..., cols(f"{name}.{q.name}")[0]][sel]
+            v = np.nan_to_num(p[..., cols(f"{name}.{q.name}")[0]][sel], nan=q.lower)
+            if q.transform == "angle":
+                v = q.lower + np.mod(v - q.lower, q.upper - q.lower)
+            # within the parameter's range (a failed pixel's value cannot make the lobe NaN)
+            theta[..., j][sel] = np.clip(v, q.lower, q.upper)
+    big = np.finfo(np.float32).max
+    weights = np.clip(np.nan_to_num(weights), -big, big)
     return theta.astype(np.float32), weights.astype(np.float32)
 
 

@@ -354,3 +354,32 @@ def test_draped_cloth_anisotropic_sheen_follows_the_tangent_frame(drape):
     on = [(img.sum(axis=2) > 0) for img in imgs]
     diff = np.abs(imgs[0] - imgs[1]).sum(axis=2)[on[0] & on[1]]
     assert np.all(np.isfinite(imgs[0])) and diff.mean() > 0.02, diff.mean()
+
+
+def test_family_maps_with_failed_pixels_render_finite():
+    """NaN or out-of-range parameters (a failed pixel) are clipped to the model's ranges: the
+    JAX and GPU renders stay finite and agree."""
+    from silkjax.models import MODELS
+    from silkjax.viewer import GPURenderer
+
+    m = family_maps(("anisotropic", "gtr"), seed=2)
+    mm = m["model_maps"]
+    p = mm["params"]
+    p[0, :] = np.nan
+    p[1, :] = 0.0  # roughness 0: a NaN lobe unless clipped
+    p[2, :] = -5.0
+    theta, _ = render.pack_family(mm["models"], mm["channels"], p, mm["model"])
+    a = MODELS["anisotropic"].params
+    sel = mm["model"][:3] == 0
+    for j, q in enumerate(a):
+        assert np.all((theta[:3][sel][:, j] >= q.lower) & (theta[:3][sel][:, j] <= q.upper))
+    L, V = d_vec(45, 0), d_vec(40, 180)
+    E = datasets.illuminant("D65")
+    ref = np.asarray(render.render(render.RenderMaps.from_maps(m), L, V, E, CMFS, encode=False))
+    g = GPURenderer.from_maps(m)
+    try:
+        gpu = g.render(L, V, E, CMFS, encode=False)
+    finally:
+        g.release()
+    assert np.all(np.isfinite(ref)) and np.all(np.isfinite(gpu))
+    np.testing.assert_allclose(gpu, ref, rtol=1e-3, atol=1e-4)
