@@ -3,11 +3,12 @@
 1. Accuracy and speed per real object (DiLiGenT ball 16-bit and cat 8-bit crop in
    ``$SILKJAX_DATA/ps``, lights and intensities as published, grey = MATLAB rgb2gray): mean and
    median angular error against ``Normal_gt.mat`` for silkjax ``lstsq``, ``trimmed`` (the robust
-   method before issue 17), ``robust`` (IRLS, issue 17) and NumPy ``lstsq``, with times and the
+   method before issue 17), ``irls`` (biweight IRLS), ``robust`` (IRLS with the shading curve,
+   issue 17) and NumPy ``lstsq``, with times and the
    speed ratio against NumPy lstsq measured in the same run. Skipped when the data are absent.
 2. Throughput on 2048×2048 pixels × 12 lights (synthetic Lambertian data, float32): silkjax's
    shared pseudo-inverse (no weights), per-pixel weighted closed-form 3×3 solves (weights
-   given), trimmed, robust, and NumPy's ``lstsq`` with all pixels as right-hand sides; the
+   given), trimmed, irls, robust, and NumPy's ``lstsq`` with all pixels as right-hand sides; the
    floor is the bytes that must move divided by the measured copy bandwidth.
 
 Writes benchmarks/results/ps.json.
@@ -27,7 +28,7 @@ from _results import write_results
 
 GREY = np.array([0.2989, 0.5870, 0.1140])
 OBJECTS = ("DiLiGenT_ballPNG_16bit", "DiLiGenT_crop8bit_catPNG")
-METHODS = ("lstsq", "trimmed", "robust")
+METHODS = ("lstsq", "trimmed", "irls", "robust")
 
 
 def best_of(fn, repeat):
@@ -135,6 +136,7 @@ def main() -> None:
         "silkjax lstsq (shared pinv)": lambda: ps.normals(Yj, Lj),
         "silkjax weighted 3x3": lambda: ps.normals(Yj, Lj, weights=Wj),
         "silkjax trimmed": lambda: ps.normals(Yj, Lj, method="trimmed"),
+        "silkjax irls": lambda: ps.normals(Yj, Lj, method="irls"),
         "silkjax robust": lambda: ps.normals(Yj, Lj, method="robust"),
     }
     timings = {}

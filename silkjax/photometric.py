@@ -117,10 +117,12 @@ above 0.04 deg from step 2, so 2 is the earliest step that recovers exact Lamber
 
 STOP_WEIGHT = 1e-3
 STOP_GAIN = 1e-4
-"""The reweighting of ``"irls"``/``"robust"`` stops before `iterations` steps once a step moves
-no weight in a block of pixels by more than :data:`STOP_WEIGHT` and no shading-curve gain by
-more than :data:`STOP_GAIN` (changes that move a normal by well under 0.01 deg): clean blocks
-take 2–4 steps, blocks with highlights or cast shadows usually all of them."""
+STOP_FRACTION = 1e-3
+"""The reweighting of ``"irls"``/``"robust"`` stops before `iterations` steps once, in a block
+of pixels (:data:`CHUNK`), at most this fraction of the pixels had a weight moved by more than
+:data:`STOP_WEIGHT` or a shading-curve gain by more than :data:`STOP_GAIN` in the last step
+(changes that move a normal by well under 0.01 deg; a few pixels whose reading toggles at the
+attached-shadow cut do not keep a whole block iterating). Clean blocks stop after 4–5 steps."""
 
 OUTLIER_CUT = 3.0
 """Residual, in units of the pixel's noise scale σ (the RMS residual of the observations used,
@@ -252,27 +254,31 @@ def _irls(
         tukey = jnp.square(jnp.maximum(1.0 - u * u, 0.0))
         lit = pred > shadow * rho[:, None]
         w = usable * jnp.where(lit, tukey, 0.0)
-        if curve > 0:
-            sh = jnp.clip(pred / jnp.where(rho > 0, rho, 1.0)[:, None], 0.0, 1.0)
-            b = sh * (sh - 1.0)
-            ws, wb = w * sh, w * b
-            # the five sums over K as one matmul against a block of ones (XLA:CPU runs small
-            # matmuls faster than reductions fed by products)
-            K = grey.shape[-1]
-            cat = jnp.concatenate([ws * sh, ws * b, wb * b, ws * grey, wb * grey], axis=-1)
-            ones = jnp.repeat(jnp.eye(5, dtype=dtype), K, axis=0)  # (5K, 5)
-            m = cat @ ones
-            a11, a12, a22, r1, r2 = (m[:, i] for i in range(5))
-            det = a11 * a22 - a12 * a12
-            good = (det > 1e-6 * a11 * a22) & (a11 > 0)
-            safe = jnp.where(good, det, 1.0)
-            rho_c = (a22 * r1 - a12 * r2) / safe
-            rho_a = (a11 * r2 - a12 * r1) / safe
-            a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
-            a = jnp.clip(a, -curve, curve)
-            new_gain = 1.0 / jnp.maximum(1.0 + a[:, None] * (sh - 1.0), 0.05)
-            gain = jnp.where(i >= curve_from, new_gain, gain)
+        if curve > 0:  # only from step `curve_from` on (a cond: earlier steps skip the work)
+            gain = jax.lax.cond(i >= curve_from, fit_gain, lambda *_: gain, w, pred, rho)
         return w, gain
+
+    def fit_gain(w, pred, rho):
+        """The shading curve's gains ``1 / (1 + a (s − 1))`` ``(P, K)`` from the step's
+        weights and prediction."""
+        sh = jnp.clip(pred / jnp.where(rho > 0, rho, 1.0)[:, None], 0.0, 1.0)
+        b = sh * (sh - 1.0)
+        ws, wb = w * sh, w * b
+        # the five sums over K as one matmul against a block of ones (XLA:CPU runs small
+        # matmuls faster than reductions fed by products)
+        K = grey.shape[-1]
+        cat = jnp.concatenate([ws * sh, ws * b, wb * b, ws * grey, wb * grey], axis=-1)
+        ones = jnp.repeat(jnp.eye(5, dtype=dtype), K, axis=0)  # (5K, 5)
+        m = cat @ ones
+        a11, a12, a22, r1, r2 = (m[:, j] for j in range(5))
+        det = a11 * a22 - a12 * a12
+        good = (det > 1e-6 * a11 * a22) & (a11 > 0)
+        safe = jnp.where(good, det, 1.0)
+        rho_c = (a22 * r1 - a12 * r2) / safe
+        rho_a = (a11 * r2 - a12 * r1) / safe
+        a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
+        a = jnp.clip(a, -curve, curve)
+        return 1.0 / jnp.maximum(1.0 + a[:, None] * (sh - 1.0), 0.05)
 
     # stop early once a step changes no weight by more than STOP_WEIGHT and no gain by more than
     # STOP_GAIN anywhere in the block (after the curve has been fitted at least once)
@@ -285,10 +291,10 @@ def _irls(
     def body(c):
         i, w, gain, _ = c
         w2, gain2 = step(i, w, gain)
-        moved = (jnp.max(jnp.abs(w2 - w)) > STOP_WEIGHT) | (
-            jnp.max(jnp.abs(gain2 - gain)) > STOP_GAIN
-        )
-        return i + 1, w2, gain2, moved.astype(jnp.int32)
+        moved = jnp.max(jnp.abs(w2 - w), axis=-1) > STOP_WEIGHT
+        if curve > 0:
+            moved = moved | (jnp.max(jnp.abs(gain2 - gain), axis=-1) > STOP_GAIN)
+        return i + 1, w2, gain2, (jnp.mean(moved) > STOP_FRACTION).astype(jnp.int32)
 
     one = jnp.ones_like(grey)
     _, w, gain, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), usable, one, jnp.int32(1)))
