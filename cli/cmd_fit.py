@@ -209,6 +209,14 @@ def simulation_options(p: argparse.ArgumentParser, size: str = "256") -> None:
         default=6,
         help="6 (open + comb shots, default) or 3 (plain RGB)",
     )
+    p.add_argument(
+        "--reflection",
+        choices=("paper", "anisotropic"),
+        default="paper",
+        help="the sample's reflection: the paper's Torrance-Sparrow (default, reproducible) or "
+        "an anisotropic sheen along the warp and weft fibres (fit it with --model anisotropic; "
+        "truth/sheen.exr holds the fibre angles)",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -34,6 +34,7 @@ def simulate(out: str, args, *, quiet: bool = False) -> dict:
         comb_shift=tuple(args.comb_shift),
         bands=getattr(args, "bands", 6),
         projection=getattr(args, "projection", "rectified"),
+        reflection=getattr(args, "reflection", "paper"),
         seed=args.seed,
     )
     with tqdm(
@@ -82,9 +83,10 @@ def run(out_dir: str, args) -> int:
     sim = simulate(ds, args)
     t_sim = time.perf_counter() - t0
     print(f"wrote {sim['frames']} frames to {ds} ({t_sim:.0f} s)\n")
-    summary = fit_capture(
-        ds, fit_dir, FitSettings(), force=True, progress=TqdmProgress(), echo=print
-    )
+    # the anisotropic sample is fitted with its model (the paper's default otherwise)
+    aniso = getattr(args, "reflection", "paper") == "anisotropic"
+    settings = FitSettings(model="anisotropic") if aniso else FitSettings()
+    summary = fit_capture(ds, fit_dir, settings, force=True, progress=TqdmProgress(), echo=print)
     print()
     print(summary_table(summary))
     r = recovery(ds, fit_dir)

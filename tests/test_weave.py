@@ -187,3 +187,14 @@ def test_anisotropic_sample_needs_the_anisotropic_model():
             assert np.degrees(np.median(d)) <= 3.0, np.degrees(np.median(d))
     # measured: paper 0.04, anisotropic 0.002 (the noise floor)
     assert err["anisotropic"] < 0.25 * err["paper"], err
+
+
+def test_cli_simulate_anisotropic(tmp_path):
+    from silkjax.io.synthetic import read_truth
+    from silkjax_cli.main import main
+
+    out = tmp_path / "d"
+    args = ["simulate", str(out), "--size", "16", "--views", "4", "--ps-lights", "4"]
+    assert main(args + ["--reflection", "anisotropic"]) == 0
+    assert read_truth(out)["fibre_angle"].shape == (16, 16)
+    assert "anisotropic sheen" in (out / "capture.toml").read_text()
