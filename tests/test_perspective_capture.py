@@ -231,12 +231,10 @@ def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitte
     """`silkjax fit` on the perspective capture: registration, rectification, per-pixel
     directions and irradiance, then the fit; maps against the truth grid. Measured (64x64, 12
     views, 360x240 frames): per-pixel directions with per-pixel photometric-stereo lights dE00
-    2.1, normals 1.7 deg, beta 7.4 %, mu 4.1 %; with each PS frame's mean lamp direction (a
-    ps_normals without (P, K, 3) lights) 4.9, 5.7 deg, 21 %, 20 %; the distant setting 6.7,
+    2.1, normals 1.7 deg, beta 7.4 %, mu 4.1 % (with each PS frame's mean lamp direction instead
+    4.9, 5.7 deg, 21 %, 20 %); the distant setting 6.7,
     14.2 deg, 24 %, 35 %. The tolerances sit between per-pixel and distant; the absolute figures
     are limited by the 2 camera px per grid cell (neighbouring threads mix)."""
-    from silkjax.pipeline.rectification import ps_per_pixel
-
     fit_dir, summary, r = fitted
     _, _, d = fitted_distant
     rs = summary["rectification"]
@@ -245,12 +243,8 @@ def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitte
     assert rs["theta_i_spread_deg_max"] > 5 and rs["theta_r_spread_deg_max"] > 5
     assert rs["lamp_profile"]["source"] == "measured"
     assert r["pixels"] == 64 * 64 and r["valid_fraction"] > 0.85
-    if ps_per_pixel():
-        tol = {"normal_error_mean_deg": 2.5, "mu_rel_err_median": 0.07}
-        tol |= {"beta_rel_err_median": 0.12, "delta_e00_mean": 3.0}
-    else:
-        tol = {"normal_error_mean_deg": 8.0, "mu_rel_err_median": 0.27}
-        tol |= {"beta_rel_err_median": 0.3, "delta_e00_mean": 5.8}
+    tol = {"normal_error_mean_deg": 2.5, "mu_rel_err_median": 0.07}
+    tol |= {"beta_rel_err_median": 0.12, "delta_e00_mean": 3.0}
     for k, t in tol.items():
         assert r[k] <= t, (k, r[k], t)
     # the distant / orthographic setting fails the same tolerances

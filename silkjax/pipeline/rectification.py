@@ -81,7 +81,7 @@ class Rectification:
                 (f["theta_r_spread_deg"] for f in self.frames), default=0
             ),
             "seconds": self.seconds,
-            "ps_lights": "per pixel" if ps_per_pixel() else "per frame (mean over the tile)",
+            "ps_lights": "per pixel",
         }
 
 
@@ -334,15 +334,6 @@ def mean_directions(rect: Rectification, geometries: list) -> tuple[np.ndarray, 
     return out[0], out[1]
 
 
-def ps_per_pixel() -> bool:
-    """Whether :func:`silkjax.pipeline.normals.ps_normals` takes each pixel's own lamp
-    directions ``(P, K, 3)`` (its docstring says so); otherwise the photometric-stereo frames get
-    their mean direction over the tile ``(K, 3)``."""
-    from silkjax.pipeline.normals import ps_normals
-
-    return "(P, K, 3)" in (ps_normals.__doc__ or "")
-
-
 def load_tile_directions(rect: Rectification, cap, ctx, y0: int, y1: int, settings):
     """:func:`silkjax.pipeline.tiles.load_tile` on the rectified frames, and the tile's
     :class:`~silkjax.pipeline.tiles.FitContext` with its per-pixel directions: ``L``, ``V``
@@ -354,14 +345,8 @@ def load_tile_directions(rect: Rectification, cap, ctx, y0: int, y1: int, settin
         return inp, ctx
     ps = cap.of("ps", "open") if cap.normals == "photometric" else []
     L, V, Lps = tile_directions(rect, ctx.geometries, ps, y0, y1, ctx.tile_pixels)
-    lights = ctx.lights
-    if Lps is not None:
-        if ps_per_pixel():
-            lights = Lps
-        else:
-            P = (y1 - y0) * cap.width
-            m = Lps[:P].mean(axis=0)
-            lights = m / np.linalg.norm(m, axis=1, keepdims=True)
+    # photometric stereo with each pixel's own lamp directions (ps_normals takes (P, K, 3))
+    lights = ctx.lights if Lps is None else Lps
     return inp, dataclasses.replace(ctx, L=L, V=V, lights=lights)
 
 
