@@ -8,6 +8,8 @@ saturating observations. Everything is seeded: the same arguments give the same 
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -435,23 +437,37 @@ def mirror_ball(
     The ball (radius `radius` px, default 0.4·min(H, W), centred) reflects the light where its
     normal bisects `light` and the view: the highlight is a Gaussian spot of angular radius
     `source_radius` (radians) and height `peak` (saturates the sensor, as real ones do) on a dim
-    `floor` reflection of the room.
+    `floor` reflection of the room. Each pixel is the mean over its area (``s × s`` sub-pixels,
+    ``s`` such that the reflected direction moves by at most about half the spot's radius from
+    one sub-pixel to the next), as a camera's pixel integrates: on a small ball the spot is
+    smaller than a pixel, and sampling pixel centres would miss it.
 
-    **Returns:** ``(image (H, W), mask (H, W) bool)``.
+    **Returns:** ``(image (H, W), mask (H, W) bool; a pixel is on the ball when its centre
+    is)``.
     """
     r = radius or 0.4 * min(height, width)
     cy, cx = (height - 1) / 2, (width - 1) / 2
-    ys, xs = np.mgrid[0:height, 0:width]
-    nx, ny = (xs - cx) / r, -(ys - cy) / r
-    s = nx * nx + ny * ny
-    mask = s <= 1.0
-    nz = np.sqrt(np.clip(1 - s, 0, 1))
-    # reflection of the view v = +z about n: R = 2 nz n − v
-    R = np.stack([2 * nz * nx, 2 * nz * ny, 2 * nz * nz - 1], axis=-1)
-    cosang = np.clip(R @ np.asarray(light, float), -1, 1)
-    ang = np.arccos(cosang)
-    img = np.where(mask, floor + peak * np.exp(-((ang / source_radius) ** 2)), 0.01)
-    return img, mask
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    L = np.asarray(light, float)
+
+    def shade(dx: float, dy: float) -> tuple[np.ndarray, np.ndarray]:
+        nx, ny = (xs + dx - cx) / r, -(ys + dy - cy) / r
+        s = nx * nx + ny * ny
+        inside = s <= 1.0
+        nz = np.sqrt(np.clip(1 - s, 0, 1))
+        # reflection of the view v = +z about n: R = 2 nz n − v
+        cosang = np.clip(2 * nz * (nx * L[0] + ny * L[1] + nz * L[2]) - L[2], -1, 1)
+        ang = np.arccos(cosang)
+        return np.where(inside, floor + peak * np.exp(-((ang / source_radius) ** 2)), 0.01), inside
+
+    # the reflected direction turns by about 2 / r rad per pixel near the centre
+    sub = int(min(16, max(1, math.ceil(4.0 / (r * source_radius)))))
+    offsets = (np.arange(sub) + 0.5) / sub - 0.5
+    img = np.zeros((height, width))
+    for dy in offsets:
+        for dx in offsets:
+            img += shade(dx, dy)[0]
+    return img / sub**2, shade(0.0, 0.0)[1]
 
 
 def chart_image(
