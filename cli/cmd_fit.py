@@ -272,10 +272,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     f.add_argument(
         "--ps-method",
-        choices=("suv", "robust", "trimmed", "lstsq"),
+        choices=("suv", "robust", "irls", "trimmed", "lstsq"),
         default="suv",
         help="photometric stereo: specular-free SUV with a trimmed grey fallback (default), or on "
-        "the grey signal: robust (IRLS), trimmed or plain least squares",
+        "the grey signal: robust (IRLS with a per-pixel shading curve), irls (without it), trimmed "
+        "or plain least squares",
     )
     f.add_argument(
         "--max-steps", type=int, default=50, help="Levenberg-Marquardt iteration limit (default 50)"

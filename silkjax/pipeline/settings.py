@@ -33,7 +33,10 @@ class FitSettings:
     - `align`: translate the comb shots onto the open shots by the measured median shift:
       ``"auto"`` (default) when that shift exceeds :data:`ALIGN_AUTO_PX` on either axis,
       ``True`` always, ``False`` never.
-    - `ps_method`: photometric stereo, ``"suv"``, ``"robust"``, ``"trimmed"`` or ``"lstsq"``.
+    - `ps_method`: photometric stereo, ``"suv"`` (specular-free, with a trimmed grey fallback
+      below :data:`~silkjax.pipeline.normals.CHROMA_MIN`) or a method of
+      :func:`silkjax.photometric.normals` on the grey signal: ``"robust"``, ``"irls"``,
+      ``"trimmed"`` or ``"lstsq"``.
     - `max_steps`: Levenberg–Marquardt iteration limit.
     - `tile_rows`: rows per tile (``None``: sized by memory, :func:`silkjax.pipeline.tiles.tile_rows_for`).
     - `full_spectra`: also write ``spectra.exr`` with 61 channels.
