@@ -365,3 +365,36 @@ def test_tiles_are_sized_by_memory_and_the_stage_reports_its_speed(fitted):
     fs = fitted[1]["fit_stage"]
     assert fs["tiles_fitted"] == 4 and fs["tile_pixels"] == 16 * SIZE
     assert fs["kernel_px_per_s"] > 0 and fs["stage_over_kernel"] > 0
+
+
+def test_recovery_reports_the_fibre_direction_modulo_180_degrees(
+    synthetic_capture, synthetic_fit, tmp_path
+):
+    """With truth/sheen.exr and fibre.exr, recovery gives the fibre direction's median error,
+    directions modulo 180 deg, pixels of another model (-1) left out."""
+    import shutil
+
+    from silkjax.io.images import write_exr
+    from silkjax.io.synthetic import SHEEN_CHANNELS
+    from silkjax.pipeline.recovery import FIBRE_THRESHOLD_DEG, recovery_table
+
+    out, _, _ = synthetic_fit
+    ds, fit = tmp_path / "ds", tmp_path / "fit"
+    shutil.copytree(synthetic_capture, ds)
+    shutil.copytree(out, fit)
+    H = W = 64
+    rng = np.random.default_rng(3)
+    true = rng.uniform(0, np.pi, (H, W))
+    sheen = np.zeros((H, W, len(SHEEN_CHANNELS)), np.float32)
+    sheen[..., 3] = true
+    write_exr(ds / "truth" / "sheen.exr", sheen, SHEEN_CHANNELS)
+    # 1.5 deg off either way; added to pi on one half: the same direction, the other way round
+    err = np.radians(np.where(np.arange(W) % 2 == 0, 1.5, -1.5))[None, :].repeat(H, 0)
+    fitted = np.mod(true + err + np.pi * (np.arange(H)[:, None] % 2), np.pi)
+    fitted[:, :24] = -1.0  # another model chosen there: left out (else ~45 deg errors)
+    write_exr(fit / "fibre.exr", fitted[..., None].astype(np.float32), ["fibre_angle"])
+    r = recovery(str(ds), str(fit))
+    assert r["fibre_error_median_deg"] == pytest.approx(1.5, abs=0.01)
+    assert 0 < r["fibre_pixels"] <= H * (W - 24)
+    assert r["passed"]["fibre_error_median_deg"] == (1.5 <= FIBRE_THRESHOLD_DEG)
+    assert "fibre angle: median error" in recovery_table(r)

@@ -3,7 +3,10 @@
 The criteria of the end-to-end check: spectra mean CIEDE2000 under D65 (estimated vs true
 diffuse spectral reflectance α·S), normals mean angular error, and β and μ median relative
 error on the pixels whose highlight was observed (:func:`silkjax.synthetic.highlight_observed`:
-some unsaturated view sees the facet distribution at half its peak or more).
+some unsaturated view sees the facet distribution at half its peak or more). For an
+anisotropic sample (``truth/sheen.exr``) fitted with the anisotropic model (``fibre.exr``), also
+the fibre direction's median angular error (modulo 180°) on those pixels where the anisotropic
+model was chosen.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ THRESHOLDS = {
     "beta_rel_err_median": 0.05,
     "mu_rel_err_median": 0.05,
 }
+FIBRE_THRESHOLD_DEG = 3.0
+"""Median fibre-direction error (degrees) where the sheen is seen (issue 13)."""
 
 
 def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
@@ -50,7 +55,15 @@ def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
         "mu": RowReader(os.path.join(fit_dir, "mu.exr")),
     }
     L, V = (jnp.asarray(a) for a in cap.sample_directions())
-    parts: dict[str, list] = {k: [] for k in ("de", "nerr", "rb", "rm", "valid", "seen")}
+    sheen = os.path.join(tdir, "sheen.exr")
+    fibre = os.path.join(fit_dir, "fibre.exr")
+    if os.path.exists(sheen) and os.path.exists(fibre):
+        from silkjax.io.synthetic import SHEEN_CHANNELS
+
+        rd["sheen"] = RowReader(sheen, channels=list(SHEEN_CHANNELS))
+        rd["fibre"] = RowReader(fibre, channels=["fibre_angle"])
+    keys = ("de", "nerr", "rb", "rm", "valid", "seen", "ferr")
+    parts: dict[str, list] = {k: [] for k in keys}
     H = cap.height if cap.rig is None else cap.rig.grid[1]  # perspective: the rectified grid
     for y0 in range(0, H, band_rows):
         y1 = min(H, y0 + band_rows)
@@ -83,11 +96,14 @@ def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
         parts["rb"].append(np.abs(beta - tb) / tb)
         parts["rm"].append(np.abs(mu - tm) / tm)
         parts["valid"].append(valid)
+        if "fibre" in rd:
+            tf = rd["sheen"].read(y0, y1)[..., 3].reshape(-1)
+            f = rd["fibre"].read(y0, y1).reshape(-1)
+            d = np.abs(np.mod(f - tf + np.pi / 2, np.pi) - np.pi / 2)  # directions: mod 180 deg
+            parts["ferr"].append(np.where(f >= 0, np.degrees(d), np.nan))  # -1: another model
     for r in rd.values():
         r.close()
-    de, nerr, rb, rm, v, seen = (
-        np.concatenate(parts[k]) for k in ("de", "nerr", "rb", "rm", "valid", "seen")
-    )
+    de, nerr, rb, rm, v, seen = (np.concatenate(parts[k]) for k in keys[:-1])
     sel = v & seen
     out = {
         "pixels": int(v.size),
@@ -103,6 +119,14 @@ def recovery(dataset: str, fit_dir: str, *, band_rows: int = 128) -> dict:
         "mu_rel_err_median_all_valid": float(np.median(rm[v])),
     }
     out["passed"] = {k: bool(out[k] <= t) for k, t in THRESHOLDS.items()}
+    if parts["ferr"]:
+        ferr = np.concatenate(parts["ferr"])
+        fs = sel & np.isfinite(ferr)
+        out["fibre_pixels"] = int(fs.sum())
+        out["fibre_error_median_deg"] = float(np.median(ferr[fs])) if fs.any() else float("nan")
+        out["passed"]["fibre_error_median_deg"] = bool(
+            out["fibre_error_median_deg"] <= FIBRE_THRESHOLD_DEG
+        )
     return out
 
 
@@ -145,4 +169,14 @@ def recovery_table(r: dict) -> str:
         ],
         ["valid pixels", f"{100 * r['valid_fraction']:.1f} %", "", ""],
     ]
+    if "fibre_error_median_deg" in r:
+        rows.insert(
+            6,
+            [
+                f"fibre angle: median error ({r['fibre_pixels']} px)",
+                f"{r['fibre_error_median_deg']:.2f} deg",
+                f"<= {FIBRE_THRESHOLD_DEG:g} deg",
+                "yes" if r["passed"]["fibre_error_median_deg"] else "NO",
+            ],
+        )
     return table(["recovery against the ground truth", "value", "target", "met"], rows)
