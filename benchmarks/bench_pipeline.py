@@ -65,11 +65,11 @@ def child_fit(dataset: str, out: str) -> None:
 # --- the perspective row: a camera-image capture, rectification cost as x the scan -----------
 
 
-def child_generate_perspective(path: str, size: int, views: int) -> None:
+def child_generate_perspective(path: str, size: int, views: int, rig: dict | None = None) -> None:
     from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 
     t = time.perf_counter()
-    o = SimulationOptions(size, size, views=views, projection="perspective")
+    o = SimulationOptions(size, size, views=views, projection="perspective", rig=rig)
     s = write_synthetic_capture(path, o)
     print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
 
@@ -94,7 +94,7 @@ def child_fit_perspective(dataset: str, out: str) -> None:
     )
 
 
-def perspective_row(size: int, views: int) -> int:
+def perspective_row(size: int, views: int, rig: dict | None = None) -> int:
     """Simulate a perspective capture (``--perspective``: 50 mm lens, lamp at 110 mm, ArUco
     frame) and fit it; prints the rectify stage (registration of every frame, the lamp profile,
     resampling) as x the scan of the same run, and writes results/pipeline_perspective.json."""
@@ -103,7 +103,7 @@ def perspective_row(size: int, views: int) -> int:
         ds, out = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
         common = ["--size", str(size), "--views", str(views), "--perspective"]
         gen = subprocess.run(
-            [sys.executable, me, "--_generate", ds, "x", *common],
+            [sys.executable, me, "--_generate", ds, "x", *common, "--rig", json.dumps(rig or {})],
             check=True,
             capture_output=True,
             text=True,
@@ -147,6 +147,7 @@ def perspective_row(size: int, views: int) -> int:
         {
             "size": size,
             "views": views,
+            "rig": rig or {},
             "frames": g["frames"],
             "timings_s": t,
             "rectify_over_scan": t["rectify"] / scan,
@@ -171,15 +172,23 @@ def main() -> int:
         action="store_true",
         help="the perspective row: a camera-image capture (rectification cost as x the scan)",
     )
+    ap.add_argument(
+        "--rig",
+        default=None,
+        help="perspective row: JSON overrides of the simulated rig (RIG_DEFAULTS), e.g. "
+        "'{\"supersample\": 1}'",
+    )
     args = ap.parse_args()
     if args.perspective:  # the perspective row (perspective_row)
         if args._generate:
-            child_generate_perspective(args._generate[0], args.size, args.views)
+            child_generate_perspective(
+                args._generate[0], args.size, args.views, json.loads(args.rig or "{}")
+            )
             return 0
         if args._fit:
             child_fit_perspective(*args._fit)
             return 0
-        return perspective_row(args.size, args.views)
+        return perspective_row(args.size, args.views, json.loads(args.rig or "{}"))
     if args._generate:
         child_generate(args._generate[0], args.size, args.views)
         return 0

@@ -16,9 +16,11 @@ from silkjax.io.capture import read_capture  # noqa: E402
 from silkjax.io.errors import DataError  # noqa: E402
 from silkjax.io.rig import read_rig  # noqa: E402
 
-RIG = {"calibration_shots": 8, "marker_mm": 9.0}
-"""A small rig (a 360x240 frame, 9 mm markers: ~22 px, found up to the 70 deg view) so the
-whole file shares one simulation and two fits."""
+RIG = {"calibration_shots": 8, "oversample": 2.0, "marker_mm": 9.0}
+"""A small rig (2 camera px per grid cell: a 360x240 frame, half the default's resolution, so
+9 mm markers, ~22 px at the nadir, for the corner precision the default's 6 mm give at full
+resolution; views up to the rig's 60 deg cap) so the whole file shares one simulation and two
+fits."""
 VIEWS, PS = 12, 6
 
 
@@ -30,6 +32,23 @@ def capture(tmp_path_factory):
     o = SimulationOptions(64, 64, views=VIEWS, ps_lights=PS, projection="perspective", rig=RIG)
     summary = write_synthetic_capture(out, o)
     return out, summary
+
+
+def test_perspective_views_are_capped_at_the_rig_limit(capture):
+    """The rig's sample views stay within `max_view_deg` (60 deg) of the normal, both arms."""
+    from silkjax.io.perspective_sim import Rig, view_configurations
+    from silkjax.io.synthetic import SimulationOptions
+
+    out, _ = capture
+    cap = read_capture(out)
+    tv = [f.theta_v for f in cap.frames if f.kind == "sample"]
+    assert len(tv) == 2 * VIEWS and max(tv) <= 60.0 and max(tv) > 40.0
+    rig = Rig(SimulationOptions(64, 64, projection="perspective", rig={"max_view_deg": 45.0}))
+    L, V = view_configurations(24, rig)
+    assert np.degrees(np.arccos(V[:, 2])).max() <= 45.0 + 1e-9
+    assert np.degrees(np.arccos(L[:, 2])).max() <= 45.0 + 1e-9
+    with pytest.raises(ValueError, match="max_view_deg"):
+        view_configurations(4, Rig(SimulationOptions(64, 64, rig={"max_view_deg": 89.0})))
 
 
 def test_perspective_capture_reads_and_matches_its_rig(capture):
@@ -303,3 +322,28 @@ def test_a_wrong_arm_angle_stops_the_run_naming_the_frame(capture, tmp_path, cap
     err = _fit_fails(_broken(capture, tmp_path, wrong), tmp_path, capsys)
     assert "view_002_open.tif" in err and "differs from the arm's" in err, err
     assert len(err.splitlines()) == 1
+
+
+def test_camera_json_is_a_hashed_input_a_changed_one_stops_the_resume(capture, tmp_path):
+    """camera.json is among the capture's hashed inputs (Capture.inputs): a fit interrupted in
+    its rectify stage does not resume on another calibration, and names the file."""
+    from silkjax.pipeline import fit_capture
+    from silkjax.pipeline.state import InputChanged
+
+    class Kill(BaseException):
+        pass
+
+    def kill(point: str) -> None:
+        if point == "rectify:register":
+            raise Kill(point)
+
+    ds = _broken(capture, tmp_path, lambda ds: None)
+    assert str((ds / "camera.json").resolve()) in read_capture(ds).inputs
+    out = tmp_path / "fit"
+    with pytest.raises(Kill):
+        fit_capture(ds, out, checkpoint=kill)
+    cam = json.loads((ds / "camera.json").read_text())
+    cam["distortion"][0] *= 1.01  # a recalibrated lens: still a valid camera.json
+    (ds / "camera.json").write_text(json.dumps(cam))
+    with pytest.raises(InputChanged, match="camera.json changed since the interrupted run"):
+        fit_capture(ds, out, checkpoint=kill)

@@ -24,7 +24,9 @@ def rig_frames():
     from silkjax.io.perspective_sim import Rig, _Renderer
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene
 
-    o = SimulationOptions(128, 128, views=4, ps_lights=3, projection="perspective")
+    o = SimulationOptions(
+        128, 128, views=4, ps_lights=3, projection="perspective", rig={"oversample": 2.0}
+    )
     rig = Rig(o)
     ren = _Renderer(SyntheticScene(o), rig)
     rng = np.random.default_rng(7)

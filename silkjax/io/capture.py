@@ -142,7 +142,8 @@ class Capture:
     """Per frame path, the pixel format of its header (``"uint16"``, ``"uint8"``, ``"half"`` …)."""
     inputs: tuple[str, ...] = ()
     """Every input file that is not a frame: capture.toml, frames.csv and the files the manifest
-    names (illuminant spectrum, chart reference/responses/calibration, ball mask, normal map)."""
+    names (illuminant spectrum, chart reference/responses/calibration, ball mask, normal map,
+    the perspective rig's ``[camera] calibration``): their content hashes key a resumed fit."""
 
     def of(self, kind: str, shot: str | None = None) -> list[Frame]:
         """Frames of one kind (and shot), in ``frames.csv`` order."""
@@ -641,6 +642,8 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             inputs.append(p)
     if normals not in ("photometric", "flat"):
         inputs.append(normals)
+    if rig is not None:  # the perspective rig's camera.json ([camera] calibration)
+        inputs.append(rig.calibration)
     return Capture(
         root=root,
         name=name,

@@ -24,6 +24,12 @@ would. There are no mirrored-ball frames: the lamp positions are given in ``capt
 (``[geometry] lamp_distance_mm`` with the arm angles), the PS lights sit exactly at their
 nominal angles.
 
+Sample views: the rectified simulator's light/view pairs redrawn with both arms within the
+rig's ``max_view_deg`` (60°) of the normal (:func:`view_configurations`). Reflection: the
+paper's Torrance–Sparrow model only; ``SimulationOptions(reflection="anisotropic")`` is refused
+for this projection by :class:`~silkjax.io.synthetic.SimulationOptions` (the sheen needs the
+fibre directions of each cell turned into each sub-ray's frame, not done here).
+
 The truth stays on the rectified grid in ``truth/`` (``truth.exr`` as the rectified simulator
 writes it), with ``truth/camera_true.json`` (the true intrinsics) and ``truth/rig.json`` (the
 true pose of every frame, which differs from the arm angles by the arm's small errors).
@@ -38,7 +44,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["RIG_DEFAULTS", "Rig", "write_perspective_capture"]
+__all__ = ["RIG_DEFAULTS", "Rig", "view_configurations", "write_perspective_capture"]
 
 RIG_DEFAULTS = {
     "focal_mm": 50.0,
@@ -48,13 +54,14 @@ RIG_DEFAULTS = {
     "lamp_distance_mm": 110.0,
     "lamp_profile_exponent": 1.0,
     "sample_mm": 38.4,
-    "oversample": 2.0,
+    "oversample": 4.0,
     "frame_px": None,
     "marker_mm": 6.0,
     "markers_per_side": 3,
     "marker_dictionary": "DICT_4X4_50",
     "holder_reflectance": 0.25,
     "supersample": 2,
+    "max_view_deg": 60.0,
     "pose_error_deg": 0.15,
     "pose_error_mm": 0.3,
     "calibration_shots": 12,
@@ -68,7 +75,11 @@ RIG_DEFAULTS = {
   origin);
 - `sample_mm`: the sample window's longer side (sets ``mm_per_px`` of the rectified grid);
 - `oversample`: camera pixels per grid cell at the nadir (sets the frame size unless
-  `frame_px` ``(w, h)`` is given);
+  `frame_px` ``(w, h)`` is given). Default 4, a real rig camera's resolution rather than a
+  figure tuned to a target: a 20+ MP lab camera over a sample filling a third of the frame
+  gives ≥ 4 px per grid cell at the nadir, so still ≥ 2 px across a cell foreshortened by
+  half at θv = 60°; tests may set a smaller rig;
+- `max_view_deg`: the camera arm's largest zenith angle θv (default 60°, the issue's rig);
 - `marker_mm`, `markers_per_side`, `marker_dictionary`: the marker frame around the window;
 - `holder_reflectance`: the holder's matte grey;
 - `supersample`: sub-pixels per camera pixel axis;
@@ -142,6 +153,34 @@ class Rig:
             },
             "markers": self.layout.as_manifest(),
         }
+
+
+def view_configurations(num: int, rig: Rig, *, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The light/view pairs of the rig's sample views: those of
+    :func:`silkjax.synthetic.configurations` (the rectified simulator's views) with both arms
+    within ``rig.settings["max_view_deg"]`` of the normal (its ``min_cos``). The rectified
+    simulator lets either arm reach ~80°; a camera on a real arm rarely goes past 60° (at 60°
+    the sample is already foreshortened by half and the marker frame is small in the image),
+    so the perspective rig's views are redrawn under that cap. The lamp shares the cap (the
+    same ``min_cos`` bounds both arms in ``configurations``); under a cap below ~57° the half
+    vectors' and half angles' ranges shrink with it so that pairs exist.
+
+    **Returns:** ``(lights, views)``, unit vectors ``(num, 3)``.
+    """
+    from silkjax import synthetic
+
+    cap = float(rig.settings["max_view_deg"])
+    if not 10.0 <= cap <= 80.0:
+        raise ValueError(f"SimulationOptions: rig `max_view_deg` must be in [10, 80], got {cap:g}")
+    c = math.radians(cap)
+    # half vectors and half angles no wider than the cap (unchanged at 60 deg: 0.8 and 1.0 rad)
+    return synthetic.configurations(
+        num,
+        max_facet_angle=min(0.8, 0.8 * c),
+        max_half_angle=min(1.0, c),
+        min_cos=max(0.15, math.cos(c)),
+        seed=seed,
+    )
 
 
 def _small_rotation(rng, sigma_rad: float) -> np.ndarray:
@@ -314,7 +353,6 @@ def write_perspective_capture(
 
     **Returns:** the summary dict (also ``truth/simulation.json``).
     """
-    from silkjax import synthetic
     from silkjax.io import camera_calibration as cc
     from silkjax.io.capture import write_capture
     from silkjax.io.images import write_image
@@ -354,7 +392,7 @@ def write_perspective_capture(
     for i in range(K):
         th, ph = (35.0 if i % 2 == 0 else 55.0, round(-180.0 + 360.0 * i / K, 2))
         plan.append(("ps", "open", (th, ph, 0.0, 0.0), f"ps_{i:02d}"))
-    L, V = synthetic.configurations(o.views, seed=o.seed)
+    L, V = view_configurations(o.views, rig, seed=o.seed)
     for j in range(o.views):
         a = _angles_deg(L[j]) + _angles_deg(V[j])
         for shot in shots:

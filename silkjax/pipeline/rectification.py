@@ -162,14 +162,10 @@ def rectify_stage(cap, out: str, settings, bars, *, echo, checkpoint) -> Rectifi
     if os.path.isfile(meta_path) and all(
         os.path.isfile(os.path.join(folder, n)) for n in names.values()
     ):
+        # camera.json is among the capture's hashed inputs (Capture.inputs): a changed
+        # calibration has already stopped the resume in prepare_out, naming it
         with open(meta_path) as fh:
             cached = json.load(fh)
-        # camera.json is not among the capture's hashed inputs: the rectified frames key on it
-        if cached.get("camera_digest") != _digest(cap.rig.calibration):
-            raise _state.InputChanged(
-                f"{out}: {cap.rig.calibration} changed since the interrupted run; pass --force "
-                "to refit from scratch (or restore the file to resume)"
-            )
     seconds: dict[str, float] = {}
     show = _report_frames(frames)
     detections, thumbs, scale = {}, {}, 1.0
@@ -242,7 +238,6 @@ def rectify_stage(cap, out: str, settings, bars, *, echo, checkpoint) -> Rectifi
                 checkpoint(f"rectify:{f.file}")
         seconds["rectify"] = time.perf_counter() - t0
         doc = {
-            "camera_digest": _digest(cap.rig.calibration),
             "frames": meta,
             "profile": rect.profile.as_dict() if not distant else {"source": "distant"},
             "detections": detections,
@@ -272,13 +267,6 @@ def rectify_stage(cap, out: str, settings, bars, *, echo, checkpoint) -> Rectifi
         thumb_scale=float(doc["thumb_scale"]),
         seconds=doc["seconds"],
     )
-
-
-def _digest(path: str) -> str:
-    import hashlib
-
-    with open(path, "rb") as fh:
-        return hashlib.blake2b(fh.read(), digest_size=16).hexdigest()
 
 
 def _report_frames(frames) -> set:
