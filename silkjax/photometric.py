@@ -301,6 +301,91 @@ def _irls(
     return w, gain
 
 
+def _irls_t(
+    grey: Array,
+    L: Array,
+    usable: Array,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    curve: float = 0.0,
+    curve_from: int = 0,
+) -> tuple[Array, Array]:
+    """:func:`_irls` for shared lights ``L (K, 3)`` with the block laid out light-major:
+    ``grey``, ``usable`` and the returned weights and gains are ``(K, P)``, so every
+    elementwise pass runs along the pixels (contiguous, vectorised) and every sum over the
+    lights is a small matmul or a sum of K rows. The same arithmetic as :func:`_irls`."""
+    dtype = grey.dtype
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+    kappa = _truncated_rms(threshold)
+    K = grey.shape[0]
+    i6, j6 = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)
+    LL = (L[:, i6] * L[:, j6]).T  # (6, K)
+    Lt = L.T  # (3, K)
+    onesK = jnp.ones((1, K), dtype)
+
+    def step(i, w, gain):
+        yc = grey * gain
+        g = LL @ w  # (6, P)
+        r = Lt @ (w * yc)  # (3, P)
+        (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[m] for m in range(6)))
+        safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
+        x0 = (A * r[0] + Bc * r[1] + C * r[2]) / safe
+        x1 = (Bc * r[0] + E * r[1] + F * r[2]) / safe
+        x2 = (C * r[0] + F * r[1] + I * r[2]) / safe
+        pred = L[:, 0:1] * x0 + L[:, 1:2] * x1 + L[:, 2:3] * x2  # (K, P)
+        rho = jnp.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        res = yc - pred
+        m = jnp.where(w > 0, usable, 0.0)
+        num = jnp.sum(m * res * res, axis=0)
+        den = jnp.sum(m, axis=0)
+        floor = 1e-3 * rho + tiny
+        sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(den - 3, 1.0)), floor) / kappa
+        u = res / (threshold * sigma)
+        tukey = jnp.square(jnp.maximum(1.0 - u * u, 0.0))
+        lit = pred > shadow * rho
+        w = usable * jnp.where(lit, tukey, 0.0)
+        if curve > 0:
+            gain = jax.lax.cond(i >= curve_from, fit_gain, lambda *_: gain, w, pred, rho)
+        return w, gain
+
+    def fit_gain(w, pred, rho):
+        sh = jnp.clip(pred / jnp.where(rho > 0, rho, 1.0), 0.0, 1.0)
+        b = sh * (sh - 1.0)
+        ws, wb = w * sh, w * b
+        a11 = (onesK @ (ws * sh))[0]
+        a12 = (onesK @ (ws * b))[0]
+        a22 = (onesK @ (wb * b))[0]
+        r1 = (onesK @ (ws * grey))[0]
+        r2 = (onesK @ (wb * grey))[0]
+        det = a11 * a22 - a12 * a12
+        good = (det > 1e-6 * a11 * a22) & (a11 > 0)
+        safe = jnp.where(good, det, 1.0)
+        rho_c = (a22 * r1 - a12 * r2) / safe
+        rho_a = (a11 * r2 - a12 * r1) / safe
+        a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
+        a = jnp.clip(a, -curve, curve)
+        return 1.0 / jnp.maximum(1.0 + a * (sh - 1.0), 0.05)
+
+    first = curve_from + 1 if curve > 0 else 1
+
+    def cond(c):
+        i, _, _, change = c
+        return (i < iterations) & ((i <= first) | (change > 0))
+
+    def body(c):
+        i, w, gain, _ = c
+        w2, gain2 = step(i, w, gain)
+        moved = jnp.max(jnp.abs(w2 - w), axis=0) > STOP_WEIGHT
+        if curve > 0:
+            moved = moved | (jnp.max(jnp.abs(gain2 - gain), axis=0) > STOP_GAIN)
+        return i + 1, w2, gain2, (jnp.mean(moved) > STOP_FRACTION).astype(jnp.int32)
+
+    one = jnp.ones_like(grey)
+    _, w, gain, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), usable, one, jnp.int32(1)))
+    return w, gain
+
+
 def _check_lights(L: np.ndarray, where: str) -> None:
     """Value checks on concrete light directions ``(K, 3)``: finite, non-zero, not coplanar."""
     if not np.all(np.isfinite(L)):
@@ -538,7 +623,11 @@ def _normals(
                 wk = _trimmed_weights(g_, u_, drop_dark, drop_bright)
             else:
                 c = curve if method == "robust" else 0.0
-                wk, gain = _irls(g_, L, u_, threshold, shadow, iterations, c, curve_from)
+                if per_pixel:
+                    wk, gain = _irls(g_, L, u_, threshold, shadow, iterations, c, curve_from)
+                else:
+                    wk, gain = _irls_t(g_.T, L, u_.T, threshold, shadow, iterations, c, curve_from)
+                    wk, gain = wk.T, gain.T
                 g_ = g_ * gain
             x, det, gram = _wsolve(g_, L, wk)
         out = _finish(g_, L, u_, wk, x, det, gram, threshold, shadow, min_observations)
