@@ -249,10 +249,10 @@ def fitted_distant(capture, tmp_path_factory, fitted):
 def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitted_distant):
     """`silkjax fit` on the perspective capture: registration, rectification, per-pixel
     directions and irradiance, then the fit; maps against the truth grid. Measured (64x64, 12
-    views, 360x240 frames): per-pixel directions with per-pixel photometric-stereo lights dE00
-    2.1, normals 1.7 deg, beta 7.4 %, mu 4.1 % (with each PS frame's mean lamp direction instead
-    4.9, 5.7 deg, 21 %, 20 %); the distant setting 6.7,
-    14.2 deg, 24 %, 35 %. The tolerances sit between per-pixel and distant; the absolute figures
+    views with theta_v <= 60 deg, 360x240 frames): per-pixel directions with per-pixel
+    photometric-stereo lights dE00 1.88, normals 1.74 deg, beta 7.5 %, mu 4.3 %; the distant
+    setting 7.0, 14.1 deg, 21 %, 37 % (before the 60 deg cap, views to ~80 deg: 2.1, 1.7 deg,
+    7.4 %, 4.1 % against 6.7, 14.2 deg, 24 %, 35 %). The tolerances sit between per-pixel and distant; the absolute figures
     are limited by the 2 camera px per grid cell (neighbouring threads mix)."""
     fit_dir, summary, r = fitted
     _, _, d = fitted_distant
