@@ -324,7 +324,7 @@ def _irls_t(
     Lt = L.T  # (3, K)
     onesK = jnp.ones((1, K), dtype)
 
-    def step(i, w, gain):
+    def step(w, gain, fit):
         yc = grey * gain
         g = LL @ w  # (6, P)
         r = Lt @ (w * yc)  # (3, P)
@@ -345,8 +345,8 @@ def _irls_t(
         tukey = jnp.square(jnp.maximum(1.0 - u * u, 0.0))
         lit = pred > shadow * rho
         w = usable * jnp.where(lit, tukey, 0.0)
-        if curve > 0:
-            gain = jax.lax.cond(i >= curve_from, fit_gain, lambda *_: gain, w, pred, rho)
+        if fit:
+            gain = fit_gain(w, pred, rho)
         return w, gain
 
     def fit_gain(w, pred, rho):
@@ -368,6 +368,14 @@ def _irls_t(
         return 1.0 / jnp.maximum(1.0 + a * (sh - 1.0), 0.05)
 
     first = curve_from + 1 if curve > 0 else 1
+    # the steps before `curve_from` (plain biweight, gains 1) run in their own loop, the rest
+    # with the curve in every step: no conditional inside the loop body (XLA:CPU copies the
+    # (K, P) operands of a conditional), the same steps and the same arithmetic
+    n0 = min(curve_from, iterations) if curve > 0 else 0
+    one = jnp.ones_like(grey)
+    w = usable
+    if n0 > 0:
+        w = jax.lax.fori_loop(0, n0, lambda _, w: step(w, one, False)[0], w)
 
     def cond(c):
         i, _, _, change = c
@@ -375,14 +383,13 @@ def _irls_t(
 
     def body(c):
         i, w, gain, _ = c
-        w2, gain2 = step(i, w, gain)
+        w2, gain2 = step(w, gain, curve > 0)
         moved = jnp.max(jnp.abs(w2 - w), axis=0) > STOP_WEIGHT
         if curve > 0:
             moved = moved | (jnp.max(jnp.abs(gain2 - gain), axis=0) > STOP_GAIN)
         return i + 1, w2, gain2, (jnp.mean(moved) > STOP_FRACTION).astype(jnp.int32)
 
-    one = jnp.ones_like(grey)
-    _, w, gain, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), usable, one, jnp.int32(1)))
+    _, w, gain, _ = jax.lax.while_loop(cond, body, (jnp.int32(n0), w, one, jnp.int32(1)))
     return w, gain
 
 
@@ -557,9 +564,13 @@ def normals(
 
 
 CHUNK = 16384
-"""Pixels per block of :func:`normals`: every method's passes over a block stay in cache
-(measured on the 2-core CI machine: 2.3x faster than whole-image passes for the robust method
-at 1024² x 12 lights)."""
+"""Pixels per block of :func:`normals` at up to :data:`CHUNK_LIGHTS` lights (more lights: fewer
+pixels, the same number of observations per block): every method's passes over a block stay in
+cache (measured on the 2-core CI machine: 2.3x faster than whole-image passes for the robust
+method at 1024² x 12 lights; at 96 lights, 2048-pixel blocks run the robust method on the
+DiLiGenT ball and cat 2.3-2.9x faster than 16 384-pixel ones, least squares 1.8-2.3x)."""
+
+CHUNK_LIGHTS = 12
 
 
 @eqx.filter_jit
@@ -643,7 +654,7 @@ def _normals(
         return (out[0], albedo) + out[2:-1]
 
     P, K = grey.shape
-    c = min(CHUNK, P)
+    c = min(CHUNK * CHUNK_LIGHTS // max(K, CHUNK_LIGHTS), P)
     nb = -(-P // c)
     pad = nb * c - P
 
