@@ -33,26 +33,32 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 
 
-def child_generate(path: str, size: int, views: int) -> None:
+def child_generate(path: str, size: int, views: int, rig: dict | None = None) -> None:
+    """Simulate the capture: rectified, or through the perspective rig when `rig` is a dict."""
     from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 
     t = time.perf_counter()
-    s = write_synthetic_capture(path, SimulationOptions(size, size, views=views))
+    if rig is None:
+        o = SimulationOptions(size, size, views=views)
+    else:
+        o = SimulationOptions(size, size, views=views, projection="perspective", rig=rig)
+    s = write_synthetic_capture(path, o)
     print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
 
 
-def child_fit(dataset: str, out: str) -> None:
+def child_fit(dataset: str, out: str, *, perspective: bool = False) -> None:
     from silkjax.pipeline import fit_capture
     from silkjax.pipeline.recovery import recovery
 
     s = fit_capture(dataset, out)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     r = recovery(dataset, out)
+    stage = {"rectification": s["rectification"]} if perspective else {"fit_stage": s["fit_stage"]}
     print(
         json.dumps(
             {
                 "timings_s": s["timings_s"],
-                "fit_stage": s["fit_stage"],
+                **stage,
                 "total_s": s["total_s"],
                 "peak_rss_gib": rss,
                 "valid_fraction": s["valid_fraction"],
@@ -63,35 +69,6 @@ def child_fit(dataset: str, out: str) -> None:
 
 
 # --- the perspective row: a camera-image capture, rectification cost as x the scan -----------
-
-
-def child_generate_perspective(path: str, size: int, views: int, rig: dict | None = None) -> None:
-    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
-
-    t = time.perf_counter()
-    o = SimulationOptions(size, size, views=views, projection="perspective", rig=rig)
-    s = write_synthetic_capture(path, o)
-    print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
-
-
-def child_fit_perspective(dataset: str, out: str) -> None:
-    from silkjax.pipeline import fit_capture
-    from silkjax.pipeline.recovery import recovery
-
-    s = fit_capture(dataset, out)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    r = recovery(dataset, out)
-    print(
-        json.dumps(
-            {
-                "timings_s": s["timings_s"],
-                "rectification": s["rectification"],
-                "total_s": s["total_s"],
-                "peak_rss_gib": rss,
-                "recovery": r,
-            }
-        )
-    )
 
 
 def perspective_row(size: int, views: int, rig: dict | None = None) -> int:
@@ -181,12 +158,10 @@ def main() -> int:
     args = ap.parse_args()
     if args.perspective:  # the perspective row (perspective_row)
         if args._generate:
-            child_generate_perspective(
-                args._generate[0], args.size, args.views, json.loads(args.rig or "{}")
-            )
+            child_generate(args._generate[0], args.size, args.views, json.loads(args.rig or "{}"))
             return 0
         if args._fit:
-            child_fit_perspective(*args._fit)
+            child_fit(*args._fit, perspective=True)
             return 0
         return perspective_row(args.size, args.views, json.loads(args.rig or "{}"))
     if args._generate:
