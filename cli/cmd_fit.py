@@ -174,7 +174,9 @@ def simulation_options(p: argparse.ArgumentParser, size: str = "256") -> None:
         default="rectified",
         help="rectified frames (default), or perspective: every frame through a 50 mm camera "
         "with lens distortion on the arm, ArUco markers around the sample, a point lamp at "
-        "110 mm, ChArUco calibration shots and camera.json (see silkjax.io.perspective_sim)",
+        "110 mm, ChArUco calibration shots and camera.json (see silkjax.io.perspective_sim); "
+        "4 camera pixels per grid cell, so frames are ~11x the grid's width (2880x1920 at "
+        "256): slow on a laptop, try --size 64 --views 12 first",
     )
     p.add_argument(
         "--size", type=size_arg, default=size_arg(size), help=f"N or WxH pixels (default {size})"
