@@ -68,6 +68,21 @@ def child_fit(dataset: str, out: str, *, perspective: bool = False) -> None:
     )
 
 
+def print_stages(timings: dict, total: float, scan: float) -> None:
+    """The stage table: seconds and x the scan per stage, then the total."""
+    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8}")
+    for k, v in timings.items():
+        print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
+    print(f"{'total':<12} {total:8.1f} {total / scan:8.1f}")
+
+
+def print_recovery(r: dict) -> None:
+    print(
+        f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
+        f"beta {100 * r['beta_rel_err_median']:.2f} %, mu {100 * r['mu_rel_err_median']:.2f} %"
+    )
+
+
 # --- the perspective row: a camera-image capture, rectification cost as x the scan -----------
 
 
@@ -99,10 +114,7 @@ def perspective_row(size: int, views: int, rig: dict | None = None) -> int:
         f"perspective: {size}x{size} grid, {views} views x 2 shots, {g['frames']} camera "
         f"frames; simulated in {g['seconds']:.0f} s"
     )
-    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8}")
-    for k, v in t.items():
-        print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
-    print(f"{'total':<12} {f['total_s']:8.1f} {f['total_s'] / scan:8.1f}")
+    print_stages(t, f["total_s"], scan)
     sub = rs["seconds"]
     print(
         "rectify stage: "
@@ -111,11 +123,7 @@ def perspective_row(size: int, views: int, rig: dict | None = None) -> int:
         f"{rs['reprojection_median_px']:.3f} px, theta_i spread up to "
         f"{rs['theta_i_spread_deg_max']:.1f} deg"
     )
-    r = f["recovery"]
-    print(
-        f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
-        f"beta {100 * r['beta_rel_err_median']:.2f} %, mu {100 * r['mu_rel_err_median']:.2f} %"
-    )
+    print_recovery(f["recovery"])
     sys.path.insert(0, os.path.dirname(me))
     from _results import write_results
 
@@ -131,7 +139,7 @@ def perspective_row(size: int, views: int, rig: dict | None = None) -> int:
             "rectification": rs,
             "total_s": f["total_s"],
             "peak_rss_gib": f["peak_rss_gib"],
-            "recovery": r,
+            "recovery": f["recovery"],
         },
     )
     print(f"wrote {path}")
@@ -204,10 +212,7 @@ def main() -> int:
         f"{args.size}x{args.size} px, {args.views} views x 2 shots, {g['frames']} frames, "
         f"{size_gb:.2f} GB on disk; simulated in {g['seconds']:.0f} s"
     )
-    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8}")
-    for k, v in t.items():
-        print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
-    print(f"{'total':<12} {f['total_s']:8.1f} {f['total_s'] / scan:8.1f}")
+    print_stages(t, f["total_s"], scan)
     print(f"peak RSS of the fit process: {f['peak_rss_gib']:.2f} GiB")
     fs = f["fit_stage"]
     print(
@@ -216,11 +221,7 @@ def main() -> int:
         f"{fs['stage_px_per_s']:.0f} px/s = {fs['stage_over_kernel']:.2f} x kernel; waited "
         f"{fs['reader_wait_s']:.1f} s for the reader thread"
     )
-    r = f["recovery"]
-    print(
-        f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
-        f"beta {100 * r['beta_rel_err_median']:.2f} %, mu {100 * r['mu_rel_err_median']:.2f} %"
-    )
+    print_recovery(f["recovery"])
     sys.path.insert(0, os.path.dirname(me))
     from _results import write_results
 
@@ -238,7 +239,7 @@ def main() -> int:
             "peak_rss_gib": f["peak_rss_gib"],
             "pixels_per_s_fit_stage": args.size**2 / t["fit"],
             "fit_stage": f["fit_stage"],
-            "recovery": r,
+            "recovery": f["recovery"],
         },
     )
     print(f"wrote {path}")

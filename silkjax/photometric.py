@@ -222,6 +222,19 @@ def _truncated_rms(c: float) -> float:
     return math.sqrt(max(1.0 - 2 * c * pdf / mass, 1e-6))
 
 
+def _curve_slope(a11, a12, a22, r1, r2, curve: float) -> Array:
+    """The shading curve's slope ``a`` ``(P,)`` of :func:`_irls`: the 2×2 weighted least squares
+    ``[a11 a12; a12 a22] (ρ, ρa) = (r1, r2)`` solved in closed form, ``a = ρa / ρ`` clipped to
+    ``|a| ≤ curve``, 0 where the system is singular or ``ρ ≤ 0``."""
+    det = a11 * a22 - a12 * a12
+    good = (det > 1e-6 * a11 * a22) & (a11 > 0)
+    safe = jnp.where(good, det, 1.0)
+    rho_c = (a22 * r1 - a12 * r2) / safe
+    rho_a = (a11 * r2 - a12 * r1) / safe
+    a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
+    return jnp.clip(a, -curve, curve)
+
+
 def _irls(
     grey: Array,
     L: Array,
@@ -270,14 +283,7 @@ def _irls(
         cat = jnp.concatenate([ws * sh, ws * b, wb * b, ws * grey, wb * grey], axis=-1)
         ones = jnp.repeat(jnp.eye(5, dtype=dtype), K, axis=0)  # (5K, 5)
         m = cat @ ones
-        a11, a12, a22, r1, r2 = (m[:, j] for j in range(5))
-        det = a11 * a22 - a12 * a12
-        good = (det > 1e-6 * a11 * a22) & (a11 > 0)
-        safe = jnp.where(good, det, 1.0)
-        rho_c = (a22 * r1 - a12 * r2) / safe
-        rho_a = (a11 * r2 - a12 * r1) / safe
-        a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
-        a = jnp.clip(a, -curve, curve)
+        a = _curve_slope(*(m[:, j] for j in range(5)), curve)
         return 1.0 / jnp.maximum(1.0 + a[:, None] * (sh - 1.0), 0.05)
 
     # stop early once a step changes no weight by more than STOP_WEIGHT and no gain by more than
@@ -358,13 +364,7 @@ def _irls_t(
         a22 = (onesK @ (wb * b))[0]
         r1 = (onesK @ (ws * grey))[0]
         r2 = (onesK @ (wb * grey))[0]
-        det = a11 * a22 - a12 * a12
-        good = (det > 1e-6 * a11 * a22) & (a11 > 0)
-        safe = jnp.where(good, det, 1.0)
-        rho_c = (a22 * r1 - a12 * r2) / safe
-        rho_a = (a11 * r2 - a12 * r1) / safe
-        a = jnp.where(good & (rho_c > 0), rho_a / jnp.where(rho_c > 0, rho_c, 1.0), 0.0)
-        a = jnp.clip(a, -curve, curve)
+        a = _curve_slope(a11, a12, a22, r1, r2, curve)
         return 1.0 / jnp.maximum(1.0 + a * (sh - 1.0), 0.05)
 
     first = curve_from + 1 if curve > 0 else 1

@@ -240,6 +240,18 @@ def _angle(text: str, col: str, lo: float, hi: float, src: str, line: int, optio
     return v
 
 
+def _positive(value, col: str, what: str, src: str, line: int) -> float:
+    """A positive finite number from column `col`'s text (or a value read elsewhere, e.g. a RAW
+    file's metadata); `what` names the quantity in the error."""
+    try:
+        v = float(value)
+    except ValueError:
+        raise DataError(src, f"column '{col}' = {value!r}: not a number", line=line) from None
+    if not (math.isfinite(v) and v > 0):
+        raise DataError(src, f"column '{col}' = {v:g}: must be a positive {what}", line=line)
+    return v
+
+
 def _fingerprint(paths: list[str]) -> str:
     h = hashlib.sha256()
     for p in paths:
@@ -441,30 +453,16 @@ def read_capture(folder: str | os.PathLike) -> Capture:
                     )
             iso = None
             if get("iso"):
-                try:
-                    iso = float(get("iso"))
-                except ValueError:
-                    raise DataError(
-                        fpath, f"column 'iso' = {get('iso')!r}: not a number", line=line
-                    ) from None
-                if not (math.isfinite(iso) and iso > 0):
-                    raise DataError(
-                        fpath, f"column 'iso' = {iso:g}: must be a positive ISO speed", line=line
-                    )
+                iso = _positive(get("iso"), "iso", "ISO speed", fpath, line)
             elif meta is not None:
                 iso = meta.iso
-            try:
-                t = float(get("exposure_s") or meta.exposure_s)
-            except ValueError:
-                raise DataError(
-                    fpath, f"column 'exposure_s' = {get('exposure_s')!r}: not a number", line=line
-                ) from None
-            if not (math.isfinite(t) and t > 0):
-                raise DataError(
-                    fpath,
-                    f"column 'exposure_s' = {t:g}: must be a positive time in seconds",
-                    line=line,
-                )
+            t = _positive(
+                get("exposure_s") or meta.exposure_s,
+                "exposure_s",
+                "time in seconds",
+                fpath,
+                line,
+            )
             if not EXPOSURE_RANGE[0] <= t <= EXPOSURE_RANGE[1]:
                 raise DataError(
                     fpath,
