@@ -450,15 +450,14 @@ def mirror_ball(
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     L = np.asarray(light, float)
 
-    def shade(dx: float, dy: float) -> tuple[np.ndarray, np.ndarray]:
+    def shade(dx: float, dy: float) -> np.ndarray:
         nx, ny = (xs + dx - cx) / r, -(ys + dy - cy) / r
         s = nx * nx + ny * ny
-        inside = s <= 1.0
         nz = np.sqrt(np.clip(1 - s, 0, 1))
         # reflection of the view v = +z about n: R = 2 nz n − v
         cosang = np.clip(2 * nz * (nx * L[0] + ny * L[1] + nz * L[2]) - L[2], -1, 1)
         ang = np.arccos(cosang)
-        return np.where(inside, floor + peak * np.exp(-((ang / source_radius) ** 2)), 0.01), inside
+        return np.where(s <= 1.0, floor + peak * np.exp(-((ang / source_radius) ** 2)), 0.01)
 
     # the reflected direction turns by about 2 / r rad per pixel near the centre
     sub = int(min(16, max(1, math.ceil(4.0 / (r * source_radius)))))
@@ -466,8 +465,9 @@ def mirror_ball(
     img = np.zeros((height, width))
     for dy in offsets:
         for dx in offsets:
-            img += shade(dx, dy)[0]
-    return img / sub**2, shade(0.0, 0.0)[1]
+            img += shade(dx, dy)
+    mask = ((xs - cx) / r) ** 2 + ((ys - cy) / r) ** 2 <= 1.0
+    return img / sub**2, mask
 
 
 def chart_image(
