@@ -149,8 +149,8 @@ def test_anisotropic_capture_writes_the_fibre_truth(tmp_path):
     np.testing.assert_allclose(t["fibre_angle"], s.fibre_angle, atol=1e-6)
     np.testing.assert_allclose(t["elongation"], s.elongation, rtol=1e-6)
     np.testing.assert_allclose(t["beta"], s.specular, rtol=1e-6)  # k in truth.exr's beta
-    with pytest.raises(ValueError, match="rectified projection only"):
-        SimulationOptions(16, 16, reflection="anisotropic", projection="perspective")
+    # the perspective projection renders it too (tests/test_perspective_capture.py)
+    assert SimulationOptions(16, 16, reflection="anisotropic", projection="perspective").rig == {}
     with pytest.raises(ValueError, match="`reflection` must be one of"):
         SimulationOptions(16, 16, reflection="velvet")
     assert SimulationOptions().reflection == "paper"  # the reproducible default

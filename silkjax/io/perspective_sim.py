@@ -26,12 +26,13 @@ nominal angles.
 
 Sample views: the rectified simulator's light/view pairs redrawn with both arms within the
 rig's ``max_view_deg`` (60°) of the normal (:func:`view_configurations`). Reflection: the
-paper's Torrance–Sparrow model only; ``SimulationOptions(reflection="anisotropic")`` is refused
-for this projection by :class:`~silkjax.io.synthetic.SimulationOptions` (the sheen needs the
-fibre directions of each cell turned into each sub-ray's frame, not done here).
+paper's Torrance–Sparrow model, or with ``SimulationOptions(reflection="anisotropic")`` the
+anisotropic sheen along the warp and weft fibres, evaluated by the anisotropic model itself
+(:mod:`silkjax.models.anisotropic`) for every sub-ray's own light and view direction in its
+cell's tangent frame, the same material the rectified simulator renders.
 
-The truth stays on the rectified grid in ``truth/`` (``truth.exr`` as the rectified simulator
-writes it), with ``truth/camera_true.json`` (the true intrinsics) and ``truth/rig.json`` (the
+The truth stays on the rectified grid in ``truth/`` (``truth.exr``, and ``sheen.exr`` for the
+anisotropic sample, as the rectified simulator writes them), with ``truth/camera_true.json`` (the true intrinsics) and ``truth/rig.json`` (the
 true pose of every frame, which differs from the arm angles by the arm's small errors).
 """
 
@@ -202,7 +203,8 @@ def _camera_json(cam, **extra) -> dict:
 
 
 def _sample_brdf(N, L, V, diffuse, beta, mu, n_idx) -> np.ndarray:
-    """Band values of the sample's cells (the model the fit inverts), jitted once per shape."""
+    """Band values of the sample's cells under the paper's model (the model the fit inverts),
+    jitted once per shape."""
     import jax.numpy as jnp
 
     f = jnp.float32
@@ -218,6 +220,25 @@ def _sample_brdf(N, L, V, diffuse, beta, mu, n_idx) -> np.ndarray:
     return np.asarray(val, np.float64)
 
 
+def _sample_anisotropic(N, L, V, diffuse, k, theta) -> np.ndarray:
+    """Band values ``(..., B)`` of an ``"anisotropic"`` sample's cells: the anisotropic model's
+    own ``evaluate`` (:mod:`silkjax.models.anisotropic`, as
+    :func:`silkjax.synthetic.render_bands` renders the rectified sample) with every sub-ray's
+    own light `L` and view `V` ``(..., 3)``, the cells' normals `N` ``(..., 3)`` and their
+    tangent frames (:func:`silkjax.models.make_frame`: the fibre angle ψ of `theta` ``(..., 3)``
+    = (α, e, ψ) is measured from the sample plane's x axis projected into the tangent plane,
+    the rectified grid's x axis), `diffuse` ``(..., B)`` and the neutral weight `k` ``(...)``."""
+    import jax.numpy as jnp
+
+    f = jnp.float32
+    sh = np.shape(N)[:-1]
+    T = _aniso_jit(
+        *(jnp.asarray(np.reshape(a, (-1, 3)), f) for a in (N, theta, L, V))
+    )  # (P, 2): Lambert and the anisotropic lobe
+    T = np.asarray(T, np.float64).reshape(sh + (2,))
+    return np.asarray(diffuse, np.float64) * T[..., :1] + (np.asarray(k) * T[..., 1])[..., None]
+
+
 def _brdf(N, L, V, diffuse, beta, mu, n_idx):
     from silkjax.geometry import geometry
     from silkjax.reflectance import band_reflectance
@@ -225,22 +246,33 @@ def _brdf(N, L, V, diffuse, beta, mu, n_idx):
     return band_reflectance(geometry(N, L, V), diffuse, beta[..., None], mu, n_idx)
 
 
-def _make_jit():
+def _aniso(n, theta, light, view):
+    """The anisotropic model's terms ``(P, 2)`` of rays ``n, theta, light, view (P, 3)``."""
     import jax
 
-    return jax.jit(_brdf)
+    from silkjax.models import MODELS, make_frame
+
+    m = MODELS["anisotropic"]
+    one = lambda n_, t_, l_, v_: m.evaluate(t_, make_frame(n_, l_[None], v_[None]))[0]  # noqa: E731
+    return jax.vmap(one)(n, theta, light, view)
 
 
 class _Lazy:
-    fn = None
+    """`fn`, jitted on first use (importing this module does not import jax)."""
+
+    def __init__(self, fn):
+        self.fn, self.jitted = fn, None
 
     def __call__(self, *a):
-        if _Lazy.fn is None:
-            _Lazy.fn = _make_jit()
-        return _Lazy.fn(*a)
+        if self.jitted is None:
+            import jax
+
+            self.jitted = jax.jit(self.fn)
+        return self.jitted(*a)
 
 
-_brdf_jit = _Lazy()
+_brdf_jit = _Lazy(_brdf)
+_aniso_jit = _Lazy(_aniso)
 
 
 class _Renderer:
@@ -281,6 +313,9 @@ class _Renderer:
         Hc = rig.camera.height
         out = np.zeros((Hc, rig.camera.width, 3))
         sample = sc.sample
+        sheen = None  # an anisotropic sample's (α, e, ψ) per cell
+        if sample.reflection == "anisotropic":
+            sheen = np.stack([sample.roughness, sample.elongation, sample.fibre_angle], axis=-1)
         for y0 in range(0, Hc, band_rows):
             y1 = min(Hc, y0 + band_rows)
             # every band has band_rows rows (the last one padded): one compiled program
@@ -309,6 +344,16 @@ class _Renderer:
                 if target == "chart":
                     inner = sc.chart_rho[ri, ci][..., sl] * cos_i[..., None]
                     rho = np.where(window[..., None], inner, rho)
+                elif target in ("sample", "ps") and sheen is not None:
+                    val = _sample_anisotropic(
+                        sample.normals[ri, ci],
+                        L,
+                        V,
+                        sc.diffuse[ri, ci][..., sl],
+                        sample.specular[ri, ci],
+                        sheen[ri, ci],
+                    )
+                    rho = np.where(window[..., None], val, rho)
                 elif target in ("sample", "ps"):
                     val = _sample_brdf(
                         sample.normals[ri, ci],
@@ -358,6 +403,7 @@ def write_perspective_capture(
     from silkjax.io.images import write_image
     from silkjax.io.perspective import calibration_poses, render_board_shot, subpixel_rays
     from silkjax.io.synthetic import (
+        SHEEN_CHANNELS,
         TRUTH_CHANNELS,
         SyntheticScene,
         _angles_deg,
@@ -506,6 +552,7 @@ def write_perspective_capture(
         "sample_views": o.views,
         "exposure_s": exposure,
         "dyes": list(scene.sample.dye_names),
+        "reflection": scene.sample.reflection,
         "camera": {
             "frame_px": [rig.camera.width, rig.camera.height],
             "fx_px": fx,
@@ -520,6 +567,13 @@ def write_perspective_capture(
             "poses": "truth/rig.json",
         },
     }
+    if scene.sample.reflection == "anisotropic":
+        summary["truth"]["sheen"] = {
+            "maps": "truth/sheen.exr",
+            "channels": list(SHEEN_CHANNELS),
+            "model": "silkjax.models anisotropic, on the rectified grid (as the rectified "
+            "simulator's sheen.exr)",
+        }
     with open(os.path.join(out, "truth", "simulation.json"), "w") as f:
         json.dump(
             summary, f, indent=1, default=lambda v: list(v) if isinstance(v, tuple) else str(v)

@@ -92,11 +92,6 @@ class SimulationOptions:
             raise ValueError(
                 f"SimulationOptions: `reflection` must be one of {REFLECTIONS}, got {reflection!r}"
             )
-        if reflection != "paper" and projection != "rectified":
-            raise ValueError(
-                "SimulationOptions: `reflection` 'anisotropic' is simulated for the rectified "
-                "projection only"
-            )
         self.reflection = reflection
 
     def as_dict(self) -> dict:

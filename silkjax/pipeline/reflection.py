@@ -304,7 +304,8 @@ def held_out_check(y, w, L, V, N, settings) -> dict:
         y, L, V, N, model=names if len(names) > 1 else names[0], weights=w_fit,
         max_steps=max(settings.max_steps, 100), chunk_size=P, paper_fast_path=False,
     )  # fmt: skip
-    pred = fit.predict(r, np.asarray(L)[held], np.asarray(V)[held], chunk_size=P)
+    # directions (J, 3) or per pixel (P, J, 3) (a perspective capture)
+    pred = fit.predict(r, np.asarray(L)[..., held, :], np.asarray(V)[..., held, :], chunk_size=P)
     wh = np.asarray(w)[:, held] > 0
     e2 = np.where(wh, (pred - np.asarray(y)[:, held]) ** 2, 0.0).sum(axis=2)
     n = wh.sum(axis=2).astype(np.float32)
