@@ -217,6 +217,28 @@ vec3 m_anisotropic(vec3 n, vec3 t, vec3 b, vec3 l, vec3 v, Obs o, vec4 th) {
     return vec3(lambert(o), rfactor(fresnel(o.cd, 1.55) * D * g, o), 0.0);
 }
 
+vec3 m_ggx_plane(vec3 n, vec3 t, vec3 l, vec3 v, Obs o, vec4 th) {
+    // GGX elongated across the plane of incidence (silkjax.models.plane): widths along the
+    // tangential part of l - v and across it, blended to isotropic where it vanishes
+    vec3 d = l - v;
+    d = d - dot(d, n) * n;
+    float q = dot(d, d);
+    vec3 dt = q > 1e-24 ? d / sqrt(q) : t;
+    vec3 db = cross(n, dt);
+    float s = q / (q + 1e-4);
+    float a2 = th.x * th.x, e = th.y, iso = 1.0 / (a2 * e);
+    float A = s / a2 + (1.0 - s) * iso;
+    float B = s / (a2 * e * e) + (1.0 - s) * iso;
+    float hd = dot(o.h, dt), he = dot(o.h, db);
+    float qq = A * hd * hd + B * he * he + o.ch * o.ch;
+    float D = o.ch > 0.0 ? sqrt(A * B) / (PI * qq * qq) : 0.0;
+    float cl = clamp(o.ci, 1e-6, 1.0), cv = clamp(o.cr, 1e-6, 1.0);
+    float ld = dot(l, dt), le = dot(l, db), vd = dot(v, dt), ve = dot(v, db);
+    float gl = o.ci > 0.0 ? 2.0 / (1.0 + sqrt(1.0 + (ld * ld / A + le * le / B) / (cl * cl))) : 0.0;
+    float gv = o.cr > 0.0 ? 2.0 / (1.0 + sqrt(1.0 + (vd * vd / A + ve * ve / B) / (cv * cv))) : 0.0;
+    return vec3(lambert(o), rfactor(fresnel(o.cd, th.z) * D * gl * gv, o), 0.0);
+}
+
 // ids as in silkjax.viewer.FAMILY_IDS
 vec3 family_terms(int id, vec3 n, vec3 l, vec3 v, vec4 th) {
     vec3 ex = vec3(1.0, 0.0, 0.0), ey = vec3(0.0, 1.0, 0.0);
@@ -234,6 +256,7 @@ vec3 family_terms(int id, vec3 n, vec3 l, vec3 v, vec4 th) {
     if (id == 7) return m_ggx2(o, th);
     if (id == 8) return m_sheen(o, th);
     if (id == 9) return m_anisotropic(n, t, b, l, v, o, th);
+    if (id == 10) return m_ggx_plane(n, t, l, v, o, th);
     return vec3(0.0);
 }
 
@@ -345,6 +368,7 @@ FAMILY_IDS = {
     "ggx2": 7,
     "sheen": 8,
     "anisotropic": 9,
+    "ggx_plane": 10,
 }
 """The shader's id of each model of :mod:`silkjax.models` (its branch in ``family_terms``)."""
 

@@ -126,6 +126,25 @@ def reference_terms(name, theta, N, L, V):
             th_r, a, "ggx", ph_r, a * e
         )
         return [ci, math.pi * F * D * g / (4 * cr)]
+    if name == "ggx_plane":
+        # anisotropic GGX in the frame of the plane of incidence: x along the tangential part of
+        # L - V (width 1/sqrt(A)), y across it (1/sqrt(B)); A, B blend to the isotropic width
+        # α sqrt(e) as |d|² -> 0 (weight q / (q + 1e-4))
+        a, e, n = theta
+        d = (L - V) - float((L - V) @ N) * N
+        q = float(d @ d)
+        s = q / (q + 1e-4)
+        A = s / a**2 + (1 - s) / (a * a * e)
+        B = s / (a * e) ** 2 + (1 - s) / (a * a * e)
+        ax, ay = 1 / math.sqrt(A), 1 / math.sqrt(B)
+        tx = d / math.sqrt(q)
+        ty = np.cross(N, tx)
+        _, ph_h = _angles(N, tx, ty, H)
+        _, ph_i = _angles(N, tx, ty, L)
+        _, ph_r = _angles(N, tx, ty, V)
+        D = ggx_d_slope(th_h, ax, ay, ph_h)
+        g = smith_g1_exact(th_i, ax, "ggx", ph_i, ay) * smith_g1_exact(th_r, ax, "ggx", ph_r, ay)
+        return [ci, math.pi * snell_fresnel(cos_d, n) * D * g / (4 * cr)]
     raise KeyError(name)
 
 
@@ -140,6 +159,7 @@ THETAS = {
     "ggx2": (0.15, 4.0),
     "sheen": (0.3, 0.5),
     "anisotropic": (0.12, 4.0, 0.7),
+    "ggx_plane": (0.2, 1.7, 1.8),
 }
 RTOL = {"beckmann": 8e-3}  # Walter et al.'s rational Smith G1 (0.35 % each, G2 twice) vs erfc
 

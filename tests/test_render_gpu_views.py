@@ -160,6 +160,7 @@ FAMILY_RANGES = {  # (lower, upper) of each shared parameter, as the tests draw 
     "ggx2": [(0.05, 0.3), (1.5, 5.0)],
     "sheen": [(0.05, 0.45), (0.2, 0.9)],
     "anisotropic": [(0.05, 0.3), (1.5, 8.0), (0.0, np.pi)],
+    "ggx_plane": [(0.05, 0.45), (0.6, 2.5), (1.2, 2.2)],
 }
 BANDS = ("b0", "b1", "b2")
 

@@ -18,6 +18,7 @@ ggx_ior        GGX with a fitted refractive index
 gtr            generalised Trowbridge–Reitz D (fitted tail exponent) + Smith G
 ggx_fresnel    GGX with per-band Schlick Fresnel (F0 per band, fitted grazing exponent)
 ggx2           two GGX lobes (sharp + wide), per-band weights
+ggx_plane      GGX elongated across the plane of incidence (fitted ratio), fitted n
 sheen          GGX + Estevez–Kulla "Charlie" cloth sheen, per-band weights
 anisotropic    anisotropic GGX along a fitted per-pixel fibre direction
 ============== ============================================================================
@@ -47,6 +48,7 @@ from silkjax.models.anisotropic import ANISOTROPIC
 from silkjax.models.fresnel import GGX_FRESNEL
 from silkjax.models.microfacet import BECKMANN, GGX, GGX_IOR, GTR
 from silkjax.models.paper import PAPER, PAPER_PER_BAND
+from silkjax.models.plane import GGX_PLANE
 from silkjax.models.sheen import SHEEN
 from silkjax.models.two_lobe import GGX2
 
@@ -63,6 +65,7 @@ MODELS: dict[str, Model] = {
         GGX2,
         SHEEN,
         ANISOTROPIC,
+        GGX_PLANE,
     )
 }
 """Registered models by name."""

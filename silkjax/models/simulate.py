@@ -62,6 +62,13 @@ TRUTH_RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "elongation": (2.0, 5.0),
         "fibre_angle": (0.0, np.pi),
     },  # fmt: skip
+    "ggx_plane": {
+        "diffuse": (0.05, 0.6),
+        "specular": (0.1, 0.4),
+        "roughness": (0.05, 0.2),
+        "plane_elongation": (1.2, 2.0),
+        "refractive_index": (1.3, 2.0),
+    },  # fmt: skip
 }
 
 

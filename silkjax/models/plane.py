@@ -1,0 +1,112 @@
+"""GGX lobe whose width across the plane of incidence differs from its width in it, with a fitted
+refractive index (``"ggx_plane"``).
+
+An isotropic BRDF is a function of the Rusinkiewicz angles ``(θh, θd, φd)``; the microfacet lobes
+of :mod:`silkjax.models.microfacet` depend on ``φd`` only through Smith G, so at a given ``θh``
+a half vector tilted *in* the plane of incidence (light, view and normal coplanar) and one tilted
+*across* it are reflected alike. Measured materials are not: fitted on the 32 goniometer-like
+configurations of ``rgl_textiles.npz`` (log loss), the ratio of the two widths is 1.12–1.60 on
+all 11 RGL materials (felts, Spectralon, paper, cardboard, both satins; held-out error lower than
+``ggx_ior``'s on all 11) and 1.12 for the median one of the 100 MERL materials (5–95 %:
+0.84–1.60; there the held-out error is not lower on most materials, so the model is not an
+``auto`` candidate; benchmarks/README.md). This model fits that ratio: the GGX distribution is
+anisotropic in the frame of the plane of incidence, with width α along ``d``, the tangential part
+of ``l − v``, and ``e α`` across it (`plane_elongation` e; e = 1 is :data:`~silkjax.models.GGX_IOR`).
+``d`` changes sign when light and view swap, so the model stays reciprocal and isotropic (it
+turns with the configuration, not with the sample). Where ``|d|`` vanishes (retro-reflection,
+both directions along the normal) the quadratic form blends continuously to the isotropic one of
+the same determinant, ``α² e``.
+
+``ρ_b = d_b cos θi + k_b π F(n, θd) D G₂ / (4 cos θr)``: D the normalised anisotropic GGX with
+inverse squared widths ``A = s/α² + (1 − s)/(α² e)`` along ``d`` and ``B = s/(e α)² + (1 −
+s)/(α² e)`` across, ``s = |d|²/(|d|² + 10⁻⁴)``, ``D = √(AB) / (π (A h_d² + B h_e² + h_n²)²)``; G₂
+the anisotropic Smith term with the same widths; F the dielectric Fresnel factor at the fitted
+n. Reciprocal; energy-conserving for ``d_b + k_b ≤ 1`` (tested by quadrature).
+
+References: S. Rusinkiewicz, "A new change of variables for efficient BRDF representation", EGWR
+1998; Walter et al., EGSR 2007; E. Heitz, JCGT 3(2) 2014 (anisotropic GGX and its Smith term).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+
+from silkjax.models._base import (
+    Frame,
+    Model,
+    Param,
+    dielectric_fresnel,
+    lambert,
+    microfacet_factor,
+    reflectance_factor,
+)
+from silkjax.models.microfacet import ALPHA, SPECULAR
+from silkjax.models.paper import DIFFUSE
+
+BLEND = 1e-4
+"""``|d|²`` at which the plane's frame has half its weight (``|d| = 0.01``: θ ≈ 0.3° from retro)."""
+
+ELONGATION = Param(
+    "plane_elongation", 0.5, 3.0, "1",
+    "e, lobe width across the plane of incidence / along it (1: isotropic GGX)",
+    (0.8, 1.0, 1.3, 1.8),
+)  # fmt: skip
+REFRACTIVE_INDEX = Param(
+    "refractive_index", 1.05, 3.0, "1", "n of the dielectric Fresnel factor", (1.2, 1.55, 2.2)
+)
+
+
+def plane_widths(frame: Frame, alpha, elongation):
+    """Per observation: the unit tangents along ``d`` (tangential ``l − v``) and across it
+    ``(J, 3)`` and the inverse squared widths ``A``, ``B`` ``(J,)`` (see the module docstring)."""
+    n = frame.n
+    d = frame.l - frame.v
+    d = d - (d @ n)[:, None] * n[None]
+    q = jnp.sum(d * d, axis=-1)
+    ok = q > 1e-24
+    dt = jnp.where(ok[:, None], d / jnp.sqrt(jnp.where(ok, q, 1.0))[:, None], frame.t[None])
+    db = jnp.cross(n[None], dt)
+    s = q / (q + BLEND)
+    a2 = alpha * alpha
+    iso = 1.0 / (a2 * elongation)
+    A = s / a2 + (1.0 - s) * iso
+    B = s / (a2 * elongation * elongation) + (1.0 - s) * iso
+    return dt, db, A, B
+
+
+def plane_lobe(frame: Frame, alpha, elongation, n_ior):
+    """``π F D G₂ / (4 cos θr)`` of the plane-of-incidence GGX lobe (0 unless lit)."""
+    ci, cr, ch, cd, lit = microfacet_factor(frame)
+    dt, db, A, B = plane_widths(frame, alpha, elongation)
+    h = frame.half
+    hd, he = jnp.sum(h * dt, -1), jnp.sum(h * db, -1)
+    q = A * hd * hd + B * he * he + ch * ch
+    D = jnp.where(ch > 0, jnp.sqrt(A * B) / (math.pi * q * q), 0.0)
+
+    def g1(w, cw):  # anisotropic Smith: projected width² = (w_d²/A + w_e²/B) / w_n²
+        wd, we = jnp.sum(w * dt, -1), jnp.sum(w * db, -1)
+        c = jnp.clip(cw, 1e-6, 1.0)
+        a2t2 = (wd * wd / A + we * we / B) / (c * c)
+        return jnp.where(cw > 0, 2.0 / (1.0 + jnp.sqrt(1.0 + a2t2)), 0.0)
+
+    g = g1(frame.l, ci) * g1(frame.v, cr)
+    return reflectance_factor(dielectric_fresnel(cd, n_ior) * D * g, cr, lit)
+
+
+def _evaluate(theta, frame: Frame):
+    lobe = plane_lobe(frame, theta[0], theta[1], theta[2])
+    return jnp.stack([lambert(frame), lobe], axis=-1)
+
+
+GGX_PLANE = Model(
+    "ggx_plane",
+    "GGX D elongated across the plane of incidence (fitted ratio), Smith G, fitted refractive "
+    "index n, per-band specular weight",
+    (DIFFUSE, SPECULAR),
+    (ALPHA, ELONGATION, REFRACTIVE_INDEX),
+    _evaluate,
+    albedo_terms=("diffuse", "specular"),
+    references="Rusinkiewicz, EGWR 1998; Walter et al., EGSR 2007; Heitz, JCGT 3(2) 2014",
+)
