@@ -41,6 +41,7 @@ def configurations(
     max_facet_angle: float = 0.8,
     max_half_angle: float = 1.0,
     min_cos: float = 0.15,
+    max_view: float | None = None,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`num` light/view pairs for a sample with normal ``+z`` that sample the specular lobe
@@ -50,12 +51,18 @@ def configurations(
     the mirror direction, so narrow lobes are seen) at golden-angle azimuths; each pair is split
     by a half angle ``θH`` drawn in ``[0.05, max_half_angle]`` about the half vector, in a plane of
     random orientation (so most pairs lie out of the plane of incidence). Pairs with cos θi or
-    cos θr below `min_cos` are redrawn.
+    cos θr below `min_cos` are redrawn, and with `max_view` (radians; None: no further limit,
+    the default) also pairs whose view zenith θr exceeds it: a camera arm that stops short of
+    the lamp's range.
 
     **Returns:** ``(lights, views)``, unit vectors ``(num, 3)`` pointing away from the surface.
     """
     if num < 2:
         raise ValueError(f"configurations: `num` must be >= 2, got {num}")
+    if max_view is not None and not 0.0 < max_view <= 0.5 * np.pi:
+        raise ValueError(f"configurations: `max_view` must be in (0, pi/2] radians, got {max_view}")
+    # the view's own bound: cos θr ≥ min_cos, and ≥ cos(max_view) when given
+    min_cos_view = min_cos if max_view is None else max(min_cos, float(np.cos(max_view)))
     rng = np.random.default_rng(seed)
     L = np.empty((num, 3))
     V = np.empty((num, 3))
@@ -73,7 +80,7 @@ def configurations(
             u = np.cos(psi) * a + np.sin(psi) * b
             lj = np.cos(th) * H + np.sin(th) * u
             vj = np.cos(th) * H - np.sin(th) * u
-            if lj[2] >= min_cos and vj[2] >= min_cos:
+            if lj[2] >= min_cos and vj[2] >= min_cos_view:
                 break
         else:  # pragma: no cover - the loop always finds one for sane limits
             raise ValueError("configurations: limits leave no valid light/view pair")

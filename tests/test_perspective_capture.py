@@ -19,7 +19,7 @@ from silkjax.io.rig import read_rig  # noqa: E402
 RIG = {"calibration_shots": 8, "oversample": 2.0, "marker_mm": 9.0}
 """A small rig (2 camera px per grid cell: a 360x240 frame, half the default's resolution, so
 9 mm markers, ~22 px at the nadir, for the corner precision the default's 6 mm give at full
-resolution; views up to the rig's 60 deg cap) so the whole file shares one simulation and two
+resolution; views up to the rig's 60 deg camera cap) so the whole file shares one simulation and two
 fits."""
 VIEWS, PS = 12, 6
 
@@ -35,7 +35,8 @@ def capture(tmp_path_factory):
 
 
 def test_perspective_views_are_capped_at_the_rig_limit(capture):
-    """The rig's sample views stay within `max_view_deg` (60 deg) of the normal, both arms."""
+    """The rig's camera arm stays within `max_view_deg` (60 deg) of the normal; the lamp does
+    not share the cap (the rectified simulator's range, to ~81 deg)."""
     from silkjax.io.perspective_sim import Rig, view_configurations
     from silkjax.io.synthetic import SimulationOptions
 
@@ -45,8 +46,20 @@ def test_perspective_views_are_capped_at_the_rig_limit(capture):
     assert len(tv) == 2 * VIEWS and max(tv) <= 60.0 and max(tv) > 40.0
     rig = Rig(SimulationOptions(64, 64, projection="perspective", rig={"max_view_deg": 45.0}))
     L, V = view_configurations(24, rig)
-    assert np.degrees(np.arccos(V[:, 2])).max() <= 45.0 + 1e-9
-    assert np.degrees(np.arccos(L[:, 2])).max() <= 45.0 + 1e-9
+    tl, tv = (np.degrees(np.arccos(a[:, 2])) for a in (L, V))
+    assert tv.max() <= 45.0 + 1e-9
+    assert tl.max() > 50.0 and tl.max() <= np.degrees(np.arccos(0.15)) + 1e-9
+    # the view-only cap of silkjax.synthetic.configurations: the default is unchanged
+    from silkjax import synthetic
+
+    L0, V0 = synthetic.configurations(24, seed=3)
+    L1, V1 = synthetic.configurations(24, seed=3, max_view=np.pi / 2)
+    np.testing.assert_array_equal(L0, L1), np.testing.assert_array_equal(V0, V1)
+    L2, V2 = synthetic.configurations(24, seed=3, max_view=np.radians(30.0))
+    assert np.degrees(np.arccos(V2[:, 2])).max() <= 30.0 + 1e-9
+    assert np.degrees(np.arccos(L2[:, 2])).max() > 30.0
+    with pytest.raises(ValueError, match="`max_view` must be in"):
+        synthetic.configurations(4, max_view=2.0)
     with pytest.raises(ValueError, match="max_view_deg"):
         view_configurations(4, Rig(SimulationOptions(64, 64, rig={"max_view_deg": 89.0})))
 
@@ -249,10 +262,11 @@ def fitted_distant(capture, tmp_path_factory, fitted):
 def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitted_distant):
     """`silkjax fit` on the perspective capture: registration, rectification, per-pixel
     directions and irradiance, then the fit; maps against the truth grid. Measured (64x64, 12
-    views with theta_v <= 60 deg, 360x240 frames): per-pixel directions with per-pixel
-    photometric-stereo lights dE00 1.88, normals 1.74 deg, beta 7.5 %, mu 4.3 %; the distant
-    setting 7.0, 14.1 deg, 21 %, 37 % (before the 60 deg cap, views to ~80 deg: 2.1, 1.7 deg,
-    7.4 %, 4.1 % against 6.7, 14.2 deg, 24 %, 35 %). The tolerances sit between per-pixel and distant; the absolute figures
+    views with theta_v <= 60 deg and the lamp to ~81 deg, 360x240 frames): per-pixel
+    directions with per-pixel photometric-stereo lights dE00 2.14, normals 1.71 deg, beta
+    7.4 %, mu 4.1 %; the distant setting 6.3, 14.0 deg, 23 %, 34 % (with the lamp capped at
+    60 deg too: 1.88, 1.74 deg, 7.5 %, 4.3 % against 7.0, 14.1 deg, 21 %, 37 %; before any
+    cap, both arms to ~80 deg: 2.1, 1.7 deg, 7.4 %, 4.1 % against 6.7, 14.2 deg, 24 %, 35 %). The tolerances sit between per-pixel and distant; the absolute figures
     are limited by the 2 camera px per grid cell (neighbouring threads mix)."""
     fit_dir, summary, r = fitted
     _, _, d = fitted_distant

@@ -24,10 +24,10 @@ would. There are no mirrored-ball frames: the lamp positions are given in ``capt
 (``[geometry] lamp_distance_mm`` with the arm angles), the PS lights sit exactly at their
 nominal angles.
 
-Sample views: the rectified simulator's light/view pairs redrawn with both arms within the
-rig's ``max_view_deg`` (60°) of the normal (:func:`view_configurations`). Reflection: the
-paper's Torrance–Sparrow model, or with ``SimulationOptions(reflection="anisotropic")`` the
-anisotropic sheen along the warp and weft fibres, evaluated by the anisotropic model itself
+Sample views: the rectified simulator's light/view pairs redrawn with the camera arm within
+the rig's ``max_view_deg`` (60°) of the normal, the lamp in the rectified simulator's range
+(:func:`view_configurations`). Reflection: the paper's Torrance–Sparrow model, or with
+``SimulationOptions(reflection="anisotropic")`` the anisotropic sheen along the warp and weft fibres, evaluated by the anisotropic model itself
 (:mod:`silkjax.models.anisotropic`) for every sub-ray's own light and view direction in its
 cell's tangent frame, the same material the rectified simulator renders.
 
@@ -80,7 +80,8 @@ RIG_DEFAULTS = {
   figure tuned to a target: a 20+ MP lab camera over a sample filling a third of the frame
   gives ≥ 4 px per grid cell at the nadir, so still ≥ 2 px across a cell foreshortened by
   half at θv = 60°; tests may set a smaller rig;
-- `max_view_deg`: the camera arm's largest zenith angle θv (default 60°, the issue's rig);
+- `max_view_deg`: the camera arm's largest zenith angle θv (default 60°, the issue's rig; the
+  lamp arm is not capped by it);
 - `marker_mm`, `markers_per_side`, `marker_dictionary`: the marker frame around the window;
 - `holder_reflectance`: the holder's matte grey;
 - `supersample`: sub-pixels per camera pixel axis;
@@ -158,13 +159,13 @@ class Rig:
 
 def view_configurations(num: int, rig: Rig, *, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The light/view pairs of the rig's sample views: those of
-    :func:`silkjax.synthetic.configurations` (the rectified simulator's views) with both arms
-    within ``rig.settings["max_view_deg"]`` of the normal (its ``min_cos``). The rectified
+    :func:`silkjax.synthetic.configurations` (the rectified simulator's views) with the camera
+    arm within ``rig.settings["max_view_deg"]`` of the normal (its `max_view`). The rectified
     simulator lets either arm reach ~80°; a camera on a real arm rarely goes past 60° (at 60°
     the sample is already foreshortened by half and the marker frame is small in the image),
-    so the perspective rig's views are redrawn under that cap. The lamp shares the cap (the
-    same ``min_cos`` bounds both arms in ``configurations``); under a cap below ~57° the half
-    vectors' and half angles' ranges shrink with it so that pairs exist.
+    so the perspective rig's views are redrawn under that cap. The lamp is not a camera: it
+    keeps the rectified simulator's range (cos θl ≥ 0.15, θl up to ~81°). Under a cap below
+    ~57° the half vectors' and half angles' ranges shrink with it so that pairs exist.
 
     **Returns:** ``(lights, views)``, unit vectors ``(num, 3)``.
     """
@@ -179,7 +180,7 @@ def view_configurations(num: int, rig: Rig, *, seed: int = 0) -> tuple[np.ndarra
         num,
         max_facet_angle=min(0.8, 0.8 * c),
         max_half_angle=min(1.0, c),
-        min_cos=max(0.15, math.cos(c)),
+        max_view=c,
         seed=seed,
     )
 
