@@ -8,8 +8,9 @@ recovery per model, per-pixel model choice, and fit speed against a SciPy loop.
    single-lobe GGX + Smith per-band model (least squares in ρ, the issue's baseline), every
    candidate fitted alone, and ``auto``: the per-material choice among the candidates by
    cross-validation *within the 32 fitting configurations* (split == 1 is never looked at when
-   choosing). The same is done for the 100 MERL materials of ``merl_dense.npz`` as a check of
-   the choice rule on materials nobody tuned to.
+   choosing), and ``ggx_plane`` fitted alone (not a candidate: see benchmarks/README.md). The
+   same is done for the 100 MERL materials of ``merl_dense.npz`` as a check of the choice rule
+   on materials nobody tuned to.
 2. Synthetic recovery per model: ``--pixels`` pixels (default 10^5), J = 32, 3 bands, 1 % noise:
    median relative error of each parameter (fibre angle in degrees), fraction converged, fits/s
    after compile; SciPy ``least_squares(method="lm")`` in a per-pixel loop on the same residual
@@ -18,9 +19,10 @@ recovery per model, per-pixel model choice, and fit speed against a SciPy loop.
 3. ``auto`` on a synthetic mix (ggx, ggx_fresnel, sheen, ggx2 in equal parts): fraction of
    pixels whose chosen model is the true one.
 
-    .venv/bin/python benchmarks/bench_models.py [--pixels 100000] [--scipy-pixels 200] [--only rgl|synthetic|auto]
+    .venv/bin/python benchmarks/bench_models.py [--pixels 100000] [--scipy-pixels 200] [--only rgl|synthetic|auto] [--candidates a,b,...]
 
-Writes benchmarks/results/models.json (models_PART.json with --only).
+Writes benchmarks/results/models.json (models_PART.json with --only, ..._candidates.json with
+--candidates).
 """
 
 from __future__ import annotations
@@ -50,7 +52,10 @@ def logrms(pred, meas):
     return np.sqrt(np.mean((np.log1p(np.maximum(pred, 0.0)) - np.log1p(meas)) ** 2, axis=(1, 2)))
 
 
-def held_out(file: Path, candidates, options) -> dict:
+def held_out(file: Path, candidates, options, extra=()) -> dict:
+    """Held-out logrms per material of the paper's model, single-lobe GGX, every candidate,
+    `auto` among `candidates`, and each model of `extra` fitted alone (same loss, not a
+    candidate of `auto`)."""
     import equinox as eqx
 
     from silkjax.models import fit_reflectance, predict
@@ -72,6 +77,9 @@ def held_out(file: Path, candidates, options) -> dict:
         one = eqx.tree_at(lambda r: r.model_index, auto, np.full(M, m, np.int8))
         rows[f"{name} ({options['loss']})"] = logrms(predict(one, L[te], V[te]), R[:, te])
     rows["auto"] = logrms(predict(auto, L[te], V[te]), R[:, te])
+    for name in extra:
+        one = fit_reflectance(y, L[tr], V[tr], N, model=name, loss=options["loss"])
+        rows[f"{name} (alone)"] = logrms(predict(one, L[te], V[te]), R[:, te])
     return {
         "materials": [str(s) for s in z["materials"]],
         "rows": {k: [float(v) for v in a] for k, a in rows.items()},
@@ -210,32 +218,45 @@ def main():
     ap.add_argument("--auto-pixels", type=int, default=8192)
     ap.add_argument("--only", choices=("rgl", "synthetic", "auto"), default=None)
     ap.add_argument("--models", default=None, help="comma-separated models for part 2")
+    ap.add_argument(
+        "--candidates", default=None, help="comma-separated candidates of the auto row (part 1)"
+    )
     args = ap.parse_args()
     from silkjax.models import MODELS
 
     result = {"note": "machine shared with other jobs while measured: compare ratios in one run"}
     cands = ("paper", "paper_per_band", "beckmann", "ggx", "ggx_ior", "gtr", "ggx_fresnel", "ggx2", "sheen")  # fmt: skip
+    if args.candidates:
+        cands = tuple(args.candidates.split(","))
+    # fitted alone beside the candidates: measured not to help as a candidate (README)
+    extra = tuple(n for n in ("ggx_plane",) if n not in cands)
     if args.only in (None, "rgl"):
         f = DATA / "measured" / "rgl_textiles.npz"
         if not f.is_file():
             print(f"{f} not found: set SILKJAX_DATA; skipping the measured part")
         else:
-            res = held_out(f, cands, FIT_OPTIONS)
+            res = held_out(f, cands, FIT_OPTIONS, extra)
             print_table(res)
             result["rgl_textiles"] = res
             m = DATA / "measured" / "merl_dense.npz"
             if m.is_file():
-                rm = held_out(m, cands, FIT_OPTIONS)
+                rm = held_out(m, cands, FIT_OPTIONS, extra)
                 rows = rm["rows"]
                 worse = int(np.sum(np.array(rows["auto"]) > np.array(rows["paper (fast path, linear)"]) + 1e-4))  # fmt: skip
                 print(f"MERL (100 materials): mean logrms paper {np.mean(rows['paper (fast path, linear)']):.4f}, ggx {np.mean(rows['ggx per-band (linear)']):.4f}, auto {np.mean(rows['auto']):.4f}; auto worse than paper on {worse}")  # fmt: skip
+                for k in rows:
+                    if k.endswith("(alone)") or k.startswith(("ggx_ior", "ggx_plane")):
+                        d = np.array(rows[k]) - np.array(rows["ggx_ior (log)"]) if "ggx_ior (log)" in rows else None  # fmt: skip
+                        cmp = "" if d is None or k.startswith("ggx_ior") else f"; against ggx_ior: lower on {int(np.sum(d < -1e-4))}, higher on {int(np.sum(d > 1e-4))}"  # fmt: skip
+                        print(f"  {k}: mean {np.mean(rows[k]):.4f}{cmp}")
                 result["merl_dense"] = rm
     if args.only in (None, "synthetic"):
         names = args.models.split(",") if args.models else list(MODELS)
         result["synthetic"] = synthetic(names, args.pixels, args.scipy_pixels)
     if args.only in (None, "auto"):
         result["auto_mix"] = auto_mix(args.auto_pixels)
-    print("wrote", write_results("models" if args.only is None else f"models_{args.only}", result))
+    tag = ("models" if args.only is None else f"models_{args.only}") + ("_candidates" if args.candidates else "")  # fmt: skip
+    print("wrote", write_results(tag, result))
 
 
 if __name__ == "__main__":
