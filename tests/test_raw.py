@@ -44,6 +44,16 @@ def test_raw_is_linear_black_subtracted_and_not_white_balanced(tmp_path, demosai
     np.testing.assert_allclose(out, np.outer(scales, colour), atol=1e-4)
 
 
+def test_half_demosaic_averages_the_two_greens(tmp_path):
+    """``demosaic="half"``: one pixel per 2x2 cell, R and B as measured, G the mean of the
+    cell's two green photosites (docs/capture-format.md)."""
+    cfa = _bayer((0.1, 0.2, 0.3))
+    cfa[1::2, 0::2] = BLACK + 0.6 * (WHITE - BLACK)  # the second green sees 0.6
+    write_dng(tmp_path / "g.dng", cfa)
+    rgb = read_raw(tmp_path / "g.dng", demosaic="half").rgb
+    np.testing.assert_allclose(rgb.reshape(-1, 3).mean(0), [0.1, 0.4, 0.3], atol=1e-4)
+
+
 def test_raw_metadata_and_its_absence(tmp_path):
     p = tmp_path / "m.dng"
     write_dng(p, _bayer((0.2, 0.2, 0.2)), exposure_s=0.02, iso=200)
@@ -249,6 +259,154 @@ def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, 
     both = valid & valid_ref
     # the DNGs re-quantise each frame (≤ 2.5e-5 of full scale, ~1.5 16-bit steps): the
     # maps move by ~1e-4 relative (median), a few 1e-3 at the worst pixels
+    for name in ("beta.exr", "mu.exr", "diffuse_bands.exr"):
+        a, b = read_image(out / name)[both], read_image(ref / name)[both]
+        rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-3)
+        assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 1e-2, name
+    n, m = read_image(out / "normals.exr")[both], read_image(ref / "normals.exr")[both]
+    ang = np.degrees(np.arccos(np.clip((n * m).sum(-1), -1, 1)))
+    assert np.percentile(ang, 99) < 0.2
+
+
+# --- Bayer-mosaic RAW frames and the capture's [raw] demosaic ----------------------------
+
+
+def _to_bayer_capture(src, dst, *, demosaic: str | None) -> None:
+    """Copy capture `src` to `dst` with every frame a Bayer (RGGB) DNG twice its size: each
+    pixel becomes one 2x2 cell whose R, G, G, B photosites see its R, G, G, B values, so that
+    ``[raw] demosaic = "half"`` gives the frame back; `demosaic` None leaves ``[raw]`` out."""
+    import csv
+    import shutil
+
+    from silkjax.io.images import read_image
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("images", "frames.csv", "truth"))
+    (dst / "images").mkdir()
+    with open(src / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        v = read_image(src / r["file"], colorspace="linear")[..., :3]
+        H, W = v.shape[:2]
+        cfa = np.empty((2 * H, 2 * W))
+        cfa[0::2, 0::2], cfa[0::2, 1::2] = v[..., 0], v[..., 1]
+        cfa[1::2, 0::2], cfa[1::2, 1::2] = v[..., 1], v[..., 2]
+        r["file"] = r["file"].rsplit(".", 1)[0] + ".dng"
+        write_dng(
+            dst / r["file"],
+            RAW_BLACK + cfa * (RAW_WHITE - RAW_BLACK),
+            black_level=RAW_BLACK,
+            white_level=RAW_WHITE,
+            exposure_s=float(r["exposure_s"]),
+        )
+    with open(dst / "frames.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    if demosaic is not None:
+        with open(dst / "capture.toml", "a") as f:
+            f.write(f'\n[raw]\ndemosaic = "{demosaic}"\n')
+
+
+@pytest.fixture(scope="module")
+def bayer_capture(synthetic_capture, tmp_path_factory):
+    d = tmp_path_factory.mktemp("bayer") / "satin_bayer"
+    _to_bayer_capture(synthetic_capture, d, demosaic="half")
+    return d
+
+
+def test_capture_demosaic_key_is_honoured(synthetic_capture, bayer_capture, tmp_path):
+    """``[raw] demosaic = "half"``: the Bayer frames are read one pixel per 2x2 cell (the
+    original frame, within LibRaw's 16-bit rounding); without the key the bilinear default
+    reads them full size, where the capture's ball mask no longer fits."""
+    import shutil
+
+    from silkjax.io.capture import read_capture
+    from silkjax.io.images import read_image
+
+    ref, cap = read_capture(synthetic_capture), read_capture(bayer_capture)
+    assert cap.demosaic == "half" and ref.demosaic == "linear"
+    assert (cap.width, cap.height) == (ref.width, ref.height) and set(cap.formats.values()) == {
+        "raw"
+    }
+    f, g = cap.of("sample")[5], ref.of("sample")[5]
+    np.testing.assert_allclose(cap.read_rows(f, 8, 24), ref.read_rows(g, 8, 24), atol=5e-5)
+    np.testing.assert_array_equal(
+        read_image(f.path, demosaic="half", channels=("R", "G", "B"))[8:24], cap.read_rows(f, 8, 24)
+    )
+    d = tmp_path / "linear"
+    shutil.copytree(bayer_capture, d)
+    toml = (d / "capture.toml").read_text()
+    (d / "capture.toml").write_text(toml.replace('demosaic = "half"', 'demosaic = "linear"'))
+    with pytest.raises(DataError, match=r"ball_mask\.png: mask is 64x64, the frames are 128x128"):
+        read_capture(d)
+
+
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        (
+            '[raw]\ndemosaic = "ahd"\n',
+            r"\[raw\] demosaic = 'ahd': expected one of 'linear', 'half'",
+        ),
+        ("[raw]\ndemosaic = 2\n", r"\[raw\] demosaic = 2: expected str"),
+        ('[raw]\nalgorithm = "half"\n', r"\[raw\] algorithm: unknown key; \[raw\] takes demosaic"),
+        ("raw = 1\n", r"\[raw\] must be a table"),
+    ],
+)
+def test_capture_demosaic_bad_input(bayer_capture, tmp_path, capsys, text, msg):
+    """A bad ``[raw]`` table: one line naming capture.toml and the key, exit 1, nothing
+    written."""
+    import re
+    import shutil
+
+    from silkjax_cli.main import main
+
+    d = tmp_path / "ds"
+    shutil.copytree(bayer_capture, d)
+    toml = (d / "capture.toml").read_text()
+    toml = toml[: toml.index("[raw]")]
+    if text.startswith("raw ="):  # a top-level key must come before the first table
+        toml = text + toml
+    else:
+        toml += text
+    (d / "capture.toml").write_text(toml)
+    out = tmp_path / "fit"
+    assert main(["fit", str(d), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "capture.toml" in err and re.search(msg, err), err
+    assert not out.exists()
+
+
+def test_capture_demosaic_on_frames_that_are_not_raw(synthetic_capture, tmp_path):
+    import shutil
+
+    from silkjax.io.capture import read_capture
+
+    d = tmp_path / "tif"
+    shutil.copytree(synthetic_capture, d, ignore=shutil.ignore_patterns("truth"))
+    with open(d / "capture.toml", "a") as f:
+        f.write('\n[raw]\ndemosaic = "half"\n')
+    with pytest.raises(DataError, match=r"capture\.toml: \[raw\] demosaic is given, but no frame"):
+        read_capture(d)
+
+
+def test_fit_on_bayer_raw_frames_matches_the_tiff_capture(bayer_capture, synthetic_fit, tmp_path):
+    """`silkjax fit` on the capture's frames as Bayer-mosaic DNGs read with ``[raw] demosaic =
+    "half"`` gives the maps of the 16-bit TIFF capture, within what the re-quantisation moves
+    them (measured: beta, mu, diffuse 0.7-1.4e-4 relative at the median, <= 1.7e-3 at the
+    99th percentile; normals 0.03 deg at the 99th percentile)."""
+    from conftest import SYNTHETIC_TILE_ROWS
+
+    from silkjax.io.images import read_image
+    from silkjax.pipeline import FitSettings, fit_capture
+
+    ref, _, _ = synthetic_fit
+    out = tmp_path / "fit"
+    fit_capture(bayer_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lambda s: None)
+    valid = read_image(out / "valid.exr", channels=("valid",))[..., 0] > 0.5
+    valid_ref = read_image(ref / "valid.exr", channels=("valid",))[..., 0] > 0.5
+    assert (valid == valid_ref).mean() > 0.99
+    both = valid & valid_ref
     for name in ("beta.exr", "mu.exr", "diffuse_bands.exr"):
         a, b = read_image(out / name)[both], read_image(ref / name)[both]
         rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-3)

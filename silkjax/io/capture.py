@@ -25,7 +25,7 @@ import numpy as np
 from silkjax.io import rig as _rig
 from silkjax.io.errors import DataError
 from silkjax.io.images import image_info, read_image
-from silkjax.io.raw import is_raw, raw_info
+from silkjax.io.raw import DEMOSAIC, is_raw, raw_info
 from silkjax.io.text import read_text
 
 __all__ = [
@@ -57,6 +57,7 @@ KEYS = {
     "chart": ("reference", "responses", "calibration", "rows", "cols", "corners", "patches"),
     "ball": ("mask",),
     "geometry": ("refractive_index", "fit_refractive_index", "normals"),
+    "raw": ("demosaic",),
 }
 # the perspective-rig keys (silkjax.io.rig): [camera] calibration, [geometry] projection, grid,
 # mm_per_px, camera and lamp distances, and the [markers] table
@@ -140,6 +141,10 @@ class Capture:
     distances and markers (:class:`silkjax.io.rig.RigSpec`); None for rectified frames."""
     formats: dict = field(repr=False, default_factory=dict)
     """Per frame path, the pixel format of its header (``"uint16"``, ``"uint8"``, ``"half"`` …)."""
+    demosaic: str = "linear"
+    """How RAW frames are demosaiced (``[raw] demosaic``, :data:`silkjax.io.raw.DEMOSAIC`):
+    ``"linear"`` (bilinear, full size, the default) or ``"half"`` (each 2×2 Bayer cell one
+    pixel). Every reader of the capture's frames passes it on."""
     inputs: tuple[str, ...] = ()
     """Every input file that is not a frame: capture.toml, frames.csv and the files the manifest
     names (illuminant spectrum, chart reference/responses/calibration, ball mask, normal map,
@@ -172,7 +177,9 @@ class Capture:
 
     def read_rows(self, frame: Frame, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of a frame as linear float32 ``(y1 − y0, W, 3)``, channels R, G, B."""
-        return read_image(frame.path, rows=(y0, y1), channels=self.channels[frame.path])
+        return read_image(
+            frame.path, rows=(y0, y1), channels=self.channels[frame.path], demosaic=self.demosaic
+        )
 
 
 def directions(geometries: list[dict[str, Frame]]) -> tuple[np.ndarray, np.ndarray]:
@@ -326,6 +333,15 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             mpath, f"[camera] saturation = {saturation}: must be in (0, 1] of full scale"
         )
 
+    # RAW frames: the demosaic (frames.csv and the headers below are read with it)
+    demosaic = _get(doc, "raw", "demosaic", mpath, str, default="linear")
+    if demosaic not in DEMOSAIC:
+        raise DataError(
+            mpath,
+            f"[raw] demosaic = {demosaic!r}: expected one of {', '.join(map(repr, DEMOSAIC))} "
+            "(bilinear full size, or one pixel per 2x2 Bayer cell)",
+        )
+
     # illuminant
     ill_name = _get(doc, "illuminant", "name", mpath, str)
     ill_file = _get(doc, "illuminant", "spectrum", mpath, str)
@@ -433,7 +449,9 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             tv = _angle(get("theta_v"), "theta_v", 0, 90, fpath, line, opt_v)
             pv = _angle(get("phi_v"), "phi_v", -360, 360, fpath, line, opt_v)
             meta = (
-                raw_info(full) if is_raw(full) and not (get("exposure_s") and get("iso")) else None
+                raw_info(full, demosaic=demosaic)
+                if is_raw(full) and not (get("exposure_s") and get("iso"))
+                else None
             )
             if not get("exposure_s"):
                 # a RAW file carries its exposure time; other images need the column
@@ -493,7 +511,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     channels = {}
     formats = {}
     for fr in frames:
-        info = image_info(fr.path)
+        info = image_info(fr.path, demosaic=demosaic)
         formats[fr.path] = info.format
         names = info.channels
         channels[fr.path] = CHANNELS if set(CHANNELS) <= set(names) else tuple(names[:3])
@@ -516,6 +534,11 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     def need(cond: bool, msg: str) -> None:
         if not cond:
             raise DataError(fpath, msg)
+
+    if "raw" in doc and not any(is_raw(f.path) for f in frames):
+        raise DataError(
+            mpath, "[raw] demosaic is given, but no frame in frames.csv is a camera RAW file"
+        )
 
     cap_frames = tuple(frames)
     by = lambda k, s=None: [f for f in cap_frames if f.kind == k and (s is None or f.shot == s)]
@@ -664,6 +687,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         channels=channels,
         rig=rig,
         formats=formats,
+        demosaic=demosaic,
         inputs=tuple(dict.fromkeys(os.path.realpath(p) for p in inputs)),
     )
 

@@ -31,7 +31,9 @@ class FrameReader:
                     r.close()
                 self._open.clear()
             rr = self._open[frame.path] = RowReader(
-                frame.path, channels=self.cap.channels[frame.path]
+                frame.path,
+                channels=self.cap.channels[frame.path],
+                demosaic=getattr(self.cap, "demosaic", "linear"),
             )
         self._last[frame.path] = y1
         return rr.read(y0, y1)
