@@ -438,8 +438,8 @@ def test_anisotropic_perspective_capture_renders_the_models_sheen(aniso_capture)
             e_turned.append(np.median(np.abs(v.rho - turned)[lobe] / turned[lobe]))
         ys.append(v.rho), ws.append(v.usable), Ls.append(L), Vs.append(V)
         spec.append(np.where(v.usable, (ref - diffuse * np.clip(L[..., 2:], 0, 1)).mean(-1), 0))
-    # measured: median relative error 0.6-1.2 % in every view, 0.5-2.3 % on the sheen pixels,
-    # where the fibre turned by 90 deg is off by 28-72 %
+    # measured: median relative error 0.6-1.5 % in every view, 0.5-2.3 % on the sheen pixels,
+    # where the fibre turned by 90 deg is off by 29-72 %
     assert np.median(e_true) < 0.03, e_true
     assert len(e_turned) >= 6 and np.median(e_turned) > 10 * np.median(e_lobe), (e_lobe, e_turned)
     # per pixel, the anisotropic model fitted to the rectified views (per-pixel directions,
@@ -457,7 +457,7 @@ def test_anisotropic_perspective_capture_renders_the_models_sheen(aniso_capture)
     r = fit.fit_reflectance(y, L, V, N, model="anisotropic", weights=wb, **kw)
     psi = np.asarray(r.params["anisotropic"]["fibre_angle"], np.float64)
     d = np.abs(np.mod(psi - truth["fibre_angle"].reshape(-1)[sel] + np.pi / 2, np.pi) - np.pi / 2)
-    # measured: 0.31 deg median (75th percentile 1.35 deg) over 64 of the 427 pixels whose sheen
+    # measured: 0.43 deg median (75th percentile 1.15 deg) over 64 of the 432 pixels whose sheen
     # reaches 0.1 in some view; recovery's target (FIBRE_THRESHOLD_DEG) is 3 deg
     assert np.degrees(np.median(d)) <= 1.5, np.degrees(np.median(d))
     # `silkjax fit --model` predicts held-out views with the per-pixel directions (P, J, 3)
@@ -466,6 +466,6 @@ def test_anisotropic_perspective_capture_renders_the_models_sheen(aniso_capture)
     assert ho.shape == (64, ANISO_VIEWS // 4) and np.all(np.isfinite(ho))
     held = held_out_views(ANISO_VIEWS)
     level = np.sqrt(np.mean(y[:, held] ** 2, axis=2))
-    # measured: the RMS error 0.8 % of the held-out views' level (median; 8.9 % at the 90th
+    # measured: the RMS error 0.8 % of the held-out views' level (median; 9.3 % at the 90th
     # percentile)
     assert np.median(ho / level) < 0.03, np.median(ho / level)
