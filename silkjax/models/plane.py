@@ -2,14 +2,13 @@
 refractive index (``"ggx_plane"``).
 
 An isotropic BRDF is a function of the Rusinkiewicz angles ``(θh, θd, φd)``; the microfacet lobes
-of :mod:`silkjax.models.microfacet` depend on ``φd`` only through Smith G, so at a given ``θh``
-a half vector tilted *in* the plane of incidence (light, view and normal coplanar) and one tilted
-*across* it are reflected alike. Measured materials are not: fitted on the 32 goniometer-like
-configurations of ``rgl_textiles.npz`` (log loss), the ratio of the two widths is 1.12–1.60 on
-all 11 RGL materials (felts, Spectralon, paper, cardboard, both satins; held-out error lower than
-``ggx_ior``'s on all 11) and 1.12 for the median one of the 100 MERL materials (5–95 %:
-0.84–1.60; there the held-out error is not lower on most materials, so the model is not an
-``auto`` candidate; benchmarks/README.md). This model fits that ratio: the GGX distribution is
+of :mod:`silkjax.models.microfacet` depend on ``φd`` only through Smith G and ``1/(cos θi cos θr)``,
+so at a given ``(θh, θd)`` a half vector tilted *in* the plane of incidence (light, view and normal coplanar) and one tilted
+*across* it are reflected alike. The measured satins are not: on the held-out rows of
+``rgl_textiles.npz`` near the mirror direction, ``log(ρ/cos θi)`` is higher across than in the
+plane by +0.37 (blue) and +0.31 (purple), where fitted GGX lobes give +0.02; the felts,
+Spectralon, paper (+0.02 to +0.05) and the median MERL material (+0.017) are as GGX predicts,
+cardboard +0.08 (benchmarks/README.md). This model fits that ratio: the GGX distribution is
 anisotropic in the frame of the plane of incidence, with width α along ``d``, the tangential part
 of ``l − v``, and ``e α`` across it (`plane_elongation` e; e = 1 is :data:`~silkjax.models.GGX_IOR`).
 ``d`` changes sign when light and view swap, so the model stays reciprocal and isotropic (it
@@ -22,6 +21,12 @@ inverse squared widths ``A = s/α² + (1 − s)/(α² e)`` along ``d`` and ``B =
 s)/(α² e)`` across, ``s = |d|²/(|d|² + 10⁻⁴)``, ``D = √(AB) / (π (A h_d² + B h_e² + h_n²)²)``; G₂
 the anisotropic Smith term with the same widths; F the dielectric Fresnel factor at the fitted
 n. Reciprocal; energy-conserving for ``d_b + k_b ≤ 1`` (tested by quadrature).
+
+Fitted on the 32 goniometer-like rows alone it reaches held-out logrms 0.105 (satin blue) and
+0.083 (satin purple), against ``ggx_ior``'s 0.113 / 0.091, but those rows barely determine e (20
+lie in the plane of incidence, the 12 others ≥ 12.5° from the mirror direction): on MERL it
+predicts worse than ``ggx_ior`` on most materials, and cross-validation within the rows does not
+prefer it, so it is not an ``auto`` candidate (name it in ``model=``).
 
 References: S. Rusinkiewicz, "A new change of variables for efficient BRDF representation", EGWR
 1998; Walter et al., EGSR 2007; E. Heitz, JCGT 3(2) 2014 (anisotropic GGX and its Smith term).
