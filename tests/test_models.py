@@ -359,3 +359,44 @@ def test_selection_rule_is_float64_and_paired_by_configuration():
     # nothing scored (all held out observations missing): the simplest, scores inf
     c0, s0 = _select(e2, np.zeros_like(held), active, size, 1.0)
     assert np.all(c0 == 0) and np.all(np.isinf(s0))
+
+
+def test_ggx_plane_is_ggx_ior_at_e_1_wider_across_the_plane_and_continuous_at_retro():
+    """`ggx_plane`: e = 1 is `ggx_ior` (away from retro-reflection); with e > 1 a half vector
+    tilted across the plane of incidence reflects more than one tilted as far in it (at the
+    same θh and θd); the lobe is continuous as the view approaches the light's direction."""
+    plane, ior = MODELS["ggx_plane"], MODELS["ggx_ior"]
+    with jax.enable_x64(True):
+        n = jnp.asarray([0.0, 0.0, 1.0])
+        l, v = jnp.asarray(_directions(64, 11, 0.2)), jnp.asarray(_directions(64, 12, 0.2))
+        fr = make_frame(n, l, v)
+        a = np.asarray(plane.evaluate(jnp.asarray([0.3, 1.0, 1.7]), fr))
+        b = np.asarray(ior.evaluate(jnp.asarray([0.3, 1.7]), fr))
+        far = np.linalg.norm(np.asarray(l - v)[:, :2], axis=1) > 0.1
+        np.testing.assert_allclose(a[far], b[far], rtol=1e-9)
+
+        def lobe(h):  # light and view mirrored about half vector h, θd = 30°
+            h = h / np.linalg.norm(h)
+            u = np.cross(h, [0.0, 1.0, 0.0] if abs(h[1]) < 0.9 else [1.0, 0.0, 0.0])
+            u /= np.linalg.norm(u)
+            w = np.cos(np.pi / 6) * h + np.sin(np.pi / 6) * u
+            r = 2 * (w @ h) * h - w
+            return w, r
+
+        t = np.tan(np.radians(8))
+        w0, r0 = lobe(np.array([t, 0.0, 1.0]))  # h tilted along x, l and v in the x-z plane
+        w1, r1 = lobe(np.array([0.0, t, 1.0]))  # h tilted along y, l - v along x: across
+        L, V = jnp.asarray(np.stack([w0, w1])), jnp.asarray(np.stack([r0, r1]))
+        th = jnp.asarray([0.1, 2.0, 1.5])
+        spec = np.asarray(plane.evaluate(th, make_frame(n, L, V)))[:, 1]
+        iso = np.asarray(plane.evaluate(th.at[1].set(1.0), make_frame(n, L, V)))[:, 1]
+        assert spec[1] > 2.0 * spec[0]
+        assert spec[1] / spec[0] > 2.0 * iso[1] / iso[0]
+        # retro-reflection: the view closing in on the light gives the value at l = v
+        lr = jnp.asarray([[0.5, 0.2, np.sqrt(1 - 0.29)]])
+        eps = np.array([1e-1, 1e-2, 1e-3, 1e-5, 0.0])
+        vs = np.asarray(lr) + eps[:, None] * np.array([[0.0, 1.0, 0.0]])
+        vs /= np.linalg.norm(vs, axis=1, keepdims=True)
+        r = np.asarray(plane.evaluate(th, make_frame(n, jnp.repeat(lr, 5, 0), jnp.asarray(vs))))
+        assert np.all(np.isfinite(r))
+        assert abs(r[-2, 1] - r[-1, 1]) <= 1e-3 * r[-1, 1] + 1e-12
