@@ -16,6 +16,7 @@ curve, a smooth departure from Lambert's cosine, and divides it out; see :func:`
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import equinox as eqx
@@ -307,6 +308,36 @@ def _irls(
     return w, gain
 
 
+def _monomials(degree: int) -> tuple[tuple[tuple[int, ...], int], ...]:
+    """The distinct monomials of `degree` in three variables, as (index tuple, multinomial
+    multiplicity): ``Σ_k w_k (l_k·n)^d = Σ_c mult_c · n^c · Σ_k w_k l_k^c``."""
+    out = []
+    for c in itertools.combinations_with_replacement(range(3), degree):
+        cnt = np.bincount(c, minlength=3)
+        mult = math.factorial(degree) // int(np.prod([math.factorial(int(x)) for x in cnt]))
+        out.append((c, mult))
+    return tuple(out)
+
+
+_M1, _M2, _M3, _M4 = (_monomials(d) for d in (1, 2, 3, 4))
+
+
+def _moment_rows(L: Array, monomials) -> Array:
+    """``(len(monomials), K)``: the products ``l_k^c`` of each monomial for lights ``(K, 3)``."""
+    return jnp.stack([jnp.prod(L[:, list(c)], axis=1) for c, _ in monomials], 0)
+
+
+def _contract(moments: Array, monomials, n: tuple[Array, Array, Array]) -> Array:
+    """``Σ_c mult_c · moments_c · n^c`` per pixel: a moment tensor contracted with ``n``."""
+    total = 0.0
+    for j, (c, mult) in enumerate(monomials):
+        t = moments[j] if mult == 1 else moments[j] * float(mult)
+        for i in c:
+            t = t * n[i]
+        total = total + t
+    return total
+
+
 def _irls_t(
     grey: Array,
     L: Array,
@@ -319,27 +350,41 @@ def _irls_t(
 ) -> tuple[Array, Array]:
     """:func:`_irls` for shared lights ``L (K, 3)`` with the block laid out light-major:
     ``grey``, ``usable`` and the returned weights and gains are ``(K, P)``, so every
-    elementwise pass runs along the pixels (contiguous, vectorised) and every sum over the
-    lights is a small matmul or a sum of K rows. The same arithmetic as :func:`_irls`."""
+    elementwise pass runs along the pixels and every sum over the lights is a small matmul
+    or a reduction over K rows. The same steps and model as :func:`_irls`, with fewer passes
+    over (K, P) (on XLA:CPU each pass costs about the same whatever it computes):
+
+    - the shading curve's five sums come from moments of the new weights,
+      ``Σ_k w_k (l_k·n)^d = Σ_c mult_c n^c Σ_k w_k l_k^c`` (d ≤ 4): one (31, K) @ (K, P)
+      matmul on the weights, whose first six rows are also the next step's Gram, and one
+      (9, K) @ (K, P) matmul on weights × observations, instead of five products and five
+      reductions. Exact where a weight is non-zero (there ``0 < n·l ≤ 1``, so the clip of
+      the shading is inactive); the sums are grouped differently, so results agree with the
+      direct sums to float rounding;
+    - the stop test counts, per pixel, the readings whose weight or gain moved (one pass)
+      instead of two maxima.
+    """
     dtype = grey.dtype
     tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
     kappa = _truncated_rms(threshold)
-    K = grey.shape[0]
-    i6, j6 = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)
-    LL = (L[:, i6] * L[:, j6]).T  # (6, K)
-    Lt = L.T  # (3, K)
-    onesK = jnp.ones((1, K), dtype)
+    fit = curve > 0
+    LL = _moment_rows(L, _M2)  # (6, K), _gram's order (00, 01, 02, 11, 12, 22)
+    TA = jnp.concatenate([LL, _moment_rows(L, _M3), _moment_rows(L, _M4)], 0) if fit else LL
+    TB = jnp.concatenate([L.T, LL], 0)  # (9, K)
+    Lt = L.T
+    l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
 
-    def step(w, gain, fit):
-        yc = grey * gain
-        g = LL @ w  # (6, P)
+    def step(g, w, gain, fit_now):
+        """One step from the Gram `g` ``(6, P)`` of the weights `w` and the gains: the next
+        Gram, weights and gains."""
+        yc = grey if gain is None else grey * gain
         r = Lt @ (w * yc)  # (3, P)
-        (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[m] for m in range(6)))
+        (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[j] for j in range(6)))
         safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
         x0 = (A * r[0] + Bc * r[1] + C * r[2]) / safe
         x1 = (Bc * r[0] + E * r[1] + F * r[2]) / safe
         x2 = (C * r[0] + F * r[1] + I * r[2]) / safe
-        pred = L[:, 0:1] * x0 + L[:, 1:2] * x1 + L[:, 2:3] * x2  # (K, P)
+        pred = l0 * x0 + l1 * x1 + l2 * x2  # (K, P)
         rho = jnp.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
         res = yc - pred
         m = jnp.where(w > 0, usable, 0.0)
@@ -349,47 +394,49 @@ def _irls_t(
         sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(den - 3, 1.0)), floor) / kappa
         u = res / (threshold * sigma)
         tukey = jnp.square(jnp.maximum(1.0 - u * u, 0.0))
-        lit = pred > shadow * rho
-        w = usable * jnp.where(lit, tukey, 0.0)
-        if fit:
-            gain = fit_gain(w, pred, rho)
-        return w, gain
+        w2 = usable * jnp.where(pred > shadow * rho, tukey, 0.0)
+        mA = TA @ w2
+        if not fit_now:
+            return mA[:6], w2, gain
+        irho = 1.0 / jnp.where(rho > 0, rho, 1.0)
+        n = (x0 * irho, x1 * irho, x2 * irho)
+        mB = TB @ (w2 * grey)
+        s2 = _contract(mA[:6], _M2, n)  # Σ w s²
+        s3 = _contract(mA[6:16], _M3, n)  # Σ w s³
+        s4 = _contract(mA[16:31], _M4, n)  # Σ w s⁴
+        r1 = _contract(mB[:3], _M1, n)  # Σ w s y
+        q2 = _contract(mB[3:9], _M2, n)  # Σ w s² y
+        # b = s (s − 1): Σ w s b = s3 − s2, Σ w b² = s4 − 2 s3 + s2, Σ w b y = q2 − r1
+        a = _curve_slope(s2, s3 - s2, s4 - 2.0 * s3 + s2, r1, q2 - r1, curve)
+        sh = jnp.clip(pred * irho, 0.0, 1.0)
+        return mA[:6], w2, 1.0 / jnp.maximum(1.0 + a * (sh - 1.0), 0.05)
 
-    def fit_gain(w, pred, rho):
-        sh = jnp.clip(pred / jnp.where(rho > 0, rho, 1.0), 0.0, 1.0)
-        b = sh * (sh - 1.0)
-        ws, wb = w * sh, w * b
-        a11 = (onesK @ (ws * sh))[0]
-        a12 = (onesK @ (ws * b))[0]
-        a22 = (onesK @ (wb * b))[0]
-        r1 = (onesK @ (ws * grey))[0]
-        r2 = (onesK @ (wb * grey))[0]
-        a = _curve_slope(a11, a12, a22, r1, r2, curve)
-        return 1.0 / jnp.maximum(1.0 + a * (sh - 1.0), 0.05)
-
-    first = curve_from + 1 if curve > 0 else 1
+    first = curve_from + 1 if fit else 1
     # the steps before `curve_from` (plain biweight, gains 1) run in their own loop, the rest
     # with the curve in every step: no conditional inside the loop body (XLA:CPU copies the
     # (K, P) operands of a conditional), the same steps and the same arithmetic
-    n0 = min(curve_from, iterations) if curve > 0 else 0
-    one = jnp.ones_like(grey)
-    w = usable
+    n0 = min(curve_from, iterations) if fit else 0
+    g, w = LL @ usable, usable
     if n0 > 0:
-        w = jax.lax.fori_loop(0, n0, lambda _, w: step(w, one, False)[0], w)
+        g, w = jax.lax.fori_loop(0, n0, lambda _, c: step(c[0], c[1], None, False)[:2], (g, w))
 
     def cond(c):
-        i, _, _, change = c
+        i, _, _, _, change = c
         return (i < iterations) & ((i <= first) | (change > 0))
 
     def body(c):
-        i, w, gain, _ = c
-        w2, gain2 = step(w, gain, curve > 0)
-        moved = jnp.max(jnp.abs(w2 - w), axis=0) > STOP_WEIGHT
-        if curve > 0:
-            moved = moved | (jnp.max(jnp.abs(gain2 - gain), axis=0) > STOP_GAIN)
-        return i + 1, w2, gain2, (jnp.mean(moved) > STOP_FRACTION).astype(jnp.int32)
+        i, g, w, gain, _ = c
+        g2, w2, gain2 = step(g, w, gain if fit else None, fit)
+        moved = jnp.abs(w2 - w) > STOP_WEIGHT
+        if fit:
+            moved = moved | (jnp.abs(gain2 - gain) > STOP_GAIN)
+        count = jnp.sum(moved.astype(dtype), axis=0)  # readings that moved, per pixel
+        change = (jnp.mean(count > 0) > STOP_FRACTION).astype(jnp.int32)
+        return i + 1, g2, w2, gain2 if fit else gain, change
 
-    _, w, gain, _ = jax.lax.while_loop(cond, body, (jnp.int32(n0), w, one, jnp.int32(1)))
+    one = jnp.ones_like(grey)
+    state = (jnp.int32(n0), g, w, one, jnp.int32(1))
+    _, _, w, gain, _ = jax.lax.while_loop(cond, body, state)
     return w, gain
 
 

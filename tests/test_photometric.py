@@ -521,7 +521,11 @@ def test_per_pixel_lights_equal_shared_lights_when_all_the_same():
     for m in ("lstsq", "robust"):  # trimmed and irls share these per-pixel solves
         a = ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m)
         b = ps.normals(jnp.asarray(Y), jnp.asarray(Lp), method=m)
-        np.testing.assert_allclose(np.asarray(b.normals), np.asarray(a.normals), atol=2e-4)
+        # the shared-light IRLS takes its sums over the lights from moments (grouped
+        # differently from the per-pixel path's direct sums): rounding can tip a reading
+        # at the biweight or shadow cut, which moves a few normals by up to ~0.03 deg
+        np.testing.assert_allclose(np.asarray(b.normals), np.asarray(a.normals), atol=1e-3)
+        assert np.mean(np.abs(np.asarray(b.normals) - np.asarray(a.normals)) > 2e-4) < 0.01
         np.testing.assert_allclose(np.asarray(b.confidence), np.asarray(a.confidence), atol=2e-3)
         np.testing.assert_array_equal(np.asarray(b.valid), np.asarray(a.valid))
 
