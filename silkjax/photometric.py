@@ -354,13 +354,15 @@ def _irls_t(
     or a reduction over K rows. The same steps and model as :func:`_irls`, with fewer passes
     over (K, P) (on XLA:CPU each pass costs about the same whatever it computes):
 
-    - the shading curve's five sums come from moments of the new weights,
-      ``Σ_k w_k (l_k·n)^d = Σ_c mult_c n^c Σ_k w_k l_k^c`` (d ≤ 4): one (31, K) @ (K, P)
-      matmul on the weights, whose first six rows are also the next step's Gram, and one
-      (9, K) @ (K, P) matmul on weights × observations, instead of five products and five
-      reductions. Exact where a weight is non-zero (there ``0 < n·l ≤ 1``, so the clip of
-      the shading is inactive); the sums are grouped differently, so results agree with the
-      direct sums to float rounding;
+    - the Gram of the new weights is computed at the end of a step, with
+      :data:`MOMENT_LIGHTS` or more lights together with the shading curve's five sums as
+      moments of the new weights, ``Σ_k w_k (l_k·n)^d = Σ_c mult_c n^c Σ_k w_k l_k^c``
+      (d ≤ 4): one (31, K) @ (K, P) matmul on the weights (its first six rows the Gram) and
+      one (9, K) @ (K, P) on weights × observations, instead of five products and five
+      sums. Exact where a weight is non-zero (there ``0 < n·l ≤ 1``, so the clip of the
+      shading is inactive); the sums are grouped differently, so results agree with the
+      direct sums to float rounding. With fewer lights the five sums are taken directly
+      (ones-row matmuls), which is faster there;
     - the stop test counts, per pixel, the readings whose weight or gain moved (one pass)
       instead of two maxima.
     """
@@ -369,7 +371,10 @@ def _irls_t(
     kappa = _truncated_rms(threshold)
     fit = curve > 0
     LL = _moment_rows(L, _M2)  # (6, K), _gram's order (00, 01, 02, 11, 12, 22)
-    TA = jnp.concatenate([LL, _moment_rows(L, _M3), _moment_rows(L, _M4)], 0) if fit else LL
+    K = grey.shape[0]
+    moments = fit and K >= MOMENT_LIGHTS
+    TA = jnp.concatenate([LL, _moment_rows(L, _M3), _moment_rows(L, _M4)], 0) if moments else LL
+    onesK = jnp.ones((1, K), dtype)
     TB = jnp.concatenate([L.T, LL], 0)  # (9, K)
     Lt = L.T
     l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
@@ -398,17 +403,23 @@ def _irls_t(
         mA = TA @ w2
         if not fit_now:
             return mA[:6], w2, gain
-        irho = 1.0 / jnp.where(rho > 0, rho, 1.0)
-        n = (x0 * irho, x1 * irho, x2 * irho)
-        mB = TB @ (w2 * grey)
-        s2 = _contract(mA[:6], _M2, n)  # Σ w s²
-        s3 = _contract(mA[6:16], _M3, n)  # Σ w s³
-        s4 = _contract(mA[16:31], _M4, n)  # Σ w s⁴
-        r1 = _contract(mB[:3], _M1, n)  # Σ w s y
-        q2 = _contract(mB[3:9], _M2, n)  # Σ w s² y
-        # b = s (s − 1): Σ w s b = s3 − s2, Σ w b² = s4 − 2 s3 + s2, Σ w b y = q2 − r1
-        a = _curve_slope(s2, s3 - s2, s4 - 2.0 * s3 + s2, r1, q2 - r1, curve)
-        sh = jnp.clip(pred * irho, 0.0, 1.0)
+        safe_rho = jnp.where(rho > 0, rho, 1.0)
+        sh = jnp.clip(pred / safe_rho, 0.0, 1.0)
+        if moments:
+            n = (x0 / safe_rho, x1 / safe_rho, x2 / safe_rho)
+            mB = TB @ (w2 * grey)
+            s2 = _contract(mA[:6], _M2, n)  # Σ w s²
+            s3 = _contract(mA[6:16], _M3, n)  # Σ w s³
+            s4 = _contract(mA[16:31], _M4, n)  # Σ w s⁴
+            r1 = _contract(mB[:3], _M1, n)  # Σ w s y
+            q2 = _contract(mB[3:9], _M2, n)  # Σ w s² y
+            # b = s (s − 1): Σ w s b = s3 − s2, Σ w b² = s4 − 2 s3 + s2, Σ w b y = q2 − r1
+            sums = (s2, s3 - s2, s4 - 2.0 * s3 + s2, r1, q2 - r1)
+        else:  # the five sums directly, each a ones-row matmul
+            b = sh * (sh - 1.0)
+            ws, wb = w2 * sh, w2 * b
+            sums = [(onesK @ t)[0] for t in (ws * sh, ws * b, wb * b, ws * grey, wb * grey)]
+        a = _curve_slope(*sums, curve)
         return mA[:6], w2, 1.0 / jnp.maximum(1.0 + a * (sh - 1.0), 0.05)
 
     first = curve_from + 1 if fit else 1
@@ -618,6 +629,13 @@ method at 1024² x 12 lights; at 96 lights, 2048-pixel blocks run the robust met
 DiLiGenT ball and cat 2.3-2.9x faster than 16 384-pixel ones, least squares 1.8-2.3x)."""
 
 CHUNK_LIGHTS = 12
+
+MOMENT_LIGHTS = 32
+"""From this many shared lights on, the robust method's shading-curve sums come from moments
+(see :func:`_irls_t`). A speed switch only (results agree to float rounding). Measured on the
+2-core CI machine under load: at 12 lights (2048² px) direct sums 4.52 s against moments 5.40
+s; at 96 (DiLiGenT ball and cat) moments 115 / 364 ms against direct 122 / 445 ms. The
+crossover between 12 and 96 lights was not measured."""
 
 
 @eqx.filter_jit

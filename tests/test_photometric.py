@@ -515,15 +515,20 @@ def _near_lamp_scene(P=600, K=12, seed=21):
     return Y.astype(np.float32), Lp.astype(np.float32), N
 
 
-def test_per_pixel_lights_equal_shared_lights_when_all_the_same():
-    Y, L, N, _ = _specular_scene(600, 12, 17)
-    Lp = np.broadcast_to(L, (600, 12, 3)).copy()
+@pytest.mark.parametrize("K", [12, 48])
+def test_per_pixel_lights_equal_shared_lights_when_all_the_same(K):
+    """Shared and per-pixel lights give the same results, to float rounding. The two paths
+    group their sums differently (light-major matmuls, from ps.MOMENT_LIGHTS lights on
+    moments, against per-pixel sums), and a rounding difference can tip a reading at the
+    biweight or shadow cut: a few normals then move by up to ~0.03 deg (measured: 3 of 1800
+    components by up to 4.4e-4 at 12 lights), so the bound is 1e-3 with at most 1 % of the
+    components beyond 2e-4."""
+    assert 12 < ps.MOMENT_LIGHTS <= 48  # both sum paths of the shared-light IRLS are covered
+    Y, L, N, _ = _specular_scene(600, K, 17)
+    Lp = np.broadcast_to(L, (600, K, 3)).copy()
     for m in ("lstsq", "robust"):  # trimmed and irls share these per-pixel solves
         a = ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m)
         b = ps.normals(jnp.asarray(Y), jnp.asarray(Lp), method=m)
-        # the shared-light IRLS takes its sums over the lights from moments (grouped
-        # differently from the per-pixel path's direct sums): rounding can tip a reading
-        # at the biweight or shadow cut, which moves a few normals by up to ~0.03 deg
         np.testing.assert_allclose(np.asarray(b.normals), np.asarray(a.normals), atol=1e-3)
         assert np.mean(np.abs(np.asarray(b.normals) - np.asarray(a.normals)) > 2e-4) < 0.01
         np.testing.assert_allclose(np.asarray(b.confidence), np.asarray(a.confidence), atol=2e-3)
