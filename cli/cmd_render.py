@@ -3,9 +3,39 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 from silkjax_cli.common import CLIError, check_out, direction_arg
+
+
+def read_render_maps(folder: str) -> dict:
+    """:func:`silkjax.io.maps.read_maps` of a fit folder plus what coloured highlights need
+    (:func:`silkjax.render.tint_maps`): ``calibration`` (the folder's ``calibration.json``, or
+    None with ``calibration_note`` saying why it cannot be used) and, for a per-band β
+    (``beta.exr`` with a channel per band), ``beta_bands`` ``(H, W, B)`` and ``bands``."""
+    from silkjax.io.calibration import load_calibration
+    from silkjax.io.errors import DataError
+    from silkjax.io.images import read_image
+    from silkjax.io.maps import read_maps
+
+    m = read_maps(folder)
+    with open(os.path.join(folder, "maps.json")) as f:
+        doc = json.load(f)
+    beta = doc["maps"].get("beta.exr", {}).get("channels", [])
+    if len(beta) > 1 and all(c.startswith("beta.") for c in beta):
+        m["beta_bands"] = read_image(os.path.join(folder, "beta.exr"), channels=beta)
+        m["bands"] = tuple(c[len("beta.") :] for c in beta)
+    path = os.path.join(folder, str(doc.get("calibration", "calibration.json")))
+    m["calibration"] = None
+    if not os.path.isfile(path):
+        m["calibration_note"] = f"no {os.path.basename(path)} in {folder}"
+    else:
+        try:
+            m["calibration"] = load_calibration(path)
+        except DataError as e:
+            m["calibration_note"] = str(e)
+    return m
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -17,10 +47,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     from silkjax import datasets, render
     from silkjax.geometry import direction
     from silkjax.io.images import write_exr, write_image
-    from silkjax.io.maps import read_maps
     from silkjax.io.spectra import read_spectra
 
-    m = read_maps(args.maps)
+    m = read_render_maps(args.maps)
     if os.path.isfile(args.illuminant):
         t = read_spectra(args.illuminant)
         if t.values.shape[0] != 1:
@@ -36,6 +65,7 @@ def cmd_render(args: argparse.Namespace) -> int:
                 f"--illuminant {args.illuminant!r}: not a file and not one of "
                 f"{', '.join(datasets.illuminant_names())}"
             ) from None
+    note = render.tint_note(m)
     L, V = (np.asarray(direction(*np.radians(a))) for a in (args.light, args.view))
     cm = datasets.cmfs()
     linear = args.space == "linear" or args.out.lower().endswith(".exr")
@@ -88,6 +118,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     print(
         f"rendered {img.shape[1]}x{img.shape[0]} under {args.illuminant} ({space}{models}, "
         f"{'linear' if linear else 'encoded'}, {'GPU' if args.gpu else 'JAX reference'}) -> {args.out}"
+        + (f"; {note}" if note else "")
     )
     return 0
 

@@ -10,14 +10,22 @@ Maps fitted through the model family (``silkjax fit --model NAME|auto``: ``model
 ``params.exr``) render every model of :mod:`silkjax.models` with the models' own ``evaluate``
 functions: per pixel ``ρ(λ) = T_0 S(λ) + Σ_k w_k T_k`` with ``T`` the chosen model's terms at the
 light and view (``T_0`` the diffuse ``cos θi``), ``S`` the diffuse spectrum and ``w_k`` the other
-terms' weights, averaged over the camera's bands (so a coloured highlight renders neutral, at
-its mean weight, as β does for the paper's per-band fit). The anisotropic model's fibre angle
-turns the frame's reference tangent (the map's x axis projected into the tangent plane).
+terms' weights, averaged over the camera's bands. The anisotropic model's fibre angle turns the
+frame's reference tangent (the map's x axis projected into the tangent plane).
+
+Coloured highlights: where a term's weights differ between bands (most family models, and
+``fit_torrance_sparrow(specular="per_band")``'s β) and the fit's spectral calibration
+(``calibration.json``, the same camera-bands → basis conversion that makes ``S`` of the diffuse
+band values) is usable, the weights are a spectral weight ``w_k(λ)`` (:func:`spectral_tints`:
+the estimate of the weights relative to the estimate of the white, so equal weights give
+exactly their value, clipped to ≥ 0 by desaturating towards neutral) and
+``ρ(λ) = T_0 S(λ) + Σ_k T_k w_k(λ)``. Elsewhere (shared weights, no or an unusable calibration:
+:func:`tint_note` says which) the pixel renders bit for bit as the neutral mean-weight rule.
 
 This module computes the spectral product per pixel (61 samples) as the reference. Because eq. 1
 is linear in S(λ) and E(λ), with S in a k-vector basis the integral collapses to a 3×(k+1)
-matrix per illuminant (:func:`basis_xyz`); the GPU renderer (:mod:`silkjax.viewer`) uses that,
-and a test pins the two together.
+matrix per illuminant (:func:`basis_xyz`; for the spectral weights the same with ``E / Ŝ(1)``);
+the GPU renderer (:mod:`silkjax.viewer`) uses that, and a test pins the two together.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ from jax.typing import ArrayLike
 from silkjax.colorimetry import MATRIX_XYZ_TO_SRGB, chromatic_adaptation_matrix, srgb_encode
 from silkjax.geometry import geometry
 from silkjax.models import MODELS, make_frame
-from silkjax.reflectance import spectral_radiance
+from silkjax.reflectance import _specular_lobe, spectral_radiance
 
 __all__ = [
     "DISPLAYS",
@@ -43,6 +51,12 @@ __all__ = [
     "FAMILY_THETA",
     "FAMILY_WEIGHTS",
     "pack_family",
+    "family_band_weights",
+    "white_estimate",
+    "tint_usable",
+    "spectral_tints",
+    "tint_maps",
+    "tint_note",
     "basis_xyz",
     "render_xyz",
     "display_matrix",
@@ -123,6 +137,205 @@ def pack_family(
     return theta.astype(np.float32), weights.astype(np.float32)
 
 
+TINT_MIN_WHITE = 0.05
+"""The calibration's estimate of the white reference must exceed this fraction of its maximum
+at every wavelength for a spectral tint (else the highlights render neutral)."""
+
+
+def family_band_weights(
+    models: tuple[str, ...] | list[str],
+    channels: tuple[str, ...] | list[str],
+    params: np.ndarray,
+    index: np.ndarray,
+) -> tuple[np.ndarray, tuple[str, ...]] | None:
+    """Each pixel's chosen model's non-diffuse term weights per band from a fit's ``params.exr``
+    (arguments as :func:`pack_family`).
+
+    **Returns:** ``(weights (H, W, FAMILY_WEIGHTS, B), bands)`` (a shared weight repeated over
+    the bands, 0 padded, NaN as 0; `bands` the band names of the ``MODEL.TERM.BAND`` channels),
+    or None where no model among `models` has a per-band non-diffuse term."""
+    ch = {c: i for i, c in enumerate(channels)}
+    bands: tuple[str, ...] | None = None
+    for name in models:
+        for t in MODELS[name].terms[1:] if name in MODELS else ():
+            if t.per_band:
+                pre = f"{name}.{t.name}."
+                bands = tuple(c[len(pre) :] for c in channels if c.startswith(pre))
+                break
+        if bands:
+            break
+    if not bands:
+        return None
+    p = np.asarray(params, np.float64)
+    idx = np.asarray(index)
+    out = np.zeros(idx.shape + (FAMILY_WEIGHTS, len(bands)))
+    for k, name in enumerate(models):
+        sel = idx == k
+        if not sel.any():
+            continue
+        for j, t in enumerate(MODELS[name].terms[1:]):
+            if t.per_band:
+                cols = [ch.get(f"{name}.{t.name}.{b}") for b in bands]
+                if None in cols:
+                    raise ValueError(
+                        f"pack_family: params.exr lacks {name}.{t.name} for some of the bands "
+                        f"{', '.join(bands)}"
+                    )
+                out[..., j, :][sel] = p[..., cols][sel]
+            else:
+                c = ch.get(f"{name}.{t.name}")
+                if c is None:
+                    raise ValueError(f"pack_family: params.exr has no channel {name}.{t.name!r}")
+                out[..., j, :][sel] = p[..., c][sel][:, None]
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0), bands
+
+
+def _features_np(x: np.ndarray, degree: int) -> np.ndarray:
+    """:func:`silkjax.spectral.features` in NumPy (same column order)."""
+    parts = [x, np.ones_like(x[..., :1])]
+    if degree == 2:
+        B = x.shape[-1]
+        parts += [x[..., i : i + 1] * x[..., j : j + 1] for i in range(B) for j in range(i, B)]
+    return np.concatenate(parts, axis=-1)
+
+
+def white_estimate(calibration, mean: ArrayLike, basis: ArrayLike) -> np.ndarray:
+    """The calibration's spectral estimate of the white reference (every band 1: what the
+    camera bands, relative to the white, read on the white itself) in the maps' basis, ``(61,)``.
+    `calibration` a :class:`silkjax.spectral.SpectralCalibration`."""
+    B = len(calibration.bands)
+    c1 = _features_np(np.ones((1, B)), calibration.degree) @ np.asarray(calibration.weights)
+    return np.asarray(mean, np.float64) + (np.asarray(basis, np.float64) @ c1[0])
+
+
+def tint_usable(calibration, mean: ArrayLike, basis: ArrayLike, bands: tuple[str, ...]) -> str:
+    """Why `calibration` cannot tint highlights of weights over `bands` rendered in the basis
+    (`mean`, `basis`) of the maps; ``""`` where it can."""
+    if calibration is None:
+        return "no spectral calibration (calibration.json) with the maps"
+    cb = tuple(calibration.bands)
+    if set(cb) != set(bands) or len(cb) != len(bands):
+        return f"calibration bands {', '.join(cb)} are not the weights' ({', '.join(bands)})"
+    m, V = np.asarray(mean, np.float64), np.asarray(basis, np.float64)
+    cm, cV = np.asarray(calibration.mean, np.float64), np.asarray(calibration.basis, np.float64)
+    if cV.shape != V.shape or not (np.allclose(cm, m, atol=1e-5) and np.allclose(cV, V, atol=1e-5)):
+        return "the calibration's basis is not the maps' (basis.csv)"
+    if not np.all(np.isfinite(np.asarray(calibration.weights))):
+        return "the calibration holds non-finite weights"
+    s = white_estimate(calibration, m, V)
+    if not (np.all(np.isfinite(s)) and s.min() > TINT_MIN_WHITE * s.max() > 0):
+        return "the calibration's estimate of the white is not positive at every wavelength"
+    return ""
+
+
+def spectral_tints(
+    weights: np.ndarray, calibration, bands: tuple[str, ...], *, chunk: int = 65536
+) -> tuple[np.ndarray, np.ndarray]:
+    """Spectral weights of coloured (per-band) linear terms, in the calibration's basis.
+
+    The per-band weights ``w_b`` of a term are reflectance factors relative to the white, as the
+    diffuse band values are, so the calibration that turns diffuse band values into spectra
+    turns them into the term's spectral weight: ``w(λ) = max_b w_b · Ŝ(w / max_b w_b) / Ŝ(1)``
+    (the estimate ``Ŝ`` taken on responses within [0, 1], as on the chart, and scaled back;
+    ``Ŝ(1)`` the estimate of the white, so equal weights ``c`` give exactly ``c`` at every
+    wavelength). Where the estimate dips below 0 the weight is desaturated towards its neutral
+    ``w̄ = mean_b w_b`` just enough to stay ≥ 0 (hue kept): ``w̄ + γ (w(λ) − w̄)``.
+
+    **Arguments:** `weights` ``(..., K, B)`` (bands in `bands`' order; negative or NaN read as
+    0); `calibration` a :class:`silkjax.spectral.SpectralCalibration` (see :func:`tint_usable`);
+    `chunk` pixels per NumPy pass (bounded memory).
+
+    **Returns:** ``tint (..., K, N + 1)`` float32 with ``w(λ) = (tint_0 · mean + basis @
+    tint_1: ) / Ŝ(1)(λ)`` (`mean`, `basis` the calibration's), and ``coloured (...)`` bool: a
+    term's weights differ between bands (elsewhere the tint is the neutral ``w̄``)."""
+    order = [tuple(bands).index(b) for b in calibration.bands]
+    w = np.clip(np.nan_to_num(np.asarray(weights, np.float64)[..., order]), 0.0, None)
+    lead = w.shape[:-2]
+    K, B = w.shape[-2:]
+    W_ = np.asarray(calibration.weights, np.float64)
+    m = np.asarray(calibration.mean, np.float64)
+    V = np.asarray(calibration.basis, np.float64)
+    N = V.shape[1]
+    c1 = _features_np(np.ones((1, B)), calibration.degree)[0] @ W_  # (N,) the white
+    s_w = m + V @ c1
+    flat = w.reshape(-1, K, B)
+    tint = np.zeros((flat.shape[0], K, N + 1))
+    wbar = flat.mean(axis=-1)
+    tint[..., 0] = wbar
+    tint[..., 1:] = wbar[..., None] * c1
+    coloured_term = np.any(flat != flat[..., :1], axis=-1) & (wbar > 0)
+    rows = np.flatnonzero(coloured_term.reshape(-1))
+    for r0 in range(0, rows.size, chunk):
+        r = rows[r0 : r0 + chunk]
+        x = flat.reshape(-1, B)[r]
+        wb = wbar.reshape(-1)[r]
+        top = x.max(axis=-1)
+        cx = _features_np(x / top[:, None], calibration.degree) @ W_  # (R, N)
+        spec = top[:, None] * (m + cx @ V.T) / s_w  # (R, 61) the term's w(λ)
+        low = spec.min(axis=-1)
+        # w̄ + γ (w − w̄) >= 0 at every wavelength: γ = w̄ / (w̄ − min w) where min w < 0
+        gamma = np.where(low < 0, wb / np.maximum(wb - low, 1e-30), 1.0)
+        gamma = np.clip(gamma, 0.0, 1.0)
+        t = tint.reshape(-1, N + 1)
+        t[r, 0] = (1 - gamma) * wb + gamma * top
+        t[r, 1:] = (1 - gamma)[:, None] * wb[:, None] * c1 + (gamma * top)[:, None] * cx
+    big = np.finfo(np.float32).max
+    tint = np.clip(tint, -big, big).astype(np.float32).reshape(lead + (K, N + 1))
+    return tint, coloured_term.reshape(lead + (K,)).any(axis=-1)
+
+
+def _tint_inputs(maps: dict) -> tuple[np.ndarray | None, tuple[str, ...], str]:
+    """The per-band non-diffuse weights ``(H, W, K, B)`` of the dict of
+    :func:`silkjax.io.maps.read_maps` (None where every weight is shared), their bands and why
+    the calibration cannot tint them (``""`` where it can)."""
+    mm = maps.get("model_maps")
+    if mm is not None:
+        got = family_band_weights(mm["models"], mm["channels"], mm["params"], mm["model"])
+    elif maps.get("beta_bands") is not None and np.asarray(maps["beta_bands"]).shape[-1] > 1:
+        got = (np.asarray(maps["beta_bands"], np.float64)[..., None, :], tuple(maps["bands"]))
+    else:
+        got = None
+    if got is None:
+        return None, (), ""
+    w, bands = got
+    if not np.any(np.any(w != w[..., :1], axis=-1) & (w.mean(axis=-1) > 0)):
+        return None, bands, ""  # every weight equal over the bands: nothing to tint
+    cal = maps.get("calibration")
+    why = maps.get("calibration_note") or tint_usable(cal, maps["mean"], maps["basis"], bands)
+    return w, bands, why
+
+
+def tint_note(maps: dict) -> str:
+    """What :func:`tint_maps` does with the dict of :func:`silkjax.io.maps.read_maps`, in one
+    line for the user: ``"coloured highlights: ..."``, ``"highlights neutral (band-mean
+    weights): WHY"``, or ``""`` where every weight is shared by the bands (nothing to tint)."""
+    w, _, why = _tint_inputs(maps)
+    if w is None:
+        return ""
+    if why:
+        return f"highlights neutral (band-mean weights): {why}"
+    return "coloured highlights: per-band weights tinted through the spectral calibration"
+
+
+def tint_maps(maps: dict) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """The spectral tints of the dict of :func:`silkjax.io.maps.read_maps`: from the per-band
+    weights of ``model_maps`` (the model family) or ``beta_bands`` ``(H, W, B)`` with ``bands``
+    (a per-band Torrance–Sparrow fit), and ``calibration`` (a
+    :class:`silkjax.spectral.SpectralCalibration`, the fit's ``calibration.json``; or
+    ``calibration_note`` saying why there is none).
+
+    **Returns:** ``(tint (H, W, K, N + 1), coloured (H, W), white (61,))`` as
+    :func:`spectral_tints` and :func:`white_estimate` give them, or ``(None, None, None)``
+    where the highlights render neutral (band-mean weights): :func:`tint_note` says why."""
+    w, bands, why = _tint_inputs(maps)
+    if w is None or why:
+        return None, None, None
+    cal = maps["calibration"]
+    tint, coloured = spectral_tints(w, cal, bands)
+    white = white_estimate(cal, maps["mean"], maps["basis"]).astype(np.float32)
+    return tint, coloured, white
+
+
 class RenderMaps(eqx.Module):
     """Maps to render, image-shaped ``(H, W, ...)`` (rows down; normals x right, y up, z out).
 
@@ -136,7 +349,12 @@ class RenderMaps(eqx.Module):
     - for maps of the model family: `models` (static) the candidates' names, `model` ``(H, W)``
       int32 each pixel's index into them, `theta` ``(H, W, FAMILY_THETA)`` and `weights`
       ``(H, W, FAMILY_WEIGHTS)`` from :func:`pack_family`; then `specular`, `roughness` and
-      `refractive_index` are not used.
+      `refractive_index` are not used;
+    - coloured highlights (per-band weights and a usable calibration, :func:`tint_maps`): `tint`
+      ``(H, W, K, N + 1)`` each non-diffuse term's spectral weight in the basis (K =
+      FAMILY_WEIGHTS for the family, 1 for β), `coloured` ``(H, W)`` bool the pixels it
+      applies to (elsewhere the band-mean weights, neutral), `white` ``(61,)`` the
+      calibration's estimate of the white (:func:`tint_note` says whether and why not).
     """
 
     diffuse: Array
@@ -152,11 +370,16 @@ class RenderMaps(eqx.Module):
     theta: Array | None = None
     weights: Array | None = None
     models: tuple[str, ...] = eqx.field(static=True, default=())
+    tint: Array | None = None
+    coloured: Array | None = None
+    white: Array | None = None
 
     @classmethod
     def from_maps(cls, maps: dict, *, shadowing: str = "v-cavity") -> RenderMaps:
         """From the dict of :func:`silkjax.io.maps.read_maps` (float32 arrays; its
-        ``model_maps`` when the fit went through the model family)."""
+        ``model_maps`` when the fit went through the model family; ``calibration`` and, for a
+        per-band β, ``beta_bands`` and ``bands`` for coloured highlights, see
+        :func:`tint_maps`)."""
         f = lambda k: jnp.asarray(maps[k], jnp.float32)  # noqa: E731
         fam = {}
         mm = maps.get("model_maps")
@@ -167,6 +390,13 @@ class RenderMaps(eqx.Module):
                 theta=jnp.asarray(theta),
                 weights=jnp.asarray(weights),
                 models=tuple(mm["models"]),
+            )
+        tint, coloured, white = tint_maps(maps)
+        if tint is not None:
+            fam.update(
+                tint=jnp.asarray(tint),
+                coloured=jnp.asarray(coloured),
+                white=jnp.asarray(white),
             )
         return cls(
             f("coefficients"),
@@ -209,37 +439,67 @@ def render_xyz(
     **Arguments:** `maps`; `light`, `view` unit vectors ``(3,)`` (sample frame, pointing away
     from the surface); `illuminant` E(λ) ``(61,)``; `cmfs` ``(61, 3)``.
 
-    **Returns:** XYZ with the white diffuser at normal incidence at ``Y = 1``.
+    **Returns:** XYZ with the white diffuser at normal incidence at ``Y = 1``. Pixels of
+    ``maps.coloured`` add their terms' spectral weights ``T_k w_k(λ)`` (clipped to ≥ 0) to
+    ``T_0 S(λ)``; the others are rendered exactly as without a tint.
     """
     N = jnp.asarray(maps.normals)
     dt = N.dtype
     E = jnp.asarray(illuminant, dt)
+    cm = jnp.asarray(cmfs, dt)
+    L, V = jnp.asarray(light, dt), jnp.asarray(view, dt)
     if maps.models:
-        cm = jnp.asarray(cmfs, dt)
         norm = jnp.sum(E * cm[:, 1])
-        diffuse, spec = family_terms(maps, jnp.asarray(light, dt), jnp.asarray(view, dt))
+        diffuse, spec, T = _family_eval(maps, L, V)
         S = maps.spectra().astype(dt)
-        return diffuse[..., None] * ((S * E) @ cm / norm) + spec[..., None] * (E @ cm / norm)
-    g = geometry(N, jnp.asarray(light, dt), jnp.asarray(view, dt))
-    C = spectral_radiance(
-        g,
-        jnp.ones(N.shape[:-1], dt),
-        maps.spectra().astype(dt),
-        E,
-        jnp.asarray(maps.specular, dt),
+        xyz = diffuse[..., None] * ((S * E) @ cm / norm) + spec[..., None] * (E @ cm / norm)
+        if maps.tint is None:
+            return xyz
+        rho = diffuse[..., None] * S + _tinted(maps, T, dt)
+        return jnp.where(jnp.asarray(maps.coloured)[..., None], (rho * E) @ cm / norm, xyz)
+    g = geometry(N, L, V)
+    args = (
         jnp.asarray(maps.roughness, dt),
         jnp.asarray(maps.refractive_index, dt),
-        distribution=maps.distribution,
-        shadowing=maps.shadowing,
     )
-    cm = jnp.asarray(cmfs, dt)
-    return C @ cm / jnp.sum(E * cm[:, 1])
+    kw = dict(distribution=maps.distribution, shadowing=maps.shadowing)
+    S = maps.spectra().astype(dt)
+    C = spectral_radiance(
+        g, jnp.ones(N.shape[:-1], dt), S, E, jnp.asarray(maps.specular, dt), *args, **kw
+    )
+    xyz = C @ cm / jnp.sum(E * cm[:, 1])
+    if maps.tint is None:
+        return xyz
+    lobe = _specular_lobe(g, *args, maps.distribution, maps.shadowing)
+    lam = jnp.where(g.lit(0.0), g.cos_i, 0.0)
+    rho = lam[..., None] * S + _tinted(maps, lobe[..., None], dt)
+    return jnp.where(
+        jnp.asarray(maps.coloured)[..., None], (rho * E) @ cm / jnp.sum(E * cm[:, 1]), xyz
+    )
+
+
+def _tinted(maps: RenderMaps, T: Array, dt) -> Array:
+    """``Σ_k T_k w_k(λ)`` ``(H, W, 61)`` for the terms' values `T` ``(H, W, K)`` and the maps'
+    spectral weights (:func:`spectral_tints`), clipped to ≥ 0."""
+    t = jnp.asarray(maps.tint, dt)  # (H, W, K, N + 1)
+    K = t.shape[-2]
+    vecs = jnp.concatenate(
+        [jnp.asarray(maps.mean, dt)[:, None], jnp.asarray(maps.basis, dt)], axis=1
+    )  # (61, N + 1)
+    w = (t @ vecs.T) / jnp.asarray(maps.white, dt)  # (H, W, K, 61)
+    return jnp.maximum(jnp.sum(T[..., :K, None] * w, axis=-2), 0.0)
 
 
 def family_terms(maps: RenderMaps, light: Array, view: Array) -> tuple[Array, Array]:
     """For maps of the model family: the diffuse term ``T_0`` and the specular sum
     ``Σ_k w_k T_k`` ``(H, W)`` of each pixel's model at `light`, `view` ``(3,)``, from the
     models' own ``evaluate`` (every candidate evaluated, each pixel's chosen one kept)."""
+    lam, spec, _ = _family_eval(maps, light, view)
+    return lam, spec
+
+
+def _family_eval(maps: RenderMaps, light: Array, view: Array) -> tuple[Array, Array, Array]:
+    """:func:`family_terms` and the non-diffuse terms ``T_k`` ``(H, W, FAMILY_WEIGHTS)``."""
     N = jnp.asarray(maps.normals)
     dt = N.dtype
     shape = N.shape[:-1]
@@ -249,6 +509,7 @@ def family_terms(maps: RenderMaps, light: Array, view: Array) -> tuple[Array, Ar
     idx = jnp.asarray(maps.model).reshape(-1)
     lam = jnp.zeros(n.shape[0], dt)
     spec = jnp.zeros(n.shape[0], dt)
+    terms = jnp.zeros((n.shape[0], FAMILY_WEIGHTS), dt)
     for k, name in enumerate(maps.models):
         m = MODELS[name]
 
@@ -259,7 +520,9 @@ def family_terms(maps: RenderMaps, light: Array, view: Array) -> tuple[Array, Ar
         s = jnp.sum(T[:, 1:] * w[:, : T.shape[1] - 1], axis=1)
         lam = jnp.where(idx == k, T[:, 0], lam)
         spec = jnp.where(idx == k, s, spec)
-    return lam.reshape(shape), spec.reshape(shape)
+        pad = jnp.zeros((n.shape[0], FAMILY_WEIGHTS), dt).at[:, : T.shape[1] - 1].set(T[:, 1:])
+        terms = jnp.where((idx == k)[:, None], pad, terms)
+    return lam.reshape(shape), spec.reshape(shape), terms.reshape(shape + (FAMILY_WEIGHTS,))
 
 
 def display_matrix(

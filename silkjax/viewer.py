@@ -3,7 +3,9 @@
 The spectral integral is collapsed to a 3×(k+1) matrix per illuminant
 (:func:`silkjax.render.basis_xyz`), so the renderer is spectrally exact in real time: per pixel
 ``XYZ = cosθi · M [1, c] + β F D G / cosθr · XYZ(white)``, then the display matrix (adaptation
-and primaries) and the sRGB transfer function. It runs headless through EGL (Mesa's llvmpipe on
+and primaries) and the sRGB transfer function. A coloured highlight (per-band weights, see
+:func:`silkjax.render.spectral_tints`) replaces ``β · XYZ(white)`` by ``Mt [t_0, t]``: its
+spectral weight's basis coefficients through the same matrix built with ``E / Ŝ(1)``. It runs headless through EGL (Mesa's llvmpipe on
 machines without a GPU) or on a window's context.
 
 This is the only module that imports moderngl; nothing else imports this module.
@@ -17,6 +19,9 @@ __all__ = ["GPURenderer", "MAX_BASIS"]
 
 MAX_BASIS = 12
 """Basis vectors the shader takes (three RGBA textures)."""
+
+_TINT_TEXTURES = 7
+"""RGBA textures of the spectral weights of coloured highlights: 2 terms × (MAX_BASIS + 1)."""
 
 _VERTEX = """
 #version 330
@@ -44,7 +49,15 @@ uniform int dist;           // 0 gaussian, 1 beckmann, 2 ggx
 uniform int encode;
 uniform int family;         // 1: the model family's maps (fam0, fam1), 0: beta, mu, n
 uniform sampler2D fam0;     // model id (FAMILY_IDS), theta (3)
-uniform sampler2D fam1;     // band-mean weights of the non-diffuse terms (2)
+uniform sampler2D fam1;     // band-mean weights of the non-diffuse terms (2), coloured (1/0)
+uniform sampler2D tint0;    // coloured highlights: each non-diffuse term's spectral weight as
+uniform sampler2D tint1;    // basis coefficients (silkjax.render.spectral_tints), term-major,
+uniform sampler2D tint2;    // nbasis + 1 per term, 4 a texture
+uniform sampler2D tint3;
+uniform sampler2D tint4;
+uniform sampler2D tint5;
+uniform sampler2D tint6;
+uniform vec3 Mt[13];        // XYZ of the mean and basis vectors under E / (estimate of the white)
 
 const float PI = 3.14159265358979;
 
@@ -260,6 +273,20 @@ vec3 family_terms(int id, vec3 n, vec3 l, vec3 v, vec4 th) {
     return vec3(0.0);
 }
 
+// the spectral weight of non-diffuse term k (0, 1) at t, as XYZ: sum_j tint_j Mt[j]
+vec3 tinted(vec2 t, int k) {
+    vec4 q[7] = vec4[7](textureLod(tint0, t, 0.0), textureLod(tint1, t, 0.0),
+                        textureLod(tint2, t, 0.0), textureLod(tint3, t, 0.0),
+                        textureLod(tint4, t, 0.0), textureLod(tint5, t, 0.0),
+                        textureLod(tint6, t, 0.0));
+    vec3 acc = vec3(0.0);
+    for (int j = 0; j <= nbasis; ++j) {
+        int i = k * (nbasis + 1) + j;
+        acc += q[i / 4][i % 4] * Mt[j];
+    }
+    return acc;
+}
+
 vec3 shade(vec2 t, vec3 N, vec3 Lv, vec3 Vv) {
     vec4 c0 = texture(coef0, t), c1 = texture(coef1, t), c2 = texture(coef2, t);
     float c[12] = float[12](c0.x, c0.y, c0.z, c0.w, c1.x, c1.y, c1.z, c1.w, c2.x, c2.y, c2.z, c2.w);
@@ -270,21 +297,30 @@ vec3 shade(vec2 t, vec3 N, vec3 Lv, vec3 Vv) {
         vec4 f0 = texture(fam0, t);   // model id, theta 0..2
         vec4 f1 = texture(fam1, t);   // non-diffuse weights
         vec3 T = family_terms(int(f0.x + 0.5), N, Lv, Vv, vec4(f0.yzw, 0.0));
-        xyz = T.x * diffuse + (T.y * f1.x + T.z * f1.y) * white;
+        if (f1.z > 0.5) {
+            xyz = T.x * diffuse + T.y * tinted(t, 0) + T.z * tinted(t, 1);
+        } else {
+            xyz = T.x * diffuse + (T.y * f1.x + T.z * f1.y) * white;
+        }
     } else {
-        vec3 p = texture(params, t).xyz;
+        vec4 p = texture(params, t);  // beta, mu, n, coloured (1/0)
         vec3 s = Lv + Vv;
         float ls = length(s);
         vec3 H = ls > 1e-12 ? s / ls : vec3(0.0, 0.0, 1.0);
         float ci = dot(N, Lv), cr = dot(N, Vv), cnh = dot(N, H), clh = clamp(dot(Lv, H), 0.0, 1.0);
         bool lit = ci > 0.0 && cr > 0.0;
-        float spec = 0.0;
+        float spec = 0.0, lobe = 0.0;
         if (lit) {
             float k = 2.0 * max(cnh, 0.0) / max(clh, 1e-6);
             float g_over_cr = min(min(1.0 / cr, k), k * ci / cr);
-            spec = p.x * fresnel(clh, p.z) * g_over_cr * facets(cnh, p.y);
+            lobe = fresnel(clh, p.z) * g_over_cr * facets(cnh, p.y);
+            spec = p.x * lobe;
         }
-        xyz = (lit ? ci : 0.0) * diffuse + spec * white;
+        if (p.w > 0.5) {
+            xyz = (lit ? ci : 0.0) * diffuse + lobe * tinted(t, 0);
+        } else {
+            xyz = (lit ? ci : 0.0) * diffuse + spec * white;
+        }
     }
     vec3 rgb = to_rgb * xyz;
     if (encode == 1) rgb = vec3(srgb(rgb.r), srgb(rgb.g), srgb(rgb.b));
@@ -382,7 +418,9 @@ class GPURenderer:
     headless one through EGL). For maps of the model family, `family` is ``(models, model,
     theta, weights)``: the candidates' names, each pixel's index into them ``(H, W)`` and
     :func:`silkjax.render.pack_family`'s ``theta`` and ``weights`` (then β, μ, n are not
-    used).
+    used). For coloured highlights `tint` is ``(tint, coloured, white)`` of
+    :func:`silkjax.render.tint_maps` (``tint (H, W, K, N + 1)``, K = 2 with `family`, else 1);
+    `note` what :func:`silkjax.render.tint_note` says of them.
     """
 
     def __init__(
@@ -398,6 +436,8 @@ class GPURenderer:
         distribution: str = "gaussian",
         height: np.ndarray | None = None,
         family: tuple | None = None,
+        tint: tuple | None = None,
+        note: str = "",
         ctx=None,
     ):
         import moderngl
@@ -411,6 +451,8 @@ class GPURenderer:
         self.height, self.width, self.n_basis = H, W, Nb
         self.mean = np.asarray(mean, np.float64)
         self.basis = np.asarray(basis, np.float64)
+        self.note = note
+        self.white_estimate = None if tint is None else np.asarray(tint[2], np.float64)
         if ctx == "window":
             ctx = moderngl.create_context()
         elif ctx is None:
@@ -424,9 +466,15 @@ class GPURenderer:
         self._tex = []
         for i in range(3):
             self._tex.append(self._texture(pad[..., 4 * i : 4 * i + 4]))
+        # beta, mu, n and (w) whether the pixel's β is coloured: 0 unless `tint` says so (four
+        # channels always: a three-channel texture reads w = 1)
         par = np.stack(
-            [np.asarray(specular), np.asarray(roughness), np.asarray(refractive_index)], axis=-1
+            [np.asarray(specular), np.asarray(roughness), np.asarray(refractive_index)]
+            + [np.zeros((H, W))],
+            axis=-1,
         ).astype(np.float32)
+        if tint is not None and family is None:
+            par[..., 3] = np.asarray(tint[1], bool)
         self._tex.append(self._texture(par))
         self._tex.append(self._texture(np.asarray(normals, np.float32)))
         hmap = np.zeros((H, W), np.float32) if height is None else np.asarray(height, np.float32)
@@ -442,12 +490,28 @@ class GPURenderer:
             fam0[..., 0] = ids[np.asarray(index, np.int64)]
             fam0[..., 1:] = np.asarray(theta, np.float32)
             fam1[..., :2] = np.asarray(weights, np.float32)
+        tints = [np.zeros((1, 1, 4), np.float32)] * _TINT_TEXTURES
+        if tint is not None:
+            tv, coloured = np.asarray(tint[0], np.float32), np.asarray(tint[1], bool)
+            K = 2 if family is not None else 1
+            if tv.shape != (H, W, K, Nb + 1):
+                raise ValueError(
+                    f"GPURenderer: `tint` must have shape {(H, W, K, Nb + 1)}, got {tv.shape}"
+                )
+            flat = np.zeros((H, W, 4 * _TINT_TEXTURES), np.float32)
+            flat[..., : K * (Nb + 1)] = tv.reshape(H, W, -1)
+            used = -(-K * (Nb + 1) // 4)
+            tints[:used] = [flat[..., 4 * i : 4 * i + 4] for i in range(used)]
+            if family is not None:
+                fam1[..., 2] = coloured
         self._tex.append(self._texture(fam0))
         self._tex.append(self._texture(fam1))
+        self._tex += [self._texture(a) for a in tints]
         self.prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         self.mesh_prog = ctx.program(vertex_shader=_MESH_VERTEX, fragment_shader=_MESH_FRAGMENT)
         for prog in (self.prog, self.mesh_prog):
             names = ("coef0", "coef1", "coef2", "params", "normals", "heightmap", "fam0", "fam1")
+            names += tuple(f"tint{i}" for i in range(_TINT_TEXTURES))
             for i, name in enumerate(names):
                 if name in prog:
                     prog[name].value = i
@@ -479,14 +543,21 @@ class GPURenderer:
     @classmethod
     def from_maps(cls, maps: dict, **kw) -> GPURenderer:
         """A renderer for the dict of :func:`silkjax.io.maps.read_maps` (its ``model_maps``
-        when the fit went through the model family; keyword arguments such as `height` and
-        `ctx` pass through)."""
+        when the fit went through the model family; coloured highlights from its
+        ``calibration`` as :meth:`silkjax.render.RenderMaps.from_maps` reads them; keyword
+        arguments such as `height` and `ctx` pass through)."""
         mm = maps.get("model_maps")
         if mm is not None and "family" not in kw:
             from silkjax.render import pack_family
 
             theta, weights = pack_family(mm["models"], mm["channels"], mm["params"], mm["model"])
             kw["family"] = (tuple(mm["models"]), mm["model"], theta, weights)
+        if "tint" not in kw:
+            from silkjax.render import tint_maps, tint_note
+
+            tint, coloured, white = tint_maps(maps)
+            kw.setdefault("note", tint_note(maps))
+            kw["tint"] = None if tint is None else (tint, coloured, white)
         return cls(
             maps["coefficients"],
             maps["mean"],
@@ -536,8 +607,14 @@ class GPURenderer:
         to_rgb = np.asarray(display_matrix(white, space=space, adaptation=adaptation), np.float64)
         cols = [tuple(float(x) for x in M[:, i]) for i in range(M.shape[1])]
         cols += [(0.0, 0.0, 0.0)] * (MAX_BASIS + 1 - len(cols))
+        tcols = [(0.0, 0.0, 0.0)] * (MAX_BASIS + 1)
+        if self.white_estimate is not None:  # the spectral weights: E / (estimate of the white)
+            vecs = np.concatenate([self.mean[:, None], self.basis], axis=1)  # (61, N + 1)
+            Mt = ((E / self.white_estimate)[:, None] * cm).T @ vecs / np.sum(E * cm[:, 1])
+            tcols[: Mt.shape[1]] = [tuple(float(x) for x in Mt[:, i]) for i in range(Mt.shape[1])]
         values = {
             "M": cols,
+            "Mt": tcols,
             "white": tuple(float(x) for x in white),
             "to_rgb": tuple(float(x) for x in to_rgb.T.ravel()),  # column-major
             "L": tuple(float(x) for x in light),

@@ -346,3 +346,212 @@ def test_cli_render_of_model_family_maps(synthetic_fit, tmp_path, capsys):
     assert main(["render", str(bad), "--out", str(tmp_path / "x.png")]) == 1
     err = capsys.readouterr().err
     assert "model.exr" in err and "outside 0..3" in err and not (tmp_path / "x.png").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# Coloured highlights (per-band weights through the spectral calibration)
+
+WL = np.arange(400, 701, 5.0)
+RED = 0.1 + 0.8 / (1 + np.exp(-(WL - 590) / 15))  # a red tint, reflectance factor
+L30 = np.array([np.sin(0.3), 0.0, np.cos(0.3)])
+V30 = np.array([-np.sin(0.3), 0.0, np.cos(0.3)])  # mirror direction: the highlight
+
+
+def _xy(xyz):
+    return xyz[..., :2] / xyz.sum(axis=-1, keepdims=True)
+
+
+def _tint_maps(path: str, spec: np.ndarray, *, model: str = "paper_per_band") -> dict:
+    """Flat maps ``(1, P)`` in the basis of the six-band calibration of test_render_gpu_views,
+    a grey diffuse (band values 0.3) and non-diffuse weights `spec` ``(P, 6)``: through the
+    model family (`path` ``"family"``, `model`) or as a per-band β (``"ts"``)."""
+    from test_render_gpu_views import TINT_BANDS, tint_calibration
+
+    from silkjax.models import MODELS
+    from silkjax.pipeline.reflection import param_channels
+
+    cal, _ = tint_calibration()
+    P = spec.shape[0]
+    d = np.full((P, 6), 0.3)
+    coef = np.concatenate([d, np.ones((P, 1))], axis=1) @ cal.weights
+    m = {
+        "coefficients": coef[None].astype(np.float32),
+        "mean": np.asarray(cal.mean),
+        "basis": np.asarray(cal.basis),
+        "beta": spec.mean(axis=-1)[None].astype(np.float32),
+        "mu": np.full((1, P), 0.15, np.float32),
+        "n": np.full((1, P), 1.55, np.float32),
+        "normals": np.tile(np.float32(UP), (1, P, 1)),
+        "distribution": "gaussian",
+        "calibration": cal,
+    }
+    if path == "ts":
+        m.update(beta_bands=spec[None].astype(np.float32), bands=TINT_BANDS)
+        return m
+    row = []
+    for c in param_channels((model,), TINT_BANDS):
+        term, band = (c.split(".") + [""])[1:3]
+        if term == "diffuse":
+            row.append(np.full(P, 0.3))
+        elif any(t.name == term for t in MODELS[model].terms):
+            row.append(spec[:, TINT_BANDS.index(band)] if band else spec.mean(axis=-1))
+        else:
+            row.append(np.full(P, 0.15))  # roughness
+    m["model_maps"] = {
+        "models": [model],
+        "model": np.zeros((1, P), np.int32),
+        "channels": list(param_channels((model,), TINT_BANDS)),
+        "params": np.stack(row, axis=-1)[None].astype(np.float32),
+    }
+    return m
+
+
+@pytest.mark.parametrize("path", ["family", "ts"])
+def test_coloured_highlight_takes_the_colour_of_its_band_weights(path):
+    """A highlight whose six band weights are what the camera reads on a red tint (β 0.6 ×
+    the red reflectance): rendered with its spectral tint, the highlight's chromaticity lands
+    near the tint's own (the red under D65), far from the neutral render's (the illuminant's);
+    with the calibration taken away it is the neutral render, with a note saying why."""
+    from test_render_gpu_views import tint_calibration
+
+    _, sens = tint_calibration()
+    w = 0.6 * (RED * E65) @ sens / (E65 @ sens)  # (6,) reflectance factors relative to white
+    m = _tint_maps(path, np.stack([w, w]))
+    tinted = render.RenderMaps.from_maps(m)
+    assert render.tint_note(m).startswith("coloured highlights") and bool(tinted.coloured.all())
+    neutral = render.RenderMaps.from_maps({**m, "calibration": None})
+    assert neutral.tint is None
+    assert "no spectral calibration" in render.tint_note({**m, "calibration": None})
+    dark = render.RenderMaps.from_maps(
+        {**_tint_maps(path, 0 * np.stack([w, w])), "calibration": None}
+    )
+    base = np.asarray(render.render_xyz(dark, L30, V30, E65, CMFS))[0, 0]
+    hi_t, hi_n = (
+        np.asarray(render.render_xyz(r, L30, V30, E65, CMFS))[0, 0] - base
+        for r in (tinted, neutral)
+    )
+    truth = _xy(RED @ (E65[:, None] * CMFS))
+    white = _xy(E65 @ CMFS)
+    np.testing.assert_allclose(_xy(hi_n), white, atol=1e-4)  # today's rule: neutral
+    assert np.linalg.norm(_xy(hi_n) - truth) > 0.1
+    assert np.linalg.norm(_xy(hi_t) - truth) < 0.01, (_xy(hi_t), truth)
+    assert hi_t[1] > 0.2 * hi_n[1]  # a highlight still (its luminance of the same order)
+
+
+def test_shared_weights_render_bit_for_bit_as_before():
+    """Shared (one-β) or equal band weights: nothing is tinted, the render is the neutral one
+    bit for bit, with or without a calibration; in a map with coloured pixels the other pixels
+    are unchanged bit for bit too."""
+    w = np.array([[0.4] * 6, [0.1, 0.2, 0.3, 0.5, 0.7, 0.9]])
+    for path, model in (("family", "paper"), ("family", "ggx"), ("ts", None)):
+        m = _tint_maps(path, w[[0, 0]], model=model or "paper")
+        a, b = (render.RenderMaps.from_maps(x) for x in (m, {**m, "calibration": None}))
+        assert a.tint is None and b.tint is None and render.tint_note(m) == ""
+        np.testing.assert_array_equal(
+            np.asarray(render.render(a, L30, V30, E65, CMFS)),
+            np.asarray(render.render(b, L30, V30, E65, CMFS)),
+        )
+        if model == "paper":
+            continue  # one β: nothing can be coloured
+        m = _tint_maps(path, w, model=model or "paper")
+        a, b = (render.RenderMaps.from_maps(x) for x in (m, {**m, "calibration": None}))
+        assert np.asarray(a.coloured).tolist() == [[False, True]]
+        x, y = (np.asarray(render.render(r, L30, V30, E65, CMFS)) for r in (a, b))
+        np.testing.assert_array_equal(x[0, 0], y[0, 0])
+        assert np.abs(x[0, 1] - y[0, 1]).max() > 0.005  # and the coloured one changes
+
+
+def test_spectral_tints_neutral_is_exact_and_never_negative():
+    from test_render_gpu_views import TINT_BANDS, tint_calibration
+
+    cal, _ = tint_calibration()
+    s_w = render.white_estimate(cal, cal.mean, cal.basis)
+    assert np.ptp(s_w) > 0.05  # the estimate of the white is not flat: the division matters
+    vecs = np.concatenate([np.asarray(cal.mean)[:, None], np.asarray(cal.basis)], axis=1)
+    w = np.array(
+        [
+            [[0.1, 0.3, 0.2, 0.6, 0.9, 0.4], [0.5] * 6],  # coloured term, equal one
+            [[2.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0] * 6],  # saturated violet: estimate < 0
+            [[0.3] * 6, [0.2] * 6],  # all equal: not coloured
+        ]
+    )
+    tint, coloured = render.spectral_tints(w, cal, TINT_BANDS)
+    assert tint.shape == (3, 2, 6) and coloured.tolist() == [True, True, False]
+    spec = tint @ vecs.T / s_w  # (3, 2, 61) the terms' spectral weights
+    np.testing.assert_allclose(spec[0, 1], 0.5, rtol=1e-5)  # equal weights: exactly the value
+    np.testing.assert_allclose(spec[2], np.broadcast_to([[0.3], [0.2]], (2, 61)), rtol=1e-5)
+    assert spec.min() >= -1e-6 and spec[1, 0].min() < 1e-3  # desaturated just enough
+    raw = 2.0 * (np.asarray(cal.mean) + vecs[:, 1:] @ (np.eye(7)[0] @ cal.weights)) / s_w
+    assert raw.min() < 0  # the raw estimate does dip below 0 (the check above can fail)
+    # band order follows the names: the same weights listed in reverse give the same tint
+    back, _ = render.spectral_tints(w[..., ::-1], cal, TINT_BANDS[::-1])
+    np.testing.assert_allclose(back, tint, rtol=1e-6, atol=1e-7)
+
+
+def test_tint_falls_back_to_neutral_with_a_note():
+    from test_render_gpu_views import tint_calibration
+
+    w = np.array([[0.1, 0.2, 0.3, 0.5, 0.7, 0.9]] * 2)
+    m = _tint_maps("family", w, model="ggx")
+    cal = m["calibration"]
+    cases = {
+        "no spectral calibration": {**m, "calibration": None},
+        "calibration bands": {**m, "calibration": cal.__class__(
+            *[getattr(cal, f) for f in ("mean", "basis", "weights", "noise_std", "ridge",
+              "loo_rmse", "loo_gfc", "loo_delta_e", "loo_rmse_noisy", "loo_table",
+              "ridge_grid")], bands=tuple("rgbcmy"), degree=1)},
+        "basis is not the maps'": {**m, "calibration": tint_calibration(4)[0]},
+        "calibration.json: schema": {**m, "calibration_note": "calibration.json: schema"},
+    }  # fmt: skip
+    for why, maps in cases.items():
+        r, note = render.RenderMaps.from_maps(maps), render.tint_note(maps)
+        assert r.tint is None and note.startswith("highlights neutral") and why in note, note
+
+
+def test_cli_render_of_a_per_band_beta_fit(synthetic_fit, tmp_path, capsys):
+    """`silkjax render` of a per-band β fit (the demo fit's β given a reddish tint over the
+    open/comb R, G, B bands): the calibration.json of the fit folder tints the highlight (the
+    printed line says so), reddening it against the neutral band-mean render; JAX and --gpu
+    within 1/255; without calibration.json it renders neutral and says why."""
+    import json
+    import shutil
+
+    from silkjax.io.images import read_image, write_exr
+    from silkjax_cli.main import main
+
+    src = synthetic_fit[0]
+    fam = tmp_path / "pb"
+    shutil.copytree(src, fam)
+    doc = json.loads((fam / "maps.json").read_text())
+    bands = doc["bands"]
+    beta = read_image(fam / "beta.exr", channels=["beta"])
+    tint = np.array([{"R": 1.5, "G": 0.8, "B": 0.5}[b[-1]] for b in bands])
+    chans = [f"beta.{b}" for b in bands]
+    write_exr(fam / "beta.exr", (beta * tint / tint.mean()).astype(np.float32), chans, force=True)
+    doc["maps"]["beta.exr"]["channels"] = chans
+    doc["specular"] = "per_band"
+    (fam / "maps.json").write_text(json.dumps(doc))
+    view = ["--light", "30,0", "--view", "30,180"]  # the mirror direction: the highlight
+
+    def run(folder, name, *extra):
+        capsys.readouterr()
+        out = tmp_path / name
+        assert main(["render", str(folder), *view, "--out", str(out), *extra]) == 0
+        # as stored: the PNG's 8-bit codes, the EXR's linear values
+        return read_image(out, colorspace="linear"), capsys.readouterr().out
+
+    jax_img, said = run(fam, "t.png")
+    assert "coloured highlights" in said, said
+    gpu_img, said_gpu = run(fam, "g.png", "--gpu")
+    assert "coloured highlights" in said_gpu
+    assert np.abs(np.round(gpu_img * 255) - np.round(jax_img * 255)).max() <= 1
+    tinted, _ = run(fam, "t.exr", "--space", "linear")
+    plain, said_plain = run(src, "p.exr", "--space", "linear")
+    assert "highlights" not in said_plain  # a shared β: nothing to say
+    hi = plain.sum(axis=-1) > np.quantile(plain.sum(axis=-1), 0.9)  # the highlight's pixels
+    redder = (tinted[..., 0] - tinted[..., 2]) - (plain[..., 0] - plain[..., 2])
+    assert redder[hi].mean() > 0.02, redder[hi].mean()
+    (fam / "calibration.json").unlink()
+    neutral, said_n = run(fam, "n.exr", "--space", "linear")
+    assert "highlights neutral" in said_n and "no calibration.json" in said_n, said_n
+    np.testing.assert_allclose(neutral, plain, rtol=1e-4, atol=1e-5)  # the band mean: β

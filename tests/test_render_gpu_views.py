@@ -384,3 +384,106 @@ def test_family_maps_with_failed_pixels_render_finite():
         g.release()
     assert np.all(np.isfinite(ref)) and np.all(np.isfinite(gpu))
     np.testing.assert_allclose(gpu, ref, rtol=1e-3, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------------------------
+# Coloured highlights: per-band weights tinted through the spectral calibration
+# (silkjax.render.spectral_tints), GPU (the collapsed matrix of E / estimate of the white)
+# against the JAX reference (61 wavelengths per pixel).
+
+TINT_BANDS = tuple(f"b{i}" for i in range(6))
+
+
+def tint_calibration(n_basis: int = 5):
+    """A sensitivity-free calibration of six Gaussian bands (430–670 nm) on the ColorChecker
+    under D65, responses relative to a perfect white, by least squares (the estimate of the
+    white is not flat: the regression's error on an input outside the chart's colours).
+    Returns ``(calibration, sensitivities (61, 6))``."""
+    from silkjax.spectral import SpectralCalibration
+
+    _, cc = datasets.colorchecker()
+    E = datasets.illuminant("D65")
+    wl = np.arange(400, 701, 5.0)
+    sens = np.exp(-0.5 * ((wl[:, None] - np.linspace(430, 670, 6)) / 30.0) ** 2)
+    resp = (cc * E) @ sens / (E @ sens)
+    mean = cc.mean(axis=0)
+    _, _, vt = np.linalg.svd(cc - mean, full_matrices=False)
+    basis = vt[:n_basis].T  # (61, N) orthonormal
+    X = np.concatenate([resp, np.ones((len(cc), 1))], axis=1)
+    weights = np.linalg.lstsq(X, (cc - mean) @ basis, rcond=None)[0]  # (7, N)
+    z = np.zeros(())
+    cal = SpectralCalibration(
+        mean, basis, weights, np.zeros(6), z, z, z, z, z, np.zeros((1, 1)), np.zeros(1),
+        bands=TINT_BANDS, degree=1,
+    )  # fmt: skip
+    return cal, sens
+
+
+def tinted_family_maps(models: tuple[str, ...], seed: int = 4) -> dict:
+    """Maps of the model family over the six bands of :func:`tint_calibration` in its basis,
+    every non-diffuse weight coloured (a random tint per pixel), with the calibration."""
+    from silkjax.models import MODELS
+    from silkjax.pipeline.reflection import param_channels
+
+    cal, _ = tint_calibration()
+    rng = np.random.default_rng(seed)
+    m = _maps("gaussian")
+    N = cal.basis.shape[1]
+    chans = param_channels(models, TINT_BANDS)
+    cols = []
+    for name in models:
+        for t in MODELS[name].terms:
+            B = len(TINT_BANDS) if t.per_band else 1
+            lo, hi = (0.2, 0.8) if t.name == "diffuse" else (0.05, 0.9)
+            cols.append(rng.uniform(lo, hi, (H, W, B)))
+        for lo, hi in FAMILY_RANGES[name]:
+            cols.append(rng.uniform(lo, hi, (H, W, 1)))
+    m.update(
+        coefficients=rng.normal(0, 0.3, (H, W, N)).astype(np.float32),
+        mean=np.asarray(cal.mean),
+        basis=np.asarray(cal.basis),
+        calibration=cal,
+    )
+    m["model_maps"] = {
+        "models": list(models),
+        "model": rng.integers(0, len(models), (H, W)).astype(np.int32),
+        "channels": list(chans),
+        "params": np.concatenate(cols, axis=-1).astype(np.float32),
+    }
+    return m
+
+
+def test_gpu_renders_coloured_highlights_as_the_reference():
+    """Coloured weights of the family (one- and two-term models: the shader's tint is the same
+    for every model, each model's terms are pinned above) and a per-band β on the
+    Torrance–Sparrow path: GPU within 0.1 % + 1e-4 (linear) and 1/255 (encoded) of the JAX
+    reference, over views, and the tint changes the image against the neutral render."""
+    from silkjax.viewer import GPURenderer
+
+    fam = tinted_family_maps(("ggx", "ggx_fresnel"))
+    rng = np.random.default_rng(8)
+    bb = rng.uniform(0.05, 1.5, (H, W, 6)).astype(np.float32)
+    ts = {**fam, "beta_bands": bb, "bands": TINT_BANDS, "beta": bb.mean(axis=-1)}
+    ts.pop("model_maps")
+    for m in (fam, ts):
+        ref_maps = render.RenderMaps.from_maps(m)
+        assert ref_maps.tint is not None and bool(ref_maps.coloured.all()), render.tint_note(m)
+        neutral = render.RenderMaps.from_maps({**m, "calibration": None})
+        assert neutral.tint is None and "neutral" in render.tint_note({**m, "calibration": None})
+        g = GPURenderer.from_maps(m)
+        try:
+            moved = []
+            for (light, view), ill in zip(VIEWS[:3], ["D65", "A", "F11"]):
+                L, V = d_vec(*light), d_vec(*view)
+                E = datasets.illuminant(ill)
+                ref = np.asarray(render.render(ref_maps, L, V, E, CMFS, encode=False))
+                gpu = g.render(L, V, E, CMFS, encode=False)
+                np.testing.assert_allclose(gpu, ref, rtol=1e-3, atol=1e-4, err_msg=f"{light}")
+                enc = g.render(L, V, E, CMFS, space="display-p3")
+                ref_enc = np.asarray(render.render(ref_maps, L, V, E, CMFS, space="display-p3"))
+                assert np.abs(np.round(enc * 255) - np.round(ref_enc * 255)).max() <= 1
+                plain = np.asarray(render.render(neutral, L, V, E, CMFS, encode=False))
+                moved.append(np.abs(ref - plain).max(axis=-1).mean())
+        finally:
+            g.release()
+        assert max(moved) > 0.01, moved  # the tint is seen: the comparison above can fail
