@@ -486,6 +486,13 @@ def test_spectral_tints_neutral_is_exact_and_never_negative():
     # band order follows the names: the same weights listed in reverse give the same tint
     back, _ = render.spectral_tints(w[..., ::-1], cal, TINT_BANDS[::-1])
     np.testing.assert_allclose(back, tint, rtol=1e-6, atol=1e-7)
+    # a second-order calibration's features as silkjax.spectral builds them (same order)
+    from silkjax.spectral import features
+
+    x = np.random.default_rng(0).uniform(0, 1, (4, 6))
+    np.testing.assert_allclose(
+        render._features_np(x, 2), np.asarray(features(x, 2)), rtol=1e-6, atol=1e-7
+    )
 
 
 def test_tint_falls_back_to_neutral_with_a_note():
