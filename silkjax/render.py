@@ -258,6 +258,9 @@ def spectral_tints(
     N = V.shape[1]
     c1 = _features_np(np.ones((1, B)), calibration.degree)[0] @ W_  # (N,) the white
     s_w = m + V @ c1
+    A = W_ @ V.T  # (F, 61): features -> the estimate relative to the white's
+    A[B] += m  # the intercept's row carries the mean
+    A /= s_w
     flat = w.reshape(-1, K, B)
     tint = np.zeros((flat.shape[0], K, N + 1))
     wbar = flat.mean(axis=-1)
@@ -270,9 +273,9 @@ def spectral_tints(
         x = flat.reshape(-1, B)[r]
         wb = wbar.reshape(-1)[r]
         top = x.max(axis=-1)
-        cx = _features_np(x / top[:, None], calibration.degree) @ W_  # (R, N)
-        spec = top[:, None] * (m + cx @ V.T) / s_w  # (R, 61) the term's w(λ)
-        low = spec.min(axis=-1)
+        phi = _features_np(x / top[:, None], calibration.degree)  # (R, F)
+        cx = phi @ W_  # (R, N)
+        low = top * (phi @ A).min(axis=-1)  # the least of the term's w(λ) over λ
         # w̄ + γ (w − w̄) >= 0 at every wavelength: γ = w̄ / (w̄ − min w) where min w < 0
         gamma = np.where(low < 0, wb / np.maximum(wb - low, 1e-30), 1.0)
         gamma = np.clip(gamma, 0.0, 1.0)
