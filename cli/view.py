@@ -76,11 +76,14 @@ def run(
     import jax.numpy as jnp
     import numpy as np
 
-    from silkjax import datasets, photometric
-    from silkjax.io.maps import read_maps
+    from silkjax import datasets, photometric, render
     from silkjax.viewer import GPURenderer
+    from silkjax_cli.cmd_render import read_render_maps
 
-    m = read_maps(maps_dir)
+    m = read_render_maps(maps_dir)  # with the calibration: per-band highlights in colour
+    note = render.tint_note(m)
+    if note:
+        print(f"silkjax view: {note}")
     H, W = m["normals"].shape[:2]
     scale = min(1.0, (width or 1024) / max(H, W))
     ww, wh = max(64, int(W * scale)), max(64, int(H * scale))
