@@ -37,13 +37,28 @@ def _fit(cap, out, **kw):
     return recovery(str(cap), str(out))
 
 
+@pytest.fixture(scope="module")
+def default_fit(dyed_captures, tmp_path_factory):
+    """The default run (photometric-stereo normals, the paper's model) of a dyed capture, made
+    once per dye on first use: ``default_fit(dye) -> (folder, recovery)``."""
+    root = tmp_path_factory.mktemp("default")
+    done = {}
+
+    def get(dye):
+        if dye not in done:
+            done[dye] = (root / dye, _fit(dyed_captures[dye], root / dye))
+        return done[dye]
+
+    return get
+
+
 @pytest.mark.parametrize("dye", ["white", "grey", "colour"])
-def test_refined_normals_recover_the_truth(dyed_captures, tmp_path, dye):
+def test_refined_normals_recover_the_truth(dyed_captures, default_fit, tmp_path, dye):
     """Issue 17 must-show: on white and grey silk (no chroma for SUV) the sheen tilts robust
     grey photometric stereo by >= 10 deg; refined inside the reflection fit the normals are
     within 2 deg (mean); the coloured sample does not get worse; neither do beta and mu."""
     cap = dyed_captures[dye]
-    ps = _fit(cap, tmp_path / "ps")
+    ps = default_fit(dye)[1]
     ref = _fit(cap, tmp_path / "refine", normals="refine")
     print(f"\n{dye}: photometric {ps['normal_error_mean_deg']:.2f} deg, refine {ref['normal_error_mean_deg']:.2f} deg; beta {ps['beta_rel_err_median']:.4f} -> {ref['beta_rel_err_median']:.4f}; mu {ps['mu_rel_err_median']:.4f} -> {ref['mu_rel_err_median']:.4f}")  # fmt: skip
     # measured (32 px): photometric stereo 10.0 (white), 15.5 (grey), 11.8 deg (colour, SUV);
@@ -107,8 +122,8 @@ def test_model_maps_and_held_out_check(dyed_captures, tmp_path):
     assert "held-out check" in html and os.path.isfile(out / "previews" / "heldout.png")
 
 
-def test_default_run_writes_no_model_maps(synthetic_fit):
-    out, _, _ = synthetic_fit
+def test_default_run_writes_no_model_maps(default_fit):
+    out, _ = default_fit("white")
     meta = json.loads((out / "maps.json").read_text())
     assert meta["model"] == "paper" and "models" not in meta
     assert not any(os.path.exists(out / n) for n in ("model.exr", "params.exr", "heldout.exr"))
