@@ -6,13 +6,22 @@ beside the checkout). Tests that need them skip with the reason when the folder 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from silkjax_cli.xla import tune_xla
 
+# Every compiled program goes to the persistent cache, however quick its compile (the CLI keeps
+# those over 0.5 s): each xdist worker and each subprocess the tests start (view, ./dev) is a
+# fresh process whose many small programs (the report's eager array operations) would
+# otherwise compile again. Measured: a fresh process's `fit_capture` of the 64x64 synthetic
+# capture, warm cache, 19.4 s CPU against 29.6 s at 0.5 s (loaded 2-core machine).
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 tune_xla()  # persistent compilation cache, as the CLI has it (set before any test imports JAX)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,14 +52,72 @@ def synthetic_capture(tmp_path_factory) -> Path:
     return d
 
 
+@dataclass
+class FitRun:
+    """One `fit_capture` run as the library's caller sees it."""
+
+    out: Path  # the output folder
+    summary: dict  # fit_capture's return value
+    lines: list[str]  # what it passed to `echo`
+    calls: list[tuple]  # what it passed to `progress`: (stage, done, total, unit)
+    printed: str  # what it wrote to stdout and stderr itself (the library never prints)
+
+
 @pytest.fixture(scope="session")
-def synthetic_fit(synthetic_capture, tmp_path_factory):
-    """`silkjax fit` of :func:`synthetic_capture` in 4 tiles: (folder, summary, printed lines)."""
+def synthetic_fit_run(synthetic_capture, tmp_path_factory) -> FitRun:
+    """`fit_capture` of :func:`synthetic_capture` in 4 tiles, with its callbacks recorded."""
     from silkjax.pipeline import FitSettings, fit_capture
 
     out = tmp_path_factory.mktemp("fit") / "out"
     lines: list[str] = []
-    summary = fit_capture(
-        synthetic_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lines.append
-    )
-    return out, summary, lines
+    calls: list[tuple] = []
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(printed):
+        summary = fit_capture(
+            synthetic_capture,
+            out,
+            FitSettings(tile_rows=SYNTHETIC_TILE_ROWS),
+            progress=lambda *a: calls.append(a),
+            echo=lines.append,
+        )
+    return FitRun(out, summary, lines, calls, printed.getvalue())
+
+
+@pytest.fixture(scope="session")
+def synthetic_fit(synthetic_fit_run):
+    """`silkjax fit` of :func:`synthetic_capture` in 4 tiles: (folder, summary, printed lines)."""
+    r = synthetic_fit_run
+    return r.out, r.summary, r.lines
+
+
+# --- Scheduling --------------------------------------------------------------------------------
+# `./dev test` runs `pytest -n N --dist loadfile`: xdist hands whole files to the workers. Its
+# default order is by number of tests, which is no guide to time here (a 6-test file fits three
+# captures; test_rig's 17 tests are mostly one capture-and-fit), so a long file can start last
+# and run alone while the other workers idle. Instead the files go longest first (LPT
+# scheduling): the figures below are seconds of each file run alone (one process, measured on
+# the loaded 2-core machine; only their order matters). A file not listed counts as short and
+# keeps its place after these. Stale figures cost balance, never a test.
+FILE_SECONDS = {
+    "test_pipeline.py": 330,
+    "test_rig.py": 200,
+    "test_readme.py": 165,
+    "test_perspective_capture.py": 95,
+    "test_integrity.py": 76,
+    "test_perspective_aniso.py": 35,
+}
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the order below
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(session, config, items):
+    if not hasattr(config, "workerinput"):  # only xdist's workers: a plain run keeps file order
+        return
+    first = {}
+    for k, it in enumerate(items):
+        first.setdefault(it.path.name, k)
+    # a file's tests stay together and in order; files by descending time, then as collected
+    items.sort(key=lambda it: (-FILE_SECONDS.get(it.path.name, 0), first[it.path.name]))

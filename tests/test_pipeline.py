@@ -115,13 +115,25 @@ def test_refuses_finished_output_and_output_inside_dataset(dataset, fitted, caps
     assert not (dataset / "results").exists()
 
 
-def test_cli_fit_prints_summary(dataset, tmp_path, capsys):
-    out = tmp_path / "cli"
-    assert (
-        silk("fit", dataset, "--out", out, "--quiet", "--tile-rows", TILE_ROWS, "--full-spectra")
-        == 0
-    )
-    text = capsys.readouterr().out
+@pytest.fixture(scope="module")
+def cli_fit(dataset, tmp_path_factory):
+    """`silkjax fit --full-spectra` of the dataset, as the command line runs it: (folder, exit
+    status, printed text). Shared: the summary test and the library's test compare against it."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("cli") / "cli"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = silk(
+            "fit", dataset, "--out", out, "--quiet", "--tile-rows", TILE_ROWS, "--full-spectra"
+        )
+    return out, rc, buf.getvalue()
+
+
+def test_cli_fit_prints_summary(cli_fit):
+    out, rc, text = cli_fit
+    assert rc == 0
     assert "valid" in text and "median mu" in text and "report.html" in text
     s = read_image(out / "spectra.exr")
     assert s.shape == (SIZE, SIZE, 61)
@@ -328,19 +340,15 @@ def test_a_few_saturated_white_pixels_are_masked_not_fatal(dataset, tmp_path, ca
     _fails(d, tmp_path, capsys, rows[i][0], "white reference is saturated", "shorter exposure")
 
 
-def test_fit_capture_from_python_reports_through_callbacks(dataset, fitted, tmp_path, capsys):
-    """The library entry point, without the command line: no printing of its own, progress
-    through the callback, the same maps as the command's run."""
+def test_fit_capture_from_python_reports_through_callbacks(synthetic_fit_run, cli_fit):
+    """The library entry point, without the command line (the suite's `synthetic_fit`, its
+    callbacks recorded): no printing of its own, progress through the callback, the same maps
+    as the command's run (`silkjax fit`, :func:`cli_fit`)."""
     from silkjax.pipeline import PARTIAL
 
-    calls: list[tuple[str, int, int, str]] = []
-    lines: list[str] = []
-    out = tmp_path / "lib"
-    summary = fit_capture(
-        dataset, out, SETTINGS, progress=lambda *a: calls.append(a), echo=lines.append
-    )
-    cap = capsys.readouterr()
-    assert cap.out == "" and cap.err == ""  # the library never prints
+    run = synthetic_fit_run
+    calls, lines, summary, out = run.calls, run.lines, run.summary, run.out
+    assert run.printed == ""  # the library never prints
     stages = [c[0] for c in calls]
     for s in ("scan", "calibrate", "fit", "write maps", "report"):
         assert s in stages, stages
@@ -351,7 +359,7 @@ def test_fit_capture_from_python_reports_through_callbacks(dataset, fitted, tmp_
     assert summary["pixels"] == SIZE * SIZE and (out / "summary.json").is_file()
     assert not (out / PARTIAL).exists()
     for name in ("mu.exr", "beta.exr", "valid.exr"):
-        np.testing.assert_array_equal(read_image(out / name), read_image(fitted[0] / name))
+        np.testing.assert_array_equal(read_image(out / name), read_image(cli_fit[0] / name))
 
 
 def test_tiles_are_sized_by_memory_and_the_stage_reports_its_speed(fitted):
