@@ -116,6 +116,8 @@ def main() -> None:
 
     from silkjax import photometric as ps
 
+    load_start = os.getloadavg()
+    print(f"load average at start: {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}")
     objects = real_objects(args.repeat)
 
     P, K = args.size * args.size, args.lights
@@ -170,6 +172,8 @@ def main() -> None:
         f"memory floor {floor_s * 1e3:.1f} ms ({moved / 1e6:.0f} MB at {bandwidth / 1e9:.1f} GB/s copy bandwidth)"
     )
     print("compile: " + ", ".join(f"{k} {v:.2f} s" for k, v in compile_s.items()))
+    load_end = os.getloadavg()
+    print(f"load average at end: {load_end[0]:.2f} {load_end[1]:.2f} {load_end[2]:.2f}")
     res = {
         "benchmark": "photometric_normals",
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -184,6 +188,7 @@ def main() -> None:
         "bytes_moved": moved,
         "copy_bandwidth_Bps": bandwidth,
         "compile_s": compile_s,
+        "load_average": {"start": list(load_start), "end": list(load_end)},
     }
     path = write_results("ps", res)
     print(f"wrote {path}")
