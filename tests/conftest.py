@@ -92,19 +92,23 @@ def synthetic_fit(synthetic_fit_run):
 
 # --- Scheduling --------------------------------------------------------------------------------
 # `./dev test` runs `pytest -n N --dist loadfile`: xdist hands whole files to the workers. Its
-# default order is by number of tests, which is no guide to time here (a 6-test file fits three
-# captures; test_rig's 17 tests are mostly one capture-and-fit), so a long file can start last
-# and run alone while the other workers idle. Instead the files go longest first (LPT
-# scheduling): the figures below are seconds of each file run alone (one process, measured on
-# the loaded 2-core machine; only their order matters). A file not listed counts as short and
-# keeps its place after these. Stale figures cost balance, never a test.
+# default order is by number of tests, which is no guide to time here (test_pipeline_models'
+# 6 tests fit three captures nine times; test_rig's 17 are mostly one capture and fit), so a
+# long file could start last and run alone while the other workers idle. Instead the files go
+# longest first (LPT scheduling). FILE_SECONDS: seconds of each file run alone (one process,
+# measured on the loaded 2-core machine, 2026-12-16; only their order matters); a file not
+# listed counts as a second a test. Stale figures cost balance, never a test.
 FILE_SECONDS = {
-    "test_pipeline.py": 330,
     "test_rig.py": 200,
+    "test_pipeline_models.py": 200,
     "test_readme.py": 165,
-    "test_perspective_capture.py": 95,
-    "test_integrity.py": 76,
-    "test_perspective_aniso.py": 35,
+    "test_models.py": 130,
+    "test_raw.py": 115,
+    "test_pipeline.py": 100,
+    "test_perspective_capture.py": 90,
+    "test_integrity.py": 80,
+    "test_render.py": 33,
+    "test_photometric.py": 32,
 }
 
 
@@ -116,8 +120,15 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(session, config, items):
     if not hasattr(config, "workerinput"):  # only xdist's workers: a plain run keeps file order
         return
-    first = {}
+    first: dict[str, int] = {}
+    count: dict[str, int] = {}
     for k, it in enumerate(items):
         first.setdefault(it.path.name, k)
+        count[it.path.name] = count.get(it.path.name, 0) + 1
+
+    def key(it):
+        name = it.path.name
+        return (-FILE_SECONDS.get(name, count[name]), first[name])
+
     # a file's tests stay together and in order; files by descending time, then as collected
-    items.sort(key=lambda it: (-FILE_SECONDS.get(it.path.name, 0), first[it.path.name]))
+    items.sort(key=key)
