@@ -220,6 +220,65 @@ def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture
     assert np.median(e_near) < 0.75 * np.median(e_far), (e_near, e_far)
 
 
+def test_a_rig_without_markers_takes_each_pose_from_its_arm_angles(capture, tmp_path):
+    """Without a ``[markers]`` table (a rig without a marker frame) each frame's pose is the arm's
+    (frames.csv angles, camera distance): the views rectify, at the right level; the markers,
+    where present, measure the arm's pose errors (0.15 deg and 0.3 mm per axis in the
+    simulator) and rectify pixel for pixel closer to the truth."""
+    import re
+
+    import jax.numpy as jnp
+
+    from silkjax.geometry import geometry
+    from silkjax.io.rectify_capture import Rectifier
+    from silkjax.io.synthetic import SimulationOptions, SyntheticScene, read_truth
+    from silkjax.reflectance import band_reflectance
+
+    out, _ = capture
+
+    def no_markers(ds):
+        toml = (ds / "capture.toml").read_text()
+        (ds / "capture.toml").write_text(
+            re.sub(r"\n\[markers\]\n(?:[^\[\n][^\n]*\n?)*", "\n", toml)
+        )
+
+    ds = _broken(capture, tmp_path, no_markers)
+    bare, marked = read_capture(ds), read_capture(out)
+    assert bare.rig.markers is None and marked.rig.markers is not None
+    truth = read_truth(out)
+    diffuse = SyntheticScene(SimulationOptions(64, 64)).diffuse[..., :3]
+    errors, levels = {}, {}
+    for name, cap in (("arm", bare), ("markers", marked)):
+        r, e, lvl = Rectifier(cap), [], []
+        for g in cap.sample_geometries()[:4]:
+            v = r.view(g["open"])
+            assert v.source == name and v.usable.mean() > 0.9
+            geo = geometry(
+                jnp.asarray(truth["normals"], jnp.float32),
+                jnp.asarray(v.light),
+                jnp.asarray(v.view),
+            )
+            ref = np.asarray(
+                band_reflectance(
+                    geo,
+                    jnp.asarray(diffuse, jnp.float32),
+                    jnp.asarray(truth["beta"])[..., None],
+                    jnp.asarray(truth["mu"]),
+                    jnp.asarray(truth["n"]),
+                )
+            )
+            m = v.usable & (ref.mean(-1) > 0.02)
+            e.append(np.median(np.abs(v.rho - ref)[m] / ref[m]))
+            lvl.append(abs(v.rho[m].mean() / ref[m].mean() - 1))
+            assert np.all(np.isfinite(v.rho[v.usable]))
+        errors[name], levels[name] = float(np.median(e)), float(np.max(lvl))
+    # measured: the arm's poses lie 0.1-0.5 deg from the markers' (about 2 grid px on the
+    # sample), which costs the pixel-wise match (median error 51 % against 5 %) but keeps every
+    # view's level (12 % against 1 %)
+    assert levels["arm"] < 0.25 and levels["markers"] < 0.05, levels
+    assert errors["markers"] < 0.1 and errors["markers"] < 0.5 * errors["arm"], errors
+
+
 def test_lamp_profile_is_measured_from_the_white_frames(capture):
     """capture.toml does not state the lamp's profile (the simulator's is cos^1, in
     truth/rig.json): the ratio of the white frames under two lamp positions measures it."""
