@@ -174,17 +174,36 @@ def test_bad_camera_json_in_a_capture(capture, tmp_path):
         read_capture(ds)
 
 
+def _truth_rho(truth: dict, diffuse: np.ndarray, v) -> np.ndarray:
+    """The true sample's open-shot band reflectance ``(H, W, 3)`` at a rectified view's
+    per-pixel light and view directions (`diffuse` the scene's open-shot band values)."""
+    import jax.numpy as jnp
+
+    from silkjax.geometry import geometry
+    from silkjax.reflectance import band_reflectance
+
+    geo = geometry(
+        jnp.asarray(truth["normals"], jnp.float32), jnp.asarray(v.light), jnp.asarray(v.view)
+    )
+    return np.asarray(
+        band_reflectance(
+            geo,
+            jnp.asarray(diffuse, jnp.float32),
+            jnp.asarray(truth["beta"])[..., None],
+            jnp.asarray(truth["mu"]),
+            jnp.asarray(truth["n"]),
+        )
+    )
+
+
 def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture):
     """Perspective frames rectified to reflectance factors on the grid (flat field in camera
     coordinates, marker poses, per-pixel lamp irradiance) match the model evaluated on the
     truth with each pixel's own light and view directions; the distant-light / orthographic
     approximation of the same frames is measurably worse."""
-    import jax.numpy as jnp
 
-    from silkjax.geometry import geometry
     from silkjax.io.rectify_capture import Rectifier, measure_lamp_profile
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene, read_truth
-    from silkjax.reflectance import band_reflectance
 
     out, _ = capture
     cap = read_capture(out)
@@ -201,18 +220,7 @@ def test_rectified_views_match_the_truth_and_per_pixel_directions_matter(capture
         # the same pixel sees the lamp several degrees apart across the sample
         spread = np.degrees(np.ptp(np.arccos(np.clip(v.light[..., 2], -1, 1))))
         assert spread > 3.0
-        geo = geometry(
-            jnp.asarray(truth["normals"], jnp.float32), jnp.asarray(v.light), jnp.asarray(v.view)
-        )
-        ref = np.asarray(
-            band_reflectance(
-                geo,
-                jnp.asarray(diffuse, jnp.float32),
-                jnp.asarray(truth["beta"])[..., None],
-                jnp.asarray(truth["mu"]),
-                jnp.asarray(truth["n"]),
-            )
-        )
+        ref = _truth_rho(truth, diffuse, v)
         m = v.usable & d.usable & (ref.mean(-1) > 0.02)
         e_near.append(np.median(np.abs(v.rho - ref)[m] / ref[m]))
         e_far.append(np.median(np.abs(d.rho - ref)[m] / ref[m]))
@@ -227,12 +235,8 @@ def test_a_rig_without_markers_takes_each_pose_from_its_arm_angles(capture, tmp_
     simulator) and rectify pixel for pixel closer to the truth."""
     import re
 
-    import jax.numpy as jnp
-
-    from silkjax.geometry import geometry
     from silkjax.io.rectify_capture import Rectifier
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene, read_truth
-    from silkjax.reflectance import band_reflectance
 
     out, _ = capture
 
@@ -253,20 +257,7 @@ def test_a_rig_without_markers_takes_each_pose_from_its_arm_angles(capture, tmp_
         for g in cap.sample_geometries()[:4]:
             v = r.view(g["open"])
             assert v.source == name and v.usable.mean() > 0.9
-            geo = geometry(
-                jnp.asarray(truth["normals"], jnp.float32),
-                jnp.asarray(v.light),
-                jnp.asarray(v.view),
-            )
-            ref = np.asarray(
-                band_reflectance(
-                    geo,
-                    jnp.asarray(diffuse, jnp.float32),
-                    jnp.asarray(truth["beta"])[..., None],
-                    jnp.asarray(truth["mu"]),
-                    jnp.asarray(truth["n"]),
-                )
-            )
+            ref = _truth_rho(truth, diffuse, v)
             m = v.usable & (ref.mean(-1) > 0.02)
             e.append(np.median(np.abs(v.rho - ref)[m] / ref[m]))
             lvl.append(abs(v.rho[m].mean() / ref[m].mean() - 1))

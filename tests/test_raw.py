@@ -242,23 +242,16 @@ def test_capture_raw_bad_input(dng_capture, tmp_path):
         read_capture(d)
 
 
-def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, tmp_path):
-    """`silkjax fit` on the capture's frames as linear DNGs (exposure from the metadata only)
-    gives the maps of the 16-bit TIFF capture, within what the re-quantisation moves them."""
-    from conftest import SYNTHETIC_TILE_ROWS
-
+def _assert_maps_match(out, ref) -> None:
+    """The fit in `out` gives the reference fit's maps: the DNGs re-quantise each frame
+    (≤ 2.5e-5 of full scale, ~1.5 16-bit steps), so the maps move by ~1e-4 relative (median), a
+    few 1e-3 at the worst pixels."""
     from silkjax.io.images import read_image
-    from silkjax.pipeline import FitSettings, fit_capture
 
-    ref, _, _ = synthetic_fit
-    out = tmp_path / "fit"
-    fit_capture(dng_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lambda s: None)
     valid = read_image(out / "valid.exr", channels=("valid",))[..., 0] > 0.5
     valid_ref = read_image(ref / "valid.exr", channels=("valid",))[..., 0] > 0.5
     assert (valid == valid_ref).mean() > 0.99
     both = valid & valid_ref
-    # the DNGs re-quantise each frame (≤ 2.5e-5 of full scale, ~1.5 16-bit steps): the
-    # maps move by ~1e-4 relative (median), a few 1e-3 at the worst pixels
     for name in ("beta.exr", "mu.exr", "diffuse_bands.exr"):
         a, b = read_image(out / name)[both], read_image(ref / name)[both]
         rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-3)
@@ -266,6 +259,19 @@ def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, 
     n, m = read_image(out / "normals.exr")[both], read_image(ref / "normals.exr")[both]
     ang = np.degrees(np.arccos(np.clip((n * m).sum(-1), -1, 1)))
     assert np.percentile(ang, 99) < 0.2
+
+
+def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, tmp_path):
+    """`silkjax fit` on the capture's frames as linear DNGs (exposure from the metadata only)
+    gives the maps of the 16-bit TIFF capture, within what the re-quantisation moves them."""
+    from conftest import SYNTHETIC_TILE_ROWS
+
+    from silkjax.pipeline import FitSettings, fit_capture
+
+    ref, _, _ = synthetic_fit
+    out = tmp_path / "fit"
+    fit_capture(dng_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lambda s: None)
+    _assert_maps_match(out, ref)
 
 
 # --- Bayer-mosaic RAW frames and the capture's [raw] demosaic ----------------------------
@@ -397,20 +403,9 @@ def test_fit_on_bayer_raw_frames_matches_the_tiff_capture(bayer_capture, synthet
     99th percentile; normals 0.03 deg at the 99th percentile)."""
     from conftest import SYNTHETIC_TILE_ROWS
 
-    from silkjax.io.images import read_image
     from silkjax.pipeline import FitSettings, fit_capture
 
     ref, _, _ = synthetic_fit
     out = tmp_path / "fit"
     fit_capture(bayer_capture, out, FitSettings(tile_rows=SYNTHETIC_TILE_ROWS), echo=lambda s: None)
-    valid = read_image(out / "valid.exr", channels=("valid",))[..., 0] > 0.5
-    valid_ref = read_image(ref / "valid.exr", channels=("valid",))[..., 0] > 0.5
-    assert (valid == valid_ref).mean() > 0.99
-    both = valid & valid_ref
-    for name in ("beta.exr", "mu.exr", "diffuse_bands.exr"):
-        a, b = read_image(out / name)[both], read_image(ref / name)[both]
-        rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-3)
-        assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 1e-2, name
-    n, m = read_image(out / "normals.exr")[both], read_image(ref / "normals.exr")[both]
-    ang = np.degrees(np.arccos(np.clip((n * m).sum(-1), -1, 1)))
-    assert np.percentile(ang, 99) < 0.2
+    _assert_maps_match(out, ref)
