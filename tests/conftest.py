@@ -93,22 +93,22 @@ def synthetic_fit(synthetic_fit_run):
 # --- Scheduling --------------------------------------------------------------------------------
 # `./dev test` runs `pytest -n N --dist loadfile`: xdist hands whole files to the workers. Its
 # default order is by number of tests, which is no guide to time here (test_pipeline_models'
-# 6 tests fit three captures nine times; test_rig's 17 are mostly one capture and fit), so a
+# 6 tests fit three captures seven times; test_rig's 17 are mostly one capture and fit), so a
 # long file could start last and run alone while the other workers idle. Instead the files go
 # longest first (LPT scheduling). FILE_SECONDS: seconds of each file run alone (one process,
-# measured on the loaded 2-core machine, 2026-12-16; only their order matters); a file not
+# measured on the 2-core machine at load 2-3.5, 2026-12-16; only their order matters); a file not
 # listed counts as a second a test. Stale figures cost balance, never a test.
 FILE_SECONDS = {
-    "test_rig.py": 200,
-    "test_pipeline_models.py": 200,
-    "test_readme.py": 165,
-    "test_models.py": 130,
-    "test_raw.py": 115,
-    "test_pipeline.py": 100,
-    "test_perspective_capture.py": 90,
-    "test_integrity.py": 80,
+    "test_pipeline_models.py": 117,
+    "test_readme.py": 74,
+    "test_models.py": 73,
+    "test_rig.py": 70,
+    "test_perspective_capture.py": 65,
+    "test_pipeline.py": 60,
+    "test_integrity.py": 34,
     "test_render.py": 33,
     "test_photometric.py": 32,
+    "test_raw.py": 28,
 }
 
 
