@@ -49,6 +49,12 @@ def cmd_capture(args: argparse.Namespace) -> int:
                 size, size, weave=conf.get("weave", "satin"), seed=int(conf.get("seed", 0))
             )
         )
+        fmt = str(plan.doc.get("camera", {}).get("format", "tif")).lower().lstrip(".")
+        if fmt not in ("tif", "tiff", "png"):
+            raise CLIError(
+                f"{plan.path}: [camera] format = {fmt!r}: the simulated camera writes 16-bit TIFF "
+                "frames; set format = 'tif' (or leave it out) to simulate this plan"
+            )
         for s in scene.shots:
             want = plan.doc.get("camera", {}).get("exposure", {}).get(s)
             if want is None or abs(float(want) - scene.exposure[s]) > 1e-9:

@@ -104,6 +104,12 @@ class SimulatedCamera:
     def capture(self, path: str, *, exposure_s: float) -> None:
         from silkjax.io.images import write_image
 
+        if os.path.splitext(path)[1].lower() not in (".tif", ".tiff", ".png"):
+            raise CameraError(
+                f"{path}: the simulated camera writes 16-bit TIFF or PNG frames, not "
+                f"{os.path.splitext(path)[1] or 'no extension'}; set the plan's [camera] format "
+                "= 'tif' to simulate it"
+            )
         target, shot, light, view, key = self.state()
         raw = self.scene.frame(target, shot, light, view, key, exposure_s=exposure_s)
         write_image(path, raw, bits=16, force=True)

@@ -49,7 +49,13 @@ __all__ = [
 PLAN_SCHEMA = "silkjax.plan/1"
 JOURNAL = "capture-journal.jsonl"
 KINDS = ("dark", "white", "chart", "ball", "ps", "sample")
+RAW_EXTENSIONS = (".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
+"""The camera RAW files `silkjax fit` reads (:data:`silkjax.io.raw.RAW_EXTENSIONS`, repeated
+here so that the rig never imports the kernels; a test keeps the two equal)."""
+FORMATS = ("tif", "tiff", "png") + tuple(e[1:] for e in RAW_EXTENSIONS)
+"""``[camera] format``: the file type the camera writes (frames are named ``*.FORMAT``)."""
 COPIED = {
+    "camera": ("calibration",),
     "chart": ("reference", "responses", "calibration"),
     "ball": ("mask",),
     "illuminant": ("spectrum",),
@@ -196,6 +202,17 @@ def read_plan(path: str | os.PathLike) -> Plan:
             raise PlanError(
                 f"{path}: [camera] exposure.{s}: a positive time in seconds is required"
             )
+    fmt = str(cam.get("format", "tif")).lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise PlanError(
+            f"{path}: [camera] format = {cam.get('format')!r}: the file type the camera writes, "
+            f"one of {', '.join(FORMATS)}"
+        )
+    if "raw" in doc and "." + fmt not in RAW_EXTENSIONS:
+        raise PlanError(
+            f"{path}: [raw] is for camera RAW frames, but [camera] format = {fmt!r}; set the "
+            "camera's RAW format (e.g. format = 'cr2') or remove [raw]"
+        )
     groups = doc.get("frames")
     if not isinstance(groups, list) or not groups:
         raise PlanError(f"{path}: no [[frames]] groups")
@@ -261,16 +278,27 @@ def read_plan(path: str | os.PathLike) -> Plan:
                         ca,
                         tt,
                         float(exposure[s]),
-                        f"images/{kind}_{n:04d}_{s}.tif",
+                        f"images/{kind}_{n:04d}_{s}.{fmt}",
                         str(g.get("prompt", "")),
                     )
                 )
     manifest = {
         k: v
         for k, v in doc.items()
-        if k in ("sample", "camera", "illuminant", "white", "chart", "ball", "geometry")
+        if k
+        in (
+            "sample",
+            "camera",
+            "illuminant",
+            "white",
+            "chart",
+            "ball",
+            "geometry",
+            "markers",
+            "raw",
+        )
     }
-    manifest["camera"] = {k: v for k, v in cam.items() if k != "exposure"}
+    manifest["camera"] = {k: v for k, v in cam.items() if k not in ("exposure", "format")}
     return Plan(path, doc, rig, frames, hashlib.sha256(raw).hexdigest()[:32], manifest)
 
 

@@ -192,6 +192,58 @@ def copy_plan(small_plan, tmp_path, edit) -> str:
     return str(p)
 
 
+def test_plan_camera_format_raw_markers_and_calibration_reach_the_dataset(small_plan, tmp_path):
+    """``[camera] format`` names the frames as the camera writes them (a RAW type too), and
+    ``[raw]``, ``[markers]`` and ``[camera] calibration`` (copied) reach the dataset's
+    capture.toml; a type the fit cannot read, ``[raw]`` without RAW frames, and RAW frames from the
+    simulated camera are refused with the plan or file named."""
+    from silkjax.io.raw import RAW_EXTENSIONS as READ
+    from silkjax_rig.camera import CameraError, SimulatedCamera
+    from silkjax_rig.session import COPIED, RAW_EXTENSIONS, PlanError, Session, read_plan
+
+    assert RAW_EXTENSIONS == READ  # the rig's copy of the reader's list
+    extra = (
+        '\n[raw]\ndemosaic = "half"\n\n[markers]\nlayout = "frame"\ndictionary = "DICT_4X4_50"\n'
+        "size_mm = 6.0\nwindow_mm = [38.4, 38.4]\n"
+    )
+
+    def edit(fmt, tail=extra):
+        def f(text):
+            text = text.replace(
+                "saturation = 0.98\n",
+                f'saturation = 0.98\nformat = "{fmt}"\ncalibration = "camera.json"\n',
+                1,
+            )
+            return text.replace("[[frames]]", tail + "\n[[frames]]", 1)
+
+        return f
+
+    path = copy_plan(small_plan, tmp_path, edit("CR2"))
+    open(os.path.join(os.path.dirname(path), "camera.json"), "w").write("{}")
+    plan = read_plan(path)
+    assert all(f.file.endswith(".cr2") for f in plan.frames)
+    m = plan.manifest
+    assert m["raw"] == {"demosaic": "half"} and m["markers"]["size_mm"] == 6.0
+    assert m["camera"]["calibration"] == "camera.json" and "format" not in m["camera"]
+    assert "calibration" in COPIED["camera"]
+    out = tmp_path / "ds"
+    s = Session(plan, str(out), None, None, echo=lambda m: None)
+    s._prepare()
+    assert (out / "camera.json").read_text() == "{}"
+    cam = SimulatedCamera(None, lambda: None)
+    with pytest.raises(CameraError, match=r"\.cr2: the simulated camera writes 16-bit TIFF"):
+        cam.capture(str(out / "images" / plan.frames[0].file), exposure_s=0.02)
+    for fmt, tail, msg in (
+        ("jpg", "", r"\[camera\] format = 'jpg': the file type the camera writes, one of tif"),
+        ("tif", extra, r"\[raw\] is for camera RAW frames, but \[camera\] format = 'tif'"),
+    ):
+        (tmp_path / fmt).mkdir()
+        bad = copy_plan(small_plan, tmp_path / fmt, edit(fmt, tail))
+        with pytest.raises(PlanError, match=msg) as e:
+            read_plan(bad)
+        assert bad in str(e.value)
+
+
 def journal(out):
     with open(os.path.join(out, "capture-journal.jsonl")) as f:
         return [json.loads(x) for x in f.read().splitlines()[1:]]
