@@ -192,7 +192,9 @@ def copy_plan(small_plan, tmp_path, edit) -> str:
     return str(p)
 
 
-def test_plan_camera_format_raw_markers_and_calibration_reach_the_dataset(small_plan, tmp_path):
+def test_plan_camera_format_raw_markers_and_calibration_reach_the_dataset(
+    small_plan, tmp_path, capsys
+):
     """``[camera] format`` names the frames as the camera writes them (a RAW type too), and
     ``[raw]``, ``[markers]`` and ``[camera] calibration`` (copied) reach the dataset's
     capture.toml; a type the fit cannot read, ``[raw]`` without RAW frames, and RAW frames from the
@@ -233,6 +235,12 @@ def test_plan_camera_format_raw_markers_and_calibration_reach_the_dataset(small_
     cam = SimulatedCamera(None, lambda: None)
     with pytest.raises(CameraError, match=r"\.cr2: the simulated camera writes 16-bit TIFF"):
         cam.capture(str(out / "images" / plan.frames[0].file), exposure_s=0.02)
+    from silkjax_cli.main import main
+
+    sim_out = tmp_path / "sim"
+    assert main(["capture", path, "--simulate", "--out", str(sim_out), "--quiet"]) == 1
+    assert "format = 'cr2': the simulated camera writes 16-bit TIFF" in capsys.readouterr().err
+    assert not sim_out.exists()
     for fmt, tail, msg in (
         ("jpg", "", r"\[camera\] format = 'jpg': the file type the camera writes, one of tif"),
         ("tif", extra, r"\[raw\] is for camera RAW frames, but \[camera\] format = 'tif'"),
