@@ -20,6 +20,7 @@ Pure NumPy/JAX arithmetic on arrays; no files are read or written here (the repo
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -133,7 +134,12 @@ def _lab(S, E, cm):
     return xyz_to_lab(spectra_to_xyz(S, E, cm), white_xyz(E, cm))
 
 
-@jax.jit
+QUICK_COMPILE = {"xla_backend_optimization_level": 0}
+"""XLA options for the one-off programs on a handful of values (the clusters' tables, a sample
+pixel's fit curve): most of their time is LLVM's optimisation at compile time, not running."""
+
+
+@functools.partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _tables(S, Es, cm):
     """For spectra ``S (k, 61)`` under illuminants ``Es (I, 61)`` (the reference first): CIELAB
     ``(I, k, 3)``, the inconstancy ΔE00 ``(I, k)`` against ``Es[0]`` after CAT02, and display

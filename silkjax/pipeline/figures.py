@@ -4,6 +4,8 @@ several illuminants side by side. Matplotlib (Agg backend), imported lazily."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -171,21 +173,33 @@ def illuminant_strip(path: str, renders: dict[str, np.ndarray], caption: str) ->
     plt.close(fig)
 
 
+@functools.cache
+def _heights_program():
+    import jax
+
+    from silkjax.photometric import height_from_normals
+
+    def both(n, conf):
+        return height_from_normals(n), height_from_normals(n, method="l1", confidence=conf)
+
+    return jax.jit(both)
+
+
+def _heights_fc_l1(n: np.ndarray, conf: np.ndarray):
+    """Frankot–Chellappa and L1 heights of normals `n` ``(H, W, 3)`` with `conf` ``(H, W)``:
+    one compiled program (eager JAX would compile each small operation once per run)."""
+    return _heights_program()(n, conf)
+
+
 def heights(path: str, normal_map: np.ndarray, valid: np.ndarray, *, step: int) -> None:
     """Height from the fitted normals by Frankot–Chellappa and by the outlier-robust L1
     integration (:func:`silkjax.photometric.height_from_normals`), side by side, with colour
     bars in pixels of the full-size map (the preview is decimated by `step`)."""
-    import jax.numpy as jnp
-
-    from silkjax.photometric import height_from_normals
-
     plt = _plt()
-    n = jnp.asarray(normal_map, jnp.float32)
-    conf = jnp.asarray(valid, jnp.float32)  # failed pixels are filled from their neighbours
-    maps = {
-        "Frankot–Chellappa": height_from_normals(n),
-        "L1 (robust to outliers and steps)": height_from_normals(n, method="l1", confidence=conf),
-    }
+    n = np.asarray(normal_map, np.float32)
+    conf = np.asarray(valid, np.float32)  # failed pixels are filled from their neighbours
+    fc, l1 = _heights_fc_l1(n, conf)
+    maps = {"Frankot–Chellappa": fc, "L1 (robust to outliers and steps)": l1}
     H, W = valid.shape
     fig, axes = plt.subplots(1, 2, figsize=(11, 5 * H / W + 0.8))
     for ax, (name, h) in zip(axes, maps.items()):

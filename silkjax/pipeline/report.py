@@ -5,10 +5,13 @@ Figures are drawn with matplotlib (Agg backend), imported lazily.
 
 from __future__ import annotations
 
+import functools
 import html
 import math
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from silkjax.io.images import write_image
@@ -29,6 +32,37 @@ def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
     return np.asarray(spectra_to_xyz(S.astype(np.float32), illuminant, cmfs))
 
 
+@jax.jit
+def _diffuse_srgb(coefficients, mean, basis, illuminant, cmfs):
+    """Display sRGB of the diffuse spectra ``mean + coefficients @ basis.T`` under `illuminant`,
+    adapted to its white: :func:`diffuse_xyz` then :func:`_srgb_of` as one compiled program
+    (eager JAX would compile each small operation once per run)."""
+    from silkjax.colorimetry import spectra_to_xyz, white_xyz
+    from silkjax.render import to_display
+
+    S = mean + coefficients @ basis.T
+    return to_display(spectra_to_xyz(S, illuminant, cmfs), white_xyz(illuminant, cmfs))
+
+
+@functools.partial(jax.jit, static_argnames="distribution", compiler_options=colours.QUICK_COMPILE)
+def _model_curve(N, L, V, diffuse, beta, mu, n, distribution):
+    """Facet angle φ (deg) ``(V,)`` and the fitted model's band values ``(V, B)`` of one pixel
+    with normal `N` under lights `L` and views `V`: one compiled program, the same for every
+    sample pixel."""
+    from silkjax.geometry import geometry
+    from silkjax.reflectance import band_reflectance
+
+    g = geometry(N[None], L, V)
+    model = band_reflectance(g, diffuse[None], beta[None], mu, n, distribution=distribution)
+    return jnp.degrees(g.phi), model
+
+
+def _direction_np(theta_deg: float, phi_deg: float) -> np.ndarray:
+    """:func:`silkjax.geometry.direction` of angles in degrees, in NumPy (float32)."""
+    t, p = np.radians(theta_deg), np.radians(phi_deg)
+    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], np.float32)
+
+
 def render_preview(
     P: dict,
     cal,
@@ -43,10 +77,7 @@ def render_preview(
     """sRGB render of the fitted maps with :func:`silkjax.render.render` (eq. 1 under
     `illuminant`, default the dataset's, then `adaptation` to the display white); a per-band β
     renders as its band mean."""
-    import jax.numpy as jnp
-
     from silkjax import datasets, render
-    from silkjax.geometry import direction
 
     beta = P["beta"].mean(axis=-1) if P["beta"].ndim == 3 else P["beta"]
     f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
@@ -60,7 +91,7 @@ def render_preview(
         f(cal.basis),
         distribution=settings.distribution,
     )
-    d = lambda a: direction(*np.radians(a))  # noqa: E731
+    d = lambda a: jnp.asarray(_direction_np(*a))  # noqa: E731
     E = f(cap.illuminant_spectrum if illuminant is None else illuminant)
     return np.asarray(
         render.render(maps, d(light), d(view), E, f(datasets.cmfs()), adaptation=adaptation)
@@ -85,12 +116,11 @@ def _alpha_top(P) -> float:
 
 def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
     from silkjax import datasets
-    from silkjax.colorimetry import white_xyz
 
     d = os.path.join(out, "previews")
     os.makedirs(d, exist_ok=True)
-    E, cm = cap.illuminant_spectrum, datasets.cmfs()
-    wxyz = np.asarray(white_xyz(E, cm))
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    E, cm = f32(cap.illuminant_spectrum), f32(datasets.cmfs())
     codes = np.array(
         [[0.2, 0.7, 0.3], [0.95, 0.6, 0.1], [0.8, 0.1, 0.1], [0.3, 0.5, 0.9], [0.6, 0.2, 0.7]]
     )
@@ -98,7 +128,9 @@ def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
     beta = beta.mean(axis=-1) if beta.ndim == 3 else beta
     imgs = {
         "render.png": render_preview(P, cal, cap, settings),
-        "diffuse_srgb.png": _srgb_of(diffuse_xyz(P["coefficients"], cal, E, cm), wxyz),
+        "diffuse_srgb.png": np.asarray(
+            _diffuse_srgb(f32(P["coefficients"]), f32(cal.mean), f32(cal.basis), E, cm)
+        ),
         "alpha.png": np.repeat(np.clip(P["alpha"] / _alpha_top(P), 0, 1)[..., None], 3, axis=2),
         "beta.png": _cmap(beta),
         "mu.png": _cmap(P["mu"]),
@@ -122,14 +154,10 @@ def write_previews(out, P, cal, cap, settings) -> dict[str, str]:
 def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
     """Observed band values of sample pixels against the facet angle, with the fitted model
     (the source paper's Fig. 6b)."""
-    import jax.numpy as jnp
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from silkjax.geometry import geometry
-    from silkjax.reflectance import band_reflectance
 
     P, step = maps.preview, maps.step
     picks = sorted(maps.obs)
@@ -137,26 +165,24 @@ def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
         return False
     fig, axes = plt.subplots(2, 3, figsize=(12, 7.2), sharey=False)
     colors = ["tab:red", "tab:green", "tab:blue", "salmon", "lightgreen", "lightblue"]
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     for ax, i in zip(axes.ravel(), picks):
         yy, xx = ctx.sample_pixels[i]
         py, px = yy // step, xx // step
         # parameters at the preview pixel nearest to the picked one
         py, px = min(py, P["alpha"].shape[0] - 1), min(px, P["alpha"].shape[1] - 1)
         o = maps.obs[i]
-        N = P["normals"][py, px]
-        g = geometry(jnp.asarray(N)[None], jnp.asarray(ctx.L), jnp.asarray(ctx.V))
-        beta = np.atleast_1d(P["beta"][py, px])
-        model = np.asarray(
-            band_reflectance(
-                g,
-                jnp.asarray(P["diffuse"][py, px])[None],
-                jnp.asarray(beta)[None] if beta.size > 1 else jnp.asarray(beta)[None, :],
-                jnp.asarray(P["mu"][py, px]),
-                jnp.asarray(P["n"][py, px]),
-                distribution=settings.distribution,
-            )
+        phi, model = _model_curve(
+            f32(P["normals"][py, px]),
+            f32(ctx.L),
+            f32(ctx.V),
+            f32(P["diffuse"][py, px]),
+            f32(np.atleast_1d(P["beta"][py, px])),
+            f32(P["mu"][py, px]),
+            f32(P["n"][py, px]),
+            distribution=settings.distribution,
         )
-        phi = np.degrees(np.asarray(g.phi))
+        phi, model = np.asarray(phi), np.asarray(model)
         order = np.argsort(phi)
         for b, color in zip(range(o["y"].shape[1]), colors):
             used = o["w"][:, b] > 0
@@ -178,7 +204,11 @@ def _fig_fit_curves(path, maps, ctx, cap, settings) -> bool:
     ]
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
     fig.suptitle("Observed band values and the fitted model per view, for six sample pixels")
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    # fixed margins (inches / figure size) instead of tight_layout: the same layout without
+    # drawing the figure twice
+    fig.subplots_adjust(
+        left=0.07, right=0.99, bottom=0.05 + 0.55 / 7.2, top=1 - 0.75 / 7.2, wspace=0.3, hspace=0.35
+    )
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return True
@@ -213,7 +243,10 @@ def _fig_chart(path, chart_info, cal) -> bool:
     )
     fig.supxlabel("wavelength (nm)")
     fig.supylabel("spectral reflectance factor")
-    fig.tight_layout()
+    h = 2.0 * rows  # fixed margins in inches: the tight layout without a second drawing
+    fig.subplots_adjust(
+        left=0.06, right=0.99, bottom=0.7 / h, top=1 - 0.75 / h, wspace=0.08, hspace=0.3
+    )
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return True
@@ -236,7 +269,7 @@ def _fig_hist(path, maps) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("valid pixels")
     fig.suptitle("Residuals and parameters over the valid pixels")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.6 / 3.6, top=1 - 0.5 / 3.6, wspace=0.18)
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
