@@ -128,15 +128,18 @@ def silhouette(x: np.ndarray, labels: np.ndarray) -> float:
     return float(s.mean())
 
 
-@jax.jit
+QUICK_COMPILE = {"xla_backend_optimization_level": 0}
+"""XLA options for the report's one-off, straight-line programs (the clusters' tables, a sample
+pixel's fit curve, the colour conversions and renders of the preview maps): their time is mostly
+LLVM's optimisation at compile time. Measured: a render of a 1024^2 preview runs as fast at this
+level (its matrix products are library calls) and compiles 0.5 s sooner. Not for iterative
+solvers (the L1 height integration runs ~3x slower at this level)."""
+
+
+@functools.partial(jax.jit, compiler_options=QUICK_COMPILE)
 def _lab(S, E, cm):
     """CIELAB of spectra ``S (P, 61)`` under `E`, relative to its white: one compiled program."""
     return xyz_to_lab(spectra_to_xyz(S, E, cm), white_xyz(E, cm))
-
-
-QUICK_COMPILE = {"xla_backend_optimization_level": 0}
-"""XLA options for the one-off programs on a handful of values (the clusters' tables, a sample
-pixel's fit curve): most of their time is LLVM's optimisation at compile time, not running."""
 
 
 @functools.partial(jax.jit, compiler_options=QUICK_COMPILE)

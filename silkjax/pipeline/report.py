@@ -32,7 +32,7 @@ def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
     return np.asarray(spectra_to_xyz(S.astype(np.float32), illuminant, cmfs))
 
 
-@jax.jit
+@functools.partial(jax.jit, compiler_options=colours.QUICK_COMPILE)
 def _diffuse_srgb(coefficients, mean, basis, illuminant, cmfs):
     """Display sRGB of the diffuse spectra ``mean + coefficients @ basis.T`` under `illuminant`,
     adapted to its white: :func:`diffuse_xyz` then :func:`_srgb_of` as one compiled program
@@ -55,6 +55,14 @@ def _model_curve(N, L, V, diffuse, beta, mu, n, distribution):
     g = geometry(N[None], L, V)
     model = band_reflectance(g, diffuse[None], beta[None], mu, n, distribution=distribution)
     return jnp.degrees(g.phi), model
+
+
+@functools.partial(jax.jit, static_argnames="adaptation", compiler_options=colours.QUICK_COMPILE)
+def _render(maps, light, view, illuminant, cmfs, adaptation):
+    """:func:`silkjax.render.render` compiled with :data:`colours.QUICK_COMPILE`."""
+    from silkjax import render
+
+    return render.render(maps, light, view, illuminant, cmfs, adaptation=adaptation)
 
 
 def _direction_np(theta_deg: float, phi_deg: float) -> np.ndarray:
@@ -94,7 +102,7 @@ def render_preview(
     d = lambda a: jnp.asarray(_direction_np(*a))  # noqa: E731
     E = f(cap.illuminant_spectrum if illuminant is None else illuminant)
     return np.asarray(
-        render.render(maps, d(light), d(view), E, f(datasets.cmfs()), adaptation=adaptation)
+        _render(maps, d(light), d(view), E, f(datasets.cmfs()), adaptation=adaptation)
     )
 
 
