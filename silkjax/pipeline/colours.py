@@ -111,16 +111,28 @@ def kmeans(
 def silhouette(x: np.ndarray, labels: np.ndarray) -> float:
     """Mean silhouette coefficient (Rousseeuw 1987) of a labelling of ``x (P, D)``; 0 for a
     single cluster."""
+    if len(np.unique(labels)) < 2:
+        return 0.0
+    return _silhouette_of_distances(_distances(x), labels)
+
+
+def _distances(x: np.ndarray) -> np.ndarray:
+    """Euclidean distances ``(P, P)`` between the points ``x (P, D)``."""
+    return np.sqrt(((x[:, None, :] - x[None]) ** 2).sum(-1))
+
+
+def _silhouette_of_distances(d: np.ndarray, labels: np.ndarray) -> float:
+    """:func:`silhouette` from the points' distance matrix `d` ``(P, P)`` (computed once for
+    all the tried numbers of clusters)."""
     ks = np.unique(labels)
     if len(ks) < 2:
         return 0.0
-    d = np.sqrt(((x[:, None, :] - x[None]) ** 2).sum(-1))
     onehot = labels[:, None] == ks[None]  # (P, k)
     n = onehot.sum(axis=0)
     sums = d @ onehot  # (P, k): summed distance to each cluster's members
     own = np.searchsorted(ks, labels)
     n_own = n[own] - 1
-    a = np.where(n_own > 0, sums[np.arange(len(x)), own] / np.maximum(n_own, 1), 0.0)
+    a = np.where(n_own > 0, sums[np.arange(len(d)), own] / np.maximum(n_own, 1), 0.0)
     other = np.where(onehot, np.inf, sums / n[None])
     b = other.min(axis=1)
     # a singleton's silhouette is 0
@@ -212,13 +224,14 @@ def sample_colours(
     sil_pick = pick[: min(len(pick), 1500)]  # the silhouette is O(n^2): a fixed sub-sample
     scores: dict[int, float] = {}
     best_k, best_c = 1, lab_all[pick].mean(axis=0, keepdims=True)
+    lab_s = lab_all[sil_pick]
+    d_s = _distances(lab_s) if len(x) > 2 else None
     for k in range(2, max(2, max_clusters) + 1):
         if len(x) <= k:
             break
         c, _ = kmeans(x, k, seed=seed)
-        lab_s = lab_all[sil_pick]
         lbl = np.argmin(((lab_s[:, None] - c[None]) ** 2).sum(-1), axis=1)
-        scores[k] = silhouette(lab_s, lbl)
+        scores[k] = _silhouette_of_distances(d_s, lbl)
         if scores[k] >= SILHOUETTE_MIN and scores[k] > scores.get(best_k, -1.0):
             best_k, best_c = k, c
     labels_flat = np.argmin(((lab_all[:, None] - best_c[None]) ** 2).sum(-1), axis=1)
