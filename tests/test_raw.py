@@ -135,10 +135,12 @@ def test_image_readers_name_an_unreadable_raw(tmp_path):
 RAW_BLACK, RAW_WHITE = 1024, 65535
 
 
-def _to_dng_capture(src, dst, *, exposure_in_csv: bool) -> None:
-    """Copy capture `src` to `dst` with every frame a linear DNG: counts = black + value ×
-    (white − black), the exposure time in the DNG's metadata (and in frames.csv only if
-    `exposure_in_csv`)."""
+def _to_raw_capture(src, dst, *, mosaic: bool = False, exposure_in_csv: bool = True) -> None:
+    """Copy capture `src` to `dst` with every frame a DNG, counts = black + value ×
+    (white − black) and the exposure time in its metadata (in frames.csv too only if
+    `exposure_in_csv`): a linear DNG of the frame, or with `mosaic` a Bayer (RGGB) DNG twice its
+    size, each pixel one 2x2 cell whose R, G, G, B photosites see its R, G, G, B values (so that
+    ``[raw] demosaic = "half"`` gives the frame back)."""
     import csv
     import shutil
 
@@ -150,15 +152,20 @@ def _to_dng_capture(src, dst, *, exposure_in_csv: bool) -> None:
         rows = list(csv.DictReader(f))
     for r in rows:
         v = read_image(src / r["file"], colorspace="linear")[..., :3]
+        if mosaic:
+            H, W = v.shape[:2]
+            cfa = np.empty((2 * H, 2 * W))
+            cfa[0::2, 0::2], cfa[0::2, 1::2] = v[..., 0], v[..., 1]
+            cfa[1::2, 0::2], cfa[1::2, 1::2] = v[..., 1], v[..., 2]
+            v = cfa
         r["file"] = r["file"].rsplit(".", 1)[0] + ".dng"
-        t = float(r["exposure_s"])
         write_dng(
             dst / r["file"],
             RAW_BLACK + v * (RAW_WHITE - RAW_BLACK),
             black_level=RAW_BLACK,
             white_level=RAW_WHITE,
-            exposure_s=t,
-            iso=100,
+            exposure_s=float(r["exposure_s"]),
+            **({} if mosaic else {"iso": 100}),
         )
         if not exposure_in_csv:
             r["exposure_s"] = ""
@@ -171,7 +178,7 @@ def _to_dng_capture(src, dst, *, exposure_in_csv: bool) -> None:
 @pytest.fixture(scope="module")
 def dng_capture(synthetic_capture, tmp_path_factory):
     d = tmp_path_factory.mktemp("dng") / "satin_dng"
-    _to_dng_capture(synthetic_capture, d, exposure_in_csv=False)
+    _to_raw_capture(synthetic_capture, d, exposure_in_csv=False)
     return d
 
 
@@ -278,36 +285,9 @@ def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, 
 
 
 def _to_bayer_capture(src, dst, *, demosaic: str | None) -> None:
-    """Copy capture `src` to `dst` with every frame a Bayer (RGGB) DNG twice its size: each
-    pixel becomes one 2x2 cell whose R, G, G, B photosites see its R, G, G, B values, so that
-    ``[raw] demosaic = "half"`` gives the frame back; `demosaic` None leaves ``[raw]`` out."""
-    import csv
-    import shutil
-
-    from silkjax.io.images import read_image
-
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("images", "frames.csv", "truth"))
-    (dst / "images").mkdir()
-    with open(src / "frames.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    for r in rows:
-        v = read_image(src / r["file"], colorspace="linear")[..., :3]
-        H, W = v.shape[:2]
-        cfa = np.empty((2 * H, 2 * W))
-        cfa[0::2, 0::2], cfa[0::2, 1::2] = v[..., 0], v[..., 1]
-        cfa[1::2, 0::2], cfa[1::2, 1::2] = v[..., 1], v[..., 2]
-        r["file"] = r["file"].rsplit(".", 1)[0] + ".dng"
-        write_dng(
-            dst / r["file"],
-            RAW_BLACK + cfa * (RAW_WHITE - RAW_BLACK),
-            black_level=RAW_BLACK,
-            white_level=RAW_WHITE,
-            exposure_s=float(r["exposure_s"]),
-        )
-    with open(dst / "frames.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    """:func:`_to_raw_capture` with Bayer frames; `demosaic` the capture's ``[raw] demosaic``
+    (None leaves ``[raw]`` out)."""
+    _to_raw_capture(src, dst, mosaic=True)
     if demosaic is not None:
         with open(dst / "capture.toml", "a") as f:
             f.write(f'\n[raw]\ndemosaic = "{demosaic}"\n')
