@@ -43,6 +43,7 @@ from silkjax.colorimetry import MATRIX_XYZ_TO_SRGB, chromatic_adaptation_matrix,
 from silkjax.geometry import geometry
 from silkjax.models import MODELS, make_frame
 from silkjax.reflectance import _specular_lobe, spectral_radiance
+from silkjax.spectral import features
 
 __all__ = [
     "DISPLAYS",
@@ -190,21 +191,12 @@ def family_band_weights(
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0), bands
 
 
-def _features_np(x: np.ndarray, degree: int) -> np.ndarray:
-    """:func:`silkjax.spectral.features` in NumPy (same column order)."""
-    parts = [x, np.ones_like(x[..., :1])]
-    if degree == 2:
-        B = x.shape[-1]
-        parts += [x[..., i : i + 1] * x[..., j : j + 1] for i in range(B) for j in range(i, B)]
-    return np.concatenate(parts, axis=-1)
-
-
 def white_estimate(calibration, mean: ArrayLike, basis: ArrayLike) -> np.ndarray:
     """The calibration's spectral estimate of the white reference (every band 1: what the
     camera bands, relative to the white, read on the white itself) in the maps' basis, ``(61,)``.
     `calibration` a :class:`silkjax.spectral.SpectralCalibration`."""
     B = len(calibration.bands)
-    c1 = _features_np(np.ones((1, B)), calibration.degree) @ np.asarray(calibration.weights)
+    c1 = features(np.ones((1, B)), calibration.degree) @ np.asarray(calibration.weights)
     return np.asarray(mean, np.float64) + (np.asarray(basis, np.float64) @ c1[0])
 
 
@@ -256,7 +248,7 @@ def spectral_tints(
     m = np.asarray(calibration.mean, np.float64)
     V = np.asarray(calibration.basis, np.float64)
     N = V.shape[1]
-    c1 = _features_np(np.ones((1, B)), calibration.degree)[0] @ W_  # (N,) the white
+    c1 = features(np.ones((1, B)), calibration.degree)[0] @ W_  # (N,) the white
     s_w = m + V @ c1
     A = W_ @ V.T  # (F, 61): features -> the estimate relative to the white's
     A[B] += m  # the intercept's row carries the mean
@@ -273,7 +265,7 @@ def spectral_tints(
         x = flat.reshape(-1, B)[r]
         wb = wbar.reshape(-1)[r]
         top = x.max(axis=-1)
-        phi = _features_np(x / top[:, None], calibration.degree)  # (R, F)
+        phi = features(x / top[:, None], calibration.degree)  # (R, F)
         cx = phi @ W_  # (R, N)
         low = top * (phi @ A).min(axis=-1)  # the least of the term's w(λ) over λ
         # w̄ + γ (w − w̄) >= 0 at every wavelength: γ = w̄ / (w̄ − min w) where min w < 0

@@ -94,19 +94,22 @@ class SpectralCalibration(eqx.Module):
         return len(self.bands)
 
 
-def features(responses: ArrayLike, degree: int = 1) -> Array:
+def features(responses: ArrayLike, degree: int = 1) -> Array | np.ndarray:
     """Regression features of responses ``(..., B)``: ``[c_1 … c_B, 1]`` for ``degree=1``, plus
-    the products ``c_i c_j`` (i ≤ j) for ``degree=2``. Returns ``(..., F)``."""
-    c = jnp.asarray(responses)
+    the products ``c_i c_j`` (i ≤ j) for ``degree=2``. Returns ``(..., F)``: a NumPy array in
+    the input's dtype for a NumPy input (host-side users such as the renderer's tints, in
+    float64 whatever JAX's precision), a JAX array otherwise."""
+    xp = np if isinstance(responses, np.ndarray) else jnp
+    c = xp.asarray(responses)
     if degree not in (1, 2):
         raise ValueError(f"features: `degree` must be 1 or 2, got {degree}")
     # static column slices and elementwise products (no gather: XLA fuses them into one loop)
     cols = [c[..., i : i + 1] for i in range(c.shape[-1])]
-    parts = [c, jnp.ones_like(c[..., :1])]
+    parts = [c, xp.ones_like(c[..., :1])]
     if degree == 2:
         idx = itertools.combinations_with_replacement(range(c.shape[-1]), 2)
         parts += [cols[i] * cols[j] for i, j in idx]
-    return jnp.concatenate(parts, axis=-1)
+    return xp.concatenate(parts, axis=-1)
 
 
 def _feature_noise(c: Array, sigma: Array, degree: int) -> Array:

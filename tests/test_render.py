@@ -486,13 +486,16 @@ def test_spectral_tints_neutral_is_exact_and_never_negative():
     # band order follows the names: the same weights listed in reverse give the same tint
     back, _ = render.spectral_tints(w[..., ::-1], cal, TINT_BANDS[::-1])
     np.testing.assert_allclose(back, tint, rtol=1e-6, atol=1e-7)
-    # a second-order calibration's features as silkjax.spectral builds them (same order)
+    # the tints take silkjax.spectral's features on the host: NumPy in float64, the same
+    # columns as the JAX path a calibration is fitted with
+    import jax.numpy as jnp
+
     from silkjax.spectral import features
 
     x = np.random.default_rng(0).uniform(0, 1, (4, 6))
-    np.testing.assert_allclose(
-        render._features_np(x, 2), np.asarray(features(x, 2)), rtol=1e-6, atol=1e-7
-    )
+    f = features(x, 2)
+    assert isinstance(f, np.ndarray) and f.dtype == np.float64 and f.shape == (4, 6 + 1 + 21)
+    np.testing.assert_allclose(f, np.asarray(features(jnp.asarray(x), 2)), rtol=1e-6, atol=1e-7)
 
 
 def test_tint_falls_back_to_neutral_with_a_note():
