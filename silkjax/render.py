@@ -453,24 +453,30 @@ def render_xyz(
         rho = diffuse[..., None] * S + _tinted(maps, T, dt)
         return jnp.where(jnp.asarray(maps.coloured)[..., None], (rho * E) @ cm / norm, xyz)
     g = geometry(N, L, V)
-    args = (
-        jnp.asarray(maps.roughness, dt),
-        jnp.asarray(maps.refractive_index, dt),
-    )
-    kw = dict(distribution=maps.distribution, shadowing=maps.shadowing)
+    mu, n_idx = jnp.asarray(maps.roughness, dt), jnp.asarray(maps.refractive_index, dt)
     S = maps.spectra().astype(dt)
-    C = spectral_radiance(
-        g, jnp.ones(N.shape[:-1], dt), S, E, jnp.asarray(maps.specular, dt), *args, **kw
-    )
-    xyz = C @ cm / jnp.sum(E * cm[:, 1])
+    norm = jnp.sum(E * cm[:, 1])
     if maps.tint is None:
-        return xyz
-    lobe = _specular_lobe(g, *args, maps.distribution, maps.shadowing)
+        C = spectral_radiance(
+            g,
+            jnp.ones(N.shape[:-1], dt),
+            S,
+            E,
+            jnp.asarray(maps.specular, dt),
+            mu,
+            n_idx,
+            distribution=maps.distribution,
+            shadowing=maps.shadowing,
+        )
+        return C @ cm / norm
+    # eq. 1's two terms evaluated once for both kinds of pixel (spectral_radiance's arithmetic
+    # for the neutral ones, the spectral weights for the coloured ones)
     lam = jnp.where(g.lit(0.0), g.cos_i, 0.0)
+    lobe = _specular_lobe(g, mu, n_idx, maps.distribution, maps.shadowing)
+    spec = jnp.asarray(maps.specular, dt) * lobe
+    C = (lam[..., None] * S + spec[..., None]) * E
     rho = lam[..., None] * S + _tinted(maps, lobe[..., None], dt)
-    return jnp.where(
-        jnp.asarray(maps.coloured)[..., None], (rho * E) @ cm / jnp.sum(E * cm[:, 1]), xyz
-    )
+    return jnp.where(jnp.asarray(maps.coloured)[..., None], rho * E, C) @ cm / norm
 
 
 def _tinted(maps: RenderMaps, T: Array, dt) -> Array:
