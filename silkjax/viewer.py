@@ -608,9 +608,9 @@ class GPURenderer:
         cols = [tuple(float(x) for x in M[:, i]) for i in range(M.shape[1])]
         cols += [(0.0, 0.0, 0.0)] * (MAX_BASIS + 1 - len(cols))
         tcols = [(0.0, 0.0, 0.0)] * (MAX_BASIS + 1)
-        if self.white_estimate is not None:  # the spectral weights: E / (estimate of the white)
-            vecs = np.concatenate([self.mean[:, None], self.basis], axis=1)  # (61, N + 1)
-            Mt = ((E / self.white_estimate)[:, None] * cm).T @ vecs / np.sum(E * cm[:, 1])
+        if self.white_estimate is not None:  # the spectral weights: the basis / estimate of white
+            ws = self.white_estimate
+            Mt = np.asarray(basis_xyz(E, cm, self.mean / ws, self.basis / ws[:, None]), np.float64)
             tcols[: Mt.shape[1]] = [tuple(float(x) for x in Mt[:, i]) for i in range(Mt.shape[1])]
         values = {
             "M": cols,
