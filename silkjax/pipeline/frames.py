@@ -33,7 +33,7 @@ class FrameReader:
             rr = self._open[frame.path] = RowReader(
                 frame.path,
                 channels=self.cap.channels[frame.path],
-                demosaic=getattr(self.cap, "demosaic", "linear"),
+                demosaic=self.cap.demosaic,
             )
         self._last[frame.path] = y1
         return rr.read(y0, y1)
