@@ -19,24 +19,11 @@ from silkjax.pipeline import colours, figures
 from silkjax.pipeline.maps import RESULT_NAMES, result_message
 
 
-def _srgb_of(xyz, white_xyz):
-    from silkjax.render import to_display
-
-    return np.asarray(to_display(np.asarray(xyz, np.float32), np.asarray(white_xyz, np.float32)))
-
-
-def diffuse_xyz(coefficients, cal, illuminant, cmfs) -> np.ndarray:
-    from silkjax.colorimetry import spectra_to_xyz
-
-    S = np.asarray(cal.mean) + np.asarray(coefficients) @ np.asarray(cal.basis).T
-    return np.asarray(spectra_to_xyz(S.astype(np.float32), illuminant, cmfs))
-
-
 @functools.partial(jax.jit, compiler_options=colours.QUICK_COMPILE)
 def _diffuse_srgb(coefficients, mean, basis, illuminant, cmfs):
     """Display sRGB of the diffuse spectra ``mean + coefficients @ basis.T`` under `illuminant`,
-    adapted to its white: :func:`diffuse_xyz` then :func:`_srgb_of` as one compiled program
-    (eager JAX would compile each small operation once per run)."""
+    adapted to its white, as one compiled program (eager JAX would compile each small operation
+    once per run)."""
     from silkjax.colorimetry import spectra_to_xyz, white_xyz
     from silkjax.render import to_display
 
@@ -58,17 +45,14 @@ def _model_curve(N, L, V, diffuse, beta, mu, n, distribution):
 
 
 @functools.partial(jax.jit, static_argnames="adaptation", compiler_options=colours.QUICK_COMPILE)
-def _render(maps, light, view, illuminant, cmfs, adaptation):
-    """:func:`silkjax.render.render` compiled with :data:`colours.QUICK_COMPILE`."""
+def _render(maps, light_deg, view_deg, illuminant, cmfs, adaptation):
+    """:func:`silkjax.render.render` with the light and view given as (θ, φ) degrees ``(2,)``,
+    compiled with :data:`colours.QUICK_COMPILE`."""
     from silkjax import render
+    from silkjax.geometry import direction
 
+    light, view = (direction(*jnp.radians(a)) for a in (light_deg, view_deg))
     return render.render(maps, light, view, illuminant, cmfs, adaptation=adaptation)
-
-
-def _direction_np(theta_deg: float, phi_deg: float) -> np.ndarray:
-    """:func:`silkjax.geometry.direction` of angles in degrees, in NumPy (float32)."""
-    t, p = np.radians(theta_deg), np.radians(phi_deg)
-    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], np.float32)
 
 
 def render_preview(
@@ -99,10 +83,9 @@ def render_preview(
         f(cal.basis),
         distribution=settings.distribution,
     )
-    d = lambda a: jnp.asarray(_direction_np(*a))  # noqa: E731
     E = f(cap.illuminant_spectrum if illuminant is None else illuminant)
     return np.asarray(
-        _render(maps, d(light), d(view), E, f(datasets.cmfs()), adaptation=adaptation)
+        _render(maps, f(light), f(view), E, f(datasets.cmfs()), adaptation=adaptation)
     )
 
 
