@@ -6,6 +6,10 @@ import math
 
 import numpy as np
 
+KEEP_ROWS = 16
+"""Rows of each frame's last read :class:`FrameReader` keeps, so that the next read may start
+that far above where the last one ended without decoding the file again from its top."""
+
 
 class FrameReader:
     """Reads rows of the dataset's frames (channel order cached) and applies dark, white and
@@ -17,12 +21,24 @@ class FrameReader:
         self._darks: dict[tuple, np.ndarray] = {}
         self._open: dict = {}
         self._last: dict[str, int] = {}
+        self._kept: dict[str, tuple[int, np.ndarray]] = {}
 
     def raw(self, frame, y0: int, y1: int) -> np.ndarray:
+        """Rows ``y0:y1`` of a frame ``(y1 − y0, W, 3)``, as read (no correction). Reads go
+        forward through a kept-open file; a read that starts up to :data:`KEEP_ROWS` rows
+        above the previous read's end (tiles that overlap by a halo) takes those rows from the
+        previous read instead of reopening the file."""
         from silkjax.io.images import RowReader
 
         rr = self._open.get(frame.path)
-        if rr is None or y0 < self._last.get(frame.path, 0):
+        last = self._last.get(frame.path, 0)
+        kept = self._kept.get(frame.path)
+        if rr is not None and y0 < last and kept is not None and kept[0] <= y0:
+            top = kept[1][y0 - kept[0] : y1 - kept[0]]
+            px = top if y1 <= last else np.concatenate([top, rr.read(last, y1)])
+            self._keep(frame.path, max(y1, last), px, y0)
+            return px
+        if rr is None or y0 < last:
             # reading forward through an open file decodes each strip once; going back reopens
             if rr is not None:
                 rr.close()
@@ -30,18 +46,33 @@ class FrameReader:
                 for r in self._open.values():
                     r.close()
                 self._open.clear()
+                self._kept.clear()
             rr = self._open[frame.path] = RowReader(
                 frame.path,
                 channels=self.cap.channels[frame.path],
                 demosaic=self.cap.demosaic,
             )
-        self._last[frame.path] = y1
-        return rr.read(y0, y1)
+        px = rr.read(y0, y1)
+        self._keep(frame.path, y1, px, y0)
+        return px
+
+    def _keep(self, path: str, last: int, px: np.ndarray, y0: int) -> None:
+        """Remember that the file at `path` was read up to row `last`, and the last
+        :data:`KEEP_ROWS` rows of `px` (rows ``y0:``) that end there."""
+        self._last[path] = last
+        end = y0 + len(px)
+        if end == last:
+            k = min(KEEP_ROWS, len(px))
+            self._kept[path] = (end - k, px[len(px) - k :].copy())
+        else:
+            self._kept.pop(path, None)
 
     def close(self) -> None:
         for r in self._open.values():
             r.close()
         self._open.clear()
+        self._kept.clear()
+        self._last.clear()
 
     def dark(self, frame, y0: int, y1: int) -> np.ndarray:
         key = (frame.shot, round(frame.exposure_s, 9), y0, y1)

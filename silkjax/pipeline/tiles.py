@@ -83,12 +83,212 @@ class TileInput:
 
 def load_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettings) -> TileInput:
     """Read and correct the rows ``y0:y1`` of every frame the fit uses (dark, white, exposure;
-    the comb shot translated with ``align``). Only I/O and NumPy: :func:`fit_capture` runs it in
-    a reader thread, one tile ahead of the fit."""
+    the comb shot translated with ``align``). Only I/O and one compiled program per run
+    (:func:`_tile_program`): :func:`fit_capture` runs it in a reader thread, one tile ahead of
+    the fit. A reader other than :class:`~silkjax.pipeline.frames.FrameReader` (the rectified
+    frames of a perspective capture) is read frame by frame (:func:`load_tile_frames`)."""
+    from silkjax.pipeline.frames import FrameReader
+
+    if not isinstance(reader, FrameReader):
+        return load_tile_frames(cap, reader, ctx, y0, y1, settings)
+    H, W = cap.height, cap.width
+    P_pad = ctx.tile_pixels
+    rows = P_pad // W
+    lay, frames, dark_frames = _layout(cap, ctx)
+    r0 = y0 - lay.halo
+    RH = rows + 2 * lay.halo
+    a, b = max(0, r0), min(H, r0 + RH)
+
+    def put(dst, px):  # rows a:b of the window r0:r0+RH; edge rows repeated beyond the image
+        dst[a - r0 : b - r0] = px
+        dst[: a - r0] = px[:1]
+        dst[b - r0 :] = px[-1:]
+
+    R = np.empty((len(frames), RH, W, 3), np.float32)
+    for k, f in enumerate(frames):
+        put(R[k], reader.raw(f, a, b))
+    D = np.empty((len(dark_frames), RH, W, 3), np.float32)
+    for k, f in enumerate(dark_frames):
+        put(D[k], reader.dark(f, a, b))
+    y, w, Y, Wt = _tile_program()(
+        R,
+        D,
+        np.asarray([f.exposure_s for f in frames], np.float32),
+        np.asarray([math.cos(math.radians(f.theta_l)) for f in frames], np.float32),
+        np.float32(cap.white_reflectance),
+        np.float32(cap.saturation),
+        np.int32((y1 - y0) * W),
+        None if ctx.shift is None else np.asarray(-ctx.shift, np.float32),
+        lay,
+    )
+    y, w = np.asarray(y), np.asarray(w)
+    N = None
+    if cap.normals == "photometric":
+        Y, Wt = np.asarray(Y), np.asarray(Wt)
+    else:
+        Y = Wt = None
+        N = None if cap.normals == "flat" else _given_normals(cap, y0, y1, P_pad)
+    return TileInput(y0, y1, y, w, Y, Wt, N)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The fixed structure of a run's tile program (:func:`_tile_program`; hashable: one
+    compile per run).
+
+    **Fields:** `J` views, `S` shots, `K` photometric-stereo frames (after the ``J · S`` sample
+    frames, view-major, in the stacked raw frames), `whites` per shot the indices of its white
+    frames, `dark_of` and `shot_of` per frame the index of its dark (averaged group) and shot,
+    `comb` the indices of the comb shots (translated when shifted), `halo` rows read above and
+    below the tile (the translation's reach) and the tile's `rows` and `width`."""
+
+    J: int
+    S: int
+    K: int
+    whites: tuple[tuple[int, ...], ...]
+    dark_of: tuple[int, ...]
+    shot_of: tuple[int, ...]
+    comb: tuple[int, ...]
+    halo: int
+    rows: int
+    width: int
+
+
+def _layout(cap, ctx: FitContext) -> tuple[_Layout, list, list]:
+    """The :class:`_Layout` of `cap`'s tiles, the frames stacked for a tile (the sample views'
+    shots, the photometric-stereo frames, the white frames) and one frame per dark group (its
+    shot and exposure: :meth:`~silkjax.pipeline.frames.FrameReader.dark` averages the group)."""
+    geoms, shots = ctx.geometries, list(cap.shots)
+    frames = [g[s] for g in geoms for s in shots]
+    ps = cap.of("ps", "open") if cap.normals == "photometric" else []
+    frames += ps
+    whites = []
+    for s in shots:
+        ws = cap.of("white", s)
+        whites.append(tuple(range(len(frames), len(frames) + len(ws))))
+        frames += ws
+    groups: dict[tuple, int] = {}
+    dark_frames, dark_of = [], []
+    for f in frames:
+        key = (f.shot, round(f.exposure_s, 9))
+        if key not in groups:
+            groups[key] = len(dark_frames)
+            dark_frames.append(f)
+        dark_of.append(groups[key])
+    shift = ctx.shift
+    halo = int(math.ceil(abs(shift).max())) + 1 if shift is not None else 0
+    comb = tuple(j * len(shots) + shots.index("comb") for j in range(len(geoms))) if shift is not None and "comb" in shots else ()  # fmt: skip
+    lay = _Layout(
+        J=len(geoms),
+        S=len(shots),
+        K=len(ps),
+        whites=tuple(whites),
+        dark_of=tuple(dark_of),
+        shot_of=tuple(shots.index(f.shot) for f in frames),
+        comb=comb,
+        halo=halo,
+        rows=ctx.tile_pixels // cap.width,
+        width=cap.width,
+    )
+    return lay, frames, dark_frames
+
+
+def _correct_tile(R, D, exposure, cos_l, white_reflectance, saturation, n_px, shift, lay):
+    """A tile's correction in one program: the white level of each shot (mean over its white
+    frames of ``(white − dark) / (t · cos θl · r_white)``, 0 where any is saturated or not
+    positive), every frame's reflectance factors and usable mask
+    (:func:`silkjax.preprocess.correct`), the comb shots translated by `shift` (bilinear, a
+    pixel usable where its interpolation weights all come from usable ones), and the layout the
+    fit takes.
+
+    **Arguments:** raw frames `R` ``(F, RH, W, 3)`` (the tile's rows and `lay.halo` rows above
+    and below, edge rows repeated beyond the image) in :func:`_layout`'s order, dark means `D`
+    ``(G, RH, W, 3)``, per frame `exposure` (s) and `cos_l` ``(F,)``, the white's reflectance,
+    the saturation level, the tile's real pixels `n_px` (the rest are padding: zero), `shift`
+    ``(2,)`` or ``None`` and the :class:`_Layout` `lay`.
+
+    **Returns:** ``y``, ``w`` ``(P_pad, J, B)`` (B = 3 · S, shot-major), ``Y`` ``(P_pad, K,
+    3)``, ``Wt`` ``(P_pad, K)``.
+    """
+    import jax
     import jax.numpy as jnp
 
     from silkjax import preprocess
+
+    levels = []
+    for ws in lay.whites:
+        lv = jnp.stack(
+            [
+                jnp.where(
+                    R[i] >= saturation,
+                    0.0,
+                    preprocess.white_level(R[i], D[lay.dark_of[i]], exposure[i], cos_l[i], white_reflectance),
+                )
+                for i in ws
+            ]
+        )  # fmt: skip
+        levels.append(jnp.where(jnp.all(lv > 0, axis=0), lv.mean(axis=0), 0.0))
+    level = jnp.stack(levels)
+    n = lay.J * lay.S + lay.K
+    v, ok = preprocess.correct(
+        R[:n],
+        D[np.asarray(lay.dark_of[:n])],
+        exposure[:n, None, None, None],
+        level[np.asarray(lay.shot_of[:n])],
+        saturation,
+    )
+    if shift is not None and lay.comb:
+        c = np.asarray(lay.comb)
+        move = jax.vmap(lambda im: preprocess.translate(im, shift))
+        v = v.at[c].set(move(v[c]))
+        ok = ok.at[c].set(move(ok[c].astype(v.dtype)) > 0.999)
+    h, P = lay.halo, lay.rows * lay.width
+    v = v[:, h : h + lay.rows].reshape(n, P, 3)
+    ok = ok[:, h : h + lay.rows].reshape(n, P, 3)
+    real = (jnp.arange(P) < n_px)[:, None, None]
+    JS = lay.J * lay.S
+    to_fit = lambda a: a[:JS].reshape(lay.J, lay.S, P, 3).transpose(2, 0, 1, 3).reshape(P, lay.J, 3 * lay.S)  # noqa: E731 # fmt: skip
+    y = jnp.where(real, to_fit(v), 0.0)
+    w = jnp.where(real, to_fit(ok), False).astype(v.dtype)
+    Y = jnp.where(real, v[JS:].transpose(1, 0, 2), 0.0)
+    Wt = jnp.where(real[:, :, 0], ok[JS:].all(axis=2).T, False).astype(v.dtype)
+    return y, w, Y, Wt
+
+
+@functools.cache
+def _tile_program():
+    """:func:`_correct_tile` compiled (the layout static)."""
+    import jax
+
+    return jax.jit(_correct_tile, static_argnames=("lay",))
+
+
+def _given_normals(cap, y0: int, y1: int, P_pad: int) -> np.ndarray:
+    """Rows ``y0:y1`` of the dataset's normal map ``(P_pad, 3)`` (+z in the padding)."""
     from silkjax.io.images import read_image
+
+    W = cap.width
+    P = (y1 - y0) * W
+    N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
+    n = read_image(cap.normals, rows=(y0, y1), channels=("N.x", "N.y", "N.z")).reshape(P, 3)
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    if not np.all(np.isfinite(n)) or np.any(np.abs(nn - 1) > 1e-2):
+        bad = np.flatnonzero(~np.isfinite(nn[:, 0]) | (np.abs(nn[:, 0] - 1) > 1e-2))[0]
+        raise PipelineError(
+            f"{cap.normals}: not a unit normal at row {y0 + bad // W}, column {bad % W}"
+        )
+    N[:P] = n / nn
+    return N
+
+
+def load_tile_frames(
+    cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettings
+) -> TileInput:
+    """:func:`load_tile` frame by frame through ``reader.corrected`` and ``reader.white_level``
+    (any reader with that interface: the rectified frames)."""
+    import jax.numpy as jnp
+
+    from silkjax import preprocess
 
     H, W = cap.height, cap.width
     P_pad = ctx.tile_pixels
@@ -125,15 +325,7 @@ def load_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSetti
             Y[:P, k] = v.reshape(P, 3)
             Wt[:P, k] = ok.all(axis=2).reshape(P)
     elif cap.normals != "flat":
-        N = np.tile(np.array([0, 0, 1], np.float32), (P_pad, 1))
-        n = read_image(cap.normals, rows=(y0, y1), channels=("N.x", "N.y", "N.z")).reshape(P, 3)
-        nn = np.linalg.norm(n, axis=1, keepdims=True)
-        if not np.all(np.isfinite(n)) or np.any(np.abs(nn - 1) > 1e-2):
-            bad = np.flatnonzero(~np.isfinite(nn[:, 0]) | (np.abs(nn[:, 0] - 1) > 1e-2))[0]
-            raise PipelineError(
-                f"{cap.normals}: not a unit normal at row {y0 + bad // W}, column {bad % W}"
-            )
-        N[:P] = n / nn
+        N = _given_normals(cap, y0, y1, P_pad)
     return TileInput(y0, y1, y, w, Y, Wt, N)
 
 
