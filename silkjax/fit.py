@@ -135,7 +135,8 @@ class FitOptions:
     - `distribution`: ``"gaussian"`` | ``"beckmann"`` | ``"ggx"``.
     - `specular`: ``"shared"`` (one β per pixel) | ``"per_band"`` (one β per band, shared μ).
     - `fit_refractive_index`: also fit n (start: the given refractive index).
-    - `method`: ``"batched"`` | ``"optimistix"``.
+    - `method`: ``"batched"`` | ``"optimistix"`` | ``"native"`` (the optional C++ kernel of
+      :mod:`silkjax.native`: same algorithm as ``"batched"``, shared β and fixed n only).
     - `roughness_grid`: μ values of the variable-projection start.
     - `max_steps`: LM iterations at most.
     - `xtol`: a pixel has converged when its LM step changes no parameter by more than this
@@ -729,10 +730,15 @@ def _check_options(opts: FitOptions) -> None:
         raise ValueError(
             f"fit_torrance_sparrow: `specular` must be 'shared' or 'per_band', got {opts.specular!r}"
         )
-    if opts.method not in ("batched", "optimistix"):
+    if opts.method not in ("batched", "optimistix", "native"):
         raise ValueError(
-            f"fit_torrance_sparrow: `method` must be 'batched' or 'optimistix', got {opts.method!r}"
+            f"fit_torrance_sparrow: `method` must be 'batched', 'optimistix' or 'native', got {opts.method!r}"
         )
+    if opts.method == "native":
+        from silkjax import native
+
+        native.check_options(opts.distribution, opts.specular, opts.fit_refractive_index)
+        native.require()
     if len(opts.roughness_grid) < 1 or min(opts.roughness_grid) <= 0:
         raise ValueError(
             f"fit_torrance_sparrow: `roughness_grid` must hold positive values, got {opts.roughness_grid}"
@@ -806,17 +812,34 @@ def _fit(
     B = y.shape[2]
     nb, k = _sizes(B, opts)
     active = used >= k + 1
-    x0 = _start(data, opts)
-    if opts.method == "batched":
-        # inactive pixels never move: x and the normal equations stay those of x0
-        x, steps, done, (cost, A, C, Dm) = _lm_batched(
-            x0, data, active, jnp.maximum(used - k, 1).astype(dt), opts
+    if opts.method == "native":  # the same start, LM and covariance in C++ (silkjax.native)
+        from silkjax.native import fit_prepared
+
+        xs, var_log, cost, steps, done = fit_prepared(
+            jnp.stack(data.y, axis=1),
+            jnp.stack(data.w, axis=1),
+            data.ci,
+            data.t,
+            data.s,
+            sorted(opts.roughness_grid),
+            distribution=opts.distribution,
+            max_steps=opts.max_steps,
+            xtol=opts.xtol,
+            ftol=opts.ftol,
         )
-    else:
-        xs, steps, done = _lm_optimistix(jnp.stack(x0, axis=-1), data, active, opts)
         x = [xs[:, i] for i in range(k)]
-        cost, A, C, Dm, _, _ = _normal_equations(x, data, opts)
-    var_log = jnp.stack(_covariance_diag(A, C, Dm, opts), axis=-1)
+    else:
+        x0 = _start(data, opts)
+        if opts.method == "batched":
+            # inactive pixels never move: x and the normal equations stay those of x0
+            x, steps, done, (cost, A, C, Dm) = _lm_batched(
+                x0, data, active, jnp.maximum(used - k, 1).astype(dt), opts
+            )
+        else:
+            xs, steps, done = _lm_optimistix(jnp.stack(x0, axis=-1), data, active, opts)
+            x = [xs[:, i] for i in range(k)]
+            cost, A, C, Dm, _, _ = _normal_equations(x, data, opts)
+        var_log = jnp.stack(_covariance_diag(A, C, Dm, opts), axis=-1)
     x = jnp.stack(x, axis=-1)
     p = jnp.exp(x)  # natural parameters; d/dx = p (and n − 1 for n = 1 + exp(x))
     scale = p
@@ -912,7 +935,10 @@ def fit_torrance_sparrow(
     - `distribution`: facet distribution ``"gaussian"`` (the paper's, μ in radians),
       ``"beckmann"`` or ``"ggx"``.
     - `specular`: ``"shared"`` β (neutral highlight) or ``"per_band"`` β with a shared μ.
-    - `method`: ``"batched"`` (fast) or ``"optimistix"`` (reference).
+    - `method`: ``"batched"`` (fast, default) or ``"optimistix"`` (reference), or ``"native"``:
+      the optional C++/XLA FFI kernel of :mod:`silkjax.native` (same algorithm and results as
+      ``"batched"``, CPU, several times faster; needs a C++ compiler on first use, supports
+      ``specular="shared"`` with a fixed refractive index only, else a ``ValueError``).
     - `roughness_grid`: μ values of the start-point search (default 12 values, 0.02 … 1; the
       best is refined by a parabola through its neighbours).
     - `max_steps`, `xtol`: LM iteration limit and relative step tolerance.

@@ -1,0 +1,291 @@
+"""Optional native kernel (C++ through the XLA FFI) for the paper's per-pixel Torrance–Sparrow fit.
+
+``fit_torrance_sparrow(..., method="native")`` runs the same algorithm as the default
+``method="batched"`` (variable-projection start on the roughness grid with its parabola
+refinement, Levenberg–Marquardt on the log-parameters with the arrow-shaped normal equations,
+the same stopping rule, result codes and standard errors), but per pixel in C++: one pass over
+the J configurations per model evaluation, the pixels spread over the CPU cores by threads.
+The geometry (:func:`silkjax.fit.prepare`) and the result assembly stay in JAX, so weights,
+masks and codes are those of the JAX path. Supported: ``specular="shared"`` (any number of
+bands), a fixed refractive index (scalar or per pixel), the ``"gaussian"``, ``"beckmann"`` and
+``"ggx"`` distributions, float32 and float64, CPU only. Anything else raises a ``ValueError``
+naming the option; the JAX path stays the default and the reference.
+
+Build: the C++ source ``ts_fit.cc`` ships with the package and is compiled on first use with
+the system C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++`` on ``PATH``; headers from
+``jax.ffi.include_dir()``) into ``$XDG_CACHE_HOME/silkjax/native/<key>/`` (default
+``~/.cache/silkjax/native``), where ``<key>`` hashes the source, the flags, the compiler, the
+jaxlib version and the CPU (the build uses ``-march=native``). The library is written to a
+temporary name and renamed, so concurrent first uses are safe. ``SILKJAX_NATIVE_CACHE=0``
+builds into a temporary folder each process instead. Threads per call: the CPUs this process
+may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS``.
+
+:func:`available` says whether the kernel could be built and loaded; when it could not,
+``method="native"`` raises :class:`NativeUnavailableError` with the reason (no compiler: how
+to install one).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["available", "require", "NativeUnavailableError", "fit_prepared", "threads", "SOURCE"]
+
+SOURCE = Path(__file__).with_name("ts_fit.cc")
+"""The kernel's C++ source (shipped as package data)."""
+
+FLAGS = (
+    "-O3",
+    "-march=native",
+    "-std=c++17",
+    "-fPIC",
+    "-shared",
+    "-fno-math-errno",
+    "-fno-trapping-math",
+    "-fopenmp-simd",
+    "-pthread",
+)
+"""Compiler flags. No ``-ffast-math``: the kernel's accept/reject and step checks rely on NaN
+and inf keeping their meaning; ``-fopenmp-simd`` lets the marked reductions vectorise."""
+
+DISTRIBUTION_CODES = {"gaussian": 0, "beckmann": 1, "ggx": 2}
+_TARGETS = {np.dtype(np.float32): "silkjax_ts_fit_f32", np.dtype(np.float64): "silkjax_ts_fit_f64"}
+
+
+class NativeUnavailableError(RuntimeError):
+    """The native kernel could not be built or loaded (the message says why)."""
+
+
+def cache_dir() -> Path:
+    """Folder of the built kernels: ``$XDG_CACHE_HOME/silkjax/native`` (default
+    ``~/.cache/silkjax/native``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "silkjax" / "native"
+
+
+def compiler() -> list[str] | None:
+    """The C++ compiler command: ``$CXX`` (may hold arguments), else the first of ``c++``,
+    ``g++``, ``clang++`` on ``PATH``; None if there is none."""
+    cxx = os.environ.get("CXX")
+    if cxx:
+        cmd = shlex.split(cxx)
+        return cmd if cmd and shutil.which(cmd[0]) else None
+    for name in ("c++", "g++", "clang++"):
+        path = shutil.which(name)
+        if path:
+            return [path]
+    return None
+
+
+def threads() -> int:
+    """Threads the kernel uses per call: ``SILKJAX_NATIVE_THREADS`` if set (>= 1), else the
+    number of CPUs this process may run on."""
+    env = os.environ.get("SILKJAX_NATIVE_THREADS")
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(
+                f"SILKJAX_NATIVE_THREADS must be a positive integer, got {env!r}"
+            ) from None
+        if n < 1:
+            raise ValueError(f"SILKJAX_NATIVE_THREADS must be a positive integer, got {env!r}")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _cpu_fingerprint() -> str:
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    flags = line
+                    break
+    except OSError:
+        pass
+    return platform.machine() + "|" + platform.processor() + "|" + flags
+
+
+def _build_key(cxx: list[str], include: str) -> str:
+    import jaxlib
+
+    try:
+        version = subprocess.run(
+            [*cxx, "--version"], capture_output=True, text=True, timeout=60
+        ).stdout.splitlines()[:1]
+    except (OSError, subprocess.SubprocessError):
+        version = []
+    h = hashlib.sha256()
+    for part in (
+        SOURCE.read_bytes(),
+        repr((cxx, FLAGS, version, include)).encode(),
+        jaxlib.__version__.encode(),
+        _cpu_fingerprint().encode(),
+    ):
+        h.update(part)
+        h.update(b"\0")
+    return h.hexdigest()[:20]
+
+
+def _build(cxx: list[str], include: str, out: Path) -> None:
+    """Compile the kernel to ``out`` (temporary name in the same folder, then rename)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        cmd = [*cxx, *FLAGS, "-I", include, str(SOURCE), "-o", tmp]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if proc.returncode != 0:
+            log = out.with_suffix(".log")
+            log.write_text(" ".join(cmd) + "\n" + proc.stdout + proc.stderr)
+            lines = [ln for ln in proc.stderr.splitlines() if "error" in ln] or (
+                proc.stderr.strip().splitlines() or ["(no output)"]
+            )
+            raise NativeUnavailableError(
+                f"silkjax.native: building the kernel with {cxx[0]} failed: {lines[0].strip()} "
+                f"(full log: {log})"
+            )
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+@functools.lru_cache(maxsize=1)
+def _load() -> str:
+    """Build (once per machine), load and register the kernel; returns "" on success or the
+    reason it is unavailable."""
+    try:
+        import jax
+
+        cxx = compiler()
+        if cxx is None:
+            return (
+                "silkjax.native: no C++ compiler found (set CXX, or install one: "
+                "`apt-get install g++` on Debian/Ubuntu, `xcode-select --install` on macOS); "
+                "method='native' compiles its kernel with it on first use"
+            )
+        include = jax.ffi.include_dir()
+        key = _build_key(cxx, include)
+        if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+            folder = Path(tempfile.mkdtemp(prefix="silkjax-native-"))
+        else:
+            folder = cache_dir() / key
+        lib_path = folder / "silkjax_ts_fit.so"
+        if not lib_path.exists():
+            try:
+                _build(cxx, include, lib_path)
+            except OSError as e:  # read-only cache: build in a temporary folder
+                if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+                    raise
+                folder = Path(tempfile.mkdtemp(prefix="silkjax-native-"))
+                lib_path = folder / "silkjax_ts_fit.so"
+                try:
+                    _build(cxx, include, lib_path)
+                except OSError:
+                    raise e from None
+        lib = ctypes.CDLL(str(lib_path))
+        for dt, name in (("F32", "silkjax_ts_fit_f32"), ("F64", "silkjax_ts_fit_f64")):
+            fn = getattr(lib, f"SilkjaxTsFit{dt}")
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
+        return ""
+    except NativeUnavailableError as e:
+        return str(e)
+    except (OSError, subprocess.SubprocessError, AttributeError) as e:
+        return f"silkjax.native: the kernel could not be built or loaded: {e}"
+
+
+def available() -> bool:
+    """True when the native kernel is built (or could be built now) and loaded."""
+    return _load() == ""
+
+
+def require() -> None:
+    """Build/load the kernel or raise :class:`NativeUnavailableError` saying why."""
+    reason = _load()
+    if reason:
+        raise NativeUnavailableError(reason)
+
+
+def check_options(distribution: str, specular: str, fit_refractive_index: bool) -> None:
+    """Raise a ``ValueError`` naming the first option the native kernel does not support."""
+    where = "fit_torrance_sparrow(method='native')"
+    if distribution not in DISTRIBUTION_CODES:
+        raise ValueError(
+            f"{where}: `distribution` {distribution!r} is not supported (use one of "
+            f"{tuple(DISTRIBUTION_CODES)}, or method='batched')"
+        )
+    if specular != "shared":
+        raise ValueError(
+            f"{where}: `specular`={specular!r} is not supported (only 'shared'; use "
+            "method='batched' for a per-band beta)"
+        )
+    if fit_refractive_index:
+        raise ValueError(
+            f"{where}: `fit_refractive_index=True` is not supported (the index is fixed; use "
+            "method='batched' to fit it)"
+        )
+
+
+def fit_prepared(y, w, ci, t, s, grid, *, distribution, max_steps, xtol, ftol):
+    """Start point, LM and covariance diagonal for prepared per-pixel data (JAX arrays).
+
+    **Arguments:**
+
+    - `y`, `w`: ``(P, B, J)`` observations and weights (0: not used);
+    - `ci`, `t`, `s`: ``(P, J)`` cos θi, D's parameter-free argument, and F·G/cos θr times D's
+      parameter-free factor (:func:`silkjax.fit.prepare`);
+    - `grid`: ``(G,)`` sorted roughness values of the start;
+    - `distribution`, `max_steps`, `xtol`, `ftol`: as :class:`silkjax.fit.FitOptions`.
+
+    **Returns:** ``(x, var, cost, steps, done)``: log-parameters ``(P, B + 2)`` (d_1..d_B, β, μ),
+    the diagonal of ``(JᵀJ)⁻¹`` in log-parameters ``(P, B + 2)`` (``finfo.max`` where singular),
+    the weighted cost ``(P,)``, LM steps ``(P,)`` int32 and converged-or-not-fitted ``(P,)``
+    bool. Leading batch axes (``vmap``) are supported.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    require()
+    dt = np.dtype(ci.dtype)
+    if dt not in _TARGETS:
+        raise ValueError(f"silkjax.native: dtype must be float32 or float64, got {dt}")
+    lead, B = ci.shape[:-1], y.shape[-2]
+    k = B + 2
+    out = (
+        jax.ShapeDtypeStruct(lead + (k,), dt),
+        jax.ShapeDtypeStruct(lead + (k,), dt),
+        jax.ShapeDtypeStruct(lead, dt),
+        jax.ShapeDtypeStruct(lead, jnp.int32),
+        jax.ShapeDtypeStruct(lead, jnp.int32),
+    )
+    call = jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="broadcast_all")
+    x, var, cost, steps, conv = call(
+        y.astype(dt),
+        w.astype(dt),
+        ci,
+        t.astype(dt),
+        s.astype(dt),
+        jnp.asarray(grid, dt),
+        distribution=np.int64(DISTRIBUTION_CODES[distribution]),
+        max_steps=np.int64(max_steps),
+        xtol=np.float64(xtol),
+        ftol=np.float64(ftol),
+        threads=np.int64(threads()),
+    )
+    return x, var, cost, steps, conv != 0

@@ -1,0 +1,656 @@
+// silkjax native kernel: the per-pixel Torrance–Sparrow fit of silkjax/fit.py (method="batched")
+// as one XLA FFI custom call, per pixel and in one pass over the configurations per model
+// evaluation.
+//
+// Same algorithm as fit.py for specular="shared" and a fixed refractive index, any number of
+// bands B: the variable-projection start (roughness grid, closed-form (d, beta) per grid point,
+// parabola in log mu), Levenberg-Marquardt on the log-parameters with the arrow-shaped normal
+// equations solved by a Schur complement, Marquardt damping, accept/reject, the same stopping
+// rule (next step < xtol, or predicted decrease < ftol * sigma^2 with lambda <= 1e-2, or an
+// accepted step lowering the cost by less than that, or lambda > 1e10), and the diagonal of
+// (J^T J)^-1 for the standard errors. Parameter order: log d_1..log d_B, log beta, log mu.
+//
+// Inputs (leading batch dimensions are pixels as well):
+//   y, w   (P, B, J)  observations and weights (0: not used; y finite where w > 0)
+//   ci, t, s (P, J)   cos(theta_i), the facet-angle argument of D, F*G/cos(theta_r)*(D factor)
+//   grid   (..., G)   sorted roughness grid (only the first G values are read)
+// Outputs: x (P, B+2), var (P, B+2) diagonal of (J^T J)^-1 in log-parameters (finfo.max where
+// singular), cost (P,), steps (P,) int32, conv (P,) int32 (1: converged or not fitted).
+// Attributes: distribution (0 gaussian, 1 beckmann, 2 ggx), max_steps, xtol, ftol, threads.
+//
+// Built by silkjax/native/__init__.py with -O3 -fno-math-errno -fopenmp-simd (no -ffast-math:
+// the NaN/inf checks of accept/reject and of the step must keep their meaning).
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <thread>
+#include <type_traits>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// exp(x) for x <= 0 mostly (D's argument), vectorisable (no libm call): Cody-Waite reduction
+// x = n ln2 + r, |r| <= ln2/2, a minimax/Taylor polynomial of r, 2^n through the exponent bits.
+// Below the smallest normal result it returns 0; NaN propagates.
+inline float exp_poly(float x) {
+  const float lo = -87.33654f, hi = 88.3762626647949f;
+  float xc = x < lo ? lo : (x > hi ? hi : x);
+  const float magic = 12582912.0f;  // 1.5 * 2^23: round to nearest integer
+  float n = (xc * 1.44269504088896341f + magic) - magic;
+  float r = xc - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  int32_t e = (static_cast<int32_t>(n) + 127) << 23;
+  float s;
+  std::memcpy(&s, &e, sizeof s);
+  float v = p * s;
+  v = x < lo ? 0.0f : v;
+  return x != x ? x : v;
+}
+
+inline double exp_poly(double x) {
+  const double lo = -708.39641853226408, hi = 709.78271289338397;
+  double xc = x < lo ? lo : (x > hi ? hi : x);
+  const double magic = 6755399441055744.0;  // 1.5 * 2^52
+  double n = (xc * 1.4426950408889634074 + magic) - magic;
+  double r = xc - n * 6.93147180369123816490e-01;
+  r = r - n * 1.90821492927058770002e-10;
+  // Taylor series of exp(r) - 1 - r to r^13 / 13! (|r| <= 0.347: relative error < 1e-17)
+  double p = 1.0 / 6227020800.0;
+  p = p * r + 1.0 / 479001600.0;
+  p = p * r + 1.0 / 39916800.0;
+  p = p * r + 1.0 / 3628800.0;
+  p = p * r + 1.0 / 362880.0;
+  p = p * r + 1.0 / 40320.0;
+  p = p * r + 1.0 / 5040.0;
+  p = p * r + 1.0 / 720.0;
+  p = p * r + 1.0 / 120.0;
+  p = p * r + 1.0 / 24.0;
+  p = p * r + 1.0 / 6.0;
+  p = p * r + 0.5;
+  p = p * r * r + r + 1.0;
+  int64_t e = (static_cast<int64_t>(n) + 1023) << 52;
+  double s;
+  std::memcpy(&s, &e, sizeof s);
+  double v = p * s;
+  v = x < lo ? 0.0 : v;
+  return x != x ? x : v;
+}
+
+constexpr double kPi = 3.14159265358979323846;
+
+// D's mu-dependent part and its derivative with respect to log mu (reflectance._dist_eval),
+// given im2 = 1 / mu^2 and m2 = mu^2.
+template <typename T>
+struct DD {
+  T D, dD;
+};
+
+// Returned by value: a local passed by reference inside an `omp simd` loop becomes a per-lane
+// array (gathers and scatters).
+template <typename T, int Dist>
+inline DD<T> dist_eval(T t, T m2, T im2) {
+  if constexpr (Dist == 0) {
+    T a = t * im2;
+    T D = exp_poly(-a);
+    return {D, D * (T(2) * a)};
+  } else if constexpr (Dist == 1) {
+    T a = t * im2;
+    T D = exp_poly(-a) * (im2 * T(1.0 / kPi));
+    return {D, D * (T(2) * a - T(2))};
+  } else {
+    T q = t * (m2 - T(1)) + T(1);
+    T D = m2 / (T(kPi) * q * q);
+    return {D, D * (T(2) - T(4) * t * m2 / q)};
+  }
+}
+
+template <typename T>
+struct Pixel {
+  int J, B;
+  const T* y;   // (B, J)
+  const T* w;   // (B, J)
+  const T* ci;  // (J,)
+  const T* t;   // (J,)
+  const T* s;   // (J,)
+};
+
+// Per-thread scratch: per-pixel constants and the normal equations.
+template <typename T>
+struct Work {
+  int J = 0, B = 0;
+  std::vector<T> W, wy, wc, q, u1;  // (J,), (J,), (B, J), (J,), (J,)
+  std::vector<T> cc, cy, cq;        // (B,)
+  void resize(int J_, int B_) {
+    J = J_;
+    B = B_;
+    W.assign(J, T(0));
+    wy.assign(J, T(0));
+    wc.assign(size_t(B) * J, T(0));
+    q.assign(J, T(0));
+    u1.assign(J, T(0));
+    cc.assign(B, T(0));
+    cy.assign(B, T(0));
+    cq.assign(B, T(0));
+  }
+};
+
+// Normal equations in arrow form for a shared beta (fit.py: _normal_equations/_shared_blocks).
+template <typename T>
+struct NE {
+  T cost;
+  std::vector<T> A, C0, C1, gl;  // (B,): local block, coupling to (beta, mu), local gradient
+  T D00, D01, D11, gs0, gs1;      // shared block and gradient
+  void resize(int B) {
+    A.assign(B, T(0));
+    C0.assign(B, T(0));
+    C1.assign(B, T(0));
+    gl.assign(B, T(0));
+  }
+};
+
+template <typename T>
+inline T sdiv(T a, T b) {
+  return b > T(0) ? a / b : T(0);
+}
+
+// Per-pixel constants: W = sum_b w_b, wy = sum_b w_b y_b, wc_b = w_b ci, cc_b, cy_b.
+template <typename T>
+void setup(const Pixel<T>& px, Work<T>& wk) {
+  const int J = px.J, B = px.B;
+  const T* __restrict ci = px.ci;
+  const T* __restrict tt = px.t;
+  const T* __restrict ss = px.s;
+  T* W = wk.W.data();
+  T* wy = wk.wy.data();
+  for (int j = 0; j < J; ++j) W[j] = wy[j] = T(0);
+  for (int b = 0; b < B; ++b) {
+    const T* wb = px.w + size_t(b) * J;
+    const T* yb = px.y + size_t(b) * J;
+    T* wcb = wk.wc.data() + size_t(b) * J;
+    T cc = 0, cy = 0;
+#pragma omp simd reduction(+ : cc, cy)
+    for (int j = 0; j < J; ++j) {
+      T wc = wb[j] * ci[j];
+      wcb[j] = wc;
+      cc += wc * ci[j];
+      cy += wc * yb[j];
+      W[j] += wb[j];
+      wy[j] += wb[j] * yb[j];
+    }
+    wk.cc[b] = cc;
+    wk.cy[b] = cy;
+  }
+}
+
+// The start's closed-form projected solve at one mu (fit.py: _start.one, shared beta).
+template <typename T, int Dist>
+T start_one(const Pixel<T>& px, Work<T>& wk, T mu, T* d, T& be) {
+  const int J = px.J, B = px.B;
+  const T* __restrict ci = px.ci;
+  const T* __restrict tt = px.t;
+  const T* __restrict ss = px.s;
+  const T m2 = mu * mu, im2 = T(1) / m2;
+  T* q = wk.q.data();
+  const T* W = wk.W.data();
+  const T* wy = wk.wy.data();
+  T qq = 0, qy = 0;
+#pragma omp simd reduction(+ : qq, qy)
+  for (int j = 0; j < J; ++j) {
+    const T qj = ss[j] * dist_eval<T, Dist>(tt[j], m2, im2).D;
+    q[j] = qj;
+    qq += W[j] * qj * qj;
+    qy += wy[j] * qj;
+  }
+  T* cq = wk.cq.data();
+  for (int b = 0; b < B; ++b) {
+    const T* wcb = wk.wc.data() + size_t(b) * J;
+    T acc = 0;
+#pragma omp simd reduction(+ : acc)
+    for (int j = 0; j < J; ++j) acc += wcb[j] * q[j];
+    cq[b] = acc;
+  }
+  const T* cc = wk.cc.data();
+  const T* cy = wk.cy.data();
+  T num = qy, den = qq;
+  for (int b = 0; b < B; ++b) {
+    num -= sdiv(cq[b] * cy[b], cc[b]);
+    den -= sdiv(cq[b] * cq[b], cc[b]);
+  }
+  be = std::max(sdiv(num, den), T(0));
+  for (int b = 0; b < B; ++b) d[b] = sdiv(std::max(cy[b] - be * cq[b], T(0)), cc[b]);
+  T r = qy;
+  for (int b = 0; b < B; ++b) r -= d[b] * cq[b];
+  be = std::max(sdiv(r, qq), T(0));
+  T cost = 0;
+  for (int b = 0; b < B; ++b) {
+    d[b] = sdiv(std::max(cy[b] - be * cq[b], T(0)), cc[b]);
+    cost += d[b] * (d[b] * cc[b] - T(2) * cy[b] + T(2) * be * cq[b]);
+  }
+  return cost + be * (be * qq - T(2) * qy);
+}
+
+// Variable-projection start (fit.py: _start): grid scan, parabola in log mu, refit there.
+template <typename T, int Dist>
+void start(const Pixel<T>& px, Work<T>& wk, const T* grid, int G, T* x, T* dbuf, T* dbuf2) {
+  const int B = px.B;
+  const T inf = std::numeric_limits<T>::infinity();
+  const T mid = grid[G / 2];
+  T best = inf, bb = 0, bm = mid, c_lo = inf, m_lo = mid, c_hi = inf, m_hi = mid;
+  T prev_c = inf, prev_m = mid;
+  bool was_best = false;
+  for (int b = 0; b < B; ++b) dbuf[b] = 0;
+  for (int g = 0; g < G; ++g) {
+    T mu = grid[g], be;
+    T c = start_one<T, Dist>(px, wk, mu, dbuf2, be);
+    bool better = c < best;
+    bool after = was_best && !better;
+    if (better) {
+      best = c;
+      for (int b = 0; b < B; ++b) dbuf[b] = dbuf2[b];
+      bb = be;
+      bm = mu;
+      c_lo = prev_c;
+      m_lo = prev_m;
+      c_hi = inf;
+    } else if (after) {
+      c_hi = c;
+    }
+    if (after) m_hi = mu;
+    prev_c = c;
+    prev_m = mu;
+    was_best = better;
+  }
+  T mu = bm;
+  const T x0 = std::log(m_lo), x1 = std::log(mu), x2 = std::log(m_hi);
+  const bool inner = std::isfinite(c_lo) && std::isfinite(c_hi);
+  const T f0 = inner ? c_lo - best : T(0), f2 = inner ? c_hi - best : T(0);
+  const T h0 = x1 - x0, h2 = x2 - x1;
+  const T den = h0 * f2 + h2 * f0;
+  const T num = h0 * h0 * f2 - h2 * h2 * f0;
+  const bool ok = inner && den > T(0);
+  if (ok) {
+    T xr = x1 + T(0.5) * num / den;
+    xr = std::min(std::max(xr, x0), x2);
+    T mu_r = std::exp(xr), be;
+    T c = start_one<T, Dist>(px, wk, mu_r, dbuf2, be);
+    if (c < best) {
+      for (int b = 0; b < B; ++b) dbuf[b] = dbuf2[b];
+      bb = be;
+      mu = mu_r;
+    }
+  }
+  const T floor = T(1e-6);
+  for (int b = 0; b < B; ++b) x[b] = std::log(std::max(dbuf[b], floor));
+  x[B] = std::log(std::max(bb, floor));
+  x[B + 1] = std::log(mu);
+}
+
+// Cost and arrow normal equations at x (fit.py: _normal_equations with _shared_blocks).
+template <typename T, int Dist>
+void normal_equations(const Pixel<T>& px, Work<T>& wk, const T* x, NE<T>& ne) {
+  const int J = px.J, B = px.B;
+  const T* __restrict ci = px.ci;
+  const T* __restrict tt = px.t;
+  const T* __restrict ss = px.s;
+  const T beta = std::exp(x[B]), mu = std::exp(x[B + 1]);
+  const T m2 = mu * mu, im2 = T(1) / m2;
+  const T* W = wk.W.data();
+  const T* wy = wk.wy.data();
+  T* q = wk.q.data();
+  T* u1 = wk.u1.data();
+  T qq = 0, qu = 0, uu = 0, yu0 = 0, yu1 = 0;
+  if (B == 1) {  // everything in one pass
+    const T d = std::exp(x[0]);
+    const T* y = px.y;
+    const T* w = px.w;
+    T cost = 0, cu0 = 0, cu1 = 0;
+#pragma omp simd reduction(+ : qq, qu, uu, yu0, yu1, cost, cu0, cu1)
+    for (int j = 0; j < J; ++j) {
+      const DD<T> e = dist_eval<T, Dist>(tt[j], m2, im2);
+      T qj = ss[j] * e.D, uj = ss[j] * e.dD;
+      T r = d * ci[j] + beta * qj - y[j];
+      T wr = w[j] * r;
+      cost += wr * r;
+      T wq = w[j] * qj;
+      qq += wq * qj;
+      qu += wq * uj;
+      uu += w[j] * uj * uj;
+      T wyj = w[j] * y[j];
+      yu0 += wyj * qj;
+      yu1 += wyj * uj;
+      T wcj = w[j] * ci[j];
+      cu0 += wcj * qj;
+      cu1 += wcj * uj;
+    }
+    ne.cost = cost;
+    const T b2 = beta * beta;
+    ne.D00 = b2 * qq;
+    ne.D01 = b2 * qu;
+    ne.D11 = b2 * uu;
+    ne.A[0] = d * d * wk.cc[0];
+    ne.C0[0] = d * beta * cu0;
+    ne.C1[0] = d * beta * cu1;
+    ne.gl[0] = d * (d * wk.cc[0] + beta * cu0 - wk.cy[0]);
+    ne.gs0 = beta * (d * cu0) + ne.D00 - beta * yu0;
+    ne.gs1 = beta * (d * cu1) + ne.D01 - beta * yu1;
+    return;
+  }
+#pragma omp simd reduction(+ : qq, qu, uu, yu0, yu1)
+  for (int j = 0; j < J; ++j) {
+    const DD<T> e = dist_eval<T, Dist>(tt[j], m2, im2);
+    T qj = ss[j] * e.D, uj = ss[j] * e.dD;
+    q[j] = qj;
+    u1[j] = uj;
+    T Wq = W[j] * qj;
+    qq += Wq * qj;
+    qu += Wq * uj;
+    uu += W[j] * uj * uj;
+    yu0 += wy[j] * qj;
+    yu1 += wy[j] * uj;
+  }
+  T cost = 0, sc0 = 0, sc1 = 0;
+  for (int b = 0; b < B; ++b) {
+    const T d = std::exp(x[b]);
+    const T* y = px.y + size_t(b) * J;
+    const T* w = px.w + size_t(b) * J;
+    const T* wc = wk.wc.data() + size_t(b) * J;
+    T cb = 0, cu0 = 0, cu1 = 0;
+#pragma omp simd reduction(+ : cb, cu0, cu1)
+    for (int j = 0; j < J; ++j) {
+      T r = d * ci[j] + beta * q[j] - y[j];
+      cb += w[j] * r * r;
+      cu0 += wc[j] * q[j];
+      cu1 += wc[j] * u1[j];
+    }
+    cost += cb;
+    ne.A[b] = d * d * wk.cc[b];
+    ne.C0[b] = d * beta * cu0;
+    ne.C1[b] = d * beta * cu1;
+    ne.gl[b] = d * (d * wk.cc[b] + beta * cu0 - wk.cy[b]);
+    sc0 += d * cu0;
+    sc1 += d * cu1;
+  }
+  ne.cost = cost;
+  const T b2 = beta * beta;
+  ne.D00 = b2 * qq;
+  ne.D01 = b2 * qu;
+  ne.D11 = b2 * uu;
+  ne.gs0 = beta * sc0 + ne.D00 - beta * yu0;
+  ne.gs1 = beta * sc1 + ne.D01 - beta * yu1;
+}
+
+// 2x2 symmetric inverse as fit.py's _inv_sym (n = 2): returns ok.
+template <typename T>
+inline bool inv2(T a, T b, T d, T& ia, T& ib, T& id) {
+  const T tiny = std::numeric_limits<T>::min();
+  const T det = a * d - b * b;
+  const bool ok = det > T(1e-12) * std::max(a * d, tiny);
+  const T s = ok ? T(1) / det : T(0);
+  ia = d * s;
+  ib = -b * s;
+  id = a * s;
+  return ok;
+}
+
+// Damped step (fit.py: _step/_solve_arrow), clipped to [-5, 5] and finite, and the predicted
+// decrease. Returns max |step|.
+template <typename T>
+T step_of(const NE<T>& ne, T lam, int B, T* step, T& pred) {
+  const T tiny = std::numeric_limits<T>::min();
+  const T f = T(1) + lam;
+  T S00 = ne.D00 * f, S01 = ne.D01, S11 = ne.D11 * f;
+  T r0 = ne.gs0, r1 = ne.gs1;
+  for (int b = 0; b < B; ++b) {
+    const T a = ne.A[b] * f;
+    const bool ok = a > tiny;
+    const T ia = ok ? T(1) / a : T(0);
+    const T ac0 = ia * ne.C0[b], ac1 = ia * ne.C1[b];
+    S00 -= ne.C0[b] * ac0;
+    S01 -= ne.C0[b] * ac1;
+    S11 -= ne.C1[b] * ac1;
+    const T aig = ia * ne.gl[b];
+    r0 -= ne.C0[b] * aig;
+    r1 -= ne.C1[b] * aig;
+  }
+  T i00, i01, i11;
+  inv2(S00, S01, S11, i00, i01, i11);
+  const T ds0 = i00 * r0 + i01 * r1, ds1 = i01 * r0 + i11 * r1;
+  T gd = ne.gs0 * -ds0 + ne.gs1 * -ds1;
+  T dd = ne.D00 * ds0 * ds0 + ne.D11 * ds1 * ds1;
+  T mx = 0;
+  auto clip = [](T v) {
+    v = std::isfinite(v) ? v : T(0);
+    return std::min(std::max(v, T(-5)), T(5));
+  };
+  for (int b = 0; b < B; ++b) {
+    const T a = ne.A[b] * f;
+    const bool ok = a > tiny;
+    const T ia = ok ? T(1) / a : T(0);
+    const T dl = -(ia * ne.gl[b] - (ia * ne.C0[b]) * ds0 - (ia * ne.C1[b]) * ds1);
+    gd += ne.gl[b] * dl;
+    dd += ne.A[b] * dl * dl;
+    step[b] = clip(dl);
+    mx = std::max(mx, std::abs(step[b]));
+  }
+  step[B] = clip(-ds0);
+  step[B + 1] = clip(-ds1);
+  mx = std::max(mx, std::max(std::abs(step[B]), std::abs(step[B + 1])));
+  pred = lam * dd - gd;
+  return mx;
+}
+
+// Diagonal of (J^T J)^-1 (fit.py: _covariance_diag).
+template <typename T>
+void covariance(const NE<T>& ne, int B, T* var) {
+  const T tiny = std::numeric_limits<T>::min();
+  const T big = std::numeric_limits<T>::max();
+  T S00 = ne.D00, S01 = ne.D01, S11 = ne.D11;
+  for (int b = 0; b < B; ++b) {
+    const T a = ne.A[b];
+    const T ia = a > tiny ? T(1) / a : T(0);
+    S00 -= ne.C0[b] * (ia * ne.C0[b]);
+    S01 -= ne.C0[b] * (ia * ne.C1[b]);
+    S11 -= ne.C1[b] * (ia * ne.C1[b]);
+  }
+  T i00, i01, i11;
+  const bool ok_s = inv2(S00, S01, S11, i00, i01, i11);
+  for (int b = 0; b < B; ++b) {
+    const T a = ne.A[b];
+    const bool ok = a > tiny;
+    const T ia = ok ? T(1) / a : T(0);
+    const T k0 = ia * ne.C0[b], k1 = ia * ne.C1[b];
+    T v = ia;
+    v = v + k0 * i00 * k0;
+    v = v + k0 * i01 * k1;
+    v = v + k1 * i01 * k0;
+    v = v + k1 * i11 * k1;
+    var[b] = (ok && ok_s) ? v : big;
+  }
+  var[B] = ok_s ? i00 : big;
+  var[B + 1] = ok_s ? i11 : big;
+}
+
+struct Options {
+  int64_t max_steps;
+  double xtol, ftol;
+};
+
+// One pixel: start, LM, covariance (fit.py: _start, _lm_loop, _covariance_diag).
+template <typename T, int Dist>
+void fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const T* grid, int G,
+               const Options& o, std::vector<T>& buf, T* x, T* var, T* cost_out,
+               int32_t* steps_out, int32_t* conv_out) {
+  const int B = px.B, k = B + 2;
+  setup(px, wk);
+  int used = 0;
+  for (int i = 0; i < B * px.J; ++i) used += px.w[i] > T(0);
+  T* step = buf.data();
+  T* xn = step + k;
+  T* d1 = xn + k;
+  T* d2 = d1 + B;
+  start<T, Dist>(px, wk, grid, G, x, d1, d2);
+  const bool active = used >= k + 1;
+  const T dof = T(std::max(used - k, 1));
+  const T xtol = T(o.xtol), ftol = T(o.ftol);
+  T lam = T(1e-3);
+  int32_t steps = 0;
+  bool stop = !active, conv = false;
+  normal_equations<T, Dist>(px, wk, x, cur);
+  T pred;
+  T mx = step_of(cur, lam, B, step, pred);
+  auto done = [&](T c, T mx_, T pr, T lm) {
+    const bool small = mx_ <= xtol;
+    const bool near = (pr <= ftol * c / dof) && (lm <= T(1e-2));
+    return small || near;
+  };
+  if (!stop) {
+    conv = done(cur.cost, mx, pred, lam);
+    stop = conv;
+  }
+  while (!stop) {
+    for (int i = 0; i < k; ++i) xn[i] = x[i] + step[i];
+    normal_equations<T, Dist>(px, wk, xn, trial);
+    const T cn = trial.cost;
+    const bool accept = (cn <= cur.cost) && std::isfinite(cn);
+    const bool flat = accept && (cur.cost - cn <= ftol * cur.cost / dof);
+    if (accept) {
+      std::copy(xn, xn + k, x);
+      std::swap(cur, trial);
+      lam = std::max(lam * T(0.3), T(1e-7));
+    } else {
+      lam = lam * T(10);
+    }
+    steps += 1;
+    mx = step_of(cur, lam, B, step, pred);
+    conv = flat || done(cur.cost, mx, pred, lam) || (lam > T(1e10));
+    stop = conv || steps >= o.max_steps;
+  }
+  covariance(cur, B, var);
+  *cost_out = cur.cost;
+  *steps_out = steps;
+  *conv_out = (conv || !active) ? 1 : 0;
+}
+
+template <typename T, int Dist>
+void fit_range(int64_t lo, int64_t hi, int J, int B, const T* y, const T* w, const T* ci,
+               const T* t, const T* s, const T* grid, int G, const Options& o, T* x, T* var,
+               T* cost, int32_t* steps, int32_t* conv, std::atomic<int64_t>* next, int64_t block) {
+  Work<T> wk;
+  wk.resize(J, B);
+  NE<T> a, b;
+  a.resize(B);
+  b.resize(B);
+  std::vector<T> buf(size_t(4 * (B + 2) + 2 * B));
+  const int k = B + 2;
+  for (;;) {
+    int64_t p0 = next ? next->fetch_add(block) : lo;
+    if (p0 >= hi) break;
+    int64_t p1 = next ? std::min(p0 + block, hi) : hi;
+    for (int64_t p = p0; p < p1; ++p) {
+      Pixel<T> px{J, B, y + p * B * J, w + p * B * J, ci + p * J, t + p * J, s + p * J};
+      fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, x + p * k, var + p * k, cost + p,
+                         steps + p, conv + p);
+    }
+    if (!next) break;
+  }
+}
+
+template <typename T>
+void fit_all(int64_t P, int J, int B, const T* y, const T* w, const T* ci, const T* t,
+             const T* s, const T* grid, int G, int dist, const Options& o, int64_t threads,
+             T* x, T* var, T* cost, int32_t* steps, int32_t* conv) {
+  auto run = [&](int64_t lo, int64_t hi, std::atomic<int64_t>* next, int64_t block) {
+    if (dist == 0)
+      fit_range<T, 0>(lo, hi, J, B, y, w, ci, t, s, grid, G, o, x, var, cost, steps, conv,
+                      next, block);
+    else if (dist == 1)
+      fit_range<T, 1>(lo, hi, J, B, y, w, ci, t, s, grid, G, o, x, var, cost, steps, conv,
+                      next, block);
+    else
+      fit_range<T, 2>(lo, hi, J, B, y, w, ci, t, s, grid, G, o, x, var, cost, steps, conv,
+                      next, block);
+  };
+  const int64_t block = 64;
+  int64_t nt = std::max<int64_t>(1, std::min<int64_t>(threads, (P + block - 1) / block));
+  if (nt == 1) {
+    run(0, P, nullptr, block);
+    return;
+  }
+  std::atomic<int64_t> next{0};
+  std::vector<std::thread> pool;
+  pool.reserve(nt - 1);
+  for (int64_t i = 1; i < nt; ++i) pool.emplace_back(run, 0, P, &next, block);
+  run(0, P, &next, block);
+  for (auto& th : pool) th.join();
+}
+
+template <ffi::DataType DT>
+ffi::Error FitImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> ci, ffi::Buffer<DT> t,
+                   ffi::Buffer<DT> s, ffi::Buffer<DT> grid, ffi::ResultBuffer<DT> x,
+                   ffi::ResultBuffer<DT> var, ffi::ResultBuffer<DT> cost,
+                   ffi::ResultBuffer<ffi::S32> steps, ffi::ResultBuffer<ffi::S32> conv,
+                   int64_t distribution, int64_t max_steps, double xtol, double ftol,
+                   int64_t threads) {
+  using T = ffi::NativeType<DT>;
+  auto cd = ci.dimensions();
+  if (cd.size() < 1) return ffi::Error::InvalidArgument("silkjax_ts_fit: ci must be (P, J)");
+  const int64_t J = cd.back();
+  const int64_t G = grid.dimensions().back();
+  if (J < 1 || G < 1) return ffi::Error::InvalidArgument("silkjax_ts_fit: empty J or grid");
+  const int64_t P = int64_t(ci.element_count()) / J;
+  if (P == 0) return ffi::Error::Success();
+  const int64_t B = int64_t(y.element_count()) / (P * J);
+  if (B < 1 || int64_t(y.element_count()) != P * B * J ||
+      int64_t(w.element_count()) != P * B * J || int64_t(t.element_count()) != P * J ||
+      int64_t(s.element_count()) != P * J ||
+      int64_t(x->element_count()) != P * (B + 2) ||
+      int64_t(var->element_count()) != P * (B + 2))
+    return ffi::Error::InvalidArgument("silkjax_ts_fit: inconsistent shapes");
+  if (distribution < 0 || distribution > 2)
+    return ffi::Error::InvalidArgument("silkjax_ts_fit: unknown distribution");
+  Options o{max_steps, xtol, ftol};
+  fit_all<T>(P, int(J), int(B), y.typed_data(), w.typed_data(), ci.typed_data(), t.typed_data(),
+             s.typed_data(), grid.typed_data(), int(G), int(distribution), o, threads,
+             x->typed_data(), var->typed_data(), cost->typed_data(), steps->typed_data(),
+             conv->typed_data());
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define SILKJAX_BIND(DT)                   \
+  ffi::Ffi::Bind()                         \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<ffi::S32>>()        \
+      .Ret<ffi::Buffer<ffi::S32>>()        \
+      .Attr<int64_t>("distribution")       \
+      .Attr<int64_t>("max_steps")          \
+      .Attr<double>("xtol")                \
+      .Attr<double>("ftol")                \
+      .Attr<int64_t>("threads")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitF32, FitImpl<ffi::F32>, SILKJAX_BIND(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitF64, FitImpl<ffi::F64>, SILKJAX_BIND(ffi::F64));
