@@ -367,6 +367,12 @@ class RowReader:
             if missing:
                 raise DataError(self.path, f"channels {missing} not in the image (it has {names})")
             self._index = [names.index(c) for c in channels]
+        self._ch = (0, self._nch)
+        if self._index is not None and self._index == list(
+            range(self._index[0], self._index[0] + len(self._index))
+        ):  # consecutive channels (R, G, B of an RGB or RGBA file): read just those, no copy
+            self._ch = (self._index[0], self._index[0] + len(self._index))
+            self._index = None
         self._srgb = colorspace == "srgb" or (colorspace == "auto" and spec.format == oiio.UINT8)
 
     def read(self, y0: int, y1: int) -> np.ndarray:
@@ -377,10 +383,11 @@ class RowReader:
             raise DataError(self.path, f"rows {(y0, y1)} outside the image's 0..{self.height}")
         if self._inp is None:
             return self._read_raw(y0, y1)
-        px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, 0, self._nch, oiio.FLOAT)
+        c0, c1 = self._ch
+        px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, c0, c1, oiio.FLOAT)
         if px is None:
             raise DataError(self.path, f"cannot read pixels: {self._inp.geterror()}")
-        px = np.asarray(px, dtype=np.float32).reshape(-1, self.width, self._nch)
+        px = np.asarray(px, dtype=np.float32).reshape(-1, self.width, c1 - c0)
         if self._index is not None:
             px = px[:, :, self._index]
         return _srgb_to_linear(px) if self._srgb else px

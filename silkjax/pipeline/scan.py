@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 import statistics
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,71 @@ PAIR_RATIO = 4.0
 of their exposures is wrong."""
 
 
+SCAN_THREADS = 2
+"""Frames the scan reads at once (each in a thread of its own)."""
+
+
+@dataclass
+class _FrameStats:
+    bad: int = 0
+    first: tuple | None = None
+    sat: int = 0
+    total: int = 0
+    mean: float = 0.0
+    neg: int = 0
+    neg_first: tuple | None = None
+    lowest: float = 0.0
+    crop: np.ndarray | None = None
+    digest: str = ""
+
+
+def _frame_stats(cap, f, band_rows: int, c: int) -> _FrameStats:
+    """One frame read band by band (a reader of its own: this runs in a scan thread): counts of
+    non-finite, saturated and negative pixels, the sum of its levels, its content hash and, for
+    a sample frame, the central ``(c, c)`` grey crop."""
+    H, W = cap.height, cap.width
+    cy0, cx0 = (H - c) // 2, (W - c) // 2
+    st = _FrameStats(crop=np.zeros((c, c), np.float32) if f.kind == "sample" else None)
+    digest = hashlib.blake2b(digest_size=16)
+    reader = FrameReader(cap)
+    try:
+        for y0 in range(0, H, band_rows):
+            y1 = min(H, y0 + band_rows)
+            px = np.ascontiguousarray(reader.raw(f, y0, y1))
+            digest.update(memoryview(px).cast("B"))  # the decoded pixels' bytes, no copy
+            fin = np.isfinite(px).all(axis=2)
+            if not fin.all():
+                nb = np.argwhere(~fin)
+                st.bad += len(nb)
+                if st.first is None:
+                    st.first = (int(nb[0][0]) + y0, int(nb[0][1]))
+                continue
+            s = (
+                (px >= cap.saturation).all(axis=2)
+                if f.kind != "white"
+                else (px >= cap.saturation).any(axis=2)
+            )
+            st.sat += int(s.sum())
+            st.total += s.size
+            st.mean += float(px.sum(dtype=np.float64))
+            low = px.min(axis=2)
+            nn = low < NEGATIVE
+            if nn.any():
+                st.neg += int(nn.sum())
+                st.lowest = min(st.lowest, float(low.min()))
+                if st.neg_first is None:
+                    q = np.argwhere(nn)[0]
+                    st.neg_first = (int(q[0]) + y0, int(q[1]))
+            if st.crop is not None:
+                a, b = max(y0, cy0), min(y1, cy0 + c)
+                if a < b:
+                    st.crop[a - cy0 : b - cy0] = px[a - y0 : b - y0, cx0 : cx0 + c].mean(axis=2)
+    finally:
+        reader.close()
+    st.digest = digest.hexdigest()
+    return st
+
+
 def scan(
     cap,
     reader: FrameReader,
@@ -61,46 +127,22 @@ def scan(
     :func:`plausibility` to the caller."""
     H, W = cap.height, cap.width
     c = min(512, H, W)
-    cy0, cx0 = (H - c) // 2, (W - c) // 2
     res = ScanResult()
-    with progress.bar(len(cap.frames), "scan", "frame") as bar:
-        for f in cap.frames:
-            bad, first, sat, total = 0, None, 0, 0
-            mean = 0.0
-            neg, neg_first, lowest = 0, None, 0.0
-            digest = hashlib.blake2b(digest_size=16)
-            crop = np.zeros((c, c), np.float32) if f.kind == "sample" else None
-            for y0 in range(0, H, band_rows):
-                y1 = min(H, y0 + band_rows)
-                px = reader.raw(f, y0, y1)
-                digest.update(np.ascontiguousarray(px).tobytes())
-                fin = np.isfinite(px).all(axis=2)
-                if not fin.all():
-                    nb = np.argwhere(~fin)
-                    bad += len(nb)
-                    if first is None:
-                        first = (int(nb[0][0]) + y0, int(nb[0][1]))
-                    continue
-                s = (
-                    (px >= cap.saturation).all(axis=2)
-                    if f.kind != "white"
-                    else (px >= cap.saturation).any(axis=2)
-                )
-                sat += int(s.sum())
-                total += s.size
-                mean += float(px.sum(dtype=np.float64))
-                low = px.min(axis=2)
-                nn = low < NEGATIVE
-                if nn.any():
-                    neg += int(nn.sum())
-                    lowest = min(lowest, float(low.min()))
-                    if neg_first is None:
-                        q = np.argwhere(nn)[0]
-                        neg_first = (int(q[0]) + y0, int(q[1]))
-                if crop is not None:
-                    a, b = max(y0, cy0), min(y1, cy0 + c)
-                    if a < b:
-                        crop[a - cy0 : b - cy0] = px[a - y0 : b - y0, cx0 : cx0 + c].mean(axis=2)
+    frames = list(cap.frames)
+    with (
+        progress.bar(len(frames), "scan", "frame") as bar,
+        ThreadPoolExecutor(SCAN_THREADS) as pool,
+    ):
+        # frames are read SCAN_THREADS at a time (decoding releases the GIL); their results are
+        # checked and recorded in frames.csv order, so errors and checkpoints come as before
+        submit = lambda k: pool.submit(_frame_stats, cap, frames[k], band_rows, c)  # noqa: E731
+        pending = [submit(k) for k in range(min(SCAN_THREADS, len(frames)))]
+        for k, f in enumerate(frames):
+            st = pending.pop(0).result()
+            if k + SCAN_THREADS < len(frames):
+                pending.append(submit(k + SCAN_THREADS))
+            bad, first, sat, total = st.bad, st.first, st.sat, st.total
+            mean, neg, neg_first, lowest, crop = st.mean, st.neg, st.neg_first, st.lowest, st.crop
             where = f"{f.path} (frames.csv line {f.line})"
             if bad:
                 raise PipelineError(
@@ -130,7 +172,7 @@ def scan(
                 "saturated_fraction": sat / max(total, 1),
                 "mean": mean / max(total * 3, 1),
             }
-            res.hashes[f.file] = digest.hexdigest()
+            res.hashes[f.file] = st.digest
             if crop is not None:
                 res.crops[f.path] = crop
             bar.update(1)
