@@ -9,8 +9,14 @@ so ``total / scan`` says how many read passes the whole fit costs; and the fit k
 runs to it (the reader thread loads the next tile while one is fitted). Recovery of the ground truth
 is printed too (the numbers must stay within the dataset issue's targets at this size as well).
 
-    ./dev bench pipeline [--size 1024] [--views 24]
+    ./dev bench pipeline [--size 1024] [--views 24] [--solver batched|native]
+    ./dev bench pipeline --dataset DIR [--solver native]   # fit an existing simulated capture
     ./dev bench pipeline --perspective [--size 128] [--views 24]   # the perspective row
+
+``--dataset DIR`` fits a capture written earlier (``silkjax simulate`` or
+:func:`silkjax.io.synthetic.write_synthetic_capture`: a 4096² one takes ~20 minutes to
+simulate) instead of simulating one; the dataset is only read, the fit goes to a temporary
+folder. ``--solver`` is the fit's ``--solver`` (``batched``, the default, or ``native``).
 
 Writes benchmarks/results/pipeline.json.
 """
@@ -46,13 +52,16 @@ def child_generate(path: str, size: int, views: int, rig: dict | None = None) ->
     print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
 
 
-def child_fit(dataset: str, out: str, *, perspective: bool = False) -> None:
-    from silkjax.pipeline import fit_capture
+def child_fit(
+    dataset: str, out: str, *, perspective: bool = False, solver: str = "batched"
+) -> None:
+    from silkjax.pipeline import FitSettings, fit_capture
     from silkjax.pipeline.recovery import recovery
 
-    s = fit_capture(dataset, out)
+    s = fit_capture(dataset, out, FitSettings(solver=solver))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    r = recovery(dataset, out)
+    has_truth = os.path.isdir(os.path.join(dataset, "truth"))
+    r = recovery(dataset, out) if has_truth else None
     stage = {"rectification": s["rectification"]} if perspective else {"fit_stage": s["fit_stage"]}
     print(
         json.dumps(
@@ -62,6 +71,7 @@ def child_fit(dataset: str, out: str, *, perspective: bool = False) -> None:
                 "total_s": s["total_s"],
                 "peak_rss_gib": rss,
                 "valid_fraction": s["valid_fraction"],
+                "pixels": s["pixels"],
                 "recovery": r,
             }
         )
@@ -76,7 +86,10 @@ def print_stages(timings: dict, total: float, scan: float) -> None:
     print(f"{'total':<12} {total:8.1f} {total / scan:8.1f}")
 
 
-def print_recovery(r: dict) -> None:
+def print_recovery(r: dict | None) -> None:
+    if r is None:
+        print("recovery: the dataset has no truth/ folder (not a simulated capture)")
+        return
     print(
         f"recovery: dE00 {r['delta_e00_mean']:.3f}, normals {r['normal_error_mean_deg']:.3f} deg, "
         f"beta {100 * r['beta_rel_err_median']:.2f} %, mu {100 * r['mu_rel_err_median']:.2f} %"
@@ -150,6 +163,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--views", type=int, default=24)
+    ap.add_argument(
+        "--dataset",
+        default=None,
+        help="fit this existing (simulated) capture instead of simulating one; --size and "
+        "--views are then taken from it",
+    )
+    ap.add_argument(
+        "--solver",
+        choices=("batched", "native"),
+        default="batched",
+        help="the fit's Torrance-Sparrow kernel (silkjax fit --solver; default batched)",
+    )
     ap.add_argument("--_generate", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_fit", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument(
@@ -176,42 +201,70 @@ def main() -> int:
         child_generate(args._generate[0], args.size, args.views)
         return 0
     if args._fit:
-        child_fit(*args._fit)
+        child_fit(*args._fit, solver=args.solver)
         return 0
 
     me = os.path.abspath(__file__)
     with tempfile.TemporaryDirectory() as tmp:
         ds, out = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
-        gen = subprocess.run(
-            [
-                sys.executable,
-                me,
-                "--_generate",
-                ds,
-                "x",
-                "--size",
-                str(args.size),
-                "--views",
-                str(args.views),
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-        g = json.loads(gen.stdout.strip().splitlines()[-1])
+        if args.dataset is not None:
+            ds = os.path.abspath(args.dataset)
+            from silkjax.io.capture import read_capture
+
+            cap = read_capture(ds)  # a clear error for a folder that is not a capture
+            args.size = cap.width if cap.width == cap.height else [cap.width, cap.height]
+            size_label = f"{cap.width}x{cap.height}"
+            args.views = len(cap.sample_geometries())
+            g = {"frames": len(cap.frames), "seconds": None}
+        else:
+            g = _generate(me, ds, args)
+            size_label = f"{args.size}x{args.size}"
         size_gb = (
             sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(ds) for f in fs) / 1e9
         )
         fit = subprocess.run(
-            [sys.executable, me, "--_fit", ds, out], check=True, capture_output=True, text=True
+            [sys.executable, me, "--_fit", ds, out, "--solver", args.solver],
+            capture_output=True,
+            text=True,
         )
+        if fit.returncode != 0:  # the fit's own error (one line) and what led to it
+            print(f"the fit failed (exit {fit.returncode}):\n{fit.stderr[-3000:]}", file=sys.stderr)
+            return 1
         f = json.loads(fit.stdout.strip().splitlines()[-1])
     t = f["timings_s"]
     scan = t["scan"]
+    made = "existing dataset" if g["seconds"] is None else f"simulated in {g['seconds']:.0f} s"
     print(
-        f"{args.size}x{args.size} px, {args.views} views x 2 shots, {g['frames']} frames, "
-        f"{size_gb:.2f} GB on disk; simulated in {g['seconds']:.0f} s"
+        f"{size_label} px, {args.views} views x 2 shots, {g['frames']} frames, "
+        f"{size_gb:.2f} GB on disk ({ds if args.dataset else 'simulated'}); {made}; "
+        f"solver {args.solver}"
     )
+    return _report(args, g, size_gb, f, t, scan)
+
+
+def _generate(me: str, ds: str, args) -> dict:
+    """Simulate the capture in a process of its own; returns its frames and seconds."""
+    gen = subprocess.run(
+        [
+            sys.executable,
+            me,
+            "--_generate",
+            ds,
+            "x",
+            "--size",
+            str(args.size),
+            "--views",
+            str(args.views),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return json.loads(gen.stdout.strip().splitlines()[-1])
+
+
+def _report(args, g: dict, size_gb: float, f: dict, t: dict, scan: float) -> int:
+    """Print the stage table and the fit stage's speed; write results/pipeline.json."""
     print_stages(t, f["total_s"], scan)
     print(f"peak RSS of the fit process: {f['peak_rss_gib']:.2f} GiB")
     fs = f["fit_stage"]
@@ -222,7 +275,7 @@ def main() -> int:
         f"{fs['reader_wait_s']:.1f} s for the reader thread"
     )
     print_recovery(f["recovery"])
-    sys.path.insert(0, os.path.dirname(me))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from _results import write_results
 
     path = write_results(
@@ -230,6 +283,8 @@ def main() -> int:
         {
             "size": args.size,
             "views": args.views,
+            "solver": args.solver,
+            "dataset": args.dataset,
             "frames": g["frames"],
             "dataset_gb": size_gb,
             "simulate_s": g["seconds"],
@@ -237,7 +292,7 @@ def main() -> int:
             "total_s": f["total_s"],
             "total_over_scan": f["total_s"] / scan,
             "peak_rss_gib": f["peak_rss_gib"],
-            "pixels_per_s_fit_stage": args.size**2 / t["fit"],
+            "pixels_per_s_fit_stage": f["pixels"] / t["fit"],
             "fit_stage": f["fit_stage"],
             "recovery": f["recovery"],
         },

@@ -76,6 +76,7 @@ def _settings(args: argparse.Namespace):
         model=args.model,
         normals=args.normals,
         distant=getattr(args, "distant", False),
+        solver=getattr(args, "solver", "batched"),
     )
 
 
@@ -316,6 +317,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="perspective captures: one light and view direction per frame and no irradiance "
         "correction (the distant-light / orthographic approximation; default: each rectified "
         "pixel's own directions, 1/r^2 and the lamp's measured profile)",
+    )
+    f.add_argument(
+        "--solver",
+        choices=("batched", "native"),
+        default="batched",
+        help="Torrance-Sparrow fit kernel: batched (pure JAX, default) or native (the optional "
+        "C++ kernel, built on first use; the paper's model, shared beta, fixed n)",
     )
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=cmd_fit)

@@ -406,3 +406,99 @@ def test_recovery_reports_the_fibre_direction_modulo_180_degrees(
     assert 0 < r["fibre_pixels"] <= H * (W - 24)
     assert r["passed"]["fibre_error_median_deg"] == (1.5 <= FIBRE_THRESHOLD_DEG)
     assert "fibre angle: median error" in recovery_table(r)
+
+
+@pytest.mark.parametrize("align", [False, True])
+def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monkeypatch):
+    """The fit stage's one compiled correction per tile (tiles.load_tile) gives what correcting
+    frame by frame does (load_tile_frames): the same values (the translated comb shots to float
+    rounding), masks and padding, every tile including the short last one; with the comb
+    translation's halo each frame is still opened once (overlapping rows kept, not re-decoded)."""
+    from silkjax.io import images
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline.frames import FrameReader
+    from silkjax.pipeline.tiles import FitContext, load_tile, load_tile_frames
+
+    cap = read_capture(shifted)
+    L, V = cap.sample_directions()
+    rows = 24  # 64 rows: tiles of 24, 24 and 16 (padded)
+    ctx = FitContext(
+        tile_pixels=rows * SIZE, shift=np.array([0.6, -0.4], np.float32) if align else None,
+        geometries=cap.sample_geometries(), L=L, V=V, lights=None, calibration=None,
+        illuminant=None, cmfs=None, sample_pixels=[], settings=SETTINGS,
+    )  # fmt: skip
+    opened = []
+    real_init = images.RowReader.__init__
+    monkeypatch.setattr(
+        images.RowReader, "__init__", lambda s, p, **k: opened.append(p) or real_init(s, p, **k)
+    )
+    fast, slow = FrameReader(cap), FrameReader(cap)
+    for y0 in range(0, SIZE, rows):
+        y1 = min(SIZE, y0 + rows)
+        n = len(opened)
+        a = load_tile(cap, fast, ctx, y0, y1, SETTINGS)
+        if y0 > 0:  # every frame was opened by the first tile and is read on, never reopened
+            assert len(opened) == n, opened[n:]
+        b = load_tile_frames(cap, slow, ctx, y0, y1, SETTINGS)
+        P = (y1 - y0) * SIZE
+        for k in ("y", "w", "Y", "Wt"):
+            u, v = getattr(a, k), getattr(b, k)
+            assert u.shape == v.shape and u.dtype == v.dtype == np.float32, k
+            assert not np.any(u[P:]), k  # padding is zero
+            if align and k == "y":
+                np.testing.assert_allclose(u, v, rtol=2e-6, atol=1e-7, err_msg=k)
+            else:
+                np.testing.assert_array_equal(u, v, err_msg=k)
+        assert a.w[:P].mean() > 0.9 and a.Y[:P].max() > 0.05  # real observations, not zeros
+    fast.close(), slow.close()
+
+
+def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkeypatch):
+    """`--solver` / FitSettings.solver: unknown values and a native kernel that cannot run
+    stop before anything is written, naming --solver; where silkjax.native is available, a
+    tile fitted with solver="native" agrees with the default batched fit."""
+    import dataclasses
+
+    from silkjax.pipeline.settings import check_solver
+
+    with pytest.raises(PipelineError, match=r"--solver simd: expected one of batched, native"):
+        fit_capture(dataset, tmp_path / "o1", dataclasses.replace(SETTINGS, solver="simd"))
+    assert not (tmp_path / "o1").exists()
+    err = _fails(dataset, tmp_path, capsys, "--solver native", "--model auto", "--solver batched",
+                 options=("--solver", "native", "--model", "auto"))  # fmt: skip
+    assert "Traceback" not in err
+    native = pytest.importorskip("silkjax.native", reason="this checkout has no silkjax.native")
+
+    def unavailable():
+        raise native.NativeUnavailableError("no C++ compiler found (install g++)")
+
+    monkeypatch.setattr(native, "require", unavailable)
+    err = _fails(dataset, tmp_path, capsys, "--solver native: the native kernel is not available",
+                 "no C++ compiler found", "--solver batched", options=("--solver", "native"))  # fmt: skip
+    with pytest.raises(PipelineError, match=r"--solver native: .*per-band"):
+        check_solver(dataclasses.replace(SETTINGS, solver="native", specular="per_band"), False)
+    monkeypatch.undo()
+    if not native.available():
+        pytest.skip("the native kernel cannot be built here")
+    out = tmp_path / "native"
+
+    class Stop(Exception):
+        pass
+
+    def stop(name):
+        if name == "fit:0":
+            shutil.copy(out / ".partial" / "tiles" / "tile_00000.npz", tmp_path / "t0.npz")
+            raise Stop
+
+    with pytest.raises(Stop):
+        fit_capture(dataset, out, dataclasses.replace(SETTINGS, solver="native"), checkpoint=stop)
+    t = np.load(tmp_path / "t0.npz")
+    ref = fitted[0]
+    beta = read_image(ref / "beta.exr")[:TILE_ROWS].reshape(-1)
+    mu = read_image(ref / "mu.exr")[:TILE_ROWS].reshape(-1)
+    ref_valid = read_image(ref / "valid.exr", channels=["valid"])[:TILE_ROWS, :, 0] > 0.5
+    ok = t["valid"].astype(bool) & ref_valid.reshape(-1)
+    assert ok.mean() > 0.9
+    # the same algorithm: the same fits up to the stopping rule's tolerance
+    assert np.median(np.abs(t["beta"][ok] - beta[ok]) / beta[ok]) < 0.01
+    assert np.median(np.abs(t["mu"][ok] - mu[ok]) / mu[ok]) < 0.01

@@ -21,7 +21,7 @@ from silkjax.pipeline.lights import calibrate_lights
 from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
 from silkjax.pipeline.scan import plausibility, scan
-from silkjax.pipeline.settings import ALIGN_AUTO_PX, FitSettings, aligns
+from silkjax.pipeline.settings import ALIGN_AUTO_PX, FitSettings, aligns, check_solver
 from silkjax.pipeline.tiles import FitContext, load_tile, solve_tile, tile_rows_for
 
 
@@ -97,7 +97,9 @@ def fit_capture(
         aligns(settings.align, (0.0, 0.0))  # a bad value stops before anything is written
     except ValueError as e:
         raise PipelineError(str(e)) from None
-    check_settings(settings, cap.refractive_index, cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index)  # fmt: skip
+    fit_n = cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index  # fmt: skip
+    check_settings(settings, cap.refractive_index, fit_n)
+    check_solver(settings, fit_n)
     pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
     sdict = asdict(settings)
     state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)

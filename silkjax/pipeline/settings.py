@@ -50,6 +50,11 @@ class FitSettings:
       distant-light / orthographic approximation, for rigs that approximate it); default
       False: each rectified pixel's own directions, ``1/r²`` and the lamp's measured profile
       (:mod:`silkjax.pipeline.rectification`). Rectified captures are always distant.
+    - `solver`: the Torrance–Sparrow fit's kernel (:data:`SOLVERS`): ``"batched"`` (pure JAX,
+      the default and the reference) or ``"native"`` (the optional C++ kernel of
+      :mod:`silkjax.native`, ``fit_torrance_sparrow(method="native")``: the same algorithm;
+      the paper's model with a shared β and a fixed n only). Checked by :func:`check_solver`
+      before anything is written.
     """
 
     distribution: str = "gaussian"
@@ -63,3 +68,46 @@ class FitSettings:
     model: str = "paper"
     normals: str = "photometric"
     distant: bool = False
+    solver: str = "batched"
+
+
+SOLVERS = ("batched", "native")
+"""``--solver`` choices (:attr:`FitSettings.solver`)."""
+
+
+def check_solver(settings: FitSettings, fit_refractive_index: bool) -> None:
+    """Stop before any pixel is read when `settings.solver` is unknown, or is ``"native"`` and
+    the native kernel cannot run this fit: not installed or not buildable here (the reason
+    from :func:`silkjax.native.require`), or an option it does not support. Raises
+    :class:`~silkjax.pipeline.PipelineError` with one line naming ``--solver``."""
+    from silkjax.pipeline.errors import PipelineError
+    from silkjax.pipeline.reflection import uses_family
+
+    if settings.solver not in SOLVERS:
+        raise PipelineError(
+            f"--solver {settings.solver}: expected one of {', '.join(SOLVERS)} (default batched)"
+        )
+    if settings.solver == "batched":
+        return
+    fallback = "; use --solver batched (the default)"
+    if uses_family(settings):
+        raise PipelineError(
+            "--solver native: only the paper's Torrance-Sparrow fit has a native kernel, not "
+            f"--model {settings.model} / --normals {settings.normals}{fallback}"
+        )
+    try:
+        from silkjax import native
+    except ImportError as e:
+        raise PipelineError(
+            f"--solver native: this silkjax has no native kernel (silkjax.native: {e}){fallback}"
+        ) from None
+    try:
+        native.check_options(settings.distribution, settings.specular, bool(fit_refractive_index))
+    except ValueError as e:
+        raise PipelineError(f"--solver native: {e}") from None
+    try:
+        native.require()
+    except native.NativeUnavailableError as e:
+        raise PipelineError(
+            f"--solver native: the native kernel is not available: {e}{fallback}"
+        ) from None

@@ -390,6 +390,7 @@ def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> d
             fit_refractive_index=fit_n,
             distribution=settings.distribution,
             specular=settings.specular,
+            method=settings.solver,
             max_steps=settings.max_steps,
             chunk_size=P_pad,
         )
