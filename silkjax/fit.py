@@ -798,37 +798,29 @@ def _fit(
     if not jnp.issubdtype(y.dtype, jnp.floating):
         y = y.astype(jnp.float32)
     dt = y.dtype
-    data, used = prepare(
-        y,
-        lights,
-        views,
-        normals,
-        weights,
-        refractive_index,
-        jnp.asarray(saturation, dt),
-        jnp.asarray(grazing, dt),
-        opts.distribution,
-    )
     B = y.shape[2]
     nb, k = _sizes(B, opts)
-    active = used >= k + 1
-    if opts.method == "native":  # the same start, LM and covariance in C++ (silkjax.native)
-        from silkjax.native import fit_prepared
+    if opts.method == "native":  # prepare, start, LM and covariance in C++ (silkjax.native)
+        from silkjax.native import fit_raw
 
-        xs, var_log, cost, steps, done = fit_prepared(
-            jnp.stack(data.y, axis=1),
-            jnp.stack(data.w, axis=1),
-            data.ci,
-            data.t,
-            data.s,
-            sorted(opts.roughness_grid),
-            distribution=opts.distribution,
-            max_steps=opts.max_steps,
-            xtol=opts.xtol,
-            ftol=opts.ftol,
+        xs, var_log, cost, steps, done, used, sum_w = fit_raw(
+            y, lights, views, normals, weights, refractive_index, saturation, grazing, opts
         )
         x = [xs[:, i] for i in range(k)]
+        n0 = jnp.broadcast_to(jnp.asarray(refractive_index, dt), y.shape[:1])
     else:
+        data, used = prepare(
+            y,
+            lights,
+            views,
+            normals,
+            weights,
+            refractive_index,
+            jnp.asarray(saturation, dt),
+            jnp.asarray(grazing, dt),
+            opts.distribution,
+        )
+        active = used >= k + 1
         x0 = _start(data, opts)
         if opts.method == "batched":
             # inactive pixels never move: x and the normal equations stay those of x0
@@ -840,6 +832,8 @@ def _fit(
             x = [xs[:, i] for i in range(k)]
             cost, A, C, Dm, _, _ = _normal_equations(x, data, opts)
         var_log = jnp.stack(_covariance_diag(A, C, Dm, opts), axis=-1)
+        sum_w, n0 = sum(_sum_j(wb) for wb in data.w), data.n0
+    active = used >= k + 1
     x = jnp.stack(x, axis=-1)
     p = jnp.exp(x)  # natural parameters; d/dx = p (and n − 1 for n = 1 + exp(x))
     scale = p
@@ -850,7 +844,7 @@ def _fit(
     big = jnp.finfo(dt).max
     std = scale * jnp.sqrt(var_log * sigma2[:, None])
     std = jnp.where((var_log < big) & jnp.isfinite(std), std, big)
-    rms = jnp.sqrt(cost / jnp.maximum(sum(_sum_j(wb) for wb in data.w), jnp.finfo(dt).tiny))
+    rms = jnp.sqrt(cost / jnp.maximum(sum_w, jnp.finfo(dt).tiny))
     beta = p[:, B : B + nb]
     no_hl = jnp.max(beta, axis=-1) <= 1e-5
     code = jnp.where(
@@ -860,7 +854,7 @@ def _fit(
     ).astype(jnp.int8)
     act = active[:, None]
     beta = jnp.where(act, beta, 0.0)
-    n = p[:, -1] if opts.fit_refractive_index else data.n0
+    n = p[:, -1] if opts.fit_refractive_index else n0
     n_std = std[:, -1] if opts.fit_refractive_index else jnp.zeros_like(n)
     shared = opts.specular == "shared"
     return FitResult(

@@ -5,8 +5,9 @@
 refinement, Levenberg–Marquardt on the log-parameters with the arrow-shaped normal equations,
 the same stopping rule, result codes and standard errors), but per pixel in C++: one pass over
 the J configurations per model evaluation, the pixels spread over the CPU cores by threads.
-The geometry (:func:`silkjax.fit.prepare`) and the result assembly stay in JAX, so weights,
-masks and codes are those of the JAX path. Supported: ``specular="shared"`` (any number of
+The per-pixel geometry and weights (:func:`silkjax.fit.prepare`'s masks: saturated,
+non-finite, back-facing, grazing) are computed in the same pass; the result assembly (standard
+errors, codes) is the JAX path's. Supported: ``specular="shared"`` (any number of
 bands), a fixed refractive index (scalar or per pixel), the ``"gaussian"``, ``"beckmann"`` and
 ``"ggx"`` distributions, float32 and float64, CPU only. Anything else raises a ``ValueError``
 naming the option; the JAX path stays the default and the reference.
@@ -40,7 +41,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["available", "require", "NativeUnavailableError", "fit_prepared", "threads", "SOURCE"]
+__all__ = [
+    "available",
+    "require",
+    "NativeUnavailableError",
+    "fit_raw",
+    "fit_prepared",
+    "threads",
+    "SOURCE",
+]
 
 SOURCE = Path(__file__).with_name("ts_fit.cc")
 """The kernel's C++ source (shipped as package data)."""
@@ -200,9 +209,11 @@ def _load() -> str:
                 except OSError:
                     raise e from None
         lib = ctypes.CDLL(str(lib_path))
-        for dt, name in (("F32", "silkjax_ts_fit_f32"), ("F64", "silkjax_ts_fit_f64")):
-            fn = getattr(lib, f"SilkjaxTsFit{dt}")
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
+        for dt in ("F32", "F64"):
+            for kind, sym in (("", "SilkjaxTsFit"), ("_raw", "SilkjaxTsFitRaw")):
+                fn = getattr(lib, sym + dt)
+                name = f"silkjax_ts_fit{kind}_{dt.lower()}"
+                jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
         return ""
     except NativeUnavailableError as e:
         return str(e)
@@ -289,3 +300,66 @@ def fit_prepared(y, w, ci, t, s, grid, *, distribution, max_steps, xtol, ftol):
         threads=np.int64(threads()),
     )
     return x, var, cost, steps, conv != 0
+
+
+def fit_raw(y, lights, views, normals, weights, refractive_index, saturation, grazing, options):
+    """The native kernel on one chunk of raw inputs, as :func:`silkjax.fit.fit_chunk` takes
+    them: :func:`silkjax.fit.prepare` (weights, masks, geometry), start, LM and the covariance
+    diagonal, per pixel in C++.
+
+    **Arguments:** `y` ``(P, J, B)``; `lights`, `views` ``(J, 3)`` or ``(P, J, 3)``; `normals`
+    ``(P, 3)``; `weights` None, ``(P, J)`` or ``(P, J, B)``; `refractive_index`, `saturation`,
+    `grazing` scalars or ``(P,)``; `options` a :class:`silkjax.fit.FitOptions` (its grid set).
+
+    **Returns:** ``(x, var, cost, steps, done, used, sum_w)``: log-parameters ``(P, B + 2)``
+    (d_1..d_B, β, μ), the diagonal of ``(JᵀJ)⁻¹`` in log-parameters (``finfo.max`` where
+    singular), the weighted cost ``(P,)``, LM steps ``(P,)`` int32, converged-or-not-fitted
+    ``(P,)`` bool, usable observations ``(P,)`` int32 and the sum of the weights ``(P,)``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    require()
+    check_options(options.distribution, options.specular, options.fit_refractive_index)
+    y = jnp.asarray(y)
+    dt = np.dtype(y.dtype)
+    if dt not in _TARGETS:
+        raise ValueError(f"silkjax.native: dtype must be float32 or float64, got {dt}")
+    P, J, B = y.shape
+    k = B + 2
+    per_pixel = lambda a: jnp.broadcast_to(jnp.asarray(a, dt), (P,))
+    if weights is None:
+        wmode, w = 0, jnp.zeros((1,), dt)
+    else:
+        w = jnp.asarray(weights, dt)
+        wmode = 1 if w.ndim == 2 else 2
+    out = (
+        jax.ShapeDtypeStruct((P, k), dt),
+        jax.ShapeDtypeStruct((P, k), dt),
+        jax.ShapeDtypeStruct((P,), dt),
+        jax.ShapeDtypeStruct((P,), jnp.int32),
+        jax.ShapeDtypeStruct((P,), jnp.int32),
+        jax.ShapeDtypeStruct((P,), jnp.int32),
+        jax.ShapeDtypeStruct((P,), dt),
+    )
+    call = jax.ffi.ffi_call(
+        _TARGETS[dt].replace("fit_", "fit_raw_"), out, vmap_method="broadcast_all"
+    )
+    x, var, cost, steps, conv, used, sum_w = call(
+        y,
+        w,
+        jnp.asarray(lights, dt),
+        jnp.asarray(views, dt),
+        jnp.asarray(normals, dt),
+        per_pixel(refractive_index),
+        per_pixel(saturation),
+        per_pixel(grazing),
+        jnp.asarray(sorted(options.roughness_grid), dt),
+        wmode=np.int64(wmode),
+        distribution=np.int64(DISTRIBUTION_CODES[options.distribution]),
+        max_steps=np.int64(options.max_steps),
+        xtol=np.float64(options.xtol),
+        ftol=np.float64(options.ftol),
+        threads=np.int64(threads()),
+    )
+    return x, var, cost, steps, conv != 0, used, sum_w

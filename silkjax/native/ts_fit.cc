@@ -40,9 +40,11 @@ namespace {
 // exp(x) for x <= 0 mostly (D's argument), vectorisable (no libm call): Cody-Waite reduction
 // x = n ln2 + r, |r| <= ln2/2, a minimax/Taylor polynomial of r, 2^n through the exponent bits.
 // Below the smallest normal result it returns 0; NaN propagates.
+// Quick: for finite x <= 0 only (the start's D, whose argument is -t/mu^2 with t, mu finite).
+template <bool Quick = false>
 inline float exp_poly(float x) {
   const float lo = -87.33654f, hi = 88.3762626647949f;
-  float xc = x < lo ? lo : (x > hi ? hi : x);
+  float xc = Quick ? (x < lo ? lo : x) : (x < lo ? lo : (x > hi ? hi : x));
   const float magic = 12582912.0f;  // 1.5 * 2^23: round to nearest integer
   float n = (xc * 1.44269504088896341f + magic) - magic;
   float r = xc - n * 0.693359375f;
@@ -59,12 +61,13 @@ inline float exp_poly(float x) {
   std::memcpy(&s, &e, sizeof s);
   float v = p * s;
   v = x < lo ? 0.0f : v;
-  return x != x ? x : v;
+  return Quick ? v : (x != x ? x : v);
 }
 
+template <bool Quick = false>
 inline double exp_poly(double x) {
   const double lo = -708.39641853226408, hi = 709.78271289338397;
-  double xc = x < lo ? lo : (x > hi ? hi : x);
+  double xc = Quick ? (x < lo ? lo : x) : (x < lo ? lo : (x > hi ? hi : x));
   const double magic = 6755399441055744.0;  // 1.5 * 2^52
   double n = (xc * 1.4426950408889634074 + magic) - magic;
   double r = xc - n * 6.93147180369123816490e-01;
@@ -88,7 +91,7 @@ inline double exp_poly(double x) {
   std::memcpy(&s, &e, sizeof s);
   double v = p * s;
   v = x < lo ? 0.0 : v;
-  return x != x ? x : v;
+  return Quick ? v : (x != x ? x : v);
 }
 
 constexpr double kPi = 3.14159265358979323846;
@@ -102,15 +105,15 @@ struct DD {
 
 // Returned by value: a local passed by reference inside an `omp simd` loop becomes a per-lane
 // array (gathers and scatters).
-template <typename T, int Dist>
+template <typename T, int Dist, bool Quick = false>
 inline DD<T> dist_eval(T t, T m2, T im2) {
   if constexpr (Dist == 0) {
     T a = t * im2;
-    T D = exp_poly(-a);
+    T D = exp_poly<Quick>(-a);
     return {D, D * (T(2) * a)};
   } else if constexpr (Dist == 1) {
     T a = t * im2;
-    T D = exp_poly(-a) * (im2 * T(1.0 / kPi));
+    T D = exp_poly<Quick>(-a) * (im2 * T(1.0 / kPi));
     return {D, D * (T(2) * a - T(2))};
   } else {
     T q = t * (m2 - T(1)) + T(1);
@@ -118,6 +121,8 @@ inline DD<T> dist_eval(T t, T m2, T im2) {
     return {D, D * (T(2) - T(4) * t * m2 / q)};
   }
 }
+
+constexpr int GB = 16;  // grid points evaluated together by the start (one SIMD lane each)
 
 template <typename T>
 struct Pixel {
@@ -135,6 +140,7 @@ struct Work {
   int J = 0, B = 0;
   std::vector<T> W, wy, wc, q, u1;  // (J,), (J,), (B, J), (J,), (J,)
   std::vector<T> cc, cy, cq;        // (B,)
+  std::vector<T> gcq, gd;           // (B, GB): the start's per-grid-point sums and d values
   void resize(int J_, int B_) {
     J = J_;
     B = B_;
@@ -146,6 +152,8 @@ struct Work {
     cc.assign(B, T(0));
     cy.assign(B, T(0));
     cq.assign(B, T(0));
+    gcq.assign(size_t(B) * GB, T(0));
+    gd.assign(size_t(B) * GB, T(0));
   }
 };
 
@@ -244,6 +252,86 @@ T start_one(const Pixel<T>& px, Work<T>& wk, T mu, T* d, T& be) {
   return cost + be * (be * qq - T(2) * qy);
 }
 
+// start_one at up to GB grid points at once, vectorised across the grid points (one pass
+// over J; the closed-form solves of all points together). Writes cost[g], be[g] and
+// wk.gd[b * GB + g].
+template <typename T, int Dist>
+void start_block(const Pixel<T>& px, Work<T>& wk, const T* mus, int gn, T* cost, T* be) {
+  const int J = px.J, B = px.B;
+  const T* __restrict tt = px.t;
+  const T* __restrict ss = px.s;
+  const T* __restrict W = wk.W.data();
+  const T* __restrict wy = wk.wy.data();
+  const T* __restrict wc = wk.wc.data();
+  T* __restrict cq = wk.gcq.data();
+  T* __restrict d = wk.gd.data();
+  alignas(64) T m2[GB], im2[GB], qq[GB], qy[GB], q[GB], r[GB], cs[GB];
+  for (int g = 0; g < GB; ++g) {
+    const T mu = mus[g < gn ? g : 0];
+    m2[g] = mu * mu;
+    im2[g] = T(1) / m2[g];
+    qq[g] = qy[g] = cs[g] = T(0);
+  }
+  for (int i = 0; i < B * GB; ++i) cq[i] = T(0);
+  for (int j = 0; j < J; ++j) {
+    const T tj = tt[j], sj = ss[j], Wj = W[j], wyj = wy[j];
+#pragma omp simd
+    for (int g = 0; g < GB; ++g) {
+      const T qg = sj * dist_eval<T, Dist, true>(tj, m2[g], im2[g]).D;
+      q[g] = qg;
+      qq[g] += Wj * qg * qg;
+      qy[g] += wyj * qg;
+    }
+    for (int b = 0; b < B; ++b) {
+      const T wcj = wc[size_t(b) * J + j];
+      T* __restrict cqb = cq + b * GB;
+#pragma omp simd
+      for (int g = 0; g < GB; ++g) cqb[g] += wcj * q[g];
+    }
+  }
+  // closed-form projected solve (start_one), all grid points together
+#pragma omp simd
+  for (int g = 0; g < GB; ++g) {
+    r[g] = qy[g];  // num
+    q[g] = qq[g];  // den
+  }
+  for (int b = 0; b < B; ++b) {
+    const T ccb = wk.cc[b], cyb = wk.cy[b];
+    const T* __restrict cqb = cq + b * GB;
+#pragma omp simd
+    for (int g = 0; g < GB; ++g) {
+      r[g] -= sdiv(cqb[g] * cyb, ccb);
+      q[g] -= sdiv(cqb[g] * cqb[g], ccb);
+    }
+  }
+#pragma omp simd
+  for (int g = 0; g < GB; ++g) {
+    be[g] = std::max(sdiv(r[g], q[g]), T(0));
+    r[g] = qy[g];
+  }
+  for (int b = 0; b < B; ++b) {
+    const T ccb = wk.cc[b], cyb = wk.cy[b];
+    const T* __restrict cqb = cq + b * GB;
+#pragma omp simd
+    for (int g = 0; g < GB; ++g) r[g] -= sdiv(std::max(cyb - be[g] * cqb[g], T(0)), ccb) * cqb[g];
+  }
+#pragma omp simd
+  for (int g = 0; g < GB; ++g) be[g] = std::max(sdiv(r[g], qq[g]), T(0));
+  for (int b = 0; b < B; ++b) {
+    const T ccb = wk.cc[b], cyb = wk.cy[b];
+    const T* __restrict cqb = cq + b * GB;
+    T* __restrict db = d + b * GB;
+#pragma omp simd
+    for (int g = 0; g < GB; ++g) {
+      const T v = sdiv(std::max(cyb - be[g] * cqb[g], T(0)), ccb);
+      db[g] = v;
+      cs[g] += v * (v * ccb - T(2) * cyb + T(2) * be[g] * cqb[g]);
+    }
+  }
+#pragma omp simd
+  for (int g = 0; g < GB; ++g) cost[g] = cs[g] + be[g] * (be[g] * qq[g] - T(2) * qy[g]);
+}
+
 // Variable-projection start (fit.py: _start): grid scan, parabola in log mu, refit there.
 template <typename T, int Dist>
 void start(const Pixel<T>& px, Work<T>& wk, const T* grid, int G, T* x, T* dbuf, T* dbuf2) {
@@ -254,9 +342,13 @@ void start(const Pixel<T>& px, Work<T>& wk, const T* grid, int G, T* x, T* dbuf,
   T prev_c = inf, prev_m = mid;
   bool was_best = false;
   for (int b = 0; b < B; ++b) dbuf[b] = 0;
+  alignas(64) T gcost[GB], gbe[GB];
   for (int g = 0; g < G; ++g) {
-    T mu = grid[g], be;
-    T c = start_one<T, Dist>(px, wk, mu, dbuf2, be);
+    const int gi = g % GB;
+    if (gi == 0) start_block<T, Dist>(px, wk, grid + g, std::min(GB, G - g), gcost, gbe);
+    T mu = grid[g], be = gbe[gi];
+    T c = gcost[gi];
+    for (int b = 0; b < B; ++b) dbuf2[b] = wk.gd[size_t(b) * GB + gi];
     bool better = c < best;
     bool after = was_best && !better;
     if (better) {
@@ -631,6 +723,220 @@ ffi::Error FitImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> ci, ffi
   return ffi::Error::Success();
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// The whole chunk from the raw inputs: fit.py's `prepare` (weights, masks, geometry) per pixel
+// into thread-local arrays, then fit_pixel.
+
+// acos(c) for c in [0, 1] (Cephes asinf polynomial, ~1 ulp), vectorisable; std::acos for double.
+inline float acos01(float c) {
+  const bool big = c > 0.5f;
+  const float z = big ? 0.5f * (1.0f - c) : c * c;
+  const float x = big ? std::sqrt(z) : c;
+  float p = 4.2163199048e-2f;
+  p = p * z + 2.4181311049e-2f;
+  p = p * z + 4.5470025998e-2f;
+  p = p * z + 7.4953002686e-2f;
+  p = p * z + 1.6666752422e-1f;
+  const float as = x + x * z * p;
+  return big ? 2.0f * as : 1.5707963267948966f - as;
+}
+inline double acos01(double c) { return std::acos(c); }
+
+struct RawInputs {
+  int64_t P;
+  int J, B;
+  int wmode;           // 0: no weights, 1: (P, J), 2: (P, J, B)
+  bool per_pixel_dirs_l, per_pixel_dirs_v;
+};
+
+template <typename T, int Dist>
+struct RawWork {
+  std::vector<T> y, w, ci, t, s;  // (B, J), (B, J), (J,), (J,), (J,)
+  std::vector<T> wt;              // (J,) user weights (B = 1 of wmode 1)
+  void resize(int J, int B) {
+    y.assign(size_t(B) * J, T(0));
+    w.assign(size_t(B) * J, T(0));
+    ci.assign(J, T(0));
+    t.assign(J, T(0));
+    s.assign(J, T(0));
+    wt.assign(J, T(0));
+  }
+};
+
+// fit.py: prepare, for one pixel. Returns sum of the weights.
+template <typename T, int Dist>
+T prepare_pixel(int64_t p, const RawInputs& in, const T* Y, const T* Wt, const T* L, const T* V,
+                const T* N, const T* nidx, const T* sat, const T* graz, RawWork<T, Dist>& rw) {
+  const int J = in.J, B = in.B;
+  const T* l = in.per_pixel_dirs_l ? L + p * J * 3 : L;
+  const T* v = in.per_pixel_dirs_v ? V + p * J * 3 : V;
+  const T nx = N[p * 3], ny = N[p * 3 + 1], nz = N[p * 3 + 2];
+  const T n = nidx[p], sa = sat[p], gr = graz[p];
+  const T n2m1 = n * n - T(1);
+  T* __restrict ci = rw.ci.data();
+  T* __restrict tt = rw.t.data();
+  T* __restrict ss = rw.s.data();
+  T* __restrict us = rw.wt.data();  // usable (1/0) per configuration
+#pragma omp simd
+  for (int j = 0; j < J; ++j) {
+    const T lx = l[3 * j], ly = l[3 * j + 1], lz = l[3 * j + 2];
+    const T vx = v[3 * j], vy = v[3 * j + 1], vz = v[3 * j + 2];
+    T hx = lx + vx, hy = ly + vy, hz = lz + vz;
+    const T hn = std::sqrt(hx * hx + hy * hy + hz * hz);
+    const bool okh = hn > T(1e-12);
+    const T ih = T(1) / (okh ? hn : T(1));
+    hx = okh ? hx * ih : T(0);
+    hy = okh ? hy * ih : T(0);
+    hz = okh ? hz * ih : T(1);
+    const T cos_i = nx * lx + ny * ly + nz * lz;
+    const T cos_r = nx * vx + ny * vy + nz * vz;
+    const T cos_nh = nx * hx + ny * hy + nz * hz;
+    T cos_lh = lx * hx + ly * hy + lz * hz;
+    cos_lh = std::min(std::max(cos_lh, T(0)), T(1));
+    const bool lit = (cos_i > T(0)) && (cos_r > T(0));
+    us[j] = (lit && cos_i >= gr && cos_r >= gr) ? T(1) : T(0);
+    ci[j] = lit ? cos_i : T(0);
+    const T c = std::min(std::max(cos_nh, T(1e-6)), T(1));
+    if constexpr (Dist == 0) {
+      const T a = acos01(c);
+      tt[j] = a * a;
+    } else if constexpr (Dist == 1) {
+      tt[j] = (T(1) - c * c) / (c * c);
+    } else {
+      tt[j] = c * c;
+    }
+    // specular_geometry: F * G / cos_r * (D factor), 0 where not lit
+    const T cr = lit ? cos_r : T(1), cil = lit ? cos_i : T(1);
+    const T k = T(2) * std::max(cos_nh, T(0)) / std::max(cos_lh, T(1e-6));
+    const T gcr = std::min(std::min(T(1) / cr, k), k * cil / cr);
+    const T g = std::sqrt(n2m1 + cos_lh * cos_lh);
+    const T fa = (g - cos_lh) / (g + cos_lh);
+    const T fb = (cos_lh * (g + cos_lh) - T(1)) / (cos_lh * (g - cos_lh) + T(1));
+    const T F = T(0.5) * fa * fa * (T(1) + fb * fb);
+    T f = T(1);
+    if constexpr (Dist == 1) f = T(1) / (c * c * c * c);
+    f = cos_nh > T(0) ? f : T(0);
+    ss[j] = lit ? F * gcr * f : T(0);
+  }
+  T sumw = 0;
+  for (int b = 0; b < B; ++b) {
+    T* __restrict yb = rw.y.data() + size_t(b) * J;
+    T* __restrict wb = rw.w.data() + size_t(b) * J;
+    const T* yp = Y + p * J * B + b;
+    const T* wp = in.wmode == 2 ? Wt + p * J * B + b : (in.wmode == 1 ? Wt + p * J : nullptr);
+    const int64_t ws = in.wmode == 2 ? B : 1;
+    T acc = 0;
+    for (int j = 0; j < J; ++j) {
+      const T yv = yp[j * B];
+      const bool finite = std::isfinite(yv);
+      T wv = T(1);
+      if (wp) {
+        const T u = wp[j * ws];
+        wv = std::isfinite(u) ? std::max(u, T(0)) : T(0);
+      }
+      wv = (finite && us[j] > T(0) && yv < sa) ? wv : T(0);
+      wb[j] = wv;
+      yb[j] = finite ? yv : T(0);
+      acc += wv;
+    }
+    sumw += acc;
+  }
+  return sumw;
+}
+
+template <typename T, int Dist>
+void fit_range_raw(const RawInputs& in, const T* Y, const T* Wt, const T* L, const T* V,
+                   const T* N, const T* nidx, const T* sat, const T* graz, const T* grid, int G,
+                   const Options& o, T* x, T* var, T* cost, int32_t* steps, int32_t* conv,
+                   int32_t* used, T* sumw, std::atomic<int64_t>* next, int64_t block) {
+  const int J = in.J, B = in.B, k = B + 2;
+  Work<T> wk;
+  wk.resize(J, B);
+  RawWork<T, Dist> rw;
+  rw.resize(J, B);
+  NE<T> a, b;
+  a.resize(B);
+  b.resize(B);
+  std::vector<T> buf(size_t(4 * (B + 2) + 2 * B));
+  for (;;) {
+    const int64_t p0 = next->fetch_add(block);
+    if (p0 >= in.P) break;
+    const int64_t p1 = std::min(p0 + block, in.P);
+    for (int64_t p = p0; p < p1; ++p) {
+      sumw[p] = prepare_pixel<T, Dist>(p, in, Y, Wt, L, V, N, nidx, sat, graz, rw);
+      Pixel<T> px{J, B, rw.y.data(), rw.w.data(), rw.ci.data(), rw.t.data(), rw.s.data()};
+      int u = 0;
+      for (int i = 0; i < B * J; ++i) u += rw.w[i] > T(0);
+      used[p] = u;
+      fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, x + p * k, var + p * k, cost + p,
+                         steps + p, conv + p);
+    }
+  }
+}
+
+template <typename F>
+void run_threads(int64_t P, int64_t threads, int64_t block, F&& body) {
+  std::atomic<int64_t> next{0};
+  const int64_t nt = std::max<int64_t>(1, std::min<int64_t>(threads, (P + block - 1) / block));
+  std::vector<std::thread> pool;
+  pool.reserve(nt - 1);
+  for (int64_t i = 1; i < nt; ++i) pool.emplace_back([&] { body(&next); });
+  body(&next);
+  for (auto& th : pool) th.join();
+}
+
+template <ffi::DataType DT>
+ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, ffi::Buffer<DT> V,
+                      ffi::Buffer<DT> N, ffi::Buffer<DT> nidx, ffi::Buffer<DT> sat,
+                      ffi::Buffer<DT> graz, ffi::Buffer<DT> grid, ffi::ResultBuffer<DT> x,
+                      ffi::ResultBuffer<DT> var, ffi::ResultBuffer<DT> cost,
+                      ffi::ResultBuffer<ffi::S32> steps, ffi::ResultBuffer<ffi::S32> conv,
+                      ffi::ResultBuffer<ffi::S32> used, ffi::ResultBuffer<DT> sumw,
+                      int64_t wmode, int64_t distribution, int64_t max_steps, double xtol,
+                      double ftol, int64_t threads) {
+  using T = ffi::NativeType<DT>;
+  auto yd = y.dimensions();
+  if (yd.size() < 3) return ffi::Error::InvalidArgument("silkjax_ts_fit_raw: y must be (P, J, B)");
+  const int64_t J = yd[yd.size() - 2], B = yd[yd.size() - 1];
+  const int64_t P = int64_t(N.element_count()) / 3;
+  const int64_t G = grid.dimensions().back();
+  if (P == 0) return ffi::Error::Success();
+  if (J < 1 || B < 1 || G < 1 || int64_t(y.element_count()) != P * J * B ||
+      int64_t(nidx.element_count()) != P || int64_t(sat.element_count()) != P ||
+      int64_t(graz.element_count()) != P || int64_t(x->element_count()) != P * (B + 2))
+    return ffi::Error::InvalidArgument("silkjax_ts_fit_raw: inconsistent shapes");
+  if (wmode == 1 && int64_t(w.element_count()) != P * J)
+    return ffi::Error::InvalidArgument("silkjax_ts_fit_raw: weights must be (P, J)");
+  if (wmode == 2 && int64_t(w.element_count()) != P * J * B)
+    return ffi::Error::InvalidArgument("silkjax_ts_fit_raw: weights must be (P, J, B)");
+  if (distribution < 0 || distribution > 2)
+    return ffi::Error::InvalidArgument("silkjax_ts_fit_raw: unknown distribution");
+  const int64_t nl = L.element_count(), nv = V.element_count();
+  if (nl % (J * 3) || nv % (J * 3))
+    return ffi::Error::InvalidArgument("silkjax_ts_fit_raw: lights/views must be (J, 3) or (P, J, 3)");
+  // (J, 3) shared, or (P, J, 3) per pixel; a (J, 3) broadcast by vmap repeats the same values
+  RawInputs in{P, int(J), int(B), int(wmode), nl == P * J * 3, nv == P * J * 3};
+  Options o{max_steps, xtol, ftol};
+  const T *Y = y.typed_data(), *Wt = w.typed_data(), *Lp = L.typed_data(), *Vp = V.typed_data();
+  const T *Np = N.typed_data(), *np_ = nidx.typed_data(), *sp = sat.typed_data();
+  const T *gp = graz.typed_data(), *gr = grid.typed_data();
+  T *xp = x->typed_data(), *vp = var->typed_data(), *cp = cost->typed_data();
+  T* swp = sumw->typed_data();
+  int32_t *stp = steps->typed_data(), *cvp = conv->typed_data(), *up = used->typed_data();
+  run_threads(P, threads, 64, [&](std::atomic<int64_t>* next) {
+    if (distribution == 0)
+      fit_range_raw<T, 0>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, xp, vp, cp, stp,
+                          cvp, up, swp, next, 64);
+    else if (distribution == 1)
+      fit_range_raw<T, 1>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, xp, vp, cp, stp,
+                          cvp, up, swp, next, 64);
+    else
+      fit_range_raw<T, 2>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, xp, vp, cp, stp,
+                          cvp, up, swp, next, 64);
+  });
+  return ffi::Error::Success();
+}
 }  // namespace
 
 #define SILKJAX_BIND(DT)                   \
@@ -654,3 +960,31 @@ ffi::Error FitImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> ci, ffi
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitF32, FitImpl<ffi::F32>, SILKJAX_BIND(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitF64, FitImpl<ffi::F64>, SILKJAX_BIND(ffi::F64));
+
+#define SILKJAX_BIND_RAW(DT)               \
+  ffi::Ffi::Bind()                         \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Arg<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Ret<ffi::Buffer<ffi::S32>>()        \
+      .Ret<ffi::Buffer<ffi::S32>>()        \
+      .Ret<ffi::Buffer<ffi::S32>>()        \
+      .Ret<ffi::Buffer<DT>>()              \
+      .Attr<int64_t>("wmode")              \
+      .Attr<int64_t>("distribution")       \
+      .Attr<int64_t>("max_steps")          \
+      .Attr<double>("xtol")                \
+      .Attr<double>("ftol")                \
+      .Attr<int64_t>("threads")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitRawF32, FitRawImpl<ffi::F32>, SILKJAX_BIND_RAW(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitRawF64, FitRawImpl<ffi::F64>, SILKJAX_BIND_RAW(ffi::F64));
