@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,8 @@ from silkjax.pipeline import reflection as _reflection
 
 NORMAL_AXES = "x right, y up, z out of the sample (towards a camera on its normal)"
 PREVIEW_MAX = 1024
+MAP_THREADS = 2
+"""Map files written at once (each tile's rows of the EXR maps, in threads)."""
 SAMPLES_MAX = 1_000_000
 """Valid pixels kept (a uniform sample over the tiles) for the summary medians and histograms."""
 RESULT_NAMES = (
@@ -109,6 +112,11 @@ def _tile_channels(name: str, t: dict, cal) -> np.ndarray:
     return col(t[key])
 
 
+def _write_tile_rows(wr, channels, name, t, cal, h, W) -> None:
+    """A tile's rows of one map: its channels from the tile's arrays, appended to writer `wr`."""
+    wr.write_rows(channels(name, t, cal).reshape(h, W, -1))
+
+
 @dataclass
 class MapsResult:
     """What :func:`write_maps` keeps for the summary and the report.
@@ -165,14 +173,24 @@ def write_maps(
     n_valid = n_ps_invalid = 0
     obs = {}
     try:
-        with progress.bar(n_tiles, "write maps", "tile") as bar:
+        with (
+            progress.bar(n_tiles, "write maps", "tile") as bar,
+            ThreadPoolExecutor(MAP_THREADS) as pool,
+        ):
             for i in range(n_tiles):
                 y0 = i * tile_rows
                 h = min(tile_rows, H - y0)
                 with np.load(os.path.join(tiles_dir, f"tile_{i:05d}.npz")) as z:
                     t = {k: z[k] for k in z.files}
-                for name, wr in writers.items():
-                    wr.write_rows(_tile_channels(name, t, cal).reshape(h, W, -1))
+                # the maps are written in MAP_THREADS threads (EXR compression releases the GIL;
+                # a file's rows still go in order: one task per file per tile)
+                jobs = [
+                    pool.submit(_write_tile_rows, wr, _tile_channels, name, t, cal, h, W)
+                    for name, wr in writers.items()
+                ]
+                wait(jobs)  # all finished before an error aborts the writers
+                for j in jobs:
+                    j.result()
                 rows = [r for r in range(h) if (y0 + r) % step == 0]
                 for k in prev:
                     a = t[k].reshape((h, W) + t[k].shape[1:])
