@@ -244,8 +244,10 @@ def sample_colours(
     for j in range(best_k):
         member = flat[labels_flat == j]
         means.append(member.mean(axis=0))
-        p10.append(np.percentile(member, 10, axis=0))
-        p90.append(np.percentile(member, 90, axis=0))
+        # one partition for both, along contiguous rows (the same values as along axis 0)
+        lo, hi = np.percentile(np.ascontiguousarray(member.T), [10, 90], axis=1)
+        p10.append(lo)
+        p90.append(hi)
         fractions.append(len(member) / len(flat))
     lab, incon, srgb = _lab_tables(np.array(means, np.float32), illuminants)
     clusters = tuple(

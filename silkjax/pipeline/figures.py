@@ -5,6 +5,7 @@ several illuminants side by side. Matplotlib (Agg backend), imported lazily."""
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 
@@ -173,6 +174,10 @@ def illuminant_strip(path: str, renders: dict[str, np.ndarray], caption: str) ->
     plt.close(fig)
 
 
+HEIGHTS_MAX = 512
+"""The heights figure integrates the normals decimated to at most this many pixels a side."""
+
+
 @functools.cache
 def _heights_program():
     import jax
@@ -194,13 +199,19 @@ def _heights_fc_l1(n: np.ndarray, conf: np.ndarray):
 def heights(path: str, normal_map: np.ndarray, valid: np.ndarray, *, step: int) -> None:
     """Height from the fitted normals by Frankot–Chellappa and by the outlier-robust L1
     integration (:func:`silkjax.photometric.height_from_normals`), side by side, with colour
-    bars in pixels of the full-size map (the preview is decimated by `step`)."""
+    bars in pixels of the full-size map (the preview is decimated by `step`, and further to
+    at most :data:`HEIGHTS_MAX` px a side)."""
     plt = _plt()
-    n = np.asarray(normal_map, np.float32)
-    conf = np.asarray(valid, np.float32)  # failed pixels are filled from their neighbours
+    # integrated at most HEIGHTS_MAX px a side: the figure shows each panel ~450 px wide, and
+    # the L1 integration costs ~3x more CPU at 1024^2 than at 512^2 (20 s against 6.4 s)
+    k = max(1, math.ceil(max(valid.shape) / HEIGHTS_MAX))
+    n = np.ascontiguousarray(np.asarray(normal_map, np.float32)[::k, ::k])
+    # failed pixels are filled from their neighbours
+    conf = np.ascontiguousarray(np.asarray(valid, np.float32)[::k, ::k])
     fc, l1 = _heights_fc_l1(n, conf)
     maps = {"Frankot–Chellappa": fc, "L1 (robust to outliers and steps)": l1}
-    H, W = valid.shape
+    step = step * k
+    H, W = conf.shape
     fig, axes = plt.subplots(1, 2, figsize=(11, 5 * H / W + 0.8))
     for ax, (name, h) in zip(axes, maps.items()):
         im = ax.imshow(np.asarray(h) * step, cmap="cividis", interpolation="nearest")
