@@ -7,7 +7,10 @@ tolerance (1e-4), float32 (SciPy runs in float64, as it does), all 2 CPU cores:
   (a) SciPy ``least_squares(method="lm")`` with an analytic Jacobian, in a per-pixel loop;
   (b) jaxopt ``LevenbergMarquardt`` vmapped;
   (c) plain vmapped optimistix ``LevenbergMarquardt``, without silkjax's start point;
-  (d) silkjax ``fit_torrance_sparrow`` (variable-projection start + pixel-batched LM).
+  (d) silkjax ``fit_torrance_sparrow`` (variable-projection start + pixel-batched LM);
+  (e) the same with ``method="native"``: the optional C++ / XLA FFI kernel (silkjax.native),
+      same algorithm; (d) and (e) are timed interleaved in the same process (A/B), wall and
+      process CPU time per pixel, and every scaling row has both.
 
 Baselines (a)-(c) start every pixel at d = 0.5, β = 0.3, μ = 0.2, as a user without a start
 strategy would. Reported: pixel fits per second after compile (best of `--repeat`), compile
@@ -45,6 +48,7 @@ kernels. Every row runs twice, with XLA's defaults (this process) and with these
 process: XLA reads its flags once, before JAX starts)."""
 
 X0 = np.log([0.5, 0.3, 0.2])  # baselines' start: d, β, μ
+NATIVE = "(e) silkjax method='native' (C++ FFI)"
 
 
 def problem(P, J, B=1, seed=0):
@@ -191,6 +195,37 @@ def run_optimistix(terms, truth, n, repeat):
     return n / best, comp, accuracy(e[:, 0], e[:, 1], e[:, 2], _sub(truth, n), np.asarray(ok))
 
 
+def run_ab(L, V, N, y, truth, repeat, chunk):
+    """(d) batched and (e) native, interleaved call by call (best of `repeat` each): wall rate,
+    compile time, CPU µs per pixel (process time, less sensitive to other load) and accuracy."""
+    from silkjax import fit, native
+
+    methods = ["batched"] + (["native"] if native.available() else [])
+    out = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        fit.fit_torrance_sparrow(y[:chunk], L, V, N[:chunk], chunk_size=chunk, method=m)
+        out[m] = {"first": time.perf_counter() - t0, "best": float("inf"), "cpu": float("inf")}
+    for _ in range(repeat):
+        for m in methods:
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = fit.fit_torrance_sparrow(y, L, V, N, chunk_size=chunk, method=m)
+            o = out[m]
+            o["best"] = min(o["best"], time.perf_counter() - t0)
+            o["cpu"] = min(o["cpu"], time.process_time() - c0)
+            o["acc"] = accuracy(r.diffuse[:, 0], r.specular, r.roughness, truth, r.converged)
+            o["steps"] = float(np.mean(r.num_steps))
+    res = {}
+    for m, o in out.items():
+        per_chunk = o["best"] * min(chunk, len(y)) / len(y)
+        res[m] = (
+            len(y) / o["best"],
+            max(o["first"] - per_chunk, 0.0),
+            {**o["acc"], "cpu_us_per_px": o["cpu"] / len(y) * 1e6, "mean_steps": o["steps"]},
+        )
+    return res
+
+
 def run_silkjax(L, V, N, y, truth, repeat, **kw):
     from silkjax import fit
 
@@ -280,20 +315,24 @@ def measure(args) -> dict:
     nb = min(args.baseline_pixels, args.pixels)
     rows["(b) jaxopt LM vmapped"] = run_jaxopt(terms, truth, nb, args.repeat)
     rows["(c) optimistix LM vmapped"] = run_optimistix(terms, truth, nb, args.repeat)
-    rows["(d) silkjax fit_torrance_sparrow"] = run_silkjax(
-        L, V, N, y, truth, args.repeat, chunk_size=args.chunk
-    )
+    ab = run_ab(L, V, N, y, truth, args.repeat, args.chunk)
+    rows["(d) silkjax fit_torrance_sparrow"] = ab["batched"]
+    if "native" in ab:
+        rows[NATIVE] = ab["native"]
     scaling = []
     if not args.no_scaling:
         cases = [(10_000, 32, 1), (100_000, 32, 1), (1_000_000, 32, 1), (100_000, 16, 1),
-                 (100_000, 64, 1), (100_000, 32, 6)]  # fmt: skip
+                 (100_000, 64, 1), (100_000, 16, 6), (100_000, 32, 6), (100_000, 64, 6)]  # fmt: skip
         for P, Jn, B in cases:
             P = min(P, args.max_scaling_pixels)
             L2, V2, N2, y2, t2 = problem(P, Jn, B=B, seed=10 + B)
-            rate, comp, acc = run_silkjax(
-                L2, V2, N2, y2, t2, 1 if P >= 10**6 else args.repeat, chunk_size=args.chunk
-            )
-            scaling.append({"P": P, "J": Jn, "B": B, "fits_per_s": rate, "compile_s": comp, **acc})
+            ab = run_ab(L2, V2, N2, y2, t2, 1 if P >= 10**6 else args.repeat, args.chunk)
+            rate, comp, acc = ab["batched"]
+            row = {"P": P, "J": Jn, "B": B, "fits_per_s": rate, "compile_s": comp, **acc}
+            if "native" in ab:
+                nrate, ncomp, nacc = ab["native"]
+                row["native"] = {"fits_per_s": nrate, "compile_s": ncomp, **nacc}
+            scaling.append(row)
     return {
         "methods": {k: {"fits_per_s": r, "compile_s": c, **a} for k, (r, c, a) in rows.items()},
         "scaling": scaling,
@@ -363,17 +402,41 @@ def main() -> None:
         / ours,
     }
     print(f"silkjax / scipy loop: {ratios['vs_scipy']:.0f}x;  silkjax / best other JAX: {ratios['vs_best_other_jax']:.1f}x (default flags)")  # fmt: skip
+    if NATIVE in m:
+        nat = m[NATIVE]["fits_per_s"]
+        bat = m["(d) silkjax fit_torrance_sparrow"]
+        ratios["native_vs_scipy"] = nat / m["(a) scipy least_squares lm loop"]["fits_per_s"]
+        ratios["native_vs_jaxopt"] = nat / m["(b) jaxopt LM vmapped"]["fits_per_s"]
+        ratios["native_vs_batched"] = nat / ours
+        ratios["native_vs_batched_cpu"] = bat["cpu_us_per_px"] / m[NATIVE]["cpu_us_per_px"]
+        print(
+            f"native / scipy loop: {ratios['native_vs_scipy']:.0f}x;  native / jaxopt: {ratios['native_vs_jaxopt']:.1f}x;  "
+            f"native / batched: {ratios['native_vs_batched']:.2f}x wall, {ratios['native_vs_batched_cpu']:.2f}x CPU per pixel "
+            f"({bat['cpu_us_per_px']:.2f} -> {m[NATIVE]['cpu_us_per_px']:.2f} µs; interleaved, same process, default flags)"
+        )  # fmt: skip
+    else:
+        print("native kernel unavailable (no C++ compiler?): rows (e) skipped")
     if default["scaling"]:
-        print(f"\nsilkjax scaling (float32)\n{'P':>8s} {'J':>4s} {'B':>2s} {'default XLA flags':>17s} {'best flags':>10s} {'ratio':>6s} {'conv':>6s} {'μ err':>7s}")  # fmt: skip
+        print(f"\nsilkjax scaling (float32; batched and native interleaved per row)\n{'P':>8s} {'J':>4s} {'B':>2s} {'default XLA flags':>17s} {'best flags':>10s} {'ratio':>6s} {'conv':>6s} {'μ err':>7s} {'native':>9s} {'native best':>11s} {'×batched':>8s} {'CPU µs/px b→n':>15s} {'n conv':>6s} {'n μ err':>7s}")  # fmt: skip
         for row, frow in zip(default["scaling"], flagged["scaling"]):
-            print(
+            line = (
                 f"{row['P']:8d} {row['J']:4d} {row['B']:2d} {row['fits_per_s']:17.0f} {frow['fits_per_s']:10.0f} "
                 f"{frow['fits_per_s'] / row['fits_per_s']:6.2f} {row['converged']:6.3f} {row['median_rel_err_mu']:7.4f}"
             )  # fmt: skip
+            if "native" in row:
+                n, fn = row["native"], frow.get("native", {"fits_per_s": float("nan")})
+                line += (
+                    f" {n['fits_per_s']:9.0f} {fn['fits_per_s']:11.0f} {n['fits_per_s'] / row['fits_per_s']:8.2f} "
+                    f"{row['cpu_us_per_px']:6.2f} → {n['cpu_us_per_px']:6.2f} {n['converged']:6.3f} {n['median_rel_err_mu']:7.4f}"
+                )  # fmt: skip
+            print(line)
     scaling = [
         {**r, "best_flags_fits_per_s": f["fits_per_s"]}
         for r, f in zip(default["scaling"], flagged["scaling"])
     ]
+    for r, f in zip(scaling, flagged["scaling"]):
+        if "native" in r and "native" in f:
+            r["native"] = {**r["native"], "best_flags_fits_per_s": f["native"]["fits_per_s"]}
     methods = {
         k: {**v, "best_flags_fits_per_s": flagged["methods"][k]["fits_per_s"]} for k, v in m.items()
     }
