@@ -18,7 +18,8 @@ the system C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++`` on ``PATH``;
 ``~/.cache/silkjax/native``), where ``<key>`` hashes the source, the flags, the compiler, the
 jaxlib version and the CPU (the build uses ``-march=native``). The library is written to a
 temporary name and renamed, so concurrent first uses are safe. ``SILKJAX_NATIVE_CACHE=0``
-builds into a temporary folder each process instead. Threads per call: the CPUs this process
+builds into a temporary folder each process instead; ``SILKJAX_NATIVE_CXXFLAGS`` adds compiler
+flags. Threads per call: the CPUs this process
 may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS``.
 
 :func:`available` says whether the kernel could be built and loaded; when it could not,
@@ -67,6 +68,13 @@ FLAGS = (
 )
 """Compiler flags. No ``-ffast-math``: the kernel's accept/reject and step checks rely on NaN
 and inf keeping their meaning; ``-fopenmp-simd`` lets the marked reductions vectorise."""
+
+
+def _flags() -> list[str]:
+    """:data:`FLAGS` plus ``SILKJAX_NATIVE_CXXFLAGS`` (extra flags, e.g. ``-march=x86-64-v3``
+    for a cache folder shared by different CPUs)."""
+    return [*FLAGS, *shlex.split(os.environ.get("SILKJAX_NATIVE_CXXFLAGS", ""))]
+
 
 DISTRIBUTION_CODES = {"gaussian": 0, "beckmann": 1, "ggx": 2}
 _TARGETS = {np.dtype(np.float32): "silkjax_ts_fit_f32", np.dtype(np.float64): "silkjax_ts_fit_f64"}
@@ -142,7 +150,7 @@ def _build_key(cxx: list[str], include: str) -> str:
     h = hashlib.sha256()
     for part in (
         SOURCE.read_bytes(),
-        repr((cxx, FLAGS, version, include)).encode(),
+        repr((cxx, _flags(), version, include)).encode(),
         jaxlib.__version__.encode(),
         _cpu_fingerprint().encode(),
     ):
@@ -157,7 +165,7 @@ def _build(cxx: list[str], include: str, out: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out.parent)
     os.close(fd)
     try:
-        cmd = [*cxx, *FLAGS, "-I", include, str(SOURCE), "-o", tmp]
+        cmd = [*cxx, *_flags(), "-I", include, str(SOURCE), "-o", tmp]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if proc.returncode != 0:
             log = out.with_suffix(".log")

@@ -582,9 +582,10 @@ struct Options {
   double xtol, ftol;
 };
 
-// One pixel: start, LM, covariance (fit.py: _start, _lm_loop, _covariance_diag).
+// One pixel: start, LM, covariance (fit.py: _start, _lm_loop, _covariance_diag). Returns the
+// number of usable observations.
 template <typename T, int Dist>
-void fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const T* grid, int G,
+int fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const T* grid, int G,
                const Options& o, std::vector<T>& buf, T* x, T* var, T* cost_out,
                int32_t* steps_out, int32_t* conv_out) {
   const int B = px.B, k = B + 2;
@@ -636,6 +637,7 @@ void fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const 
   *cost_out = cur.cost;
   *steps_out = steps;
   *conv_out = (conv || !active) ? 1 : 0;
+  return used;
 }
 
 template <typename T, int Dist>
@@ -866,11 +868,8 @@ void fit_range_raw(const RawInputs& in, const T* Y, const T* Wt, const T* L, con
     for (int64_t p = p0; p < p1; ++p) {
       sumw[p] = prepare_pixel<T, Dist>(p, in, Y, Wt, L, V, N, nidx, sat, graz, rw);
       Pixel<T> px{J, B, rw.y.data(), rw.w.data(), rw.ci.data(), rw.t.data(), rw.s.data()};
-      int u = 0;
-      for (int i = 0; i < B * J; ++i) u += rw.w[i] > T(0);
-      used[p] = u;
-      fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, x + p * k, var + p * k, cost + p,
-                         steps + p, conv + p);
+      used[p] = fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, x + p * k, var + p * k,
+                                   cost + p, steps + p, conv + p);
     }
   }
 }
