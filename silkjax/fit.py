@@ -17,7 +17,7 @@ Algorithm, per pixel:
 2. *Levenberg–Marquardt* on ``x = log(parameters)`` (positivity by reparameterisation;
    ``n = 1 + exp(x_n)``) minimising ``Σ w_jb (ρ_jb(x) − y_jb)²``.
 
-Two implementations of step 2 give the same answer (a test pins them pixel by pixel):
+Three implementations of step 2 give the same answer (tests pin them pixel by pixel):
 
 - ``method="batched"`` (default, fast): pixels first, ``(P, J)`` arrays per band; the normal equations have an
   arrow structure (each band's local parameters couple only through the shared ones), so they
@@ -27,6 +27,9 @@ Two implementations of step 2 give the same answer (a test pins them pixel by pi
   chunk stops when all its pixels have.
 - ``method="optimistix"``: ``optimistix.least_squares`` with ``LevenbergMarquardt`` vmapped over
   pixels (``throw=False``): the reference and robust path.
+- ``method="native"`` (optional): the ``"batched"`` algorithm per pixel in C++ through the XLA
+  FFI (:mod:`silkjax.native`, built on first use with the system C++ compiler), geometry and
+  masks included; CPU, shared β, fixed n; several times faster per pixel (benchmarks/README.md).
 
 Everything that does not depend on the parameters (cos θi, F·G/cos θr, the facet angle) is
 computed once per pixel. Observations that are saturated, non-finite, back-facing or grazing
