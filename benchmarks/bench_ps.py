@@ -3,9 +3,11 @@
 1. Accuracy and speed per real object (DiLiGenT ball 16-bit and cat 8-bit crop in
    ``$SILKJAX_DATA/ps``, lights and intensities as published, grey = MATLAB rgb2gray): mean and
    median angular error against ``Normal_gt.mat`` for silkjax ``lstsq``, ``trimmed`` (the robust
-   method before issue 17), ``irls`` (biweight IRLS), ``robust`` (IRLS with the shading curve,
-   issue 17) and NumPy ``lstsq``, with times and the
-   speed ratio against NumPy lstsq measured in the same run. Skipped when the data are absent.
+   method before issue 17), ``irls`` (biweight IRLS), ``irls_curve`` (IRLS dividing out the
+   shading curve, ``robust`` until the joint solve), ``robust`` (IRLS whose solves fit the
+   normal and the shading curve jointly, issue 17) and NumPy ``lstsq``, with wall and CPU times,
+   the speed ratio against NumPy lstsq and the time ÷ silkjax lstsq, measured in the same run
+   (calls interleaved, best of `--repeat` rounds). Skipped when the data are absent.
 2. Throughput on 2048×2048 pixels × 12 lights (synthetic Lambertian data, float32): silkjax's
    shared pseudo-inverse (no weights), per-pixel weighted closed-form 3×3 solves (weights
    given), trimmed, irls, robust, and NumPy's ``lstsq`` with all pixels as right-hand sides; the
@@ -28,7 +30,7 @@ from _results import write_results
 
 GREY = np.array([0.2989, 0.5870, 0.1140])
 OBJECTS = ("DiLiGenT_ballPNG_16bit", "DiLiGenT_crop8bit_catPNG")
-METHODS = ("lstsq", "trimmed", "irls", "robust")
+METHODS = ("lstsq", "trimmed", "irls", "irls_curve", "robust")
 
 
 def best_of(fn, repeat):
@@ -38,6 +40,20 @@ def best_of(fn, repeat):
         fn()
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def interleaved(fns, repeat):
+    """Best wall and CPU seconds of each function, the calls interleaved round by round (the
+    machine is shared: a slow spell hits every function alike)."""
+    wall = {k: float("inf") for k in fns}
+    cpu = dict(wall)
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            wall[k] = min(wall[k], time.perf_counter() - t)
+            cpu[k] = min(cpu[k], time.process_time() - c)
+    return wall, cpu
 
 
 def numpy_normals(Y, L):
@@ -74,31 +90,33 @@ def real_objects(repeat):
         Y = np.ascontiguousarray((d.images @ GREY)[:, m].T.astype(np.float32))
         L = d.lights.astype(np.float32)
         Yj, Lj = jnp.asarray(Y), jnp.asarray(L)
-        rows = {}
+        fns, rows = {}, {}
         for meth in METHODS:
             fn = lambda meth=meth, Yj=Yj, Lj=Lj: jax.block_until_ready(
                 ps.normals(Yj, Lj, method=meth)
             )
             r = fn()
             e = angular(np.asarray(r.normals), gt[m])
-            rows[f"silkjax {meth}"] = dict(
-                mean=float(e.mean()), median=float(np.median(e)), seconds=best_of(fn, repeat)
-            )
+            fns[f"silkjax {meth}"] = fn
+            rows[f"silkjax {meth}"] = dict(mean=float(e.mean()), median=float(np.median(e)))
         n_np, _ = numpy_normals(Y, L)
         e = angular(n_np, gt[m])
-        rows["numpy lstsq"] = dict(
-            mean=float(e.mean()),
-            median=float(np.median(e)),
-            seconds=best_of(lambda Y=Y, L=L: numpy_normals(Y, L), repeat),
-        )
-        base = rows["numpy lstsq"]["seconds"]
+        fns["numpy lstsq"] = lambda Y=Y, L=L: numpy_normals(Y, L)
+        rows["numpy lstsq"] = dict(mean=float(e.mean()), median=float(np.median(e)))
+        wall, cpu = interleaved(fns, repeat)
+        base, lst = wall["numpy lstsq"], wall["silkjax lstsq"]
         print(f"\n{name}: {Y.shape[0]} px x {Y.shape[1]} lights")
-        print(f"{'method':<20}{'mean deg':>10}{'median':>9}{'ms':>9}{'vs numpy':>10}")
+        print(
+            f"{'method':<22}{'mean deg':>9}{'median':>8}{'ms':>8}{'cpu ms':>8}{'ns/px':>7}"
+            f"{'vs numpy':>9}{'x lstsq':>8}"
+        )
         for k, v in rows.items():
-            v["ratio_vs_numpy"] = base / v["seconds"]
+            v.update(seconds=wall[k], cpu_seconds=cpu[k], ratio_vs_numpy=base / wall[k])
+            v["ratio_vs_silkjax_lstsq"] = wall[k] / lst
             print(
-                f"{k:<20}{v['mean']:>10.2f}{v['median']:>9.2f}{v['seconds'] * 1e3:>9.1f}"
-                f"{v['ratio_vs_numpy']:>10.2f}"
+                f"{k:<22}{v['mean']:>9.2f}{v['median']:>8.2f}{wall[k] * 1e3:>8.1f}"
+                f"{cpu[k] * 1e3:>8.1f}{cpu[k] / Y.shape[0] * 1e9:>7.0f}"
+                f"{v['ratio_vs_numpy']:>9.2f}{v['ratio_vs_silkjax_lstsq']:>8.2f}"
             )
         out[name] = dict(pixels=int(Y.shape[0]), lights=int(Y.shape[1]), rows=rows)
     return out
@@ -139,16 +157,16 @@ def main() -> None:
         "silkjax weighted 3x3": lambda: ps.normals(Yj, Lj, weights=Wj),
         "silkjax trimmed": lambda: ps.normals(Yj, Lj, method="trimmed"),
         "silkjax irls": lambda: ps.normals(Yj, Lj, method="irls"),
+        "silkjax irls_curve": lambda: ps.normals(Yj, Lj, method="irls_curve"),
         "silkjax robust": lambda: ps.normals(Yj, Lj, method="robust"),
     }
-    timings = {}
     for name, fn in paths.items():
         t = time.perf_counter()
         jax.block_until_ready(fn())
         compile_s[name] = time.perf_counter() - t
-        timings[name] = best_of(lambda fn=fn: jax.block_until_ready(fn()), args.repeat)
-
-    timings["numpy lstsq"] = best_of(lambda: numpy_normals(Y, L), args.repeat)
+    fns = {k: (lambda fn=fn: jax.block_until_ready(fn())) for k, fn in paths.items()}
+    fns["numpy lstsq"] = lambda: numpy_normals(Y, L)
+    timings, cpu = interleaved(fns, args.repeat)
 
     big = np.empty(64 << 20, np.uint8)
     dst = np.empty_like(big)
@@ -163,10 +181,14 @@ def main() -> None:
     print(
         f"\nphotometric stereo, {args.size}x{args.size} px x {K} lights, float32, {jax.devices()[0].platform}"
     )
-    print(f"{'path':<30}{'seconds':>9}{'Mpx/s':>9}{'vs numpy':>10}{'x lstsq':>9}{'x floor':>9}")
+    print(
+        f"{'path':<30}{'seconds':>9}{'cpu s':>8}{'ns/px':>7}{'Mpx/s':>7}{'vs numpy':>9}"
+        f"{'x lstsq':>8}{'x floor':>8}"
+    )
     for name, t in timings.items():
         print(
-            f"{name:<30}{t:>9.3f}{P / t / 1e6:>9.1f}{base / t:>10.2f}{t / lst:>9.2f}{t / floor_s:>9.1f}"
+            f"{name:<30}{t:>9.3f}{cpu[name]:>8.2f}{cpu[name] / P * 1e9:>7.0f}{P / t / 1e6:>7.1f}"
+            f"{base / t:>9.2f}{t / lst:>8.2f}{t / floor_s:>8.1f}"
         )
     print(
         f"memory floor {floor_s * 1e3:.1f} ms ({moved / 1e6:.0f} MB at {bandwidth / 1e9:.1f} GB/s copy bandwidth)"
@@ -181,6 +203,7 @@ def main() -> None:
         "pixels": P,
         "lights": K,
         "seconds": timings,
+        "cpu_seconds": cpu,
         "mpx_per_s": {k: P / v / 1e6 for k, v in timings.items()},
         "ratio_vs_numpy": {k: base / v for k, v in timings.items()},
         "ratio_vs_silkjax_lstsq": {k: v / lst for k, v in timings.items()},

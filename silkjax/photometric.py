@@ -10,8 +10,9 @@ Lambertian model ``y_k = ρ · max(n·l_k, 0)``: ``N' = Y L⁺``, ``N = N'/‖N'
 Methods of :func:`normals`: ``"lstsq"`` (the source paper's least squares), ``"trimmed"`` (rank
 trimming of the darkest and brightest observations, silkjax's robust method before issue 17),
 ``"irls"`` (iteratively reweighted least squares with an attached-shadow model and Tukey's
-biweight on the residuals) and ``"robust"`` (the same IRLS that also fits each pixel's shading
-curve, a smooth departure from Lambert's cosine, and divides it out; see :func:`normals`).
+biweight on the residuals), ``"irls_curve"`` (the same IRLS that also fits each pixel's shading
+curve, a smooth departure from Lambert's cosine, and divides it out) and ``"robust"`` (the IRLS
+whose solves fit the normal and the shading curve jointly; see :func:`normals`).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class PSResult(eqx.Module):
     confidence: Array
 
 
-METHODS = ("lstsq", "trimmed", "irls", "robust")
+METHODS = ("lstsq", "trimmed", "irls", "irls_curve", "robust")
 """Methods of :func:`normals`."""
 
 ROBUST_THRESHOLD = 1.5
@@ -93,11 +94,29 @@ synthetic scenes (an earlier 21-scene set, cut 3 with the weighted scale: 0.0 an
 0.2 deg; 0.1 +0.2, 0.2 +0.7 deg)."""
 
 ROBUST_ITERATIONS = 8
-"""Reweighting steps of ``method="robust"`` (the same earlier synthetic set: 3 steps +0.4 deg,
+"""Reweighting steps of ``"irls"`` and ``"irls_curve"`` (the same earlier synthetic set: 3 steps +0.4 deg,
 5 +0.15, 12 -0.06 against 8)."""
 
+JOINT_ITERATIONS = 4
+"""Reweighting steps of ``method="robust"`` (the joint solve, :func:`_joint`). Chosen on the
+SYNTHETIC scenes of ``benchmarks/choose_ps_robust.py`` only (24 scenes, mean error, with
+:data:`JOINT_CURVE_FROM` = 1): 3 steps 2.36 deg, 4 2.27, 5 2.23, 6 2.20, 8 2.18 (the
+curve-dividing ``"irls_curve"``, 8 steps: 2.31; it needs 12 to reach 2.24). 4 is the fewest
+steps that are better than ``"irls_curve"`` on these scenes; each further step costs about 0.6
+of a least-squares solve."""
+
+JOINT_CURVE_FROM = 1
+"""Reweighting step of ``method="robust"`` from which the solves fit the shading curve (the
+first solve after the least-squares start is plain). Synthetic scenes as
+:data:`JOINT_ITERATIONS`, 4 steps: from step 0 2.29 deg, 1 2.27, 2 2.33 (5 steps: 2.23 / 2.27
+from 1 / 2). Unlike ``"irls_curve"`` the joint solve does not lock normals near the biased
+least-squares start: noise-free Lambertian spheres with attached shadows
+(``tests/test_photometric.py``) are recovered to 0.03 deg from any of these steps. Curve
+bound :data:`ROBUST_CURVE` 0.5 instead of 1: 2.43 deg; a ridge on the curve term (its
+Schur complement times 1.1 or 1.3): 2.61 / 2.82 deg."""
+
 ROBUST_CURVE = 1.0
-"""Bound on the shading-curve parameter ``a`` of ``method="robust"``: ``y ≈ ρ f(s)``,
+"""Bound on the shading-curve parameter ``a`` of ``"irls_curve"`` and ``"robust"``: ``y ≈ ρ f(s)``,
 ``f(s) = s (1 + a (s − 1))``, ``s = n·l`` (``a > 0``: darker than Lambert at low ``n·l`` and
 brighter near the normal, as a broad glossy lobe, a rough or Fresnel-weighted diffuse; ``a < 0``
 the reverse). ``|a| ≤ 1`` is exactly the range where ``f`` stays non-negative and increasing on
@@ -108,7 +127,7 @@ curve (the IRLS of ``method="irls"``); the DiLiGenT objects the tests use were n
 choose it."""
 
 ROBUST_CURVE_FROM = 2
-"""Reweighting step of ``method="robust"`` from which the shading curve is fitted: the first
+"""Reweighting step of ``"irls_curve"`` from which the shading curve is fitted: the first
 steps are plain biweight IRLS, so that the curve does not absorb the attached-shadow bias of the
 least-squares start. Synthetic scenes (as :data:`ROBUST_CURVE`, bound 1): from step 1 2.26
 deg, 2 2.31, 3 2.38, 4 2.44; from step 0 or 1 the curve locks some normals near the biased
@@ -451,6 +470,175 @@ def _irls_t(
     return w, gain
 
 
+def _contract_partial(moments: Array, monomials, n: tuple[Array, Array, Array]) -> list:
+    """``Σ_k w_k l_ki (l_k·n)^(d−1)`` for ``i = 0, 1, 2``: the gradient of :func:`_contract`
+    with respect to ``n`` divided by the degree ``d``."""
+    d = len(monomials[0][0])
+    out = [0.0, 0.0, 0.0]
+    for j, (c, mult) in enumerate(monomials):
+        for i in sorted(set(c)):
+            rest = list(c)
+            rest.remove(i)
+            t = moments[j] * (mult * c.count(i) / d)
+            for m in rest:
+                t = t * n[m]
+            out[i] = out[i] + t
+    return out
+
+
+def _solve_joint(g, r, v, beta, q, curve: float, joint: bool):
+    """The weighted least squares of :func:`_joint` per pixel in closed form: with ``G`` the
+    Gram ``(6, …)`` of the lights (upper triangle), ``r = Σ w y l``, ``v = Σ w b l``,
+    ``beta = Σ w b²``, ``q = Σ w b y`` (``b = s (s − 1)``), the 4×4 system
+    ``[G v; vᵀ beta] (x, c) = (r, q)`` by its Schur complement: ``u = G⁻¹ r``,
+    ``z = G⁻¹ v``, ``c = (q − v·u) / (beta − v·z)``, ``x = u − c z``. ``c`` is clipped to
+    ``|c| ≤ curve ρ`` (``|a| ≤ curve``, ``ρ`` the albedo of the unclipped solution), ``x``
+    then solved for the clipped ``c`` (exact: ``x = G⁻¹ (r − c v)`` for fixed ``c``); ``c = 0``
+    where the complement is singular. Without `joint` the 3×3 solve, ``c = 0``. Returns
+    ``(x (3 arrays), c, det)``."""
+    (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[j] for j in range(6)))
+    safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
+
+    def inv(t):
+        return (
+            (A * t[0] + Bc * t[1] + C * t[2]) / safe,
+            (Bc * t[0] + E * t[1] + F * t[2]) / safe,
+            (C * t[0] + F * t[1] + I * t[2]) / safe,
+        )
+
+    u = inv(r)
+    if not joint:
+        return u, jnp.zeros_like(u[0]), det
+    z = inv(v)
+    den = beta - (v[0] * z[0] + v[1] * z[1] + v[2] * z[2])
+    good = den > 1e-6 * beta
+    c = (q - (v[0] * u[0] + v[1] * u[1] + v[2] * u[2])) / jnp.where(good, den, 1.0)
+    c = jnp.where(good, c, 0.0)
+    x = tuple(u[m] - c * z[m] for m in range(3))
+    rho = jnp.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+    cc = jnp.clip(c, -curve * rho, curve * rho)
+    x = tuple(x[m] + (c - cc) * z[m] for m in range(3))
+    return x, cc, det
+
+
+def _joint(
+    grey: Array,
+    L: Array,
+    usable: Array,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    curve: float,
+    curve_from: int,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """The reweighting of ``method="robust"``: Tukey's biweight IRLS with the attached-shadow
+    model whose solves, from step `curve_from` on, fit the pixel's shading curve jointly with
+    the normal. The model ``y ≈ ρ s + c s (s − 1)`` (``s = n·l``; ``c = ρ a`` of the shading
+    curve ``ρ s (1 + a (s − 1))``, ``|a| ≤ curve``) is linear in ``x = ρ n`` and ``c`` once
+    the curve's regressor ``b = s (s − 1)`` is taken at the previous step's normal: each step
+    is one 4×4 weighted least squares (:func:`_solve_joint`), so the normal and the curve move
+    together instead of alternating. Residuals, the noise scale σ, the biweight and the shadow
+    cut as in :func:`_irls` (σ with 4 degrees of freedom removed once the curve is fitted).
+
+    Direct sums in the input layout: ``grey``, ``usable`` ``(P, K)`` with shared ``(K, 3)``
+    or per-pixel ``(P, K, 3)`` lights (see :func:`_joint_t` for the light-major one with
+    moments). Returns ``(w (P, K), x (P, 3), c (P,), n_b (P, 3), gram (P, 6), det (P,))``:
+    the last step's weights, its solution, and the normal its ``b`` was taken at."""
+    dtype = grey.dtype
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+    kappa = _truncated_rms(threshold)
+    x, det, g = _wsolve(grey, L, usable)
+    c = jnp.zeros(grey.shape[0], dtype)
+    w, nb, fitted = usable, x, False
+    for i in range(iterations):
+        pred = _shade(x, L)
+        rho = jnp.linalg.norm(x, axis=-1)
+        s = pred / jnp.where(rho > 0, rho, 1.0)[:, None]
+        res = grey - pred - c[:, None] * s * (s - 1.0)
+        m = jnp.where(w > 0, usable, 0.0)
+        sigma = _rms(m, res, 1e-3 * rho + tiny, 4 if fitted else 3) / kappa
+        u = res / (threshold * sigma[:, None])
+        w = usable * jnp.where(
+            pred > shadow * rho[:, None], jnp.square(jnp.maximum(1 - u * u, 0.0)), 0.0
+        )
+        fitted = curve > 0 and i >= curve_from
+        g = _gram(w, L)
+        r = _back(w * grey, L)
+        b = jnp.clip(s, 0.0, 1.0)
+        b = b * (b - 1.0)
+        wb = w * b
+        v = _back(wb, L)
+        beta = jnp.sum(wb * b, axis=-1)
+        q = jnp.sum(wb * grey, axis=-1)
+        nb = x / jnp.where(rho > 0, rho, 1.0)[:, None]
+        xs, c, det = _solve_joint(g.T, r.T, v.T, beta, q, curve, fitted)
+        x = jnp.stack(xs, -1)
+    return w, x, c, nb, g, det
+
+
+def _joint_t(
+    grey: Array,
+    L: Array,
+    usable: Array,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    curve: float,
+    curve_from: int,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """:func:`_joint` for shared lights ``L (K, 3)``, light-major: ``grey``, ``usable`` and the
+    returned weights ``(K, P)``, the per-pixel results with the pixel axis last
+    (``x``, ``n_b`` ``(3, P)``, ``gram`` ``(6, P)``). Every sum a step needs comes from two
+    matmuls, moments of the new weights ``Σ_k w_k l_k^c`` for the monomials of degree 2–4
+    (31 rows; the first six the Gram) and of weights × observations for degree 1–2 (9 rows),
+    contracted with the previous normal (``Σ w s^d l``, ``Σ w s^d``, ``Σ w s^d y``; exact,
+    since ``b`` is a polynomial in ``s = n·l``): a step is the prediction, one pass for the
+    noise scale, one for the new weights and the two matmuls."""
+    dtype = grey.dtype
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+    kappa = _truncated_rms(threshold)
+    LL = _moment_rows(L, _M2)
+    TA = jnp.concatenate([LL, _moment_rows(L, _M3), _moment_rows(L, _M4)], 0)  # (31, K)
+    TB = jnp.concatenate([L.T, LL], 0)  # (9, K)
+    l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
+    g = LL @ usable
+    r = L.T @ (usable * grey)
+    x, _, det = _solve_joint(g, r, None, None, None, curve, False)
+    c = jnp.zeros(grey.shape[1], dtype)
+    w, nb, fitted = usable, x, False
+    for i in range(iterations):
+        pred = l0 * x[0] + l1 * x[1] + l2 * x[2]  # (K, P)
+        rho = jnp.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+        inv_rho = 1.0 / jnp.where(rho > 0, rho, 1.0)
+        s = pred * inv_rho
+        res = grey - pred - c * s * (s - 1.0)
+        m = jnp.where(w > 0, usable, 0.0)
+        num = jnp.sum(m * res * res, axis=0)
+        den = jnp.sum(m, axis=0)
+        floor = 1e-3 * rho + tiny
+        dof = 4 if fitted else 3
+        sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(den - dof, 1.0)), floor) / kappa
+        u = res / (threshold * sigma)
+        w = usable * jnp.where(pred > shadow * rho, jnp.square(jnp.maximum(1.0 - u * u, 0.0)), 0.0)
+        fitted = curve > 0 and i >= curve_from
+        mA = (TA if fitted else LL) @ w
+        mB = (TB if fitted else L.T) @ (w * grey)
+        nb = (x[0] * inv_rho, x[1] * inv_rho, x[2] * inv_rho)
+        if fitted:
+            s1 = _contract_partial(mA[:6], _M2, nb)  # Σ w s l
+            s2 = _contract_partial(mA[6:16], _M3, nb)  # Σ w s² l
+            v = [s2[m] - s1[m] for m in range(3)]  # Σ w b l
+            S2 = _contract(mA[:6], _M2, nb)
+            S3 = _contract(mA[6:16], _M3, nb)
+            S4 = _contract(mA[16:31], _M4, nb)
+            q = _contract(mB[3:9], _M2, nb) - _contract(mB[:3], _M1, nb)  # Σ w b y
+            x, c, det = _solve_joint(mA[:6], mB[:3], v, S4 - 2.0 * S3 + S2, q, curve, True)
+        else:
+            x, c, det = _solve_joint(mA[:6], mB[:3], None, None, None, curve, False)
+        g = mA[:6]
+    return w, jnp.stack(x), c, jnp.stack(nb), g, det
+
+
 def _check_lights(L: np.ndarray, where: str) -> None:
     """Value checks on concrete light directions ``(K, 3)``: finite, non-zero, not coplanar."""
     if not np.all(np.isfinite(L)):
@@ -505,9 +693,9 @@ def normals(
     drop_bright: float = 0.1,
     threshold: float = ROBUST_THRESHOLD,
     shadow: float = ROBUST_SHADOW,
-    iterations: int = ROBUST_ITERATIONS,
+    iterations: int | None = None,
     curve: float = ROBUST_CURVE,
-    curve_from: int = ROBUST_CURVE_FROM,
+    curve_from: int | None = None,
     min_observations: int = 3,
 ) -> PSResult:
     """Per-pixel normals and albedo by Lambertian photometric stereo.
@@ -535,22 +723,34 @@ def normals(
           residual and σ the pixel's RMS residual over the observations the previous step
           used, so highlights and cast shadows get weight 0 and the cut tightens as the fit
           improves. No order statistics.
-        - ``"robust"`` (issue 17): ``"irls"`` with a smooth attached-shadow and low-frequency
-          reflectance model. From step `curve_from` on, each step also fits the pixel's
-          shading curve ``y ≈ ρ s (1 + a (s − 1))`` (``s = n·l`` of the current normal, two
-          linear unknowns by weighted least squares, ``|a| ≤ curve``) and divides it out of
-          the observations before the next Lambertian solve: a broad glossy lobe or a diffuse
-          darker than Lambert towards the terminator (rough, Fresnel-weighted) no longer tilts
-          the normal, while sparse highlights and cast shadows are still cut by the biweight.
-          Residuals, outlier fractions and the confidence are those of the linearised
-          observations. All hyper-parameters were chosen on synthetic data only
-          (:data:`ROBUST_THRESHOLD`, :data:`ROBUST_CURVE`).
+        - ``"irls_curve"`` (``"robust"`` until the joint solve replaced it): ``"irls"`` with a
+          smooth attached-shadow and low-frequency reflectance model. From step `curve_from`
+          on, each step also fits the pixel's shading curve ``y ≈ ρ s (1 + a (s − 1))``
+          (``s = n·l`` of the current normal, two linear unknowns by weighted least squares,
+          ``|a| ≤ curve``) and divides it out of the observations before the next Lambertian
+          solve: a broad glossy lobe or a diffuse darker than Lambert towards the terminator
+          (rough, Fresnel-weighted) no longer tilts the normal, while sparse highlights and
+          cast shadows are still cut by the biweight. Normal and curve alternate, so it
+          converges slowly (8 steps by default, still improving at 12).
+        - ``"robust"`` (issue 17): the same model, ``y ≈ ρ s + c s (s − 1)`` (``c = ρ a``),
+          with the normal and the curve in ONE weighted least squares per step: with the
+          curve's regressor ``s (s − 1)`` taken at the previous step's normal the model is
+          linear in ``ρ n`` and ``c``, a 4×4 solve per pixel in closed form
+          (:func:`_joint`); the first solve after the least-squares start is the plain
+          Lambertian one (`curve_from` 1). Converges in fewer steps (4 by default) to a
+          more accurate fit (DiLiGenT cat 5.4 against 6.7 deg). Residuals, outlier fractions
+          and the confidence are those of the linearised observations (the fitted curve term
+          taken out). All hyper-parameters were chosen on synthetic data only
+          (:data:`ROBUST_THRESHOLD`, :data:`ROBUST_CURVE`, :data:`JOINT_ITERATIONS`).
       Combined with `weights` when both are given.
     - `band_weights`: ``(B,)`` weights turning multi-band observations into the grey signal that
       determines the normal (default: equal); the albedo is then fitted per band.
     - `threshold`, `shadow`, `iterations`: biweight cut (units of σ), attached-shadow cut and
-      reweighting steps of ``"irls"``/``"robust"``; `curve` (in [0, 1]) and `curve_from`: the
-      shading-curve bound and first step of ``"robust"`` (``curve=0`` gives ``"irls"``).
+      reweighting steps of ``"irls"``/``"irls_curve"``/``"robust"`` (default
+      :data:`ROBUST_ITERATIONS`, for ``"robust"`` :data:`JOINT_ITERATIONS`); `curve` (in
+      [0, 1]) and `curve_from`: the shading-curve bound and first step of ``"irls_curve"``
+      and ``"robust"`` (default :data:`ROBUST_CURVE_FROM`, for ``"robust"``
+      :data:`JOINT_CURVE_FROM`; ``curve=0`` gives the plain IRLS).
     - `min_observations`: pixels with fewer usable observations are not valid.
 
     **Returns:** :class:`PSResult`. Every output is finite; invalid pixels get normal
@@ -590,6 +790,10 @@ def normals(
         raise ValueError(
             f"normals: photometric stereo needs at least 3 lights, got K = {y.shape[1]}"
         )
+    if iterations is None:
+        iterations = JOINT_ITERATIONS if method == "robust" else ROBUST_ITERATIONS
+    if curve_from is None:
+        curve_from = JOINT_CURVE_FROM if method == "robust" else ROBUST_CURVE_FROM
     if not 0.0 <= curve <= 1.0 or curve_from < 0 or iterations < 1:
         raise ValueError(
             "normals: `curve` must be in [0, 1], `curve_from` >= 0 and `iterations` >= 1, got "
@@ -631,7 +835,7 @@ DiLiGenT ball and cat 2.3-2.9x faster than 16 384-pixel ones, least squares 1.8-
 CHUNK_LIGHTS = 12
 
 MOMENT_LIGHTS = 32
-"""From this many shared lights on, the robust method's shading-curve sums come from moments
+"""From this many shared lights on, the ``"irls_curve"`` shading-curve sums come from moments
 (see :func:`_irls_t`). A speed switch only (results agree to float rounding). Measured on the
 2-core CI machine under load: at 12 lights (2048² px) direct sums 4.52 s against moments 5.40
 s; at 96 (DiLiGenT ball and cat) moments 115 / 364 ms against direct 122 / 445 ms. The
@@ -670,6 +874,10 @@ def _normals(
         grey = y @ bw / jnp.sum(bw)
     else:
         grey = y
+    # the robust method light-major with no weights: the block transposes the raw grey once
+    # and finds the usable observations there (one transpose instead of two)
+    raw_t = method == "robust" and weights is None and not per_pixel and not multi
+    grey_raw = grey
     finite = jnp.isfinite(grey)
     grey = jnp.where(finite, grey, 0.0)
     if weights is not None:
@@ -683,6 +891,15 @@ def _normals(
     pinv = None if per_pixel else jnp.linalg.pinv(L)  # (3, K)
 
     def block(args):
+        if raw_t:
+            y_t = args[0].T
+            u_t = jnp.isfinite(y_t)
+            y_t, u_t = jnp.where(u_t, y_t, 0.0), u_t.astype(y_t.dtype)
+            opts = (threshold, shadow, iterations, curve, curve_from)
+            wk, x, a, nb, gram, det = _joint_t(y_t, L_shared, u_t, *opts)
+            fin = (threshold, shadow, min_observations)
+            out = _finish_t(y_t, L_shared, u_t, wk, x, a, nb, det, gram, *fin)
+            return (out[-1],) + out[:-1]
         g_, u_ = args[0], args[1]
         gain = None
         L = args[-1] if per_pixel else L_shared
@@ -697,26 +914,45 @@ def _normals(
                 wk = u_
             elif method == "trimmed":
                 wk = _trimmed_weights(g_, u_, drop_dark, drop_bright)
+            elif method == "robust":
+                opts = (threshold, shadow, iterations, curve, curve_from)
+                if not per_pixel and not multi:  # light-major from start to end
+                    wk, x, a, nb, gram, det = _joint_t(g_.T, L, u_.T, *opts)
+                    fin = (threshold, shadow, min_observations)
+                    out = _finish_t(g_.T, L, u_.T, wk, x, a, nb, det, gram, *fin)
+                    return (out[-1],) + out[:-1]
+                if per_pixel:
+                    wk, x, a, nb, gram, det = _joint(g_, L, u_, *opts)
+                else:
+                    wk, x, a, nb, gram, det = _joint_t(g_.T, L, u_.T, *opts)
+                    wk, x, nb, gram = wk.T, x.T, nb.T, gram.T
+                # the linearised observations: the fitted curve term c s (s − 1) taken out
+                sb = jnp.clip(_shade(nb, L), 0.0, 1.0)
+                g_ = g_ - a[:, None] * sb * (sb - 1.0)
+                if multi:  # the same curve as a gain on each band: 1 / (1 + a (s − 1))
+                    rho = jnp.linalg.norm(x, axis=-1)
+                    a = a / jnp.where(rho > 0, rho, 1.0)
+                    gain = 1.0 / jnp.maximum(1.0 + a[:, None] * (sb - 1.0), 0.05)
             else:
-                c = curve if method == "robust" else 0.0
+                c = curve if method == "irls_curve" else 0.0
                 if per_pixel:
                     wk, gain = _irls(g_, L, u_, threshold, shadow, iterations, c, curve_from)
                 else:
                     wk, gain = _irls_t(g_.T, L, u_.T, threshold, shadow, iterations, c, curve_from)
                     wk, gain = wk.T, gain.T
                 g_ = g_ * gain
-            x, det, gram = _wsolve(g_, L, wk)
+            if method != "robust":
+                x, det, gram = _wsolve(g_, L, wk)
         out = _finish(g_, L, u_, wk, x, det, gram, threshold, shadow, min_observations)
+        albedo, shading = out[0], out[-1]
         if multi:
             yb = jnp.where(jnp.isfinite(args[2]), args[2], 0.0)
             if gain is not None:
                 yb = yb * gain[..., None]
-            num = jnp.einsum("pk,pk,pkb->pb", wk, out[-1], yb)
-            den = jnp.sum(wk * out[-1] ** 2, axis=-1)[:, None]
-            albedo = jnp.where(out[3][:, None], num / jnp.where(den > 0, den, 1.0), 0.0)
-        else:
-            albedo = out[1]
-        return (out[0], albedo) + out[2:-1]
+            num = jnp.einsum("pk,pk,pkb->pb", wk, shading, yb)
+            den = jnp.sum(wk * shading**2, axis=-1)[:, None]
+            albedo = jnp.where(out[2][:, None], num / jnp.where(den > 0, den, 1.0), 0.0)
+        return (out[-2], albedo) + out[1:-2]
 
     P, K = grey.shape
     c = min(CHUNK * CHUNK_LIGHTS // max(K, CHUNK_LIGHTS), P)
@@ -729,7 +965,9 @@ def _normals(
 
     L_shared = L
     args = (
-        (split(grey), split(usable))
+        (split(grey_raw),)
+        if raw_t
+        else (split(grey), split(usable))
         + ((split(y),) if multi else ())
         + ((split(L),) if per_pixel else ())
     )
@@ -772,16 +1010,62 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
     lit = (usable > 0) & (shading > shadow)
     out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma[:, None])
     frac = jnp.sum(out, axis=-1) / jnp.maximum(jnp.sum(lit, axis=-1), 1)
-    # direction variance: tr G⁻¹ − nᵀ G⁻¹ n, G⁻¹ = adj(G) / det
-    (A, Bc, C, E, F, I), _ = adjugate_sym3(*(g[:, m] for m in range(6)))
-    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    return _tail(ok, (n[:, 0], n[:, 1], n[:, 2]), rho, res, frac, used, g.T, det, dtype) + (
+        n,
+        shading,
+    )
+
+
+def _finish_t(grey, L, usable, wk, x, c, nb, det, g, threshold, shadow, min_observations):
+    """:func:`_finish` for ``method="robust"`` in the light-major layout of :func:`_joint_t`:
+    ``grey``, ``usable``, ``wk`` ``(K, P)``; ``x``, ``nb`` ``(3, P)``, ``c`` ``(P,)`` (the
+    fitted curve term ``c s (s − 1)``, ``s = nb·l``, is taken out of the observations: the
+    residuals are those of the linearised observations), ``g`` ``(6, P)``. No (K, P) array is
+    transposed or written: every sum over the lights is a reduction over the rows, in two
+    passes (the noise scale needs the first). Returns the per-pixel outputs of
+    :func:`_finish` with the normals ``(P, 3)``."""
+    dtype = grey.dtype
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+    l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
+    pos = wk > 0
+    used = jnp.sum(pos, axis=0).astype(jnp.int32)
+    scale = (g[0] + g[3] + g[5]) ** 3 / 27.0  # Σ w = trace of the Gram (unit lights)
+    ok = (used >= min_observations) & (jnp.abs(det) > 1e-6 * jnp.maximum(scale, tiny))
+    rho = jnp.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+    ok = ok & (rho > 0) & jnp.all(jnp.isfinite(x), axis=0)
+    inv = 1.0 / jnp.where(rho > 0, rho, 1.0)
+    n = (
+        jnp.where(ok, x[0] * inv, 0.0),
+        jnp.where(ok, x[1] * inv, 0.0),
+        jnp.where(ok, x[2] * inv, 1.0),
+    )
+    shading = l0 * n[0] + l1 * n[1] + l2 * n[2]  # (K, P)
+    sb = jnp.clip(l0 * nb[0] + l1 * nb[1] + l2 * nb[2], 0.0, 1.0)
+    r = grey - c * sb * (sb - 1.0) - rho * shading
+    r2 = r * r
+    res = jnp.sqrt(jnp.sum(wk * r2, axis=0) / jnp.maximum(g[0] + g[3] + g[5], 1.0))
+    num = jnp.sum(jnp.where(pos, r2, 0.0), axis=0)
+    sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(used - 3, 1.0)), 1e-3 * rho + tiny)
+    sigma = sigma / _truncated_rms(threshold)
+    lit = (usable > 0) & (shading > shadow)
+    out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma)
+    frac = jnp.sum(out, axis=0) / jnp.maximum(jnp.sum(lit, axis=0), 1)
+    return _tail(ok, n, rho, res, frac, used, g, det, dtype) + (jnp.stack(n, -1),)
+
+
+def _tail(ok, n, rho, res, frac, used, g, det, dtype):
+    """The per-pixel end of :func:`_finish`: the standard error of the direction (``tr G⁻¹ −
+    nᵀ G⁻¹ n``, ``G⁻¹ = adj(G) / det``, `g` ``(6, P)``), the confidence and the masked
+    outputs ``(albedo, residual, valid, num_used, outlier_fraction, std_error,
+    confidence)``."""
+    (A, Bc, C, E, F, I), _ = adjugate_sym3(*(g[m] for m in range(6)))
+    nx, ny, nz = n
     quad = A * nx * nx + E * ny * ny + I * nz * nz + 2 * (Bc * nx * ny + C * nx * nz + F * ny * nz)
     safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
     var_dir = jnp.maximum((A + E + I - quad) / safe, 0.0)
     std = jnp.where(ok, jnp.sqrt(var_dir) * res / jnp.where(rho > 0, rho, 1.0), 0.0)
     conf = jnp.where(ok, (1.0 - frac) / (1.0 + (std / CONFIDENCE_SCALE) ** 2), 0.0)
     return (
-        n,
         jnp.where(ok, rho, 0.0),
         jnp.where(ok, res, 0.0),
         ok,
@@ -789,7 +1073,6 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
         jnp.where(ok, frac, 0.0).astype(dtype),
         std.astype(dtype),
         conf.astype(dtype),
-        shading,
     )
 
 
