@@ -601,6 +601,7 @@ def _joint_t(
     TA = jnp.concatenate([LL, _moment_rows(L, _M3), _moment_rows(L, _M4)], 0)  # (31, K)
     TB = jnp.concatenate([L.T, LL], 0)  # (9, K)
     l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
+    onesK = jnp.ones((1, grey.shape[0]), dtype)
     g = LL @ usable
     r = L.T @ (usable * grey)
     x, _, det = _solve_joint(g, r, None, None, None, curve, False)
@@ -613,8 +614,8 @@ def _joint_t(
         s = pred * inv_rho
         res = grey - pred - c * s * (s - 1.0)
         m = jnp.where(w > 0, usable, 0.0)
-        num = jnp.sum(m * res * res, axis=0)
-        den = jnp.sum(m, axis=0)
+        num = (onesK @ (m * res * res))[0]
+        den = (onesK @ m)[0]
         floor = 1e-3 * rho + tiny
         dof = 4 if fitted else 3
         sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(den - dof, 1.0)), floor) / kappa
@@ -1028,7 +1029,12 @@ def _finish_t(grey, L, usable, wk, x, c, nb, det, g, threshold, shadow, min_obse
     tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
     l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
     pos = wk > 0
-    used = jnp.sum(pos, axis=0).astype(jnp.int32)
+    onesK = jnp.ones((1, grey.shape[0]), dtype)
+
+    def rowsum(t):  # Σ over the lights as a ones-row matmul (faster than a reduction on XLA:CPU)
+        return (onesK @ t.astype(dtype))[0]
+
+    used = rowsum(pos).astype(jnp.int32)
     scale = (g[0] + g[3] + g[5]) ** 3 / 27.0  # Σ w = trace of the Gram (unit lights)
     ok = (used >= min_observations) & (jnp.abs(det) > 1e-6 * jnp.maximum(scale, tiny))
     rho = jnp.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
@@ -1043,13 +1049,13 @@ def _finish_t(grey, L, usable, wk, x, c, nb, det, g, threshold, shadow, min_obse
     sb = jnp.clip(l0 * nb[0] + l1 * nb[1] + l2 * nb[2], 0.0, 1.0)
     r = grey - c * sb * (sb - 1.0) - rho * shading
     r2 = r * r
-    res = jnp.sqrt(jnp.sum(wk * r2, axis=0) / jnp.maximum(g[0] + g[3] + g[5], 1.0))
-    num = jnp.sum(jnp.where(pos, r2, 0.0), axis=0)
+    res = jnp.sqrt(rowsum(wk * r2) / jnp.maximum(g[0] + g[3] + g[5], 1.0))
+    num = rowsum(jnp.where(pos, r2, 0.0))
     sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(used - 3, 1.0)), 1e-3 * rho + tiny)
     sigma = sigma / _truncated_rms(threshold)
     lit = (usable > 0) & (shading > shadow)
     out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma)
-    frac = jnp.sum(out, axis=0) / jnp.maximum(jnp.sum(lit, axis=0), 1)
+    frac = rowsum(out) / jnp.maximum(rowsum(lit), 1.0)
     return _tail(ok, n, rho, res, frac, used, g, det, dtype) + (jnp.stack(n, -1),)
 
 
