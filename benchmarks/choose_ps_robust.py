@@ -1,7 +1,9 @@
 """Choose the hyper-parameters of ``silkjax.photometric.normals(method="robust")`` on SYNTHETIC
-scenes only (issue 17): the shading-curve bound ``curve`` and the step ``curve_from`` from which
-the curve is fitted (the biweight cut, shadow cut and step count were chosen earlier on the same
-kind of scenes, see ``silkjax/photometric.py``).
+scenes only (issue 17): the number of reweighting steps ``iterations`` and the step
+``curve_from`` from which the joint solve fits the shading curve (``method="robust"``), and,
+for the curve-dividing IRLS it replaced (``method="irls_curve"``), the shading-curve bound
+``curve`` and ``curve_from`` (the biweight cut, shadow cut and the IRLS step count were chosen
+earlier on the same kind of scenes, see ``silkjax/photometric.py``).
 
 24 scenes: spheres (3000 normals up to 75 deg from the view), 12 and 96 lights up to 65 deg;
 grey observations with, per scene, Lambertian plus noise, Gaussian and GGX specular lobes of
@@ -11,7 +13,9 @@ terminators, ambient light, mesoscale self-shadowing (Smith G1) and 8-bit quanti
 multiplicative and 0.2 % additive noise. The real DiLiGenT objects are NOT used here; the
 choice is the grid point with the lowest mean error over the scenes.
 
-    .venv/bin/python benchmarks/choose_ps_robust.py [--pixels 3000]
+    .venv/bin/python benchmarks/choose_ps_robust.py [--pixels 3000] [--quick]
+
+``--quick`` scores only the baselines and the joint solve's grid.
 """
 
 from __future__ import annotations
@@ -133,6 +137,7 @@ def scenes(pixels, seed=1):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pixels", type=int, default=3000)
+    ap.add_argument("--quick", action="store_true", help="skip the irls_curve grid")
     args = ap.parse_args()
     import jax.numpy as jnp
 
@@ -155,17 +160,34 @@ def main() -> None:
         ("irls (curve 0)", dict(method="irls"))
     ]:
         rows[label] = score(**kw)
-    for curve in (0.25, 0.5, 1.0):
-        for start in (1, 2, 3, 4):
-            rows[f"robust curve={curve} from={start}"] = score(
-                method="robust", curve=curve, curve_from=start
+    rows["irls_curve (8 steps, curve 1 from 2)"] = score(method="irls_curve")
+    for start in (0, 1, 2):
+        for steps in (3, 4, 5, 6) if start == 1 else (4, 5):
+            rows[f"robust from={start} iterations={steps}"] = score(
+                method="robust", curve_from=start, iterations=steps
             )
+    if not args.quick:
+        for curve in (0.25, 0.5, 1.0):
+            for start in (1, 2, 3, 4):
+                rows[f"irls_curve curve={curve} from={start}"] = score(
+                    method="irls_curve", curve=curve, curve_from=start
+                )
     names = [n for n, *_ in data]
     print(f"{'configuration':<32}{'mean deg':>9}  per scene ({', '.join(names)})")
     for k, (m, e) in rows.items():
         print(f"{k:<32}{m:>9.3f}  " + " ".join(f"{x:.2f}" for x in e))
-    best = min((k for k in rows if k.startswith("robust")), key=lambda k: rows[k][0])
-    print(f"lowest mean: {best}")
+    # the joint solve's rule: the fewest steps (each costs ~0.6 of a least-squares solve) whose
+    # mean is below the curve-dividing IRLS's, from the best curve_from at that step count
+    ref = rows["irls_curve (8 steps, curve 1 from 2)"][0]
+    fit = [k for k in rows if k.startswith("robust") and rows[k][0] < ref]
+    if fit:
+        steps = min(int(k.split("iterations=")[1]) for k in fit)
+        pick = min((k for k in fit if k.endswith(f"={steps}")), key=lambda k: rows[k][0])
+        print(f"chosen (fewest steps below irls_curve's {ref:.3f}): {pick} ({rows[pick][0]:.3f})")
+    for prefix in ("robust", "irls_curve"):
+        keys = [k for k in rows if k.startswith(prefix)]
+        best = min(keys, key=lambda k: rows[k][0])
+        print(f"lowest mean of {prefix}: {best} ({rows[best][0]:.3f} deg)")
     print(json.dumps({k: v[0] for k, v in rows.items()}))
 
 
