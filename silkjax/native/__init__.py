@@ -20,7 +20,8 @@ jaxlib version and the CPU (the build uses ``-march=native``). The library is wr
 temporary name and renamed, so concurrent first uses are safe. ``SILKJAX_NATIVE_CACHE=0``
 builds into a temporary folder each process instead; ``SILKJAX_NATIVE_CXXFLAGS`` adds compiler
 flags. Threads per call: the CPUs this process
-may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS``.
+may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS`` (read when a fit is
+traced, i.e. once per compiled chunk shape).
 
 :func:`available` says whether the kernel could be built and loaded; when it could not,
 ``method="native"`` raises :class:`NativeUnavailableError` with the reason (no compiler: how
