@@ -71,29 +71,32 @@ def _frame_stats(cap, f, band_rows: int, c: int) -> _FrameStats:
     H, W = cap.height, cap.width
     cy0, cx0 = (H - c) // 2, (W - c) // 2
     st = _FrameStats(crop=np.zeros((c, c), np.float32) if f.kind == "sample" else None)
-    digest = hashlib.blake2b(digest_size=16)
+    # SHA-256 (hardware-accelerated on current CPUs: ~1.5 GB/s here against blake2b's 0.8;
+    # 200 MB of decoded pixels a 4096^2 frame), truncated to 128 bits as before
+    digest = hashlib.sha256()
     reader = FrameReader(cap)
     try:
         for y0 in range(0, H, band_rows):
             y1 = min(H, y0 + band_rows)
             px = np.ascontiguousarray(reader.raw(f, y0, y1))
             digest.update(memoryview(px).cast("B"))  # the decoded pixels' bytes, no copy
-            fin = np.isfinite(px).all(axis=2)
+            # per-pixel channel minimum and maximum as element-wise operations on the channel
+            # planes: NumPy's reductions over a last axis of 3 are ~15x slower
+            low, high = px[..., 0], px[..., 0]
+            for k in range(1, px.shape[2]):
+                low, high = np.minimum(low, px[..., k]), np.maximum(high, px[..., k])
+            fin = np.isfinite(low) & np.isfinite(high)  # NaN propagates; +-inf shows in one
             if not fin.all():
                 nb = np.argwhere(~fin)
                 st.bad += len(nb)
                 if st.first is None:
                     st.first = (int(nb[0][0]) + y0, int(nb[0][1]))
                 continue
-            s = (
-                (px >= cap.saturation).all(axis=2)
-                if f.kind != "white"
-                else (px >= cap.saturation).any(axis=2)
-            )
+            # saturated: every channel (any channel of a white frame) at or above the level
+            s = (low if f.kind != "white" else high) >= cap.saturation
             st.sat += int(s.sum())
             st.total += s.size
             st.mean += float(px.sum(dtype=np.float64))
-            low = px.min(axis=2)
             nn = low < NEGATIVE
             if nn.any():
                 st.neg += int(nn.sum())
@@ -107,7 +110,7 @@ def _frame_stats(cap, f, band_rows: int, c: int) -> _FrameStats:
                     st.crop[a - cy0 : b - cy0] = px[a - y0 : b - y0, cx0 : cx0 + c].mean(axis=2)
     finally:
         reader.close()
-    st.digest = digest.hexdigest()
+    st.digest = digest.hexdigest()[:32]
     return st
 
 
