@@ -499,7 +499,7 @@ def test_grey_silk_has_no_chroma_and_robust_beats_trimmed():
     has no signal, and grey photometric stereo keeps part of the sheen's bias (the reflection
     fit's --normals refine removes the rest). The shading curve of the robust method takes out
     most of it. Measured (32², the simulator's 12 PS lights, noise-free): lstsq 12.6, trimmed
-    12.6, irls 9.09, robust 4.53 deg."""
+    12.6, irls 9.09, irls_curve 4.53, robust 2.91 deg."""
     from silkjax import synthetic
     from silkjax.io.synthetic import SimulationOptions, SyntheticScene, _direction
 
@@ -525,7 +525,7 @@ def test_grey_silk_has_no_chroma_and_robust_beats_trimmed():
         )
         for m in ps.METHODS
     }
-    assert e["robust"] < e["irls"] < e["trimmed"], e
+    assert e["robust"] < e["irls_curve"] < e["irls"] < e["trimmed"], e
     assert e["robust"] > 2.0, e  # still biased: what --normals refine is for
 
 
