@@ -155,9 +155,18 @@ def test_multiband_albedo():
     N /= np.linalg.norm(N, axis=1, keepdims=True)
     rho = rng.uniform(0.1, 0.9, (100, 3))
     Y = np.maximum(N @ L.T, 0)[:, :, None] * rho[:, None, :]
-    r = ps.normals(jnp.asarray(Y), jnp.asarray(L))
-    assert r.albedo.shape == (100, 3)
-    np.testing.assert_allclose(np.asarray(r.albedo), rho, rtol=1e-3)
+    for m in ("lstsq", "robust"):  # robust: the per-band albedo with the curve as a gain
+        r = ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m)
+        assert r.albedo.shape == (100, 3)
+        np.testing.assert_allclose(np.asarray(r.albedo), rho, rtol=1e-3)
+        assert float(jnp.max(ps.angular_error(r.normals, N))) < 0.05, m
+    # a shading curve per pixel, the same in every band: robust divides it out of each band
+    # (measured: albedo within 0.5 %, normals within 1.3 deg; lstsq 2.6 % and 9.7 deg)
+    a = rng.uniform(-0.6, 0.6, (100, 1, 1))
+    s = np.maximum(N @ L.T, 0)[:, :, None]
+    r = ps.normals(jnp.asarray(Y * (1 + a * (s - 1))), jnp.asarray(L), method="robust")
+    np.testing.assert_allclose(np.asarray(r.albedo), rho, rtol=1e-2)
+    assert float(jnp.max(ps.angular_error(r.normals, N))) < 2.0
 
 
 def test_bad_shapes():
