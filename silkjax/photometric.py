@@ -138,11 +138,13 @@ above 0.04 deg from step 2, so 2 is the earliest step that recovers exact Lamber
 STOP_WEIGHT = 1e-3
 STOP_GAIN = 1e-4
 STOP_FRACTION = 1e-3
-"""The reweighting of ``"irls"``/``"robust"`` stops before `iterations` steps once, in a block
+"""The reweighting of ``"irls"``/``"irls_curve"`` stops before `iterations` steps once, in a block
 of pixels (:data:`CHUNK`), at most this fraction of the pixels had a weight moved by more than
 :data:`STOP_WEIGHT` or a shading-curve gain by more than :data:`STOP_GAIN` in the last step
 (changes that move a normal by well under 0.01 deg; a few pixels whose reading toggles at the
-attached-shadow cut do not keep a whole block iterating). Clean blocks stop after 4–5 steps."""
+attached-shadow cut do not keep a whole block iterating). Clean blocks stop after 4–5 steps.
+``"robust"`` runs its :data:`JOINT_ITERATIONS` steps without a test (a test reads the old and
+the new weights, a pass of its own, for a step count that is already small)."""
 
 OUTLIER_CUT = 3.0
 """Residual, in units of the pixel's noise scale σ (the RMS residual of the observations used,
