@@ -148,3 +148,32 @@ def test_missing_compiler_or_failed_build_is_a_clear_error(tmp_path):
     missing, failed = out.stdout.strip().splitlines()
     assert "no C++ compiler" in missing and "g++" in missing, missing
     assert "building the kernel with false failed" in failed and "full log" in failed, failed
+
+
+def test_native_weights_per_pixel_directions_and_index():
+    """The native geometry and masks: per-pixel directions, (P, J) and (P, J, B) weights with
+    zeros, NaN and negative entries, a per-pixel refractive index."""
+    y, N = _data(3, P=192, seed=41)
+    P = len(y)
+    rng = np.random.default_rng(0)
+    Lp = np.broadcast_to(LIGHTS, (P, J, 3)).copy()
+    Vp = np.broadcast_to(VIEWS, (P, J, 3)).copy()
+    w2 = rng.uniform(0.5, 2.0, (P, J))
+    w2[:, :4] = 0.0
+    w3 = rng.uniform(0.5, 2.0, (P, J, 3))
+    w3[::7, 5, 1] = np.nan
+    w3[::5, 6, 2] = -1.0
+    n = rng.uniform(1.4, 1.8, P)
+    kw = dict(refractive_index=n, saturation=1.5, grazing=0.1)
+    a = fit.fit_torrance_sparrow(y, Lp, Vp, N, weights=w3, **kw)
+    b = fit.fit_torrance_sparrow(y, Lp, Vp, N, weights=w3, method="native", **kw)
+    _assert_agree(a, b, p99=0.1, worst=0.5, median_rel=1e-5)
+    np.testing.assert_allclose(b.refractive_index, n.astype(np.float32))
+    # (P, J) weights are those weights for every band; shared directions the same per pixel
+    c = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, weights=w2, method="native", **kw)
+    d = fit.fit_torrance_sparrow(
+        y, Lp, Vp, N, weights=np.repeat(w2[:, :, None], 3, axis=2), method="native", **kw
+    )
+    for f in ("diffuse", "specular", "roughness", "roughness_std", "result", "num_used"):
+        np.testing.assert_array_equal(getattr(c, f), getattr(d, f))
+    assert np.all(c.num_used <= 3 * (J - 4))

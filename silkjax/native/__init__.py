@@ -48,7 +48,6 @@ __all__ = [
     "require",
     "NativeUnavailableError",
     "fit_raw",
-    "fit_prepared",
     "threads",
     "SOURCE",
 ]
@@ -78,7 +77,10 @@ def _flags() -> list[str]:
 
 
 DISTRIBUTION_CODES = {"gaussian": 0, "beckmann": 1, "ggx": 2}
-_TARGETS = {np.dtype(np.float32): "silkjax_ts_fit_f32", np.dtype(np.float64): "silkjax_ts_fit_f64"}
+_TARGETS = {
+    np.dtype(np.float32): "silkjax_ts_fit_raw_f32",
+    np.dtype(np.float64): "silkjax_ts_fit_raw_f64",
+}
 
 
 class NativeUnavailableError(RuntimeError):
@@ -218,11 +220,9 @@ def _load() -> str:
                 except OSError:
                     raise e from None
         lib = ctypes.CDLL(str(lib_path))
-        for dt in ("F32", "F64"):
-            for kind, sym in (("", "SilkjaxTsFit"), ("_raw", "SilkjaxTsFitRaw")):
-                fn = getattr(lib, sym + dt)
-                name = f"silkjax_ts_fit{kind}_{dt.lower()}"
-                jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
+        for dt, name in _TARGETS.items():
+            fn = getattr(lib, "SilkjaxTsFitRaw" + ("F32" if dt == np.float32 else "F64"))
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
         return ""
     except NativeUnavailableError as e:
         return str(e)
@@ -260,55 +260,6 @@ def check_options(distribution: str, specular: str, fit_refractive_index: bool) 
             f"{where}: `fit_refractive_index=True` is not supported (the index is fixed; use "
             "method='batched' to fit it)"
         )
-
-
-def fit_prepared(y, w, ci, t, s, grid, *, distribution, max_steps, xtol, ftol):
-    """Start point, LM and covariance diagonal for prepared per-pixel data (JAX arrays).
-
-    **Arguments:**
-
-    - `y`, `w`: ``(P, B, J)`` observations and weights (0: not used);
-    - `ci`, `t`, `s`: ``(P, J)`` cos θi, D's parameter-free argument, and F·G/cos θr times D's
-      parameter-free factor (:func:`silkjax.fit.prepare`);
-    - `grid`: ``(G,)`` sorted roughness values of the start;
-    - `distribution`, `max_steps`, `xtol`, `ftol`: as :class:`silkjax.fit.FitOptions`.
-
-    **Returns:** ``(x, var, cost, steps, done)``: log-parameters ``(P, B + 2)`` (d_1..d_B, β, μ),
-    the diagonal of ``(JᵀJ)⁻¹`` in log-parameters ``(P, B + 2)`` (``finfo.max`` where singular),
-    the weighted cost ``(P,)``, LM steps ``(P,)`` int32 and converged-or-not-fitted ``(P,)``
-    bool. Leading batch axes (``vmap``) are supported.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    require()
-    dt = np.dtype(ci.dtype)
-    if dt not in _TARGETS:
-        raise ValueError(f"silkjax.native: dtype must be float32 or float64, got {dt}")
-    lead, B = ci.shape[:-1], y.shape[-2]
-    k = B + 2
-    out = (
-        jax.ShapeDtypeStruct(lead + (k,), dt),
-        jax.ShapeDtypeStruct(lead + (k,), dt),
-        jax.ShapeDtypeStruct(lead, dt),
-        jax.ShapeDtypeStruct(lead, jnp.int32),
-        jax.ShapeDtypeStruct(lead, jnp.int32),
-    )
-    call = jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="broadcast_all")
-    x, var, cost, steps, conv = call(
-        y.astype(dt),
-        w.astype(dt),
-        ci,
-        t.astype(dt),
-        s.astype(dt),
-        jnp.asarray(grid, dt),
-        distribution=np.int64(DISTRIBUTION_CODES[distribution]),
-        max_steps=np.int64(max_steps),
-        xtol=np.float64(xtol),
-        ftol=np.float64(ftol),
-        threads=np.int64(threads()),
-    )
-    return x, var, cost, steps, conv != 0
 
 
 def fit_raw(y, lights, views, normals, weights, refractive_index, saturation, grazing, options):
@@ -351,9 +302,7 @@ def fit_raw(y, lights, views, normals, weights, refractive_index, saturation, gr
         jax.ShapeDtypeStruct((P,), jnp.int32),
         jax.ShapeDtypeStruct((P,), dt),
     )
-    call = jax.ffi.ffi_call(
-        _TARGETS[dt].replace("fit_", "fit_raw_"), out, vmap_method="broadcast_all"
-    )
+    call = jax.ffi.ffi_call(_TARGETS[dt], out, vmap_method="broadcast_all")
     x, var, cost, steps, conv, used, sum_w = call(
         y,
         w,

@@ -10,13 +10,17 @@
 // accepted step lowering the cost by less than that, or lambda > 1e10), and the diagonal of
 // (J^T J)^-1 for the standard errors. Parameter order: log d_1..log d_B, log beta, log mu.
 //
-// Inputs (leading batch dimensions are pixels as well):
-//   y, w   (P, B, J)  observations and weights (0: not used; y finite where w > 0)
-//   ci, t, s (P, J)   cos(theta_i), the facet-angle argument of D, F*G/cos(theta_r)*(D factor)
-//   grid   (..., G)   sorted roughness grid (only the first G values are read)
+// One handler per dtype (SilkjaxTsFitRawF32/F64). Inputs (leading batch axes count as pixels):
+//   y (P, J, B) observations; w (P, J) or (P, J, B) weights, or a dummy (wmode 0: none);
+//   L, V (J, 3) or (P, J, 3) unit directions; N (P, 3) normals; n, saturation, grazing (P,);
+//   grid (..., G) sorted roughness grid (only the first G values are read).
+// fit.py's `prepare` (weights: 0 where saturated, non-finite, back-facing or grazing; cos
+// theta_i, D's argument t, F*G/cos theta_r * D factor) runs per pixel in the same pass.
 // Outputs: x (P, B+2), var (P, B+2) diagonal of (J^T J)^-1 in log-parameters (finfo.max where
-// singular), cost (P,), steps (P,) int32, conv (P,) int32 (1: converged or not fitted).
-// Attributes: distribution (0 gaussian, 1 beckmann, 2 ggx), max_steps, xtol, ftol, threads.
+// singular), cost (P,), steps (P,) int32, conv (P,) int32 (1: converged or not fitted), used
+// (P,) int32 usable observations, sumw (P,) sum of the weights.
+// Attributes: wmode, distribution (0 gaussian, 1 beckmann, 2 ggx), max_steps, xtol, ftol,
+// threads.
 //
 // Built by silkjax/native/__init__.py with -O3 -fno-math-errno -fopenmp-simd (no -ffast-math:
 // the NaN/inf checks of accept/reject and of the step must keep their meaning).
@@ -640,92 +644,6 @@ int fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const T
   return used;
 }
 
-template <typename T, int Dist>
-void fit_range(int64_t lo, int64_t hi, int J, int B, const T* y, const T* w, const T* ci,
-               const T* t, const T* s, const T* grid, int G, const Options& o, T* x, T* var,
-               T* cost, int32_t* steps, int32_t* conv, std::atomic<int64_t>* next, int64_t block) {
-  Work<T> wk;
-  wk.resize(J, B);
-  NE<T> a, b;
-  a.resize(B);
-  b.resize(B);
-  std::vector<T> buf(size_t(4 * (B + 2) + 2 * B));
-  const int k = B + 2;
-  for (;;) {
-    int64_t p0 = next ? next->fetch_add(block) : lo;
-    if (p0 >= hi) break;
-    int64_t p1 = next ? std::min(p0 + block, hi) : hi;
-    for (int64_t p = p0; p < p1; ++p) {
-      Pixel<T> px{J, B, y + p * B * J, w + p * B * J, ci + p * J, t + p * J, s + p * J};
-      fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, x + p * k, var + p * k, cost + p,
-                         steps + p, conv + p);
-    }
-    if (!next) break;
-  }
-}
-
-template <typename T>
-void fit_all(int64_t P, int J, int B, const T* y, const T* w, const T* ci, const T* t,
-             const T* s, const T* grid, int G, int dist, const Options& o, int64_t threads,
-             T* x, T* var, T* cost, int32_t* steps, int32_t* conv) {
-  auto run = [&](int64_t lo, int64_t hi, std::atomic<int64_t>* next, int64_t block) {
-    if (dist == 0)
-      fit_range<T, 0>(lo, hi, J, B, y, w, ci, t, s, grid, G, o, x, var, cost, steps, conv,
-                      next, block);
-    else if (dist == 1)
-      fit_range<T, 1>(lo, hi, J, B, y, w, ci, t, s, grid, G, o, x, var, cost, steps, conv,
-                      next, block);
-    else
-      fit_range<T, 2>(lo, hi, J, B, y, w, ci, t, s, grid, G, o, x, var, cost, steps, conv,
-                      next, block);
-  };
-  const int64_t block = 64;
-  int64_t nt = std::max<int64_t>(1, std::min<int64_t>(threads, (P + block - 1) / block));
-  if (nt == 1) {
-    run(0, P, nullptr, block);
-    return;
-  }
-  std::atomic<int64_t> next{0};
-  std::vector<std::thread> pool;
-  pool.reserve(nt - 1);
-  for (int64_t i = 1; i < nt; ++i) pool.emplace_back(run, 0, P, &next, block);
-  run(0, P, &next, block);
-  for (auto& th : pool) th.join();
-}
-
-template <ffi::DataType DT>
-ffi::Error FitImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> ci, ffi::Buffer<DT> t,
-                   ffi::Buffer<DT> s, ffi::Buffer<DT> grid, ffi::ResultBuffer<DT> x,
-                   ffi::ResultBuffer<DT> var, ffi::ResultBuffer<DT> cost,
-                   ffi::ResultBuffer<ffi::S32> steps, ffi::ResultBuffer<ffi::S32> conv,
-                   int64_t distribution, int64_t max_steps, double xtol, double ftol,
-                   int64_t threads) {
-  using T = ffi::NativeType<DT>;
-  auto cd = ci.dimensions();
-  if (cd.size() < 1) return ffi::Error::InvalidArgument("silkjax_ts_fit: ci must be (P, J)");
-  const int64_t J = cd.back();
-  const int64_t G = grid.dimensions().back();
-  if (J < 1 || G < 1) return ffi::Error::InvalidArgument("silkjax_ts_fit: empty J or grid");
-  const int64_t P = int64_t(ci.element_count()) / J;
-  if (P == 0) return ffi::Error::Success();
-  const int64_t B = int64_t(y.element_count()) / (P * J);
-  if (B < 1 || int64_t(y.element_count()) != P * B * J ||
-      int64_t(w.element_count()) != P * B * J || int64_t(t.element_count()) != P * J ||
-      int64_t(s.element_count()) != P * J ||
-      int64_t(x->element_count()) != P * (B + 2) ||
-      int64_t(var->element_count()) != P * (B + 2))
-    return ffi::Error::InvalidArgument("silkjax_ts_fit: inconsistent shapes");
-  if (distribution < 0 || distribution > 2)
-    return ffi::Error::InvalidArgument("silkjax_ts_fit: unknown distribution");
-  Options o{max_steps, xtol, ftol};
-  fit_all<T>(P, int(J), int(B), y.typed_data(), w.typed_data(), ci.typed_data(), t.typed_data(),
-             s.typed_data(), grid.typed_data(), int(G), int(distribution), o, threads,
-             x->typed_data(), var->typed_data(), cost->typed_data(), steps->typed_data(),
-             conv->typed_data());
-  return ffi::Error::Success();
-}
-
-
 // ---------------------------------------------------------------------------------------------
 // The whole chunk from the raw inputs: fit.py's `prepare` (weights, masks, geometry) per pixel
 // into thread-local arrays, then fit_pixel.
@@ -937,28 +855,6 @@ ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, f
   return ffi::Error::Success();
 }
 }  // namespace
-
-#define SILKJAX_BIND(DT)                   \
-  ffi::Ffi::Bind()                         \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Ret<ffi::Buffer<DT>>()              \
-      .Ret<ffi::Buffer<DT>>()              \
-      .Ret<ffi::Buffer<DT>>()              \
-      .Ret<ffi::Buffer<ffi::S32>>()        \
-      .Ret<ffi::Buffer<ffi::S32>>()        \
-      .Attr<int64_t>("distribution")       \
-      .Attr<int64_t>("max_steps")          \
-      .Attr<double>("xtol")                \
-      .Attr<double>("ftol")                \
-      .Attr<int64_t>("threads")
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitF32, FitImpl<ffi::F32>, SILKJAX_BIND(ffi::F32));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(SilkjaxTsFitF64, FitImpl<ffi::F64>, SILKJAX_BIND(ffi::F64));
 
 #define SILKJAX_BIND_RAW(DT)               \
   ffi::Ffi::Bind()                         \
