@@ -27,7 +27,8 @@ class FrameReader:
         """Rows ``y0:y1`` of a frame ``(y1 − y0, W, 3)``, as read (no correction). Reads go
         forward through a kept-open file; a read that starts up to :data:`KEEP_ROWS` rows
         above the previous read's end (tiles that overlap by a halo) takes those rows from the
-        previous read instead of reopening the file."""
+        previous read instead of reopening the file. Threads may read different frames at once
+        (:func:`silkjax.pipeline.tiles.load_tile` does), not the same frame."""
         from silkjax.io.images import RowReader
 
         rr = self._open.get(frame.path)
@@ -43,8 +44,8 @@ class FrameReader:
             if rr is not None:
                 rr.close()
             if len(self._open) >= 512:
-                for r in self._open.values():
-                    r.close()
+                # dropped, not closed: a reader thread may be reading one (a RowReader closes
+                # its file when the last reference goes)
                 self._open.clear()
                 self._kept.clear()
             rr = self._open[frame.path] = RowReader(

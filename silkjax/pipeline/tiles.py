@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,8 +106,8 @@ def load_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSetti
         dst[b - r0 :] = px[-1:]
 
     R = np.empty((len(frames), RH, W, 3), np.float32)
-    for k, f in enumerate(frames):
-        put(R[k], reader.raw(f, a, b))
+    with ThreadPoolExecutor(READ_THREADS) as pool:  # decoding releases the GIL
+        list(pool.map(lambda k: put(R[k], reader.raw(frames[k], a, b)), range(len(frames))))
     D = np.empty((len(dark_frames), RH, W, 3), np.float32)
     for k, f in enumerate(dark_frames):
         put(D[k], reader.dark(f, a, b))
@@ -436,6 +437,10 @@ def fit_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSettin
     """Fit the rows ``y0:y1``: :func:`load_tile` then :func:`solve_tile`."""
     return solve_tile(cap, ctx, load_tile(cap, reader, ctx, y0, y1, settings), settings)
 
+
+READ_THREADS = 2
+"""Frames :func:`load_tile` decodes at once (threads of the reader thread: with a fast fit
+kernel, decoding one frame after the other is what the fit stage waits for)."""
 
 TILE_MEMORY = 512 * 2**20
 """Bytes a tile may take in the fit (observations, weights and the solver's Jacobians)."""
