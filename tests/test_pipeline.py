@@ -417,7 +417,7 @@ def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monk
     from silkjax.io import images
     from silkjax.io.capture import read_capture
     from silkjax.pipeline.frames import FrameReader
-    from silkjax.pipeline.tiles import FitContext, load_tile, load_tile_frames
+    from silkjax.pipeline.tiles import FitContext, _tile_program, load_tile, load_tile_frames
 
     cap = read_capture(shifted)
     L, V = cap.sample_directions()
@@ -433,6 +433,7 @@ def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monk
         images.RowReader, "__init__", lambda s, p, **k: opened.append(p) or real_init(s, p, **k)
     )
     fast, slow = FrameReader(cap), FrameReader(cap)
+    compiled = _tile_program()._cache_size()
     for y0 in range(0, SIZE, rows):
         y1 = min(SIZE, y0 + rows)
         n = len(opened)
@@ -451,6 +452,7 @@ def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monk
                 np.testing.assert_array_equal(u, v, err_msg=k)
         assert a.w[:P].mean() > 0.9 and a.Y[:P].max() > 0.05  # real observations, not zeros
     fast.close(), slow.close()
+    assert _tile_program()._cache_size() == compiled + 1  # one compile for every tile
 
 
 def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkeypatch):
