@@ -22,7 +22,7 @@ import pytest
 from silkjax.io.images import read_image, write_exr, write_image
 from silkjax.pipeline import FitSettings, PipelineError, fit_capture
 from silkjax.pipeline.state import PARTIAL, InputChanged
-from silkjax.pipeline.tiles import BOUNDS, OUT_OF_BOUNDS, in_bounds
+from silkjax.pipeline.tiles import BOUNDS, OUT_OF_BOUNDS, clip_to_bounds, in_bounds
 from silkjax_cli.main import main
 
 SIZE = 64
@@ -250,16 +250,24 @@ def test_chart_corners_on_the_wrong_area(ds, tmp_path):
     fails(ds, tmp_path / "o", "capture.toml: [chart]", "leave-one-out", "--accept chart")
 
 
-def test_clean_fit_has_no_valid_pixel_outside_the_bounds(synthetic_fit):
+def test_clean_fit_has_no_pixel_outside_the_bounds(synthetic_fit):
     out, summary, _ = synthetic_fit
     v = read_image(out / "valid.exr", channels=["valid", "result"])
     valid = v[..., 0] > 0.5
     assert valid.mean() > 0.98
     for name, key in (("beta.exr", "beta"), ("mu.exr", "mu"), ("diffuse_bands.exr", "diffuse")):
-        a = read_image(out / name)[valid]
+        a = read_image(out / name)  # every pixel, the failed ones too (clipped)
         lo, hi = BOUNDS[key]
         assert np.all((a >= lo) & (a <= hi)), (name, a.min(), a.max())
     assert "out_of_bounds" in summary["results"]
+
+
+def test_failed_parameters_are_clipped_to_the_bounds():
+    beta = np.array([0.5, 1.7e19, -3.0, np.nan, np.inf], np.float32)
+    c = clip_to_bounds(beta, "beta")
+    assert c.dtype == np.float32 and c.tolist() == [0.5, 1e3, 0.0, 0.0, 1e3]
+    d = np.array([[0.3, 2.0], [-1.0, 0.7]], np.float64)
+    assert clip_to_bounds(d, "diffuse").tolist() == [[0.3, 1.5], [-0.02, 0.7]]
 
 
 def test_out_of_bounds_parameters_are_not_valid():

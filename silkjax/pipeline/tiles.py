@@ -18,7 +18,8 @@ from silkjax.pipeline.settings import FitSettings
 BOUNDS = {"beta": (0.0, 1e3), "mu": (1e-3, 1.5), "diffuse": (-0.02, 1.5), "n": (1.0, 4.0)}
 """Physical limits of the fitted parameters: specular weight β, roughness μ (radians for the
 Gaussian distribution, slope RMS for Beckmann/GGX), diffuse band values d (reflectance factors)
-and refractive index n. A converged pixel outside them is not valid (:data:`OUT_OF_BOUNDS`)."""
+and refractive index n. A converged pixel outside them is not valid (:data:`OUT_OF_BOUNDS`); the
+maps hold every pixel's parameters clipped to them (:func:`clip_to_bounds`)."""
 OUT_OF_BOUNDS = 4
 """Result code of a pixel whose fit converged outside :data:`BOUNDS` (after the codes of
 :class:`silkjax.fit.RESULTS`)."""
@@ -40,6 +41,17 @@ def in_bounds(diffuse, beta, mu, n, result) -> np.ndarray:
 
     mu_ok = within(mu, "mu") | (np.asarray(result) == RESULTS.no_highlight)
     return within(diffuse, "diffuse") & within(beta, "beta") & mu_ok & within(n, "n")
+
+
+def clip_to_bounds(a, key: str) -> np.ndarray:
+    """`a` clipped to ``BOUNDS[key]``, non-finite values replaced by the bound they lie
+    towards (NaN by the lower one). The maps keep every pixel within :data:`BOUNDS`: a failed
+    pixel's raw parameters (β up to ~1e19 where a fit ran off an unobserved highlight) would
+    wreck tools that read the maps without ``valid.exr``, whose ``result`` says why the pixel
+    is not valid. Pixels within the bounds are unchanged."""
+    lo, hi = BOUNDS[key]
+    a = np.asarray(a)
+    return np.clip(np.nan_to_num(a, nan=lo, posinf=hi, neginf=lo), lo, hi).astype(a.dtype)
 
 
 @dataclass
@@ -395,22 +407,31 @@ def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> d
             max_steps=settings.max_steps,
             chunk_size=P_pad,
         )
-    d = jnp.asarray(r.diffuse, jnp.float32)
-    coef, alpha = (
-        np.asarray(a) for a in _spectra_jit()(ctx.calibration, d, ctx.illuminant, ctx.cmfs)
-    )
     valid = ps_valid & np.asarray(r.converged)
     result = np.asarray(r.result)
     ok = in_bounds(r.diffuse, r.specular, r.roughness, r.refractive_index, result)
     result = np.where(valid & ~ok, OUT_OF_BOUNDS, result).astype(result.dtype)
     valid = valid & ok
+    diffuse, beta, mu, n = (
+        clip_to_bounds(a, key)
+        for a, key in (
+            (r.diffuse, "diffuse"),
+            (r.specular, "beta"),
+            (r.roughness, "mu"),
+            (r.refractive_index, "n"),
+        )
+    )
+    d = jnp.asarray(diffuse, jnp.float32)
+    coef, alpha = (
+        np.asarray(a) for a in _spectra_jit()(ctx.calibration, d, ctx.illuminant, ctx.cmfs)
+    )
     out = {
-        "diffuse": r.diffuse,
+        "diffuse": diffuse,
         "coefficients": coef,
         "alpha": alpha,
-        "beta": r.specular,
-        "mu": r.roughness,
-        "n": r.refractive_index,
+        "beta": beta,
+        "mu": mu,
+        "n": n,
         "diffuse_std": r.diffuse_std,
         "beta_std": r.specular_std,
         "mu_std": r.roughness_std,
