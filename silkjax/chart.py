@@ -71,7 +71,7 @@ def extract_patches(
 
     **Returns:** :class:`PatchStats`.
     """
-    img = np.asarray(image, dtype=np.float64)
+    img = np.asarray(image)
     if img.ndim == 2:
         img = img[:, :, None]
     if img.ndim != 3:
@@ -93,28 +93,38 @@ def extract_patches(
     x1, y1 = np.ceil(c.max(axis=0)).astype(int)
     x0, y0 = max(x0, 0), max(y0, 0)
     x1, y1 = min(x1, W - 1), min(y1, H - 1)
-    ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
-    p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0)
-    q = Hinv @ p
-    u, v = q[0] / q[2], q[1] / q[2]
-    cu, cv = u * cols, v * rows
-    col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
     half = fraction / 2
-    central = (
-        (np.abs(cu - col - 0.5) <= half)
-        & (np.abs(cv - row - 0.5) <= half)
-        & (col >= 0)
-        & (col < cols)
-        & (row >= 0)
-        & (row < rows)
-    )
-    pix = img[ys.ravel(), xs.ravel()]
-    patch = np.where(central, row * cols + col, -1)
     n = rows * cols
+    # the chart's bounding box in bands of rows (a 4096² frame's chart would otherwise take
+    # several GB of float64 coordinates), keeping each patch's central pixels in row-major order
+    parts: list[list[np.ndarray]] = [[] for _ in range(n)]
+    band = max(1, 2**20 // max(x1 - x0 + 1, 1))
+    for b0 in range(y0, y1 + 1, band):
+        ys, xs = np.mgrid[b0 : min(b0 + band, y1 + 1), x0 : x1 + 1]
+        p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0)
+        q = Hinv @ p
+        u, v = q[0] / q[2], q[1] / q[2]
+        cu, cv = u * cols, v * rows
+        col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
+        central = (
+            (np.abs(cu - col - 0.5) <= half)
+            & (np.abs(cv - row - 0.5) <= half)
+            & (col >= 0)
+            & (col < cols)
+            & (row >= 0)
+            & (row < rows)
+        )
+        sel = np.flatnonzero(central)
+        k_sel = (row * cols + col).ravel()[sel]
+        pix = img[ys.ravel()[sel], xs.ravel()[sel]].astype(np.float64)
+        order = np.argsort(k_sel, kind="stable")
+        ks, starts = np.unique(k_sel[order], return_index=True)
+        for k, chunk in zip(ks, np.split(pix[order], starts[1:])):
+            parts[k].append(chunk)
     means, stds = np.zeros((n, C)), np.zeros((n, C))
     counts, rejected = np.zeros(n, int), np.zeros(n, int)
     for k in range(n):
-        vals = pix[patch == k]
+        vals = np.concatenate(parts[k]) if parts[k] else np.zeros((0, C))
         if len(vals) < min_pixels:
             raise ValueError(
                 f"extract_patches: patch {k} (row {k // cols}, column {k % cols}) covers "

@@ -85,8 +85,11 @@ def calibrate_chart(
             imgs.append(np.where(ok, v, np.nan))
         img = np.concatenate(imgs, axis=2)
         try:
-            stats = chart.extract_patches(
-                np.nan_to_num(img, nan=-1.0), corners - np.array([0.0, y0]), spec.rows, spec.cols
+            stats = chart.extract_patches(  # img is ours: no copy for the NaN fill
+                np.nan_to_num(img, nan=-1.0, copy=False),
+                corners - np.array([0.0, y0]),
+                spec.rows,
+                spec.cols,
             )
         except ValueError as e:
             raise PipelineError(f"{os.path.join(cap.root, 'capture.toml')}: [chart] {e}") from None
