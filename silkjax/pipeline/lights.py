@@ -82,8 +82,20 @@ def calibrate_lights(
     cols = np.flatnonzero(m.any(axis=0))
     y0, y1 = int(rows[0]), int(rows[-1]) + 1
     x0, x1 = max(0, int(cols[0]) - 2), min(m.shape[1], int(cols[-1]) + 3)
-    # only the ball's bounding box, in grey: bounded memory for large frames
-    imgs = np.stack([reader.raw(balls[f.light_angles], y0, y1)[:, x0:x1].mean(axis=2) for f in ps])
+    # only the ball's bounding box, in grey: bounded memory for large frames; the frames decoded
+    # READ_THREADS at a time (decoding releases the GIL; each frame read once, by one thread)
+    from concurrent.futures import ThreadPoolExecutor
+
+    from silkjax.pipeline.tiles import READ_THREADS
+
+    def grey(f) -> np.ndarray:
+        a = reader.raw(f, y0, y1)[:, x0:x1].astype(np.float64)
+        return (a[..., 0] + a[..., 1] + a[..., 2]) / 3  # = mean(axis=2), without its slow path
+
+    frames = list(dict.fromkeys(balls[f.light_angles] for f in ps))
+    with ThreadPoolExecutor(READ_THREADS) as pool:
+        read = dict(zip([id(f) for f in frames], pool.map(grey, frames)))
+    imgs = np.stack([read[id(balls[f.light_angles])] for f in ps])
     L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
     dev = np.degrees(np.arccos(np.clip(np.sum(L * nominal, axis=1), -1, 1)))
     radius = photometric.fit_circle(m[y0:y1, x0:x1])[2]
