@@ -109,6 +109,7 @@ FILE_SECONDS = {
     "test_render.py": 33,
     "test_photometric.py": 32,
     "test_raw.py": 28,
+    "test_native.py": 30,
 }
 
 
