@@ -92,10 +92,10 @@ def calibrate_lights(
         a = reader.raw(f, y0, y1)[:, x0:x1].astype(np.float64)
         return (a[..., 0] + a[..., 1] + a[..., 2]) / 3  # = mean(axis=2), without its slow path
 
-    frames = list(dict.fromkeys(balls[f.light_angles] for f in ps))
+    frames = list(dict.fromkeys(balls[f.light_angles] for f in ps))  # each ball frame once
     with ThreadPoolExecutor(READ_THREADS) as pool:
-        read = dict(zip([id(f) for f in frames], pool.map(grey, frames)))
-    imgs = np.stack([read[id(balls[f.light_angles])] for f in ps])
+        read = dict(zip(frames, pool.map(grey, frames)))
+    imgs = np.stack([read[balls[f.light_angles]] for f in ps])
     L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
     dev = np.degrees(np.arccos(np.clip(np.sum(L * nominal, axis=1), -1, 1)))
     radius = photometric.fit_circle(m[y0:y1, x0:x1])[2]
