@@ -400,3 +400,111 @@ def test_ggx_plane_is_ggx_ior_at_e_1_wider_across_the_plane_and_continuous_at_re
         r = np.asarray(plane.evaluate(th, make_frame(n, jnp.repeat(lr, 5, 0), jnp.asarray(vs))))
         assert np.all(np.isfinite(r))
         assert abs(r[-2, 1] - r[-1, 1]) <= 1e-3 * r[-1, 1] + 1e-12
+
+
+def _goniometer_32():
+    """The 32 goniometer-like configurations of ``rgl_textiles.npz``'s ``split == 0`` (as its
+    SOURCES.md states them): light at φ = 0, θ ∈ {15, 30, 45, 60}°, view at φ = 180°, θ ∈ {0, 15,
+    30, 45, 60}° (20 in the plane of incidence), and light θ ∈ {30, 45, 60}°, view θ ∈ {30, 60}°
+    at φ = 180° − t, t ∈ {45, 90}° (12 out of it)."""
+
+    def d(th, ph):
+        th, ph = np.radians(th), np.radians(ph)
+        return [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)]
+
+    pairs = [(d(ti, 0), d(tr, 180)) for ti in (15, 30, 45, 60) for tr in (0, 15, 30, 45, 60)]
+    pairs += [(d(ti, 0), d(tr, 180 - t)) for t in (45, 90) for ti in (30, 45, 60) for tr in (30, 60)]  # fmt: skip
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def _bench_models():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_models.py"
+    spec = importlib.util.spec_from_file_location("bench_models", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_across_plane_rows_and_the_width_gate():
+    """`across_plane_rows`: near the mirror direction with the half vector tilted across the
+    plane of incidence (φd = 90°) yes; in the plane (φd = 0), beyond 15° from the normal, at the
+    exact mirror direction or behind the surface no. The 32 goniometer-like rows have one such
+    row (not enough: `width_determined` is False); three more make it True, unless unused."""
+    from silkjax.models.plane import MIN_ACROSS_ROWS, across_plane_rows, width_determined
+
+    cfg = _bench_models().rusinkiewicz_config
+    r = np.radians
+    cases = [((8, 30, 90), True), ((12, 60, -90), True), ((8, 30, 70), True), ((8, 30, 50), False),
+             ((8, 30, 0), False), ((8, 30, 180), False), ((20, 30, 90), False), ((0, 30, 90), False)]  # fmt: skip
+    L, V = (np.array(a) for a in zip(*[cfg(r(h), r(d), r(p)) for (h, d, p), _ in cases]))
+    got = np.asarray(across_plane_rows(L, V, np.array([0.0, 0.0, 1.0])))
+    assert got.tolist() == [want for _, want in cases]
+    back = np.asarray(across_plane_rows(L * [1, 1, -1], V, np.array([0.0, 0.0, 1.0])))
+    assert not back.any()
+    Lg, Vg = _goniometer_32()
+    n = np.array([[0.0, 0.0, 1.0]])
+    assert int(np.sum(across_plane_rows(Lg, Vg, n[0]))) == 1 < MIN_ACROSS_ROWS
+    assert not bool(width_determined(Lg[None], Vg[None], n, np.ones((1, 32), bool))[0])
+    extra = [cfg(r(h), r(d), r(90)) for h, d in ((4, 15), (8, 45), (12, 60))]
+    L2 = np.concatenate([Lg, [e[0] for e in extra]])[None]
+    V2 = np.concatenate([Vg, [e[1] for e in extra]])[None]
+    assert bool(width_determined(L2, V2, n, np.ones((1, 35), bool))[0])
+    used = np.ones((1, 35), bool)
+    used[0, -1] = False
+    assert not bool(width_determined(L2, V2, n, used)[0])
+
+
+def test_offplane_plan_rows_are_geometric_and_held_out():
+    """The ``offplane`` plan of bench_models adds 12 distinct ``split == 1`` rows, each the
+    nearest to its target (θh, θd, φd = 90°): on a grid containing the exact targets it finds
+    them (up to a rotation about the normal and l ↔ v); `plan_rows("paper32")` is split == 0."""
+    bm = _bench_models()
+    r = np.radians
+    rng = np.random.default_rng(3)
+    targets = [bm.rusinkiewicz_config(r(h), r(d), r(90)) for d in bm.OFFPLANE_THETA_D for h in bm.OFFPLANE_THETA_H]  # fmt: skip
+    Lg, Vg = _goniometer_32()
+    rows_l, rows_v = [*Lg], [*Vg]
+    for lt, vt in targets:  # each target turned about the normal, some swapped l <-> v
+        a = rng.uniform(0, 2 * np.pi)
+        c, s = np.cos(a), np.sin(a)
+        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        lt, vt = (rot @ vt, rot @ lt) if rng.uniform() < 0.5 else (rot @ lt, rot @ vt)
+        rows_l.append(lt)
+        rows_v.append(vt)
+    Lr, Vr = np.array(rows_l), np.array(rows_v)
+    noise = [bm.rusinkiewicz_config(*rng.uniform([0.3, 0.2, 0], [1.0, 1.2, 3.0])) for _ in range(40)]  # fmt: skip
+    L = np.concatenate([Lr, [a for a, _ in noise]])
+    V = np.concatenate([Vr, [b for _, b in noise]])
+    split = np.r_[np.zeros(32, np.int8), np.ones(len(L) - 32, np.int8)]
+    got = bm.offplane_rows(L, V, split)
+    assert got.tolist() == list(range(32, 44))
+    np.testing.assert_array_equal(bm.plan_rows(L, V, split, "paper32"), np.arange(32))
+    assert len(set(bm.plan_rows(L, V, split, "offplane").tolist())) == 44
+    geo = bm.plan_geometry(L, V, got)
+    assert all(abs(g["phi_d"] - 90) < 1e-6 for g in geo)
+
+
+def test_auto_admits_ggx_plane_only_where_the_rows_determine_its_width():
+    """With `ggx_plane` among the candidates, a fit on the 32 goniometer-like rows (one row near
+    the mirror direction across the plane) chooses and predicts exactly as without it (it is
+    inactive; its CV error is finfo.max); on configurations that do see the across-plane width
+    it is admitted, and picked on most pixels whose truth is `ggx_plane`."""
+    m = MODELS["ggx_plane"]
+    _, x = simulate.draw(m, P, B, seed=5)
+    N = np.tile([0.0, 0.0, 1.0], (P, 1))
+    Lg, Vg = _goniometer_32()
+    y = simulate.observe(m, x, Lg, Vg, N, noise=0.01, seed=6)
+    a = fit_reflectance(y, Lg, Vg, N, model=("ggx", "ggx_ior"))
+    b = fit_reflectance(y, Lg, Vg, N, model=("ggx", "ggx_ior", "ggx_plane"))
+    np.testing.assert_array_equal(a.model, b.model)
+    np.testing.assert_array_equal(predict(a, Lg, Vg), predict(b, Lg, Vg))
+    np.testing.assert_array_equal(a.cv_error, b.cv_error[:, :2])
+    assert np.all(b.cv_error[:, 2] == np.finfo(np.float32).max)
+    L, V = syn.configurations(J)  # 5 of 32 rows see the across-plane width
+    y = simulate.observe(m, x, L, V, N, noise=0.01, seed=6)
+    c = fit_reflectance(y, L, V, N, model=("ggx", "ggx_ior", "ggx_plane"))
+    assert np.all(c.cv_error[:, 2] < np.finfo(np.float32).max)
+    assert np.mean(c.model == "ggx_plane") >= 0.9

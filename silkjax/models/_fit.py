@@ -15,7 +15,11 @@ lobe's misfit) *or* per observation, whichever accepts (the more cautious of the
 "the richer model predicts better"), or its mean error is within ``1 + select_gain`` (10 %) of
 the best one's (a gain too small to matter); ties in size go to the lower score (:func:`_select`, float64
 throughout). A candidate takes part only where every fold's fit had at least twice as many
-observations as the candidate has parameters. So a richer model is chosen only where the
+observations as the candidate has parameters, and ``ggx_plane`` only where the rows' geometry
+determines its width ratio across the plane of incidence
+(:func:`silkjax.models.plane.width_determined`: ≥ 4 used configurations near the mirror
+direction across that plane; the 32 goniometer-like rows of ``rgl_textiles.npz`` have one). So
+a richer model is chosen only where the
 held-out views show that it predicts better; where the data cannot tell (few views, no
 highlight, a highlight the simpler model already describes), the simpler model stays.
 
@@ -66,6 +70,17 @@ class RESULTS(_TS_RESULTS):
         "shape is not determined (its standard errors say so); the diffuse values are valid",
     )
 
+
+def _width_determined(L, V, N, used):
+    from silkjax.models.plane import width_determined
+
+    return width_determined(L, V, N, used)
+
+
+_DETERMINED_BY: dict[str, Callable] = {"ggx_plane": _width_determined}
+"""Candidates the choice admits only where ``f(lights (P, J, 3), views, normals (P, 3), used
+(P, J)) -> (P,) bool`` says the pixel's fitting rows' geometry determines them (issue 13: never a
+richer model where the data cannot determine it); elsewhere they are inactive."""
 
 AUTO_CANDIDATES = ("paper", "paper_per_band", "ggx", "ggx_fresnel", "ggx2", "sheen")
 """Candidates of ``model="auto"`` (the anisotropic model is opt-in: name it in a tuple)."""
@@ -500,6 +515,8 @@ def fit_reflectance(
         for mod in cands:
             res = _solve_chunk(mod, opts, y, w, N, L, V, pr, graz)
             out = {k: np.asarray(v)[:n] for k, v in res.items()}
+            if M > 1 and mod.name in _DETERMINED_BY:  # can the rows determine it at all?
+                out["determined"] = np.asarray(_DETERMINED_BY[mod.name](L, V, N, jnp.any(w > 0, axis=2)))[:n]  # fmt: skip
             if M > 1:
                 e2_all, fold_used = [], []
                 for f in range(nf):
@@ -526,6 +543,9 @@ def fit_reflectance(
         # many observations as the candidate has parameters (few views: the simpler one stays)
         used = np.stack([store[m.name]["fold_used"] for m in cands], axis=1)
         active = active & (used >= 2 * size[None, :])
+        for m, mod in enumerate(cands):  # a parameter the rows' geometry cannot determine
+            if "determined" in store[mod.name]:
+                active[:, m] &= store[mod.name]["determined"]
         choice, score = _select(
             e2s, store[cands[0].name]["held"], active, size, select_se, select_gain
         )

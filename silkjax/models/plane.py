@@ -28,6 +28,12 @@ lie in the plane of incidence, the 12 others ≥ 12.5° from the mirror directio
 predicts worse than ``ggx_ior`` on most materials, and cross-validation within the rows does not
 prefer it, so it is not an ``auto`` candidate (name it in ``model=``).
 
+Where a pixel is one candidate of several, the choice admits it only where its fitting rows can
+determine e (:func:`width_determined`): at least :data:`MIN_ACROSS_ROWS` used configurations
+near the mirror direction *across* the plane of incidence (:func:`across_plane_rows`). The 32
+goniometer-like rows have one; elsewhere the candidate is inactive and the choice among the
+others is exactly what it is without it.
+
 References: S. Rusinkiewicz, "A new change of variables for efficient BRDF representation", EGWR
 1998; Walter et al., EGSR 2007; E. Heitz, JCGT 3(2) 2014 (anisotropic GGX and its Smith term).
 """
@@ -50,6 +56,16 @@ from silkjax.models._base import (
 from silkjax.models.microfacet import ALPHA, SPECULAR
 from silkjax.models.paper import DIFFUSE
 
+MIRROR_CONE = 15.0
+"""Degrees: the largest θh (half vector from the normal) of a configuration that sees the lobe's
+width across the plane of incidence (:func:`across_plane_rows`)."""
+ACROSS_TOLERANCE = 30.0
+"""Degrees: how far Rusinkiewicz's φd may be from ±90° (the plane of l, v perpendicular to the
+plane of n, h) in such a configuration."""
+MIN_ACROSS_ROWS = 4
+"""Used configurations of :func:`across_plane_rows` a pixel needs before model choice admits
+``ggx_plane`` (:func:`width_determined`): one per cross-validation fold of the default 4."""
+
 BLEND = 1e-4
 """``|d|²`` at which the plane's frame has half its weight (``|d| = 0.01``: θ ≈ 0.3° from retro)."""
 
@@ -61,6 +77,44 @@ ELONGATION = Param(
 REFRACTIVE_INDEX = Param(
     "refractive_index", 1.05, 3.0, "1", "n of the dielectric Fresnel factor", (1.2, 1.55, 2.2)
 )
+
+
+def across_plane_rows(lights, views, normals):
+    """Whether each configuration sees the lobe's width across the plane of incidence near the
+    mirror direction: θh ≤ :data:`MIRROR_CONE` and Rusinkiewicz's φd within
+    :data:`ACROSS_TOLERANCE` of ±90° (θh ≥ 1°, where φd is defined).
+
+    **Arguments:** `lights`, `views` ``(..., J, 3)`` unit directions away from the surface,
+    `normals` ``(..., 3)`` unit normals (broadcast over ``J``).
+
+    **Returns:** ``(..., J)`` bool (JAX array).
+    """
+    n = jnp.asarray(normals)[..., None, :]
+    l, v = jnp.asarray(lights), jnp.asarray(views)
+    s = l + v
+    h = s / jnp.maximum(jnp.linalg.norm(s, axis=-1, keepdims=True), 1e-12)
+    ch = jnp.sum(h * n, axis=-1, keepdims=True)
+    t = n - ch * h  # in the plane of n and h, perpendicular to h: |t| = sin θh
+    lp = l - jnp.sum(l * h, axis=-1, keepdims=True) * h  # l across h
+    tn, ln = jnp.linalg.norm(t, axis=-1), jnp.linalg.norm(lp, axis=-1)
+    cos_pd = jnp.abs(jnp.sum(t * lp, axis=-1)) / jnp.maximum(tn * ln, 1e-12)
+    lit = (jnp.sum(l * n, -1) > 0) & (jnp.sum(v * n, -1) > 0)
+    near = (ch[..., 0] >= math.cos(math.radians(MIRROR_CONE))) & (tn >= math.sin(math.radians(1.0)))  # fmt: skip
+    across = cos_pd <= math.sin(math.radians(ACROSS_TOLERANCE))
+    return lit & near & across & (ln > 1e-6)
+
+
+def width_determined(lights, views, normals, used):
+    """Whether a pixel's fitting rows can determine ``ggx_plane``'s width ratio: at least
+    :data:`MIN_ACROSS_ROWS` *used* configurations of :func:`across_plane_rows`.
+
+    **Arguments:** `lights`, `views` ``(P, J, 3)``, `normals` ``(P, 3)``, `used` ``(P, J)``
+    bool, the configurations the fit uses (any band).
+
+    **Returns:** ``(P,)`` bool (JAX array).
+    """
+    rows = across_plane_rows(lights, views, normals) & jnp.asarray(used, bool)
+    return jnp.sum(rows, axis=-1) >= MIN_ACROSS_ROWS
 
 
 def plane_widths(frame: Frame, alpha, elongation):
