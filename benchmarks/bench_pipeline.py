@@ -9,14 +9,15 @@ so ``total / scan`` says how many read passes the whole fit costs; and the fit k
 runs to it (the reader thread loads the next tile while one is fitted). Recovery of the ground truth
 is printed too (the numbers must stay within the dataset issue's targets at this size as well).
 
-    ./dev bench pipeline [--size 1024] [--views 24] [--solver batched|native]
-    ./dev bench pipeline --dataset DIR [--solver native]   # fit an existing simulated capture
+    ./dev bench pipeline [--size 1024] [--views 24] [--solver auto|batched|native]
+    ./dev bench pipeline --dataset DIR [--solver batched]   # fit an existing simulated capture
     ./dev bench pipeline --perspective [--size 128] [--views 24]   # the perspective row
 
 ``--dataset DIR`` fits a capture written earlier (``silkjax simulate`` or
 :func:`silkjax.io.synthetic.write_synthetic_capture`: a 4096² one takes ~20 minutes to
 simulate) instead of simulating one; the dataset is only read, the fit goes to a temporary
-folder. ``--solver`` is the fit's ``--solver`` (``batched``, the default, or ``native``).
+folder. ``--solver`` is the fit's ``--solver`` (``auto``, the default: the native kernel where it
+can run, else ``batched``; or either of them); the kernel that ran is printed.
 
 Writes benchmarks/results/pipeline.json.
 """
@@ -52,9 +53,7 @@ def child_generate(path: str, size: int, views: int, rig: dict | None = None) ->
     print(json.dumps({"frames": s["frames"], "seconds": time.perf_counter() - t}))
 
 
-def child_fit(
-    dataset: str, out: str, *, perspective: bool = False, solver: str = "batched"
-) -> None:
+def child_fit(dataset: str, out: str, *, perspective: bool = False, solver: str = "auto") -> None:
     from silkjax.pipeline import FitSettings, fit_capture
     from silkjax.pipeline.recovery import recovery
 
@@ -72,6 +71,7 @@ def child_fit(
                 "peak_rss_gib": rss,
                 "valid_fraction": s["valid_fraction"],
                 "pixels": s["pixels"],
+                "solver": s.get("solver"),
                 "recovery": r,
             }
         )
@@ -171,9 +171,9 @@ def main() -> int:
     )
     ap.add_argument(
         "--solver",
-        choices=("batched", "native"),
-        default="batched",
-        help="the fit's Torrance-Sparrow kernel (silkjax fit --solver; default batched)",
+        choices=("auto", "batched", "native"),
+        default="auto",
+        help="the fit's Torrance-Sparrow kernel (silkjax fit --solver; default auto)",
     )
     ap.add_argument("--_generate", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_fit", nargs=2, help=argparse.SUPPRESS)
@@ -237,7 +237,7 @@ def main() -> int:
     print(
         f"{size_label} px, {args.views} views x 2 shots, {g['frames']} frames, "
         f"{size_gb:.2f} GB on disk ({ds if args.dataset else 'simulated'}); {made}; "
-        f"solver {args.solver}"
+        f"solver {args.solver} ({(f.get('solver') or {}).get('kernel', '?')} ran)"
     )
     return _report(args, g, size_gb, f, t, scan)
 
@@ -284,6 +284,7 @@ def _report(args, g: dict, size_gb: float, f: dict, t: dict, scan: float) -> int
             "size": args.size,
             "views": args.views,
             "solver": args.solver,
+            "solver_ran": (f.get("solver") or {}).get("kernel"),
             "dataset": args.dataset,
             "frames": g["frames"],
             "dataset_gb": size_gb,

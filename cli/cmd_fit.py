@@ -76,7 +76,7 @@ def _settings(args: argparse.Namespace):
         model=args.model,
         normals=args.normals,
         distant=getattr(args, "distant", False),
-        solver=getattr(args, "solver", "batched"),
+        solver=getattr(args, "solver", "auto"),
     )
 
 
@@ -320,10 +320,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     f.add_argument(
         "--solver",
-        choices=("batched", "native"),
-        default="batched",
-        help="Torrance-Sparrow fit kernel: batched (pure JAX, default) or native (the optional "
-        "C++ kernel, built on first use; the paper's model, shared beta, fixed n)",
+        choices=("auto", "batched", "native"),
+        default="auto",
+        help="Torrance-Sparrow fit kernel: auto (default: native where it covers the fit, else "
+        "batched), batched (pure JAX, the reference) or native (the optional C++ kernel, built "
+        "on first use; the paper's model, shared beta, fixed n, CPU)",
     )
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=cmd_fit)

@@ -457,18 +457,32 @@ def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monk
 
 def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkeypatch):
     """`--solver` / FitSettings.solver: unknown values and a native kernel that cannot run
-    stop before anything is written, naming --solver; where silkjax.native is available, a
-    tile fitted with solver="native" agrees with the default batched fit."""
+    stop before anything is written, naming --solver; the default "auto" takes the native
+    kernel where it covers the fit and batched otherwise, saying why, records the kernel that
+    ran, and keeps a resumed run's kernel; a tile fitted with solver="batched" agrees with the
+    default fit."""
     import dataclasses
 
-    from silkjax.pipeline.settings import check_solver
+    from silkjax.pipeline.settings import check_solver, resolve_solver
 
-    with pytest.raises(PipelineError, match=r"--solver simd: expected one of batched, native"):
+    assert FitSettings().solver == "auto"
+    with pytest.raises(
+        PipelineError, match=r"--solver simd: expected one of auto, batched, native"
+    ):
         fit_capture(dataset, tmp_path / "o1", dataclasses.replace(SETTINGS, solver="simd"))
     assert not (tmp_path / "o1").exists()
     err = _fails(dataset, tmp_path, capsys, "--solver native", "--model auto", "--solver batched",
                  options=("--solver", "native", "--model", "auto"))  # fmt: skip
     assert "Traceback" not in err
+    for s, kernel, why in (
+        (dataclasses.replace(SETTINGS, model="auto"), "batched", "--model auto"),
+        (dataclasses.replace(SETTINGS, specular="per_band"), "batched", "per_band"),
+        (dataclasses.replace(SETTINGS, solver="batched"), "batched", ""),
+    ):
+        r, w = resolve_solver(s, False)
+        assert r.solver == kernel and why in w, (s, r.solver, w)
+    # a resumed run keeps the kernel it was started with
+    assert resolve_solver(SETTINGS, False, resumed="batched")[0].solver == "batched"
     native = pytest.importorskip("silkjax.native", reason="this checkout has no silkjax.native")
 
     def unavailable():
@@ -477,12 +491,18 @@ def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkey
     monkeypatch.setattr(native, "require", unavailable)
     err = _fails(dataset, tmp_path, capsys, "--solver native: the native kernel is not available",
                  "no C++ compiler found", "--solver batched", options=("--solver", "native"))  # fmt: skip
+    r, w = resolve_solver(SETTINGS, False)  # auto falls back, saying why
+    assert r.solver == "batched" and "no C++ compiler found" in w
     with pytest.raises(PipelineError, match=r"--solver native: .*per-band"):
         check_solver(dataclasses.replace(SETTINGS, solver="native", specular="per_band"), False)
     monkeypatch.undo()
     if not native.available():
         pytest.skip("the native kernel cannot be built here")
-    out = tmp_path / "native"
+    ref, summary, lines = fitted
+    # the default fit ran the native kernel, said so, and recorded it (not "auto")
+    assert summary["solver"]["kernel"] == "native" and summary["settings"]["solver"] == "native"
+    assert any(x.startswith("fit kernel: native (auto") for x in lines), lines
+    out = tmp_path / "batched"
 
     class Stop(Exception):
         pass
@@ -493,9 +513,18 @@ def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkey
             raise Stop
 
     with pytest.raises(Stop):
-        fit_capture(dataset, out, dataclasses.replace(SETTINGS, solver="native"), checkpoint=stop)
+        fit_capture(dataset, out, dataclasses.replace(SETTINGS, solver="batched"), checkpoint=stop)
+    # resuming with the default keeps the run's batched kernel instead of refusing the options
+    said: list[str] = []
+
+    def at_state(name):
+        if name == "state":
+            raise Stop
+
+    with pytest.raises(Stop):
+        fit_capture(dataset, out, SETTINGS, checkpoint=at_state, echo=said.append)
+    assert "fit kernel: batched (auto: resuming a run fitted with batched)" in said, said
     t = np.load(tmp_path / "t0.npz")
-    ref = fitted[0]
     beta = read_image(ref / "beta.exr")[:TILE_ROWS].reshape(-1)
     mu = read_image(ref / "mu.exr")[:TILE_ROWS].reshape(-1)
     ref_valid = read_image(ref / "valid.exr", channels=["valid"])[:TILE_ROWS, :, 0] > 0.5

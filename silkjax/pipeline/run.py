@@ -21,7 +21,13 @@ from silkjax.pipeline.lights import calibrate_lights
 from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
 from silkjax.pipeline.scan import plausibility, scan
-from silkjax.pipeline.settings import ALIGN_AUTO_PX, FitSettings, aligns, check_solver
+from silkjax.pipeline.settings import (
+    ALIGN_AUTO_PX,
+    FitSettings,
+    aligns,
+    check_solver,
+    resolve_solver,
+)
 from silkjax.pipeline.tiles import FitContext, load_tile, solve_tile, tile_rows_for
 
 
@@ -100,6 +106,9 @@ def fit_capture(
     fit_n = cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index  # fmt: skip
     check_settings(settings, cap.refractive_index, fit_n)
     check_solver(settings, fit_n)
+    was = None if force or not os.path.isdir(out) else _state.read_state(out)
+    resumed = ((was or {}).get("settings") or {}).get("solver")
+    settings, solver_why = resolve_solver(settings, fit_n, resumed)
     pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
     sdict = asdict(settings)
     state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)
@@ -118,6 +127,7 @@ def fit_capture(
             accept=accepted,
             checkpoint=checkpoint or _quiet,
             stop_after_tiles=stop_after_tiles,
+            solver_why=solver_why,
         )
     except _state.InputChanged:
         raise
@@ -187,7 +197,19 @@ def _space_needed(cap, settings) -> int:
 
 
 def _run(
-    cap, pre, out, settings, state, t_start, *, echo, progress, accept, checkpoint, stop_after_tiles
+    cap,
+    pre,
+    out,
+    settings,
+    state,
+    t_start,
+    *,
+    echo,
+    progress,
+    accept,
+    checkpoint,
+    stop_after_tiles,
+    solver_why="",
 ) -> dict:
     import jax.numpy as jnp
 
@@ -212,6 +234,10 @@ def _run(
         f"{cap.name}: {W}x{H} px, {len(geoms)} views x {len(cap.shots)} shots, "
         f"{len(cap.of('ps', 'open'))} photometric-stereo lights, {len(cap.frames)} frames"
     )
+    from silkjax.pipeline.reflection import uses_family
+
+    if not uses_family(settings):
+        echo(f"fit kernel: {settings.solver}" + (f" ({solver_why})" if solver_why else ""))
     t = stage("validate", t)
     tiles_dir = _state.tiles_dir(out)
     os.makedirs(tiles_dir, exist_ok=True)
@@ -365,6 +391,7 @@ def _run(
     t = stage("write maps", t)
     summary = _maps.summarise(cap, maps, lights, reg, timings, settings)
     summary["registration_note"] = reg_note
+    summary["solver"] = {"kernel": settings.solver, "why": solver_why}
     if rect is not None:
         summary["rectification"] = rect.summary()
     with bars.bar(3, "report", "step") as rbar:  # previews, figures, the page

@@ -50,11 +50,13 @@ class FitSettings:
       distant-light / orthographic approximation, for rigs that approximate it); default
       False: each rectified pixel's own directions, ``1/r²`` and the lamp's measured profile
       (:mod:`silkjax.pipeline.rectification`). Rectified captures are always distant.
-    - `solver`: the Torrance–Sparrow fit's kernel (:data:`SOLVERS`): ``"batched"`` (pure JAX,
-      the default and the reference) or ``"native"`` (the optional C++ kernel of
-      :mod:`silkjax.native`, ``fit_torrance_sparrow(method="native")``: the same algorithm;
-      the paper's model with a shared β and a fixed n only). Checked by :func:`check_solver`
-      before anything is written.
+    - `solver`: the Torrance–Sparrow fit's kernel (:data:`SOLVERS`): ``"auto"`` (the default:
+      ``"native"`` where it can run this fit, else ``"batched"``; :func:`resolve_solver`),
+      ``"batched"`` (pure JAX, the reference, and the kernel of every other fit) or
+      ``"native"`` (the optional C++ kernel of :mod:`silkjax.native`,
+      ``fit_torrance_sparrow(method="native")``: the same algorithm, the same result codes; the
+      paper's model with a shared β and a fixed n, on a CPU). Checked by :func:`check_solver`
+      before anything is written; the run's state and summary record the kernel that ran.
     """
 
     distribution: str = "gaussian"
@@ -68,46 +70,79 @@ class FitSettings:
     model: str = "paper"
     normals: str = "photometric"
     distant: bool = False
-    solver: str = "batched"
+    solver: str = "auto"
 
 
-SOLVERS = ("batched", "native")
+SOLVERS = ("auto", "batched", "native")
 """``--solver`` choices (:attr:`FitSettings.solver`)."""
+
+
+def _native_problem(settings: FitSettings, fit_refractive_index: bool) -> str | None:
+    """Why the native kernel cannot run this fit (one clause naming what to change), or None."""
+    from silkjax.pipeline.reflection import uses_family
+
+    if uses_family(settings):
+        return (
+            "only the paper's Torrance-Sparrow fit has a native kernel, not "
+            f"--model {settings.model} / --normals {settings.normals}"
+        )
+    try:
+        from silkjax import native
+    except ImportError as e:
+        return f"this silkjax has no native kernel (silkjax.native: {e})"
+    try:
+        native.check_options(settings.distribution, settings.specular, bool(fit_refractive_index))
+    except ValueError as e:
+        return str(e)
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return (
+            f"the native kernel runs on the CPU and JAX's default device is {jax.default_backend()}"
+        )
+    try:
+        native.require()
+    except native.NativeUnavailableError as e:
+        return f"the native kernel is not available: {e}"
+    return None
 
 
 def check_solver(settings: FitSettings, fit_refractive_index: bool) -> None:
     """Stop before any pixel is read when `settings.solver` is unknown, or is ``"native"`` and
     the native kernel cannot run this fit: not installed or not buildable here (the reason
-    from :func:`silkjax.native.require`), or an option it does not support. Raises
-    :class:`~silkjax.pipeline.PipelineError` with one line naming ``--solver``."""
+    from :func:`silkjax.native.require`), an option it does not support, or a default JAX
+    device that is not the CPU. Raises :class:`~silkjax.pipeline.PipelineError` with one line
+    naming ``--solver``. ``"auto"`` never stops here (:func:`resolve_solver`)."""
     from silkjax.pipeline.errors import PipelineError
-    from silkjax.pipeline.reflection import uses_family
 
     if settings.solver not in SOLVERS:
         raise PipelineError(
-            f"--solver {settings.solver}: expected one of {', '.join(SOLVERS)} (default batched)"
+            f"--solver {settings.solver}: expected one of {', '.join(SOLVERS)} (default auto)"
         )
-    if settings.solver == "batched":
+    if settings.solver != "native":
         return
-    fallback = "; use --solver batched (the default)"
-    if uses_family(settings):
-        raise PipelineError(
-            "--solver native: only the paper's Torrance-Sparrow fit has a native kernel, not "
-            f"--model {settings.model} / --normals {settings.normals}{fallback}"
-        )
-    try:
-        from silkjax import native
-    except ImportError as e:
-        raise PipelineError(
-            f"--solver native: this silkjax has no native kernel (silkjax.native: {e}){fallback}"
-        ) from None
-    try:
-        native.check_options(settings.distribution, settings.specular, bool(fit_refractive_index))
-    except ValueError as e:
-        raise PipelineError(f"--solver native: {e}") from None
-    try:
-        native.require()
-    except native.NativeUnavailableError as e:
-        raise PipelineError(
-            f"--solver native: the native kernel is not available: {e}{fallback}"
-        ) from None
+    why = _native_problem(settings, fit_refractive_index)
+    if why is not None:
+        raise PipelineError(f"--solver native: {why}; use --solver batched or auto")
+
+
+def resolve_solver(
+    settings: FitSettings, fit_refractive_index: bool, resumed: str | None = None
+) -> tuple[FitSettings, str]:
+    """The settings with ``solver="auto"`` replaced by the kernel that runs, and why.
+
+    ``"auto"`` takes ``"native"`` where it can run this fit (the paper's model with a shared β
+    and a fixed n, a CPU, a kernel that builds here), else ``"batched"``; the reason is the
+    second value (``""`` for an explicit ``--solver``). `resumed`: the kernel recorded by the
+    unfinished run being resumed, which ``"auto"`` keeps where it can, so that a run is
+    resumed with the kernel it was started with."""
+    from dataclasses import replace
+
+    if settings.solver != "auto":
+        return settings, ""
+    if resumed == "batched":
+        return replace(settings, solver="batched"), "auto: resuming a run fitted with batched"
+    why = _native_problem(settings, fit_refractive_index)
+    if why is None:
+        return replace(settings, solver="native"), "auto: the native kernel covers this fit"
+    return replace(settings, solver="batched"), f"auto: {why}"

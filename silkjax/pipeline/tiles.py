@@ -13,7 +13,7 @@ import numpy as np
 from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.normals import ps_normals
 from silkjax.pipeline.reflection import fit_tile_models, uses_family
-from silkjax.pipeline.settings import FitSettings
+from silkjax.pipeline.settings import FitSettings, resolve_solver
 
 BOUNDS = {"beta": (0.0, 1e3), "mu": (1e-3, 1.5), "diffuse": (-0.02, 1.5), "n": (1.0, 4.0)}
 """Physical limits of the fitted parameters: specular weight β, roughness μ (radians for the
@@ -403,7 +403,7 @@ def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> d
             fit_refractive_index=fit_n,
             distribution=settings.distribution,
             specular=settings.specular,
-            method=settings.solver,
+            method=resolve_solver(settings, fit_n)[0].solver,  # fit_capture resolved "auto"
             max_steps=settings.max_steps,
             chunk_size=P_pad,
         )
