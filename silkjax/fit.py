@@ -1020,6 +1020,14 @@ def fit_torrance_sparrow(
     for name, a in (("lights", lights), ("views", views)):
         if not per_pixel(a):
             check_units(name, a)
+    if opts.method == "native":  # the C++ kernel on the host arrays directly, no XLA dispatch
+        from silkjax import native
+
+        res = native.fit_arrays(
+            intensities, lights, views, normals, weights, n_arr, sat, graz, opts, dtype,
+            chunk_size, progress,
+        )  # fmt: skip
+        return FitResult(**res)
     L_full = None if per_pixel(lights) else jax.device_put(np.asarray(lights, dtype), replicated)
     V_full = None if per_pixel(views) else jax.device_put(np.asarray(views, dtype), replicated)
     out: dict[str, np.ndarray] = {}

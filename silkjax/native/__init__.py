@@ -48,6 +48,7 @@ __all__ = [
     "require",
     "NativeUnavailableError",
     "fit_raw",
+    "fit_arrays",
     "threads",
     "SOURCE",
 ]
@@ -81,6 +82,24 @@ _TARGETS = {
     np.dtype(np.float32): "silkjax_ts_fit_raw_f32",
     np.dtype(np.float64): "silkjax_ts_fit_raw_f64",
 }
+
+
+_NP_OUTPUTS = (
+    "diffuse",
+    "specular",
+    "roughness",
+    "refractive_index",
+    "diffuse_std",
+    "specular_std",
+    "roughness_std",
+    "rms",
+    "converged",
+    "num_steps",
+    "num_used",
+    "result",
+)
+"""The :class:`silkjax.fit.FitResult` fields the direct entry writes (in ``NpCall`` order);
+``refractive_index_std`` is all zeros (the index is fixed)."""
 
 
 class NativeUnavailableError(RuntimeError):
@@ -186,6 +205,25 @@ def _build(cxx: list[str], include: str, out: Path) -> None:
             os.unlink(tmp)
 
 
+class _NpCall(ctypes.Structure):
+    """ts_fit.cc's ``NpCall`` (every field 8 bytes, in this order)."""
+
+    _fields_ = [
+        *((f, ctypes.c_int64) for f in ("P", "J", "B", "G", "t_f64", "in_f64", "wmode")),
+        *((f, ctypes.c_int64) for f in ("distribution", "max_steps", "threads")),
+        *((f, ctypes.c_int64) for f in ("l_per_pixel", "v_per_pixel", "s_n")),
+        ("xtol", ctypes.c_double),
+        ("ftol", ctypes.c_double),
+        *((f, ctypes.c_void_p) for f in ("y", "w", "L", "V", "N", "n", "sat", "graz", "grid")),
+        *((f, ctypes.c_void_p) for f in _NP_OUTPUTS),
+        ("bad_normal", ctypes.c_int64),
+    ]
+
+
+_LIB: dict = {}
+"""The loaded library's direct entry (``fit_np``), set by :func:`_load`."""
+
+
 @functools.lru_cache(maxsize=1)
 def _load() -> str:
     """Build (once per machine), load and register the kernel; returns "" on success or the
@@ -220,6 +258,10 @@ def _load() -> str:
                 except OSError:
                     raise e from None
         lib = ctypes.CDLL(str(lib_path))
+        fit_np = lib.silkjax_ts_fit_np
+        fit_np.argtypes = [ctypes.POINTER(_NpCall)]
+        fit_np.restype = ctypes.c_int64
+        _LIB["fit_np"] = fit_np
         for dt, name in _TARGETS.items():
             fn = getattr(lib, "SilkjaxTsFitRaw" + ("F32" if dt == np.float32 else "F64"))
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
@@ -321,3 +363,117 @@ def fit_raw(y, lights, views, normals, weights, refractive_index, saturation, gr
         threads=np.int64(threads()),
     )
     return x, var, cost, steps, conv != 0, used, sum_w
+
+
+def _rows(a, lo: int, hi: int, dtype=None) -> np.ndarray:
+    """Rows ``lo:hi`` of `a` (any array-like that slices) as a C-contiguous NumPy array: a view
+    where `a` already is one (float32 or float64 kept as they are unless `dtype` is given),
+    else a copy of those rows only."""
+    part = np.asarray(a[lo:hi])
+    if dtype is not None:
+        return np.ascontiguousarray(part, dtype)
+    if part.dtype not in (np.float32, np.float64):
+        part = part.astype(np.float32)
+    return np.ascontiguousarray(part)
+
+
+def fit_arrays(
+    intensities,
+    lights,
+    views,
+    normals,
+    weights,
+    refractive_index,
+    saturation,
+    grazing,
+    options,
+    dtype,
+    chunk_size: int,
+    progress=None,
+) -> dict[str, np.ndarray]:
+    """:func:`silkjax.fit.fit_torrance_sparrow`'s ``method="native"``: the kernel called
+    directly on host arrays (no XLA dispatch), `chunk_size` pixels per call, each call's pixels
+    spread over :func:`threads` threads; the inputs are read in place (float64 intensities and
+    weights too, for a float32 fit: each value is rounded to float32 as it is read) and the
+    results are written straight into the returned arrays.
+
+    **Arguments:** as :func:`fit_raw`, already checked by ``fit_torrance_sparrow`` (shapes,
+    unit shared directions, `refractive_index` > 1); `dtype` the fit's float dtype; `progress`
+    called as ``progress(pixels_done, P)`` after each chunk.
+
+    **Returns:** the :class:`silkjax.fit.FitResult` fields as NumPy arrays, each ``(P, ...)``
+    (the same values as the XLA path's assembly in :func:`silkjax.fit.fit_chunk`).
+
+    **Raises:** ``ValueError`` naming the first pixel whose normal is not a unit vector.
+    """
+    require()
+    check_options(options.distribution, options.specular, options.fit_refractive_index)
+    dt = np.dtype(dtype)
+    if dt not in _TARGETS:
+        raise ValueError(f"silkjax.native: dtype must be float32 or float64, got {dt}")
+    P, J, B = np.shape(intensities)
+    out = {
+        name: np.empty((P, B) if name in ("diffuse", "diffuse_std") else (P,), dt)
+        for name in _NP_OUTPUTS[:8]
+    }
+    out["converged"] = np.empty(P, np.bool_)
+    out["num_steps"] = np.empty(P, np.int32)
+    out["num_used"] = np.empty(P, np.int32)
+    out["result"] = np.empty(P, np.int8)
+    out["refractive_index_std"] = np.zeros(P, dt)
+    per_pixel = lambda a: np.ndim(a) == 3
+    L = None if per_pixel(lights) else np.ascontiguousarray(lights, dt)
+    V = None if per_pixel(views) else np.ascontiguousarray(views, dt)
+    n = np.ascontiguousarray(np.reshape(np.asarray(refractive_index, dt), (-1,)))
+    consts = (
+        np.array([np.inf if saturation is None else saturation], dt),
+        np.array([grazing], dt),
+        np.asarray(sorted(options.roughness_grid), dt),
+    )
+    sat, graz, grid = consts
+    c = _NpCall(
+        J=J,
+        B=B,
+        G=len(grid),
+        t_f64=int(dt == np.float64),
+        wmode=0 if weights is None else (1 if np.ndim(weights) == 2 else 2),
+        distribution=DISTRIBUTION_CODES[options.distribution],
+        max_steps=int(options.max_steps),
+        threads=threads(),
+        l_per_pixel=int(L is None),
+        v_per_pixel=int(V is None),
+        s_n=int(n.size > 1),
+        xtol=float(options.xtol),
+        ftol=float(options.ftol),
+        sat=sat.ctypes.data,
+        graz=graz.ctypes.data,
+        grid=grid.ctypes.data,
+    )
+    fit_np = _LIB["fit_np"]
+    chunk = max(1, min(int(chunk_size), P))
+    for lo in range(0, P, chunk):
+        hi = min(lo + chunk, P)
+        y = _rows(intensities, lo, hi)
+        w = None if weights is None else _rows(weights, lo, hi, y.dtype)
+        Lc = L if L is not None else _rows(lights, lo, hi, dt)
+        Vc = V if V is not None else _rows(views, lo, hi, dt)
+        N = _rows(normals, lo, hi, dt)
+        c.P, c.in_f64 = hi - lo, int(y.dtype == np.float64)
+        c.y, c.w = y.ctypes.data, None if w is None else w.ctypes.data
+        c.L, c.V, c.N = Lc.ctypes.data, Vc.ctypes.data, N.ctypes.data
+        c.n = n.ctypes.data + (lo * n.itemsize if n.size > 1 else 0)
+        for name in _NP_OUTPUTS:
+            a = out[name]
+            setattr(c, name, a.ctypes.data + lo * a.strides[0])
+        if fit_np(ctypes.byref(c)) != 0:
+            raise ValueError(f"silkjax.native: the kernel refused its arguments (P={hi - lo})")
+        if c.bad_normal >= 0:
+            i = lo + int(c.bad_normal)
+            length = float(np.linalg.norm(np.asarray(normals[i], np.float64)))
+            raise ValueError(
+                f"fit_torrance_sparrow: `normals`[{i}] has length {length:.4g}, must be a unit "
+                "vector (normalise the directions)"
+            )
+        if progress is not None:
+            progress(hi, P)
+    return out

@@ -35,6 +35,10 @@
 #include <type_traits>
 #include <vector>
 
+#if defined(__SSE__)
+#include <xmmintrin.h>
+#endif
+
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -587,9 +591,11 @@ struct Options {
 };
 
 // One pixel: start, LM, covariance (fit.py: _start, _lm_loop, _covariance_diag). Returns the
-// number of usable observations.
+// number of usable observations. Not inlined: one compiled body per (T, Dist) whichever loop
+// calls it (the XLA handler or the direct entry, any input type), so that both give the same
+// bits (inlined, the compiler may vectorise the reductions of each caller differently).
 template <typename T, int Dist>
-int fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const T* grid, int G,
+__attribute__((noinline)) int fit_pixel(const Pixel<T>& px, Work<T>& wk, NE<T>& cur, NE<T>& trial, const T* grid, int G,
                const Options& o, std::vector<T>& buf, T* x, T* var, T* cost_out,
                int32_t* steps_out, int32_t* conv_out) {
   const int B = px.B, k = B + 2;
@@ -668,6 +674,7 @@ struct RawInputs {
   int J, B;
   int wmode;           // 0: no weights, 1: (P, J), 2: (P, J, B)
   bool per_pixel_dirs_l, per_pixel_dirs_v;
+  int64_t s_n = 1, s_sat = 1, s_graz = 1;  // per-pixel stride of nidx, sat, graz (0 or 1)
 };
 
 template <typename T, int Dist>
@@ -684,15 +691,19 @@ struct RawWork {
   }
 };
 
-// fit.py: prepare, for one pixel. Returns sum of the weights.
-template <typename T, int Dist>
-T prepare_pixel(int64_t p, const RawInputs& in, const T* Y, const T* Wt, const T* L, const T* V,
-                const T* N, const T* nidx, const T* sat, const T* graz, RawWork<T, Dist>& rw) {
+// fit.py: prepare, for one pixel. Returns sum of the weights. `Y` and `Wt` may be of another
+// floating type `In` than the fit's `T` (float64 data fitted in float32): each value is rounded
+// to T as it is read, as NumPy's astype(T) would. `nidx`, `sat`, `graz` step by in.s_n, in.s_sat,
+// in.s_graz per pixel (0: one value for all pixels).
+template <typename T, int Dist, typename In>
+T prepare_pixel(int64_t p, const RawInputs& in, const In* Y, const In* Wt, const T* L,
+                const T* V, const T* N, const T* nidx, const T* sat, const T* graz,
+                RawWork<T, Dist>& rw) {
   const int J = in.J, B = in.B;
   const T* l = in.per_pixel_dirs_l ? L + p * J * 3 : L;
   const T* v = in.per_pixel_dirs_v ? V + p * J * 3 : V;
   const T nx = N[p * 3], ny = N[p * 3 + 1], nz = N[p * 3 + 2];
-  const T n = nidx[p], sa = sat[p], gr = graz[p];
+  const T n = nidx[p * in.s_n], sa = sat[p * in.s_sat], gr = graz[p * in.s_graz];
   const T n2m1 = n * n - T(1);
   T* __restrict ci = rw.ci.data();
   T* __restrict tt = rw.t.data();
@@ -743,16 +754,16 @@ T prepare_pixel(int64_t p, const RawInputs& in, const T* Y, const T* Wt, const T
   for (int b = 0; b < B; ++b) {
     T* __restrict yb = rw.y.data() + size_t(b) * J;
     T* __restrict wb = rw.w.data() + size_t(b) * J;
-    const T* yp = Y + p * J * B + b;
-    const T* wp = in.wmode == 2 ? Wt + p * J * B + b : (in.wmode == 1 ? Wt + p * J : nullptr);
+    const In* yp = Y + p * J * B + b;
+    const In* wp = in.wmode == 2 ? Wt + p * J * B + b : (in.wmode == 1 ? Wt + p * J : nullptr);
     const int64_t ws = in.wmode == 2 ? B : 1;
     T acc = 0;
     for (int j = 0; j < J; ++j) {
-      const T yv = yp[j * B];
+      const T yv = T(yp[j * B]);
       const bool finite = std::isfinite(yv);
       T wv = T(1);
       if (wp) {
-        const T u = wp[j * ws];
+        const T u = T(wp[j * ws]);
         wv = std::isfinite(u) ? std::max(u, T(0)) : T(0);
       }
       wv = (finite && us[j] > T(0) && yv < sa) ? wv : T(0);
@@ -765,11 +776,13 @@ T prepare_pixel(int64_t p, const RawInputs& in, const T* Y, const T* Wt, const T
   return sumw;
 }
 
-template <typename T, int Dist>
-void fit_range_raw(const RawInputs& in, const T* Y, const T* Wt, const T* L, const T* V,
-                   const T* N, const T* nidx, const T* sat, const T* graz, const T* grid, int G,
-                   const Options& o, T* x, T* var, T* cost, int32_t* steps, int32_t* conv,
-                   int32_t* used, T* sumw, std::atomic<int64_t>* next, int64_t block) {
+// Pixels [0, in.P) in blocks of `block` taken from `next` (dynamic scheduling: a thread that is
+// slowed down by other load takes fewer blocks). Per pixel: prepare, fit_pixel into thread-local
+// x, var, then emit(p, x, var, cost, steps, conv, used, sumw) writes the outputs.
+template <typename T, int Dist, typename In, typename Emit>
+void fit_range(const RawInputs& in, const In* Y, const In* Wt, const T* L, const T* V,
+               const T* N, const T* nidx, const T* sat, const T* graz, const T* grid, int G,
+               const Options& o, Emit&& emit, std::atomic<int64_t>* next, int64_t block) {
   const int J = in.J, B = in.B, k = B + 2;
   Work<T> wk;
   wk.resize(J, B);
@@ -778,19 +791,46 @@ void fit_range_raw(const RawInputs& in, const T* Y, const T* Wt, const T* L, con
   NE<T> a, b;
   a.resize(B);
   b.resize(B);
-  std::vector<T> buf(size_t(4 * (B + 2) + 2 * B));
+  std::vector<T> buf(size_t(4 * (B + 2) + 2 * B)), xv(size_t(2 * k));
   for (;;) {
     const int64_t p0 = next->fetch_add(block);
     if (p0 >= in.P) break;
     const int64_t p1 = std::min(p0 + block, in.P);
     for (int64_t p = p0; p < p1; ++p) {
-      sumw[p] = prepare_pixel<T, Dist>(p, in, Y, Wt, L, V, N, nidx, sat, graz, rw);
+      const T sumw = prepare_pixel<T, Dist, In>(p, in, Y, Wt, L, V, N, nidx, sat, graz, rw);
       Pixel<T> px{J, B, rw.y.data(), rw.w.data(), rw.ci.data(), rw.t.data(), rw.s.data()};
-      used[p] = fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, x + p * k, var + p * k,
-                                   cost + p, steps + p, conv + p);
+      T cost;
+      int32_t steps, conv;
+      const int used = fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, xv.data(),
+                                          xv.data() + k, &cost, &steps, &conv);
+      emit(p, xv.data(), xv.data() + k, cost, steps, conv, used, sumw);
     }
   }
 }
+
+constexpr int64_t kBlock = 64;  // pixels per scheduling block
+
+// Subnormal results flushed to zero and subnormal inputs read as zero while the kernel runs, as
+// in XLA's CPU threads (tsl::port::ScopedFlushDenormal), so that the direct entry, called from
+// a Python thread, computes what the XLA handler and the JAX path compute (pixels with no
+// signal drive their cost into the subnormal range). Restores the caller's mode.
+struct FlushDenormals {
+#if defined(__SSE__)
+  unsigned saved = _mm_getcsr();
+  FlushDenormals() { _mm_setcsr(saved | 0x8040u); }  // FTZ | DAZ
+  ~FlushDenormals() { _mm_setcsr(saved); }
+#elif defined(__aarch64__)
+  uint64_t saved = read();
+  static uint64_t read() {
+    uint64_t v;
+    asm volatile("mrs %0, fpcr" : "=r"(v));
+    return v;
+  }
+  static void write(uint64_t v) { asm volatile("msr fpcr, %0" : : "r"(v)); }
+  FlushDenormals() { write(saved | (uint64_t(1) << 24)); }  // FZ
+  ~FlushDenormals() { write(saved); }
+#endif
+};
 
 template <typename F>
 void run_threads(int64_t P, int64_t threads, int64_t block, F&& body) {
@@ -798,8 +838,15 @@ void run_threads(int64_t P, int64_t threads, int64_t block, F&& body) {
   const int64_t nt = std::max<int64_t>(1, std::min<int64_t>(threads, (P + block - 1) / block));
   std::vector<std::thread> pool;
   pool.reserve(nt - 1);
-  for (int64_t i = 1; i < nt; ++i) pool.emplace_back([&] { body(&next); });
-  body(&next);
+  for (int64_t i = 1; i < nt; ++i)
+    pool.emplace_back([&] {
+      FlushDenormals ftz;
+      body(&next);
+    });
+  {
+    FlushDenormals ftz;
+    body(&next);
+  }
   for (auto& th : pool) th.join();
 }
 
@@ -841,20 +888,129 @@ ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, f
   T *xp = x->typed_data(), *vp = var->typed_data(), *cp = cost->typed_data();
   T* swp = sumw->typed_data();
   int32_t *stp = steps->typed_data(), *cvp = conv->typed_data(), *up = used->typed_data();
-  run_threads(P, threads, 64, [&](std::atomic<int64_t>* next) {
+  const int64_t k = B + 2;
+  auto emit = [&](int64_t p, const T* xs, const T* vs, T c, int32_t st, int32_t cv, int us,
+                  T sw) {
+    std::copy(xs, xs + k, xp + p * k);
+    std::copy(vs, vs + k, vp + p * k);
+    cp[p] = c;
+    stp[p] = st;
+    cvp[p] = cv;
+    up[p] = us;
+    swp[p] = sw;
+  };
+  run_threads(P, threads, kBlock, [&](std::atomic<int64_t>* next) {
     if (distribution == 0)
-      fit_range_raw<T, 0>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, xp, vp, cp, stp,
-                          cvp, up, swp, next, 64);
+      fit_range<T, 0, T>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, emit, next, kBlock);
     else if (distribution == 1)
-      fit_range_raw<T, 1>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, xp, vp, cp, stp,
-                          cvp, up, swp, next, 64);
+      fit_range<T, 1, T>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, emit, next, kBlock);
     else
-      fit_range_raw<T, 2>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, xp, vp, cp, stp,
-                          cvp, up, swp, next, 64);
+      fit_range<T, 2, T>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, emit, next, kBlock);
   });
   return ffi::Error::Success();
 }
+// ---------------------------------------------------------------------------------------------
+// Direct entry for fit_torrance_sparrow(method="native") on host (NumPy) arrays, without XLA:
+// one chunk of pixels, inputs read in place (y and w may be float64 for a float32 fit), and
+// fit.py's result assembly (_fit: exp of the log-parameters, standard errors, rms, result
+// codes) per pixel, written straight into the caller's final output arrays. Every field is
+// 8 bytes (silkjax/native/__init__.py mirrors this layout with ctypes).
+struct NpCall {
+  int64_t P, J, B, G;
+  int64_t t_f64, in_f64;  // the fit's dtype; the dtype of y and w
+  int64_t wmode, distribution, max_steps, threads;
+  int64_t l_per_pixel, v_per_pixel, s_n;  // s_n: 0 for one refractive index, 1 per pixel
+  double xtol, ftol;
+  const void *y, *w, *L, *V, *N, *n, *sat, *graz, *grid;  // sat, graz: one value (T)
+  void *diffuse, *specular, *roughness, *refractive_index;  // (P, B), (P,), (P,), (P,)
+  void *diffuse_std, *specular_std, *roughness_std, *rms;   // (P, B), (P,), (P,), (P,)
+  uint8_t* converged;  // (P,) bool
+  int32_t *num_steps, *num_used;
+  int8_t* result;
+  int64_t bad_normal;  // out: smallest pixel whose |N| is not 1 within 1e-3 (or NaN), else -1
+};
+
+// silkjax.fit.RESULTS
+constexpr int8_t kSuccessful = 0, kMaxSteps = 1, kTooFew = 2, kNoHighlight = 3;
+
+template <typename T, typename In>
+int64_t fit_np(NpCall* c) {
+  const int J = int(c->J), B = int(c->B);
+  RawInputs in{c->P, J, B, int(c->wmode), c->l_per_pixel != 0, c->v_per_pixel != 0,
+               c->s_n, 0, 0};
+  Options o{c->max_steps, c->xtol, c->ftol};
+  const In *Y = static_cast<const In*>(c->y), *Wt = static_cast<const In*>(c->w);
+  const T *Lp = static_cast<const T*>(c->L), *Vp = static_cast<const T*>(c->V);
+  const T *Np = static_cast<const T*>(c->N), *np_ = static_cast<const T*>(c->n);
+  const T *sp = static_cast<const T*>(c->sat), *gp = static_cast<const T*>(c->graz);
+  const T* gr = static_cast<const T*>(c->grid);
+  T *dif = static_cast<T*>(c->diffuse), *spe = static_cast<T*>(c->specular);
+  T *rou = static_cast<T*>(c->roughness), *ri = static_cast<T*>(c->refractive_index);
+  T *dsd = static_cast<T*>(c->diffuse_std), *ssd = static_cast<T*>(c->specular_std);
+  T *rsd = static_cast<T*>(c->roughness_std), *rms = static_cast<T*>(c->rms);
+  std::atomic<int64_t> bad{c->P};
+  const int k = B + 2;
+  const T big = std::numeric_limits<T>::max(), tiny = std::numeric_limits<T>::min();
+  auto emit = [&](int64_t p, const T* x, const T* var, T cost, int32_t steps, int32_t conv,
+                  int used, T sumw) {
+    const double nn = double(Np[3 * p]) * Np[3 * p] + double(Np[3 * p + 1]) * Np[3 * p + 1] +
+                      double(Np[3 * p + 2]) * Np[3 * p + 2];
+    if (!(std::fabs(std::sqrt(nn) - 1.0) <= 1e-3)) {
+      int64_t cur = bad.load();
+      while (p < cur && !bad.compare_exchange_weak(cur, p)) {
+      }
+    }
+    const bool active = used >= k + 1;
+    const T sigma2 = cost / T(std::max(used - k, 1));
+    T pe[64], sd[64];  // k <= 64 (checked by the caller)
+    for (int i = 0; i < k; ++i) {
+      pe[i] = std::exp(x[i]);
+      const T s = pe[i] * std::sqrt(var[i] * sigma2);
+      sd[i] = (var[i] < big && std::isfinite(s)) ? s : big;
+    }
+    const T beta = pe[B];
+    const int8_t code = !active ? kTooFew
+                                : (!conv ? kMaxSteps : (beta <= T(1e-5) ? kNoHighlight : kSuccessful));
+    for (int b = 0; b < B; ++b) {
+      dif[p * B + b] = active ? pe[b] : T(0);
+      dsd[p * B + b] = sd[b];
+    }
+    spe[p] = active ? beta : T(0);
+    rou[p] = pe[B + 1];
+    ri[p] = np_[p * c->s_n];
+    ssd[p] = sd[B];
+    rsd[p] = sd[B + 1];
+    rms[p] = active ? std::sqrt(cost / std::max(sumw, tiny)) : T(0);
+    c->converged[p] = (code == kSuccessful || code == kNoHighlight) ? 1 : 0;
+    c->num_steps[p] = steps;
+    c->num_used[p] = used;
+    c->result[p] = code;
+  };
+  const int G = int(c->G);
+  run_threads(c->P, c->threads, kBlock, [&](std::atomic<int64_t>* next) {
+    if (c->distribution == 0)
+      fit_range<T, 0, In>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, G, o, emit, next, kBlock);
+    else if (c->distribution == 1)
+      fit_range<T, 1, In>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, G, o, emit, next, kBlock);
+    else
+      fit_range<T, 2, In>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, G, o, emit, next, kBlock);
+  });
+  c->bad_normal = bad.load() < c->P ? bad.load() : -1;
+  return 0;
+}
 }  // namespace
+
+// Returns 0, or 1 for arguments it cannot take (the Python caller checks them first).
+extern "C" int64_t silkjax_ts_fit_np(NpCall* c) {
+  if (c->P < 0 || c->J < 1 || c->B < 1 || c->B + 2 > 64 || c->G < 1 || c->distribution < 0 ||
+      c->distribution > 2 || c->wmode < 0 || c->wmode > 2 || c->threads < 1)
+    return 1;
+  c->bad_normal = -1;
+  if (c->P == 0) return 0;
+  if (c->t_f64)
+    return c->in_f64 ? fit_np<double, double>(c) : fit_np<double, float>(c);
+  return c->in_f64 ? fit_np<float, double>(c) : fit_np<float, float>(c);
+}
 
 #define SILKJAX_BIND_RAW(DT)               \
   ffi::Ffi::Bind()                         \
