@@ -3,6 +3,7 @@ same parameters to a small fraction of their standard errors (float32) and to ro
 (float64, where both run the same arithmetic), under jit and vmap; unsupported options and a
 missing compiler give clear errors."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -177,3 +178,52 @@ def test_native_weights_per_pixel_directions_and_index():
     for f in ("diffuse", "specular", "roughness", "roughness_std", "result", "num_used"):
         np.testing.assert_array_equal(getattr(c, f), getattr(d, f))
     assert np.all(c.num_used <= 3 * (J - 4))
+
+
+def test_native_direct_call_matches_the_xla_handler_whatever_the_chunks():
+    """fit_torrance_sparrow(method="native") calls the kernel directly on the host arrays: the
+    same codes, steps and used observations as the kernel under XLA (fit_chunk), the floats to
+    a few ulp (exp in C++ against XLA's), and bit for bit the same per pixel whatever the
+    chunking (P not a multiple of chunk_size, one pixel per call, P = 1) and whatever the input
+    layout (float64 rounded as read, rows of a strided array), with progress after each call."""
+    y, N = _data(3, P=200, seed=51)
+    kw = dict(saturation=1.5, method="native")
+    opts = fit.FitOptions(method="native", roughness_grid=fit.default_roughness_grid())
+    xla = fit.fit_chunk(y, LIGHTS, VIEWS, N, saturation=1.5, options=opts)
+    one = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, **kw)
+    names = [f.name for f in dataclasses.fields(one)]
+    for f in names:
+        a, b = np.asarray(getattr(xla, f)), getattr(one, f)
+        assert a.dtype == b.dtype and a.shape == b.shape, f
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(b, a, rtol=5e-7, atol=0, err_msg=f)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=f)
+
+    def same(r, sl=slice(None)):
+        for f in names:
+            np.testing.assert_array_equal(getattr(r, f), getattr(one, f)[sl], err_msg=f)
+
+    for chunk in (64, 7, 1):
+        seen: list[tuple[int, int]] = []
+        progress = lambda d, t, seen=seen: seen.append((d, t))
+        r = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, chunk_size=chunk, progress=progress, **kw)
+        same(r)
+        ends = list(range(chunk, 200, chunk)) + [200]
+        assert seen == [(d, 200) for d in ends], (chunk, seen[:5])
+    same(fit.fit_torrance_sparrow(y[41:42], LIGHTS, VIEWS, N[41:42], **kw), slice(41, 42))
+    same(fit.fit_torrance_sparrow(y.astype(np.float64), LIGHTS, VIEWS, N, chunk_size=64, **kw))
+    strided = np.repeat(y, 2, axis=0)[::2]  # not C-contiguous
+    assert not strided.flags.c_contiguous
+    same(fit.fit_torrance_sparrow(strided, LIGHTS, VIEWS, N, chunk_size=64, **kw))
+
+
+def test_native_rejects_a_normal_that_is_not_unit():
+    y, N = _data(1, P=100)
+    N = N.copy()
+    N[73] *= 1.1
+    with pytest.raises(ValueError, match=r"`normals`\[73\] has length 1\.1"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, method="native", chunk_size=32)
+    N[73] = np.nan
+    with pytest.raises(ValueError, match=r"`normals`\[73\] has length nan"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, method="native")
