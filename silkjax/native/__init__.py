@@ -7,9 +7,14 @@ the same stopping rule, result codes and standard errors), but per pixel in C++:
 the J configurations per model evaluation, the pixels spread over the CPU cores by threads.
 The per-pixel geometry and weights (:func:`silkjax.fit.prepare`'s masks: saturated,
 non-finite, back-facing, grazing) are computed in the same pass; the result assembly (standard
-errors, codes) is the JAX path's. Supported: ``specular="shared"`` (any number of
-bands), a fixed refractive index (scalar or per pixel), the ``"gaussian"``, ``"beckmann"`` and
-``"ggx"`` distributions, float32 and float64, CPU only. Anything else raises a ``ValueError``
+errors, codes) is the JAX path's. :func:`silkjax.fit.fit_torrance_sparrow` calls the kernel
+directly on its NumPy inputs (:func:`fit_arrays`, a plain C entry through ``ctypes``: no XLA
+dispatch, no per-chunk copies, the assembly done per pixel in C++ into the result arrays);
+:func:`silkjax.fit.fit_chunk` (jit, vmap, a user's own pipeline) calls it through the XLA FFI
+(:func:`fit_raw`). Both run the same compiled per-pixel fit, with subnormals flushed to zero as
+in XLA's threads: the same steps and codes, floats to an ulp or two. Supported:
+``specular="shared"`` (any number of bands), a fixed refractive index (scalar or per pixel),
+the ``"gaussian"``, ``"beckmann"`` and ``"ggx"`` distributions, float32 and float64, CPU only. Anything else raises a ``ValueError``
 naming the option; the JAX path stays the default and the reference.
 
 Build: the C++ source ``ts_fit.cc`` ships with the package and is compiled on first use with
@@ -20,8 +25,10 @@ jaxlib version and the CPU (the build uses ``-march=native``). The library is wr
 temporary name and renamed, so concurrent first uses are safe. ``SILKJAX_NATIVE_CACHE=0``
 builds into a temporary folder each process instead; ``SILKJAX_NATIVE_CXXFLAGS`` adds compiler
 flags. Threads per call: the CPUs this process
-may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS`` (read when a fit is
-traced, i.e. once per compiled chunk shape).
+may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS`` (read by every
+``fit_torrance_sparrow`` call; under jit, when a fit is traced, i.e. once per compiled shape).
+The threads take blocks of 64 pixels from a shared counter as they go (dynamic scheduling: a
+thread slowed by other load takes fewer).
 
 :func:`available` says whether the kernel could be built and loaded; when it could not,
 ``method="native"`` raises :class:`NativeUnavailableError` with the reason (no compiler: how
@@ -377,6 +384,17 @@ def _rows(a, lo: int, hi: int, dtype=None) -> np.ndarray:
     return np.ascontiguousarray(part)
 
 
+def _in_place(a, dtypes) -> bool:
+    """Whether the kernel reads `a` as it is: an in-memory (not memory-mapped) C-contiguous
+    NumPy array of one of `dtypes`."""
+    return (
+        isinstance(a, np.ndarray)
+        and not isinstance(a, np.memmap)
+        and a.flags.c_contiguous
+        and a.dtype in dtypes
+    )
+
+
 def fit_arrays(
     intensities,
     lights,
@@ -392,10 +410,15 @@ def fit_arrays(
     progress=None,
 ) -> dict[str, np.ndarray]:
     """:func:`silkjax.fit.fit_torrance_sparrow`'s ``method="native"``: the kernel called
-    directly on host arrays (no XLA dispatch), `chunk_size` pixels per call, each call's pixels
-    spread over :func:`threads` threads; the inputs are read in place (float64 intensities and
-    weights too, for a float32 fit: each value is rounded to float32 as it is read) and the
-    results are written straight into the returned arrays.
+    directly on host arrays (no XLA dispatch), each call's pixels spread over :func:`threads`
+    threads taking blocks of 64 pixels as they go; the inputs are read in place (float64
+    intensities and weights too, for a float32 fit: each value is rounded to float32 as it is
+    read) and the results are written straight into the returned arrays. In-memory C-contiguous
+    float32/float64 inputs are fitted in one call when there is no `progress` (every call ends
+    by waiting for its slowest thread, which on a loaded machine may have been descheduled);
+    other inputs (memory-mapped, strided, other dtypes, any array-like that slices) and any
+    fit with `progress` go `chunk_size` rows per call, each chunk's rows converted or read
+    when its turn comes.
 
     **Arguments:** as :func:`fit_raw`, already checked by ``fit_torrance_sparrow`` (shapes,
     unit shared directions, `refractive_index` > 1); `dtype` the fit's float dtype; `progress`
@@ -451,6 +474,14 @@ def fit_arrays(
     )
     fit_np = _LIB["fit_np"]
     chunk = max(1, min(int(chunk_size), P))
+    if (
+        progress is None
+        and _in_place(intensities, (np.float32, np.float64))
+        and (weights is None or _in_place(weights, (intensities.dtype,)))
+        and (L is not None or _in_place(lights, (dt,)))
+        and (V is not None or _in_place(views, (dt,)))
+    ):
+        chunk = max(P, 1)  # nothing to copy but the normals: one call, one join of the threads
     for lo in range(0, P, chunk):
         hi = min(lo + chunk, P)
         y = _rows(intensities, lo, hi)
