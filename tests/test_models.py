@@ -432,7 +432,8 @@ def test_across_plane_rows_and_the_width_gate():
     """`across_plane_rows`: near the mirror direction with the half vector tilted across the
     plane of incidence (φd = 90°) yes; in the plane (φd = 0), beyond 15° from the normal, at the
     exact mirror direction or behind the surface no. The 32 goniometer-like rows have one such
-    row (not enough: `width_determined` is False); three more make it True, unless unused."""
+    row (not enough: `width_determined` is False); three more make it True, unless one is
+    unused or, given the lobe's roughness, outside the lobe."""
     from silkjax.models.plane import MIN_ACROSS_ROWS, across_plane_rows, width_determined
 
     cfg = _bench_models().rusinkiewicz_config
@@ -452,6 +453,10 @@ def test_across_plane_rows_and_the_width_gate():
     L2 = np.concatenate([Lg, [e[0] for e in extra]])[None]
     V2 = np.concatenate([Vg, [e[1] for e in extra]])[None]
     assert bool(width_determined(L2, V2, n, np.ones((1, 35), bool))[0])
+    # within the fitted lobe only: tan θh <= 2 α (θh of these four rows: 12.5, 4, 8, 12°)
+    assert bool(width_determined(L2, V2, n, np.ones((1, 35), bool), np.array([0.12]))[0])
+    assert not bool(width_determined(L2, V2, n, np.ones((1, 35), bool), np.array([0.1]))[0])
+    assert not bool(width_determined(L2, V2, n, np.ones((1, 35), bool), np.array([0.03]))[0])
     used = np.ones((1, 35), bool)
     used[0, -1] = False
     assert not bool(width_determined(L2, V2, n, used)[0])
@@ -503,7 +508,12 @@ def test_auto_admits_ggx_plane_only_where_the_rows_determine_its_width():
     np.testing.assert_array_equal(predict(a, Lg, Vg), predict(b, Lg, Vg))
     np.testing.assert_array_equal(a.cv_error, b.cv_error[:, :2])
     assert np.all(b.cv_error[:, 2] == np.finfo(np.float32).max)
-    L, V = syn.configurations(J)  # 5 of 32 rows see the across-plane width
+    # the 20 in-plane rows and 12 across the plane within the lobes (θh 2-5°, α >= 0.05)
+    cfg = _bench_models().rusinkiewicz_config
+    r = np.radians
+    across = [cfg(r(h), r(d), r(90)) for h in (2, 3.5, 5) for d in (15, 30, 45, 60)]
+    L = np.concatenate([Lg[:20], [a for a, _ in across]])
+    V = np.concatenate([Vg[:20], [b for _, b in across]])
     y = simulate.observe(m, x, L, V, N, noise=0.01, seed=6)
     c = fit_reflectance(y, L, V, N, model=("ggx", "ggx_ior", "ggx_plane"))
     assert np.all(c.cv_error[:, 2] < np.finfo(np.float32).max)

@@ -18,7 +18,8 @@ throughout). A candidate takes part only where every fold's fit had at least twi
 observations as the candidate has parameters, and ``ggx_plane`` only where the rows' geometry
 determines its width ratio across the plane of incidence
 (:func:`silkjax.models.plane.width_determined`: ≥ 4 used configurations near the mirror
-direction across that plane; the 32 goniometer-like rows of ``rgl_textiles.npz`` have one). So
+direction across that plane and within the fitted lobe; the 32 goniometer-like rows of
+``rgl_textiles.npz`` have one). So
 a richer model is chosen only where the
 held-out views show that it predicts better; where the data cannot tell (few views, no
 highlight, a highlight the simpler model already describes), the simpler model stays.
@@ -71,16 +72,17 @@ class RESULTS(_TS_RESULTS):
     )
 
 
-def _width_determined(L, V, N, used):
+def _width_determined(L, V, N, used, theta):
     from silkjax.models.plane import width_determined
 
-    return width_determined(L, V, N, used)
+    return width_determined(L, V, N, used, theta[:, 0])  # θ[0]: the lobe's roughness α
 
 
 _DETERMINED_BY: dict[str, Callable] = {"ggx_plane": _width_determined}
 """Candidates the choice admits only where ``f(lights (P, J, 3), views, normals (P, 3), used
-(P, J)) -> (P,) bool`` says the pixel's fitting rows' geometry determines them (issue 13: never a
-richer model where the data cannot determine it); elsewhere they are inactive."""
+(P, J), θ (P, nθ)) -> (P,) bool`` says the pixel's fitting rows can determine them (issue 13:
+never a richer model where the data cannot determine it), θ the candidate's natural parameters
+fitted on all the rows; elsewhere they are inactive."""
 
 AUTO_CANDIDATES = ("paper", "paper_per_band", "ggx", "ggx_fresnel", "ggx2", "sheen")
 """Candidates of ``model="auto"`` (the anisotropic model is opt-in: name it in a tuple)."""
@@ -516,7 +518,9 @@ def fit_reflectance(
             res = _solve_chunk(mod, opts, y, w, N, L, V, pr, graz)
             out = {k: np.asarray(v)[:n] for k, v in res.items()}
             if M > 1 and mod.name in _DETERMINED_BY:  # can the rows determine it at all?
-                out["determined"] = np.asarray(_DETERMINED_BY[mod.name](L, V, N, jnp.any(w > 0, axis=2)))[:n]  # fmt: skip
+                nl, nw, nt, *_ = layout(mod, B, bool(refine_normals))
+                theta = natural(mod, res["x"][:, nl * B + nw : nl * B + nw + nt])
+                out["determined"] = np.asarray(_DETERMINED_BY[mod.name](L, V, N, jnp.any(w > 0, axis=2), theta))[:n]  # fmt: skip
             if M > 1:
                 e2_all, fold_used = [], []
                 for f in range(nf):

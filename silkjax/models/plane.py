@@ -30,9 +30,9 @@ prefer it, so it is not an ``auto`` candidate (name it in ``model=``).
 
 Where a pixel is one candidate of several, the choice admits it only where its fitting rows can
 determine e (:func:`width_determined`): at least :data:`MIN_ACROSS_ROWS` used configurations
-near the mirror direction *across* the plane of incidence (:func:`across_plane_rows`). The 32
-goniometer-like rows have one; elsewhere the candidate is inactive and the choice among the
-others is exactly what it is without it.
+near the mirror direction *across* the plane of incidence (:func:`across_plane_rows`) and within
+the fitted lobe. The 32 goniometer-like rows have one; elsewhere the candidate is inactive and
+the choice among the others is exactly what it is without it.
 
 References: S. Rusinkiewicz, "A new change of variables for efficient BRDF representation", EGWR
 1998; Walter et al., EGSR 2007; E. Heitz, JCGT 3(2) 2014 (anisotropic GGX and its Smith term).
@@ -63,8 +63,12 @@ ACROSS_TOLERANCE = 30.0
 """Degrees: how far Rusinkiewicz's φd may be from ±90° (the plane of l, v perpendicular to the
 plane of n, h) in such a configuration."""
 MIN_ACROSS_ROWS = 4
-"""Used configurations of :func:`across_plane_rows` a pixel needs before model choice admits
-``ggx_plane`` (:func:`width_determined`): one per cross-validation fold of the default 4."""
+"""Used configurations of :func:`across_plane_rows` within the lobe a pixel needs before model
+choice admits ``ggx_plane`` (:func:`width_determined`): one per cross-validation fold of the
+default 4."""
+LOBE_REACH = 2.0
+"""A configuration is within the lobe of roughness α where ``tan θh ≤ LOBE_REACH · α``: there
+the isotropic GGX D is at least 1/25 of its peak (:func:`width_determined`)."""
 
 BLEND = 1e-4
 """``|d|²`` at which the plane's frame has half its weight (``|d| = 0.01``: θ ≈ 0.3° from retro)."""
@@ -104,16 +108,26 @@ def across_plane_rows(lights, views, normals):
     return lit & near & across & (ln > 1e-6)
 
 
-def width_determined(lights, views, normals, used):
+def width_determined(lights, views, normals, used, roughness=None):
     """Whether a pixel's fitting rows can determine ``ggx_plane``'s width ratio: at least
-    :data:`MIN_ACROSS_ROWS` *used* configurations of :func:`across_plane_rows`.
+    :data:`MIN_ACROSS_ROWS` *used* configurations of :func:`across_plane_rows`, and, given the
+    lobe's fitted `roughness` α, within the lobe (``tan θh ≤`` :data:`LOBE_REACH` ``· α``).
+    Beyond it a row sees only the lobe's tail, whose fall-off the ratio also changes: on the
+    sharp MERL metals and plastics (α ≈ 0.01–0.04, rows near the mirror direction at θh ≥ 3°)
+    the ratio then runs to its bound and predicts worse (benchmarks/README.md).
 
     **Arguments:** `lights`, `views` ``(P, J, 3)``, `normals` ``(P, 3)``, `used` ``(P, J)``
-    bool, the configurations the fit uses (any band).
+    bool, the configurations the fit uses (any band); `roughness` ``(P,)`` or None.
 
     **Returns:** ``(P,)`` bool (JAX array).
     """
     rows = across_plane_rows(lights, views, normals) & jnp.asarray(used, bool)
+    if roughness is not None:
+        s = jnp.asarray(lights) + jnp.asarray(views)
+        ch = jnp.sum(s * jnp.asarray(normals)[:, None, :], axis=-1)
+        sh = jnp.linalg.norm(jnp.cross(s, jnp.asarray(normals)[:, None, :]), axis=-1)
+        reach = LOBE_REACH * jnp.asarray(roughness)[:, None]
+        rows = rows & (sh <= reach * ch)  # tan θh = sin/cos of the unnormalised half vector
     return jnp.sum(rows, axis=-1) >= MIN_ACROSS_ROWS
 
 
