@@ -206,7 +206,14 @@ def run_ab(L, V, N, y, truth, repeat, chunk):
         t0 = time.perf_counter()
         fit.fit_torrance_sparrow(y[:chunk], L, V, N[:chunk], chunk_size=chunk, method=m)
         out[m] = {"first": time.perf_counter() - t0, "best": float("inf"), "cpu": float("inf")}
+    kernel = native_kernel(L, V, N, y) if "native" in methods else None
+    kbest = kcpu = float("inf")
     for _ in range(repeat):
+        if kernel is not None:
+            t0, c0 = time.perf_counter(), time.process_time()
+            kernel()
+            kbest = min(kbest, time.perf_counter() - t0)
+            kcpu = min(kcpu, time.process_time() - c0)
         for m in methods:
             t0, c0 = time.perf_counter(), time.process_time()
             r = fit.fit_torrance_sparrow(y, L, V, N, chunk_size=chunk, method=m)
@@ -223,7 +230,26 @@ def run_ab(L, V, N, y, truth, repeat, chunk):
             max(o["first"] - per_chunk, 0.0),
             {**o["acc"], "cpu_us_per_px": o["cpu"] / len(y) * 1e6, "mean_steps": o["steps"]},
         )
+    if kernel is not None:
+        res["native"][2]["kernel_fits_per_s"] = len(y) / kbest
+        res["native"][2]["kernel_cpu_us_per_px"] = kcpu / len(y) * 1e6
     return res
+
+
+def native_kernel(L, V, N, y):
+    """The native kernel alone, for the (e) rows' "kernel" figures: one jitted XLA FFI call
+    (``silkjax.native.fit_raw``: prepare, start, LM, covariance) on all pixels already on the
+    device, no result assembly, no host copies; returns a callable that runs it once (warm)."""
+    import jax
+
+    from silkjax import fit, native
+
+    opts = fit.FitOptions(method="native", roughness_grid=fit.default_roughness_grid())
+    raw = jax.jit(lambda *a: native.fit_raw(*a, None, 1.55, np.inf, 0.05, opts))
+    dev = [jax.device_put(np.asarray(a, np.float32)) for a in (y, L, V, N)]
+    run = lambda: jax.block_until_ready(raw(*dev))
+    run()
+    return run
 
 
 def run_silkjax(L, V, N, y, truth, repeat, **kw):
@@ -409,15 +435,21 @@ def main() -> None:
         ratios["native_vs_jaxopt"] = nat / m["(b) jaxopt LM vmapped"]["fits_per_s"]
         ratios["native_vs_batched"] = nat / ours
         ratios["native_vs_batched_cpu"] = bat["cpu_us_per_px"] / m[NATIVE]["cpu_us_per_px"]
+        ratios["native_vs_kernel_alone"] = nat / m[NATIVE]["kernel_fits_per_s"]
         print(
             f"native / scipy loop: {ratios['native_vs_scipy']:.0f}x;  native / jaxopt: {ratios['native_vs_jaxopt']:.1f}x;  "
             f"native / batched: {ratios['native_vs_batched']:.2f}x wall, {ratios['native_vs_batched_cpu']:.2f}x CPU per pixel "
             f"({bat['cpu_us_per_px']:.2f} -> {m[NATIVE]['cpu_us_per_px']:.2f} µs; interleaved, same process, default flags)"
         )  # fmt: skip
+        print(
+            f"native fit_torrance_sparrow / the kernel alone (one FFI call on device-resident arrays): "
+            f"{ratios['native_vs_kernel_alone']:.2f}x wall ({m[NATIVE]['kernel_fits_per_s']:.0f} fits/s), "
+            f"CPU µs/px {m[NATIVE]['cpu_us_per_px']:.2f} against {m[NATIVE]['kernel_cpu_us_per_px']:.2f}"
+        )  # fmt: skip
     else:
         print("native kernel unavailable (no C++ compiler?): rows (e) skipped")
     if default["scaling"]:
-        print(f"\nsilkjax scaling (float32; batched and native interleaved per row)\n{'P':>8s} {'J':>4s} {'B':>2s} {'default XLA flags':>17s} {'best flags':>10s} {'ratio':>6s} {'conv':>6s} {'μ err':>7s} {'native':>9s} {'native best':>11s} {'×batched':>8s} {'CPU µs/px b→n':>15s} {'n conv':>6s} {'n μ err':>7s}")  # fmt: skip
+        print(f"\nsilkjax scaling (float32; batched and native interleaved per row)\n{'P':>8s} {'J':>4s} {'B':>2s} {'default XLA flags':>17s} {'best flags':>10s} {'ratio':>6s} {'conv':>6s} {'μ err':>7s} {'native':>9s} {'native best':>11s} {'×batched':>8s} {'CPU µs/px b→n':>15s} {'n conv':>6s} {'n μ err':>7s} {'kernel':>9s} {'n/kern':>6s}")  # fmt: skip
         for row, frow in zip(default["scaling"], flagged["scaling"]):
             line = (
                 f"{row['P']:8d} {row['J']:4d} {row['B']:2d} {row['fits_per_s']:17.0f} {frow['fits_per_s']:10.0f} "
@@ -428,6 +460,7 @@ def main() -> None:
                 line += (
                     f" {n['fits_per_s']:9.0f} {fn['fits_per_s']:11.0f} {n['fits_per_s'] / row['fits_per_s']:8.2f} "
                     f"{row['cpu_us_per_px']:6.2f} → {n['cpu_us_per_px']:6.2f} {n['converged']:6.3f} {n['median_rel_err_mu']:7.4f}"
+                    f" {n['kernel_fits_per_s']:9.0f} {n['fits_per_s'] / n['kernel_fits_per_s']:6.2f}"
                 )  # fmt: skip
             print(line)
     scaling = [
