@@ -32,7 +32,10 @@ Where a pixel is one candidate of several, the choice admits it only where its f
 determine e (:func:`width_determined`): at least :data:`MIN_ACROSS_ROWS` used configurations
 near the mirror direction *across* the plane of incidence (:func:`across_plane_rows`) and within
 the fitted lobe. The 32 goniometer-like rows have one; elsewhere the candidate is inactive and
-the choice among the others is exactly what it is without it.
+the choice among the others is exactly what it is without it. With 12 such rows added to the 32
+(``bench_models.py --plan offplane``) the choice among the bench's candidates plus this one
+reaches 0.096 (blue) and 0.075 (purple) on 3956 held-out rows, and picks it on 8 of the 100 MERL
+materials (MERL mean 0.0827 against 0.0828 without it; benchmarks/README.md).
 
 References: S. Rusinkiewicz, "A new change of variables for efficient BRDF representation", EGWR
 1998; Walter et al., EGSR 2007; E. Heitz, JCGT 3(2) 2014 (anisotropic GGX and its Smith term).
