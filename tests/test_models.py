@@ -502,12 +502,13 @@ def test_auto_admits_ggx_plane_only_where_the_rows_determine_its_width():
     N = np.tile([0.0, 0.0, 1.0], (P, 1))
     Lg, Vg = _goniometer_32()
     y = simulate.observe(m, x, Lg, Vg, N, noise=0.01, seed=6)
-    a = fit_reflectance(y, Lg, Vg, N, model=("ggx", "ggx_ior"))
-    b = fit_reflectance(y, Lg, Vg, N, model=("ggx", "ggx_ior", "ggx_plane"))
+    a = fit_reflectance(y, Lg, Vg, N, model=("ggx", "sheen"))
+    b = fit_reflectance(y, Lg, Vg, N, model=("ggx", "sheen", "ggx_plane"))
     np.testing.assert_array_equal(a.model, b.model)
     np.testing.assert_array_equal(predict(a, Lg, Vg), predict(b, Lg, Vg))
-    np.testing.assert_array_equal(a.cv_error, b.cv_error[:, :2])
-    assert np.all(b.cv_error[:, 2] == np.finfo(np.float32).max)
+    k = b.candidates.index("ggx_plane")  # candidates are ordered by size
+    np.testing.assert_array_equal(a.cv_error, np.delete(b.cv_error, k, axis=1))
+    assert np.all(b.cv_error[:, k] == np.finfo(np.float32).max)
     # the 20 in-plane rows and 12 across the plane within the lobes (θh 2-5°, α >= 0.05)
     cfg = _bench_models().rusinkiewicz_config
     r = np.radians
@@ -515,6 +516,6 @@ def test_auto_admits_ggx_plane_only_where_the_rows_determine_its_width():
     L = np.concatenate([Lg[:20], [a for a, _ in across]])
     V = np.concatenate([Vg[:20], [b for _, b in across]])
     y = simulate.observe(m, x, L, V, N, noise=0.01, seed=6)
-    c = fit_reflectance(y, L, V, N, model=("ggx", "ggx_ior", "ggx_plane"))
-    assert np.all(c.cv_error[:, 2] < np.finfo(np.float32).max)
+    c = fit_reflectance(y, L, V, N, model=("ggx", "sheen", "ggx_plane"))
+    assert np.all(c.cv_error[:, k] < np.finfo(np.float32).max)
     assert np.mean(c.model == "ggx_plane") >= 0.9

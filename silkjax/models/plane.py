@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
 from silkjax.models._base import (
@@ -86,6 +87,7 @@ REFRACTIVE_INDEX = Param(
 )
 
 
+@jax.jit
 def across_plane_rows(lights, views, normals):
     """Whether each configuration sees the lobe's width across the plane of incidence near the
     mirror direction: θh ≤ :data:`MIRROR_CONE` and Rusinkiewicz's φd within
@@ -111,6 +113,7 @@ def across_plane_rows(lights, views, normals):
     return lit & near & across & (ln > 1e-6)
 
 
+@jax.jit
 def width_determined(lights, views, normals, used, roughness=None):
     """Whether a pixel's fitting rows can determine ``ggx_plane``'s width ratio: at least
     :data:`MIN_ACROSS_ROWS` *used* configurations of :func:`across_plane_rows`, and, given the
