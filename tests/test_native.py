@@ -180,12 +180,13 @@ def test_native_weights_per_pixel_directions_and_index():
     assert np.all(c.num_used <= 3 * (J - 4))
 
 
-def test_native_direct_call_matches_the_xla_handler_whatever_the_chunks():
+def test_native_direct_call_matches_the_xla_handler_whatever_the_chunks(tmp_path):
     """fit_torrance_sparrow(method="native") calls the kernel directly on the host arrays: the
     same codes, steps and used observations as the kernel under XLA (fit_chunk), the floats to
     a few ulp (exp in C++ against XLA's), and bit for bit the same per pixel whatever the
     chunking (P not a multiple of chunk_size, one pixel per call, P = 1) and whatever the input
-    layout (float64 rounded as read, rows of a strided array), with progress after each call."""
+    layout (float64 rounded as read, rows of a strided array, a memmap), with progress after
+    each call."""
     y, N = _data(3, P=200, seed=51)
     kw = dict(saturation=1.5, method="native")
     opts = fit.FitOptions(method="native", roughness_grid=fit.default_roughness_grid())
@@ -216,6 +217,9 @@ def test_native_direct_call_matches_the_xla_handler_whatever_the_chunks():
     strided = np.repeat(y, 2, axis=0)[::2]  # not C-contiguous
     assert not strided.flags.c_contiguous
     same(fit.fit_torrance_sparrow(strided, LIGHTS, VIEWS, N, chunk_size=64, **kw))
+    np.save(tmp_path / "y.npy", y)  # memory-mapped: read in place, chunk by chunk
+    mm = np.load(tmp_path / "y.npy", mmap_mode="r")
+    same(fit.fit_torrance_sparrow(mm, LIGHTS, VIEWS, N, chunk_size=64, **kw))
 
 
 def test_native_rejects_a_normal_that_is_not_unit():
