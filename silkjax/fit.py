@@ -935,7 +935,10 @@ def fit_torrance_sparrow(
     - `method`: ``"batched"`` (fast, default) or ``"optimistix"`` (reference), or ``"native"``:
       the optional C++/XLA FFI kernel of :mod:`silkjax.native` (same algorithm and results as
       ``"batched"``, CPU, several times faster; needs a C++ compiler on first use, supports
-      ``specular="shared"`` with a fixed refractive index only, else a ``ValueError``).
+      ``specular="shared"`` with a fixed refractive index only, else a ``ValueError``). It is
+      called directly on the host arrays, without XLA (:func:`silkjax.native.fit_arrays`):
+      in-memory float arrays go in one call when there is no `progress`, other inputs
+      `chunk_size` rows at a time; `devices` does not apply.
     - `roughness_grid`: μ values of the start-point search (default 12 values, 0.02 … 1; the
       best is refined by a parabola through its neighbours).
     - `max_steps`, `xtol`: LM iteration limit and relative step tolerance.
