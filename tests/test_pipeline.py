@@ -498,6 +498,15 @@ def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkey
     monkeypatch.undo()
     if not native.available():
         pytest.skip("the native kernel cannot be built here")
+    import jax
+
+    # with an accelerator as JAX's default device, auto leaves the fit to the JAX kernel there;
+    # an explicit --solver native still runs on the host CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    r, w = resolve_solver(SETTINGS, False)
+    assert r.solver == "batched" and "gpu" in w, w
+    check_solver(dataclasses.replace(SETTINGS, solver="native"), False)
+    monkeypatch.undo()
     ref, summary, lines = fitted
     # the default fit ran the native kernel, said so, and recorded it (not "auto")
     assert summary["solver"]["kernel"] == "native" and summary["settings"]["solver"] == "native"

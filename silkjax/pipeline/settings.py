@@ -77,8 +77,12 @@ SOLVERS = ("auto", "batched", "native")
 """``--solver`` choices (:attr:`FitSettings.solver`)."""
 
 
-def _native_problem(settings: FitSettings, fit_refractive_index: bool) -> str | None:
-    """Why the native kernel cannot run this fit (one clause naming what to change), or None."""
+def _native_problem(
+    settings: FitSettings, fit_refractive_index: bool, auto: bool = False
+) -> str | None:
+    """Why the native kernel cannot (or, for `auto`, should not) run this fit: one clause
+    naming what to change, or None. The kernel runs on the host CPU whatever JAX's devices;
+    `auto` leaves a fit to the JAX kernel where JAX's default device is an accelerator."""
     from silkjax.pipeline.reflection import uses_family
 
     if uses_family(settings):
@@ -94,12 +98,11 @@ def _native_problem(settings: FitSettings, fit_refractive_index: bool) -> str | 
         native.check_options(settings.distribution, settings.specular, bool(fit_refractive_index))
     except ValueError as e:
         return str(e)
-    import jax
+    if auto:
+        import jax
 
-    if jax.default_backend() != "cpu":
-        return (
-            f"the native kernel runs on the CPU and JAX's default device is {jax.default_backend()}"
-        )
+        if jax.default_backend() != "cpu":
+            return f"JAX's default device is a {jax.default_backend()}: the JAX kernel runs there"
     try:
         native.require()
     except native.NativeUnavailableError as e:
@@ -110,8 +113,7 @@ def _native_problem(settings: FitSettings, fit_refractive_index: bool) -> str | 
 def check_solver(settings: FitSettings, fit_refractive_index: bool) -> None:
     """Stop before any pixel is read when `settings.solver` is unknown, or is ``"native"`` and
     the native kernel cannot run this fit: not installed or not buildable here (the reason
-    from :func:`silkjax.native.require`), an option it does not support, or a default JAX
-    device that is not the CPU. Raises :class:`~silkjax.pipeline.PipelineError` with one line
+    from :func:`silkjax.native.require`) or an option it does not support. Raises :class:`~silkjax.pipeline.PipelineError` with one line
     naming ``--solver``. ``"auto"`` never stops here (:func:`resolve_solver`)."""
     from silkjax.pipeline.errors import PipelineError
 
@@ -132,7 +134,8 @@ def resolve_solver(
     """The settings with ``solver="auto"`` replaced by the kernel that runs, and why.
 
     ``"auto"`` takes ``"native"`` where it can run this fit (the paper's model with a shared β
-    and a fixed n, a CPU, a kernel that builds here), else ``"batched"``; the reason is the
+    and a fixed n, a kernel that builds here) and JAX's default device is the CPU, else
+    ``"batched"``; the reason is the
     second value (``""`` for an explicit ``--solver``). `resumed`: the kernel recorded by the
     unfinished run being resumed, which ``"auto"`` keeps where it can, so that a run is
     resumed with the kernel it was started with."""
@@ -142,7 +145,7 @@ def resolve_solver(
         return settings, ""
     if resumed == "batched":
         return replace(settings, solver="batched"), "auto: resuming a run fitted with batched"
-    why = _native_problem(settings, fit_refractive_index)
+    why = _native_problem(settings, fit_refractive_index, auto=True)
     if why is None:
         return replace(settings, solver="native"), "auto: the native kernel covers this fit"
     return replace(settings, solver="batched"), f"auto: {why}"
