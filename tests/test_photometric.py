@@ -667,3 +667,31 @@ def test_tile_passes_the_ps_confidence_to_the_refine_prior(monkeypatch):
     wt = captured["normal_weight"]
     np.testing.assert_allclose(wt, reflection.NORMAL_PRIOR * np.clip(conf, 1e-3, 1), rtol=1e-6)
     assert wt[:8].mean() < wt[8:].mean()
+
+
+@pytest.mark.parametrize("method", ps.METHODS)
+def test_non_finite_observations_are_left_out_like_weight_zero(method):
+    """Every method finds the usable observations inside its blocks (issue 14): a NaN or an
+    infinite reading without weights must give the same fit as a 0 reading with weight 0
+    (the weighted path prepares its inputs for the whole image first)."""
+    rng = np.random.default_rng(14)
+    Y, L, _, _ = _specular_scene(700, 12, 14)
+    bad = rng.random(Y.shape) < 0.03
+    Yn = np.where(bad, np.nan, Y)
+    Yn[0, 0], Yn[1, 1] = np.inf, -np.inf
+    bad[0, 0] = bad[1, 1] = True
+    a = ps.normals(jnp.asarray(Yn), jnp.asarray(L), method=method)
+    b = ps.normals(
+        jnp.asarray(np.where(bad, 0.0, Y)),
+        jnp.asarray(L),
+        weights=jnp.asarray((~bad).astype(np.float32)),
+        method=method,
+    )
+    for r in (a, b):
+        assert np.all(np.isfinite(np.asarray(r.normals))) and np.all(np.isfinite(r.confidence))
+    np.testing.assert_array_equal(a.valid, b.valid)
+    d = np.max(np.abs(np.asarray(a.normals) - np.asarray(b.normals)), axis=1)
+    # the two paths round differently; a reading at a reweighting cut may tip in a few pixels
+    assert np.mean(d < 1e-4) >= 0.99, np.sort(d)[-10:]
+    assert np.mean(np.asarray(a.num_used) == np.asarray(b.num_used)) >= 0.99
+    assert int(np.asarray(a.num_used)[0]) <= 11 and int(np.asarray(a.num_used)[1]) <= 11
