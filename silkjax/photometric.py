@@ -1021,7 +1021,10 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
     the last entry is the shading ``n·l (P, K)`` (for the multi-band albedo)."""
     dtype = grey.dtype
     tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
-    used = jnp.sum(wk > 0, axis=-1).astype(jnp.int32)
+    # counts as float sums (exact: integers far below 2**24), then integers as before: XLA:CPU
+    # reduces (P, K) booleans through an int32 copy and a slow reduce-window
+    count = lambda t: jnp.sum(t.astype(dtype), axis=-1).astype(jnp.int32)  # noqa: E731
+    used = count(wk > 0)
     scale = jnp.sum(wk, axis=-1) ** 3 / 27.0
     ok = (used >= min_observations) & (jnp.abs(det) > 1e-6 * jnp.maximum(scale, tiny))
     rho = jnp.linalg.norm(n_raw, axis=-1)
@@ -1039,7 +1042,7 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
     sigma = _rms((wk > 0).astype(dtype), r, 1e-3 * rho + tiny, 3) / _truncated_rms(threshold)
     lit = (usable > 0) & (shading > shadow)
     out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma[:, None])
-    frac = jnp.sum(out, axis=-1) / jnp.maximum(jnp.sum(lit, axis=-1), 1)
+    frac = count(out) / jnp.maximum(count(lit), 1)
     return _tail(ok, (n[:, 0], n[:, 1], n[:, 2]), rho, res, frac, used, g.T, det, dtype) + (
         n,
         shading,
