@@ -90,26 +90,64 @@ def synthetic_fit(synthetic_fit_run):
     return r.out, r.summary, r.lines
 
 
+@contextlib.contextmanager
+def figures_not_drawn():
+    """Within: matplotlib lays out no figure and rasterises none; ``savefig`` writes a 1x1 PNG.
+
+    The report's figures are ~95 % of a small `fit_capture` (measured: 16.3 s of 17.9 s at
+    32x32, warm, 2 loaded cores; nearly all Agg drawing, tick layout and ``tight_layout``). For
+    runs whose claims are about the maps, the summary or the messages, repeated on a capture
+    whose report is drawn in full elsewhere in the suite (``synthetic_fit``, the README's
+    ``silkjax fit``, the perspective and model-family fits), only the drawing is skipped: the
+    report code still runs and builds every figure and still writes report.html and every
+    preview file it names.
+    """
+    from matplotlib.figure import Figure
+    from PIL import Image
+
+    def savefig(self, fname, *args, **kwargs):
+        Image.new("RGB", (1, 1)).save(fname, format="png")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Figure, "savefig", savefig)
+        mp.setattr(Figure, "tight_layout", lambda self, *a, **k: None)
+        yield
+
+
+@pytest.fixture()
+def no_figure_drawing():
+    """:func:`figures_not_drawn` for one test."""
+    with figures_not_drawn():
+        yield
+
+
 # --- Scheduling --------------------------------------------------------------------------------
 # `./dev test` runs `pytest -n N --dist loadfile`: xdist hands whole files to the workers. Its
 # default order is by number of tests, which is no guide to time here (test_pipeline_models'
 # 6 tests fit three captures seven times; test_rig's 17 are mostly one capture and fit), so a
 # long file could start last and run alone while the other workers idle. Instead the files go
 # longest first (LPT scheduling). FILE_SECONDS: seconds of each file run alone (one process,
-# measured on the 2-core machine at load 2-3.5, 2026-12-16; only their order matters); a file not
+# measured on the 2-core machine at load 3-5, 2026-12-16 afternoon, after the report-drawing
+# and shared-ray changes; test_readme's and the unchanged files' figures from the morning or
+# from the parallel run's per-test durations; only their order matters); a file not
 # listed counts as a second a test. Stale figures cost balance, never a test.
 FILE_SECONDS = {
-    "test_pipeline_models.py": 117,
-    "test_readme.py": 74,
+    "test_pipeline_models.py": 94,
+    "test_perspective_capture.py": 84,
+    "test_readme.py": 80,
     "test_models.py": 73,
-    "test_rig.py": 70,
-    "test_perspective_capture.py": 65,
-    "test_pipeline.py": 60,
-    "test_integrity.py": 34,
+    "test_rig.py": 65,
+    "test_pipeline.py": 51,
+    "test_fit.py": 40,
+    "test_perspective_kernels.py": 35,
     "test_render.py": 33,
     "test_photometric.py": 32,
-    "test_raw.py": 28,
     "test_native.py": 30,
+    "test_integrity.py": 28,
+    "test_spectral.py": 25,
+    "test_shift_reference.py": 24,
+    "test_raw.py": 22,
+    "test_metrics_reference.py": 18,
 }
 
 

@@ -102,7 +102,9 @@ def _debris(out, rng):
     return junk
 
 
-def test_kills_at_random_moments_resume_bit_identical(ds, synthetic_fit, tmp_path):
+def test_kills_at_random_moments_resume_bit_identical(
+    ds, synthetic_fit, tmp_path, no_figure_drawing
+):
     ref = synthetic_fit[0]
     rng = random.Random(18)
     frames = [r[0] for r in rows(ds)[1:]]

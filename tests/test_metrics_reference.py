@@ -51,39 +51,54 @@ import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 from silkjax import datasets, spectral
-a, others, ill, out = np.load(sys.argv[1]), np.load(sys.argv[2]), sys.argv[3], sys.argv[4]
-E = jnp.asarray(datasets.illuminant(ill))
-np.save(out, np.stack([np.asarray(spectral.delta_e00(jnp.asarray(a), jnp.asarray(o), E)) for o in others]))
+a, others, out = np.load(sys.argv[1]), np.load(sys.argv[2]), sys.argv[3]
+res = {}
+for ill in sys.argv[4:]:
+    E = jnp.asarray(datasets.illuminant(ill))
+    res[ill] = np.stack([np.asarray(spectral.delta_e00(jnp.asarray(a), jnp.asarray(o), E)) for o in others])
+np.savez(out, **res)
 """
+ILLUMINANTS = ("D65", "A")
 
 
-def _delta_e00_float64(tmp_path, a, others, ill):
-    """spectral.delta_e00 in float64, computed in a fresh process with x64 on from the start.
-    Inside this process a `jax.enable_x64` block can be handed programs traced in float32 by
-    earlier tests (measured: 2e-6 off after a spectral.calibrate, exact before), and clearing
-    JAX's caches to avoid that broke later float32 renders (RuntimeProgramInputMismatch)."""
+def _delta_e00_float64(tmp_path, a, others, illuminants):
+    """spectral.delta_e00 in float64 under each illuminant, computed in one fresh process with
+    x64 on from the start: {illuminant: (len(others), n)}. Inside this process a
+    `jax.enable_x64` block can be handed programs traced in float32 by earlier tests
+    (measured: 2e-6 off after a spectral.calibrate, exact before), and clearing JAX's caches
+    to avoid that broke later float32 renders (RuntimeProgramInputMismatch)."""
     import subprocess
     import sys
 
     np.save(tmp_path / "a.npy", a)
     np.save(tmp_path / "o.npy", np.stack(others))
-    out = tmp_path / "de.npy"
-    subprocess.run(
-        [sys.executable, "-c", _F64, tmp_path / "a.npy", tmp_path / "o.npy", ill, out], check=True
-    )
-    return np.load(out)
+    out = tmp_path / "de.npz"
+    argv = [sys.executable, "-c", _F64, tmp_path / "a.npy", tmp_path / "o.npy", out]
+    subprocess.run([*argv, *illuminants], check=True)
+    with np.load(out) as f:
+        return {ill: f[ill] for ill in illuminants}
 
 
-@pytest.mark.parametrize("ill", ["D65", "A"])
-def test_spectral_delta_e00_matches_colour_science_on_random_spectra(ill, tmp_path):
+@pytest.fixture(scope="module")
+def random_pairs(tmp_path_factory):
+    """Random spectra a, nearby b, unrelated c, and the float64 delta_e00(a, b | c) under each
+    of ILLUMINANTS (one subprocess for both)."""
     rng = np.random.default_rng(11)
     a = _random_spectra(rng, 60)
     b = np.clip(a + rng.normal(0, 0.03, a.shape), 0.0, 1.0)  # nearby spectra
     c = _random_spectra(rng, 60)  # unrelated spectra: large differences
+    d = tmp_path_factory.mktemp("de64")
+    return a, b, c, _delta_e00_float64(d, a, (b, c), ILLUMINANTS)
+
+
+@pytest.mark.parametrize("ill", ILLUMINANTS)
+def test_spectral_delta_e00_matches_colour_science_on_random_spectra(ill, random_pairs):
+    a, b, c, de64 = random_pairs
     E = datasets.illuminant(ill)
-    ours64 = _delta_e00_float64(tmp_path, a, (b, c), ill)
+    ours64 = de64[ill]
+    lab_a = _colour_lab(a, ill)
     for other, ours in zip((b, c), ours64):
-        ref = colour.delta_E(_colour_lab(a, ill), _colour_lab(other, ill), method="CIE 2000")
+        ref = colour.delta_E(lab_a, _colour_lab(other, ill), method="CIE 2000")
         np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
         ours32 = np.asarray(
             spectral.delta_e00(jnp.asarray(a, jnp.float32), jnp.asarray(other, jnp.float32), E)

@@ -306,7 +306,10 @@ def fitted(capture, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def fitted_distant(capture, tmp_path_factory, fitted):
-    return _fit(capture, tmp_path_factory, distant=True)
+    from conftest import figures_not_drawn
+
+    with figures_not_drawn():  # its report is `fitted`'s, drawn in full; only maps checked here
+        return _fit(capture, tmp_path_factory, distant=True)
 
 
 def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitted_distant):

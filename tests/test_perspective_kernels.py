@@ -159,14 +159,17 @@ def test_rectify_bad_shapes():
         rc.rectify(jnp.zeros((10, 10, 3)), jnp.zeros((4, 4, 2)), 1.0, cam, R, t)
 
 
-def _cells_frame(cam, R, t, values, s, supersample=8):
+def _cells_frame(cam, R, t, values, s, supersample=8, points=None):
     """A camera frame of a sample whose grid cells (spacing `s` mm) each have one value
     (`values` ``(H, W)``), every camera pixel the exact mean over its square (`supersample`²
-    sub-pixels), holder 0 around."""
+    sub-pixels), holder 0 around. `points`: plane_points(cam, R, t, supersample) when the
+    caller has it already (it is most of the cost)."""
     from silkjax.io.perspective import plane_points
 
     H, W = values.shape
-    xy, hit = plane_points(cam, np.asarray(R), np.asarray(t), supersample=supersample)
+    if points is None:
+        points = plane_points(cam, np.asarray(R), np.asarray(t), supersample=supersample)
+    xy, hit = points
     col = np.floor(xy[..., 0] / s + W / 2).astype(int)
     row = np.floor(-xy[..., 1] / s + H / 2).astype(int)
     inside = hit & (col >= 0) & (col < W) & (row >= 0) & (row < H)
@@ -233,7 +236,7 @@ def test_area_kernel_on_oblique_cells_only_blurs_by_the_camera_pixels(theta):
     # sub-pixel cells
     rng = np.random.default_rng(5)
     values = rng.uniform(0.1, 1.0, (H, W))
-    frame = _cells_frame(cam, R, t, values, s)
+    frame = _cells_frame(cam, R, t, values, s, points=(xy, hit))  # the same camera rays
     a, _ = rc.rectify(jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n)
     b, _ = rc.rectify(
         jnp.asarray(frame, jnp.float32), grid, s, cam, R, t, supersample=n, kernel="bilinear"

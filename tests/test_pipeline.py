@@ -75,7 +75,9 @@ def test_outputs_are_complete_and_finite(fitted):
     assert doc["lights"]["source"] == "mirrored ball"
 
 
-def test_killed_run_resumes_from_finished_tiles(dataset, fitted, tmp_path, monkeypatch):
+def test_killed_run_resumes_from_finished_tiles(
+    dataset, fitted, tmp_path, monkeypatch, no_figure_drawing
+):
     import silkjax.pipeline.state as pl
 
     out = tmp_path / "resumed"
@@ -146,7 +148,7 @@ def shifted(tmp_path_factory):
     return d
 
 
-def test_comb_shift_is_measured_and_aligned(shifted, fitted, tmp_path):
+def test_comb_shift_is_measured_and_aligned(shifted, fitted, tmp_path, no_figure_drawing):
     out = tmp_path / "aligned"
     lines: list[str] = []
     s = fit_capture(shifted, out, FitSettings(tile_rows=TILE_ROWS, align=True), echo=lines.append)
@@ -306,7 +308,7 @@ def test_cli_simulate_writes_a_readable_dataset(tmp_path, capsys):
     assert cap.bands == ("open.R", "open.G", "open.B") and not cap.of("sample", "comb")
 
 
-def test_cli_demo_prints_recovery(tmp_path, capsys):
+def test_cli_demo_prints_recovery(tmp_path, capsys, no_figure_drawing):
     out = tmp_path / "demo"
     assert silk("demo", out, "--size", "64", "--views", "32") == 0
     text = capsys.readouterr().out

@@ -3,6 +3,7 @@ synthetic captures: recovery of the truth, the model maps, the held-out check, b
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
@@ -32,8 +33,13 @@ def dyed_captures(tmp_path_factory):
     return out
 
 
-def _fit(cap, out, **kw):
-    fit_capture(cap, out, FitSettings(tile_rows=TILE_ROWS, **kw))
+def _fit(cap, out, draw=True, **kw):
+    """fit_capture, then recovery; ``draw=False``: the report's figures are built, not drawn
+    (conftest.figures_not_drawn; its report.html and preview files are still written)."""
+    from conftest import figures_not_drawn
+
+    with contextlib.nullcontext() if draw else figures_not_drawn():
+        fit_capture(cap, out, FitSettings(tile_rows=TILE_ROWS, **kw))
     return recovery(str(cap), str(out))
 
 
@@ -46,7 +52,8 @@ def default_fit(dyed_captures, tmp_path_factory):
 
     def get(dye):
         if dye not in done:
-            done[dye] = (root / dye, _fit(dyed_captures[dye], root / dye))
+            # the paper's default run: its report is drawn in full by the suite's synthetic_fit
+            done[dye] = (root / dye, _fit(dyed_captures[dye], root / dye, draw=False))
         return done[dye]
 
     return get
@@ -59,7 +66,8 @@ def test_refined_normals_recover_the_truth(dyed_captures, default_fit, tmp_path,
     within 2 deg (mean); the coloured sample does not get worse; neither do beta and mu."""
     cap = dyed_captures[dye]
     ps = default_fit(dye)[1]
-    ref = _fit(cap, tmp_path / "refine", normals="refine")
+    # the refined run's report drawn in full once (white), built but not drawn for the others
+    ref = _fit(cap, tmp_path / "refine", draw=dye == "white", normals="refine")
     print(f"\n{dye}: photometric {ps['normal_error_mean_deg']:.2f} deg, refine {ref['normal_error_mean_deg']:.2f} deg; beta {ps['beta_rel_err_median']:.4f} -> {ref['beta_rel_err_median']:.4f}; mu {ps['mu_rel_err_median']:.4f} -> {ref['mu_rel_err_median']:.4f}")  # fmt: skip
     # measured (32 px): photometric stereo 10.0 (white), 15.5 (grey), 11.8 deg (colour, SUV);
     # refined 0.05 deg on each; beta/mu median errors 34-45 % / 65-129 % -> 0.3-0.4 % / 0.2 %

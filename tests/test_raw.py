@@ -268,7 +268,9 @@ def _assert_maps_match(out, ref) -> None:
     assert np.percentile(ang, 99) < 0.2
 
 
-def test_fit_on_raw_frames_matches_the_tiff_capture(dng_capture, synthetic_fit, tmp_path):
+def test_fit_on_raw_frames_matches_the_tiff_capture(
+    dng_capture, synthetic_fit, tmp_path, no_figure_drawing
+):
     """`silkjax fit` on the capture's frames as linear DNGs (exposure from the metadata only)
     gives the maps of the 16-bit TIFF capture, within what the re-quantisation moves them."""
     from conftest import SYNTHETIC_TILE_ROWS
@@ -376,7 +378,9 @@ def test_capture_demosaic_on_frames_that_are_not_raw(synthetic_capture, tmp_path
         read_capture(d)
 
 
-def test_fit_on_bayer_raw_frames_matches_the_tiff_capture(bayer_capture, synthetic_fit, tmp_path):
+def test_fit_on_bayer_raw_frames_matches_the_tiff_capture(
+    bayer_capture, synthetic_fit, tmp_path, no_figure_drawing
+):
     """`silkjax fit` on the capture's frames as Bayer-mosaic DNGs read with ``[raw] demosaic =
     "half"`` gives the maps of the 16-bit TIFF capture, within what the re-quantisation moves
     them (measured: beta, mu, diffuse 0.7-1.4e-4 relative at the median, <= 1.7e-3 at the

@@ -350,7 +350,7 @@ def test_reconnect_honours_home_false(small_plan, tmp_path):
     assert "$H" not in sim.lines_received and not any(r[1] == "error:5" for r in sim.answers)
 
 
-def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys):
+def test_capture_simulate_then_fit_recovers_the_sample(tmp_path, capsys, no_figure_drawing):
     from silkjax.pipeline.recovery import THRESHOLDS, recovery
     from silkjax_cli.main import main
 

@@ -100,7 +100,7 @@ def test_synthetic_comb_shift_moves_the_comb_frame_as_scipy_does():
 
 
 def test_pipeline_align_undoes_an_independent_comb_shift(
-    synthetic_capture, synthetic_fit, tmp_path
+    synthetic_capture, synthetic_fit, tmp_path, no_figure_drawing
 ):
     """End to end: the shared synthetic capture with its comb sample frames moved by SciPy (not
     by `translate`) by (dy, dx) = (1.5, −1.0) px. `fit_capture` reports that offset with its
