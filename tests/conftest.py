@@ -126,28 +126,32 @@ def no_figure_drawing():
 # default order is by number of tests, which is no guide to time here (test_pipeline_models'
 # 6 tests fit three captures seven times; test_rig's 17 are mostly one capture and fit), so a
 # long file could start last and run alone while the other workers idle. Instead the files go
-# longest first (LPT scheduling). FILE_SECONDS: seconds of each file run alone (one process,
-# measured on the 2-core machine at load 3-5, 2026-12-16 afternoon, after the report-drawing
-# and shared-ray changes; test_readme's and the unchanged files' figures from the morning or
-# from the parallel run's per-test durations; only their order matters); a file not
-# listed counts as a second a test. Stale figures cost balance, never a test.
+# longest first (LPT scheduling). FILE_SECONDS: seconds of each file's tests (setup + call +
+# teardown, summed from `./dev test --durations=0`: two workers on the 2-core machine, load
+# 2-4.5, 2026-12-16 15:35; only their order matters); a file not listed counts as a second a
+# test. Stale figures cost balance, never a test.
 FILE_SECONDS = {
-    "test_pipeline_models.py": 94,
-    "test_perspective_capture.py": 84,
-    "test_readme.py": 80,
-    "test_models.py": 73,
-    "test_rig.py": 65,
-    "test_pipeline.py": 51,
-    "test_fit.py": 40,
-    "test_perspective_kernels.py": 35,
-    "test_render.py": 33,
-    "test_photometric.py": 32,
-    "test_native.py": 30,
-    "test_integrity.py": 28,
-    "test_spectral.py": 25,
-    "test_shift_reference.py": 24,
-    "test_raw.py": 22,
-    "test_metrics_reference.py": 18,
+    "test_readme.py": 128,
+    "test_models.py": 128,
+    "test_perspective_capture.py": 102,
+    "test_photometric.py": 101,
+    "test_pipeline_models.py": 81,
+    "test_rig.py": 69,
+    "test_render.py": 62,
+    "test_pipeline.py": 52,
+    "test_fit.py": 47,
+    "test_perspective_kernels.py": 41,
+    "test_native.py": 32,
+    "test_spectral.py": 26,
+    "test_shift_reference.py": 21,
+    "test_integrity.py": 20,
+    "test_reflectance.py": 17,
+    "test_metrics_reference.py": 16,
+    "test_weave.py": 14,
+    "test_preprocess.py": 13,
+    "test_raw.py": 12,
+    "test_rig_grbl.py": 11,
+    "test_render_gpu_views.py": 10,
 }
 
 
