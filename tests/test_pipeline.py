@@ -535,6 +535,13 @@ def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkey
     with pytest.raises(Stop):
         fit_capture(dataset, out, SETTINGS, checkpoint=at_state, echo=said.append)
     assert "fit kernel: batched (auto: resuming a run fitted with batched)" in said, said
+    # a first use on this machine says so before the native kernel's one-time build
+    monkeypatch.setattr(native, "needs_build", lambda: True)
+    said.clear()
+    with pytest.raises(Stop):
+        fit_capture(dataset, tmp_path / "fresh", SETTINGS, checkpoint=at_state, echo=said.append)
+    assert said[0].startswith("building the native fit kernel"), said
+    monkeypatch.undo()
     t = np.load(tmp_path / "t0.npz")
     beta = read_image(ref / "beta.exr")[:TILE_ROWS].reshape(-1)
     mu = read_image(ref / "mu.exr")[:TILE_ROWS].reshape(-1)

@@ -279,6 +279,21 @@ def _load() -> str:
         return f"silkjax.native: the kernel could not be built or loaded: {e}"
 
 
+def needs_build() -> bool:
+    """True when :func:`require` would compile the kernel now (a C++ compiler is there, the
+    kernel is not loaded and no cached build matches this source, compiler, jaxlib and CPU):
+    for a caller that wants to say so before the pause."""
+    if _load.cache_info().currsize or os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+        return not _load.cache_info().currsize
+    cxx = compiler()
+    if cxx is None:
+        return False
+    import jax
+
+    key = _build_key(cxx, jax.ffi.include_dir())
+    return not (cache_dir() / key / "silkjax_ts_fit.so").exists()
+
+
 def available() -> bool:
     """True when the native kernel is built (or could be built now) and loaded."""
     return _load() == ""
