@@ -541,6 +541,9 @@ def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkey
     with pytest.raises(Stop):
         fit_capture(dataset, tmp_path / "fresh", SETTINGS, checkpoint=at_state, echo=said.append)
     assert said[0].startswith("building the native fit kernel"), said
+    said.clear()  # an explicit --solver native says so too
+    check_solver(dataclasses.replace(SETTINGS, solver="native"), False, echo=said.append)
+    assert len(said) == 1 and said[0].startswith("building the native fit kernel"), said
     monkeypatch.undo()
     t = np.load(tmp_path / "t0.npz")
     beta = read_image(ref / "beta.exr")[:TILE_ROWS].reshape(-1)

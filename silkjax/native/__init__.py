@@ -188,6 +188,15 @@ def _build_key(cxx: list[str], include: str) -> str:
     return h.hexdigest()[:20]
 
 
+LIBRARY = "silkjax_ts_fit.so"
+"""File name of the built kernel."""
+
+
+def _cached_library(cxx: list[str], include: str) -> Path:
+    """Where the build for this source, compiler, flags, jaxlib and CPU is cached."""
+    return cache_dir() / _build_key(cxx, include) / LIBRARY
+
+
 def _build(cxx: list[str], include: str, out: Path) -> None:
     """Compile the kernel to ``out`` (temporary name in the same folder, then rename)."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -246,20 +255,17 @@ def _load() -> str:
                 "method='native' compiles its kernel with it on first use"
             )
         include = jax.ffi.include_dir()
-        key = _build_key(cxx, include)
         if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-            folder = Path(tempfile.mkdtemp(prefix="silkjax-native-"))
+            lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / LIBRARY
         else:
-            folder = cache_dir() / key
-        lib_path = folder / "silkjax_ts_fit.so"
+            lib_path = _cached_library(cxx, include)
         if not lib_path.exists():
             try:
                 _build(cxx, include, lib_path)
             except OSError as e:  # read-only cache: build in a temporary folder
                 if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
                     raise
-                folder = Path(tempfile.mkdtemp(prefix="silkjax-native-"))
-                lib_path = folder / "silkjax_ts_fit.so"
+                lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / LIBRARY
                 try:
                     _build(cxx, include, lib_path)
                 except OSError:
@@ -283,15 +289,14 @@ def needs_build() -> bool:
     """True when :func:`require` would compile the kernel now (a C++ compiler is there, the
     kernel is not loaded and no cached build matches this source, compiler, jaxlib and CPU):
     for a caller that wants to say so before the pause."""
-    if _load.cache_info().currsize or os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-        return not _load.cache_info().currsize
     cxx = compiler()
-    if cxx is None:
+    if _load.cache_info().currsize or cxx is None:
         return False
+    if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+        return True
     import jax
 
-    key = _build_key(cxx, jax.ffi.include_dir())
-    return not (cache_dir() / key / "silkjax_ts_fit.so").exists()
+    return not _cached_library(cxx, jax.ffi.include_dir()).exists()
 
 
 def available() -> bool:
@@ -463,12 +468,9 @@ def fit_arrays(
     L = None if per_pixel(lights) else np.ascontiguousarray(lights, dt)
     V = None if per_pixel(views) else np.ascontiguousarray(views, dt)
     n = np.ascontiguousarray(np.reshape(np.asarray(refractive_index, dt), (-1,)))
-    consts = (
-        np.array([np.inf if saturation is None else saturation], dt),
-        np.array([grazing], dt),
-        np.asarray(sorted(options.roughness_grid), dt),
-    )
-    sat, graz, grid = consts
+    sat = np.array([np.inf if saturation is None else saturation], dt)
+    graz = np.array([grazing], dt)
+    grid = np.asarray(sorted(options.roughness_grid), dt)
     c = _NpCall(
         J=J,
         B=B,

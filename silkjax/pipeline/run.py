@@ -105,12 +105,10 @@ def fit_capture(
         raise PipelineError(str(e)) from None
     fit_n = cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index  # fmt: skip
     check_settings(settings, cap.refractive_index, fit_n)
-    check_solver(settings, fit_n)
+    check_solver(settings, fit_n, echo)
     was = None if force or not os.path.isdir(out) else _state.read_state(out)
     resumed = ((was or {}).get("settings") or {}).get("solver")
-    if settings.solver in ("auto", "native") and resumed != "batched":
-        _say_if_building(settings, echo or _quiet)
-    settings, solver_why = resolve_solver(settings, fit_n, resumed)
+    settings, solver_why = resolve_solver(settings, fit_n, resumed, echo)
     pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
     sdict = asdict(settings)
     state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)
@@ -164,23 +162,6 @@ def fit_capture(
                 "again"
             ) from None
         raise
-
-
-def _say_if_building(settings: FitSettings, echo) -> None:
-    """Say so before the native kernel's one-time build (about 15 s without output)."""
-    from silkjax.pipeline.reflection import uses_family
-
-    if uses_family(settings):
-        return
-    try:
-        from silkjax import native
-    except ImportError:
-        return
-    if native.needs_build():
-        echo(
-            "building the native fit kernel with the C++ compiler (once per machine, about "
-            f"15 s; cached in {native.cache_dir()})"
-        )
 
 
 def _fit_stage_stats(solve_s, wait_s, tile_px, fit_s, pixels) -> dict:

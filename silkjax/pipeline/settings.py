@@ -78,11 +78,12 @@ SOLVERS = ("auto", "batched", "native")
 
 
 def _native_problem(
-    settings: FitSettings, fit_refractive_index: bool, auto: bool = False
+    settings: FitSettings, fit_refractive_index: bool, auto: bool = False, echo=None
 ) -> str | None:
     """Why the native kernel cannot (or, for `auto`, should not) run this fit: one clause
     naming what to change, or None. The kernel runs on the host CPU whatever JAX's devices;
-    `auto` leaves a fit to the JAX kernel where JAX's default device is an accelerator."""
+    `auto` leaves a fit to the JAX kernel where JAX's default device is an accelerator.
+    Loads the kernel, building it on a machine's first use: `echo` (if given) is told first."""
     from silkjax.pipeline.reflection import uses_family
 
     if uses_family(settings):
@@ -103,6 +104,11 @@ def _native_problem(
 
         if jax.default_backend() != "cpu":
             return f"JAX's default device is a {jax.default_backend()}: the JAX kernel runs there"
+    if echo is not None and native.needs_build():
+        echo(
+            "building the native fit kernel with the C++ compiler (once per machine, about "
+            f"15 s; cached in {native.cache_dir()})"
+        )
     try:
         native.require()
     except native.NativeUnavailableError as e:
@@ -110,11 +116,12 @@ def _native_problem(
     return None
 
 
-def check_solver(settings: FitSettings, fit_refractive_index: bool) -> None:
+def check_solver(settings: FitSettings, fit_refractive_index: bool, echo=None) -> None:
     """Stop before any pixel is read when `settings.solver` is unknown, or is ``"native"`` and
     the native kernel cannot run this fit: not installed or not buildable here (the reason
-    from :func:`silkjax.native.require`) or an option it does not support. Raises :class:`~silkjax.pipeline.PipelineError` with one line
-    naming ``--solver``. ``"auto"`` never stops here (:func:`resolve_solver`)."""
+    from :func:`silkjax.native.require`) or an option it does not support. Raises
+    :class:`~silkjax.pipeline.PipelineError` with one line naming ``--solver``. ``"auto"``
+    never stops here (:func:`resolve_solver`). `echo`: told before a first-use build."""
     from silkjax.pipeline.errors import PipelineError
 
     if settings.solver not in SOLVERS:
@@ -123,29 +130,29 @@ def check_solver(settings: FitSettings, fit_refractive_index: bool) -> None:
         )
     if settings.solver != "native":
         return
-    why = _native_problem(settings, fit_refractive_index)
+    why = _native_problem(settings, fit_refractive_index, echo=echo)
     if why is not None:
         raise PipelineError(f"--solver native: {why}; use --solver batched or auto")
 
 
 def resolve_solver(
-    settings: FitSettings, fit_refractive_index: bool, resumed: str | None = None
+    settings: FitSettings, fit_refractive_index: bool, resumed: str | None = None, echo=None
 ) -> tuple[FitSettings, str]:
     """The settings with ``solver="auto"`` replaced by the kernel that runs, and why.
 
     ``"auto"`` takes ``"native"`` where it can run this fit (the paper's model with a shared β
     and a fixed n, a kernel that builds here) and JAX's default device is the CPU, else
-    ``"batched"``; the reason is the
-    second value (``""`` for an explicit ``--solver``). `resumed`: the kernel recorded by the
-    unfinished run being resumed, which ``"auto"`` keeps where it can, so that a run is
-    resumed with the kernel it was started with."""
+    ``"batched"``; the reason is the second value (``""`` for an explicit ``--solver``).
+    `resumed`: the kernel recorded by the unfinished run being resumed, which ``"auto"`` keeps
+    where it can, so that a run is resumed with the kernel it was started with. `echo`: told
+    before a first-use build of the native kernel."""
     from dataclasses import replace
 
     if settings.solver != "auto":
         return settings, ""
     if resumed == "batched":
         return replace(settings, solver="batched"), "auto: resuming a run fitted with batched"
-    why = _native_problem(settings, fit_refractive_index, auto=True)
+    why = _native_problem(settings, fit_refractive_index, auto=True, echo=echo)
     if why is None:
         return replace(settings, solver="native"), "auto: the native kernel covers this fit"
     return replace(settings, solver="batched"), f"auto: {why}"
