@@ -406,3 +406,137 @@ def test_capture_manifest_and_frames_list_with_bom_or_latin1(tmp_path):
     (d / "frames.csv").write_bytes(b"\n".join(lines))
     with pytest.raises(DataError, match=r"frames\.csv:3: frames list is not UTF-8 text"):
         read_capture(d)
+
+
+# --- RowReader's libdeflate path for 16-bit strip TIFFs (issue 14 item 3) ----------------------
+
+
+def _write_tiff(path, v: np.ndarray, order: str, predictor: int, rows_per_strip: int) -> None:
+    """A minimal zip-compressed uint16 strip TIFF written by hand, in either byte order."""
+    import struct
+    import zlib
+
+    H, W, C = v.shape
+    e = "<" if order == "II" else ">"
+    body = bytearray(order.encode() + struct.pack(e + "HI", 42, 0))
+    offsets, counts = [], []
+    for y in range(0, H, rows_per_strip):
+        a = v[y : y + rows_per_strip].astype(np.int64)
+        if predictor == 2:
+            a = np.diff(a, axis=1, prepend=0) % 65536
+        data = zlib.compress(a.astype(e + "u2").tobytes())
+        offsets.append(len(body))
+        counts.append(len(data))
+        body += data
+    arrays = {}
+    for tag, code, vals in ((258, "H", [16] * C), (273, "I", offsets), (279, "I", counts)):
+        if len(vals) * struct.calcsize(code) > 4:
+            arrays[tag] = len(body)
+            body += struct.pack(f"{e}{len(vals)}{code}", *vals)
+    short, long_ = 3, 4
+    entries = [
+        (256, long_, [W]),
+        (257, long_, [H]),
+        (258, short, [16] * C),
+        (259, short, [8]),
+        (262, short, [2 if C == 3 else 1]),
+        (273, long_, offsets),
+        (277, short, [C]),
+        (278, long_, [rows_per_strip]),
+        (279, long_, counts),
+        (284, short, [1]),
+        (317, short, [predictor]),
+    ]
+    if len(body) % 2:
+        body += b"\0"
+    ifd = len(body)
+    body[4:8] = struct.pack(e + "I", ifd)
+    body += struct.pack(e + "H", len(entries))
+    for tag, typ, vals in entries:
+        code = "H" if typ == short else "I"
+        if tag in arrays:
+            field = struct.pack(e + "I", arrays[tag])
+        else:
+            field = struct.pack(f"{e}{len(vals)}{code}", *vals).ljust(4, b"\0")
+        body += struct.pack(e + "HHI", tag, typ, len(vals)) + field
+    body += struct.pack(e + "I", 0)
+    path.write_bytes(bytes(body))
+
+
+def _oiio_float(path) -> np.ndarray:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    s = inp.spec()
+    px = np.asarray(inp.read_image(0, 0, 0, s.nchannels, oiio.FLOAT), np.float32)
+    inp.close()
+    return px.reshape(s.height, s.width, s.nchannels)
+
+
+def test_row_reader_decodes_16_bit_strip_tiffs_like_openimageio(tmp_path):
+    """The libdeflate path (`_TiffStrips`) gives OpenImageIO's float values bit for bit: both
+    byte orders, with and without the horizontal predictor, 1 and 3 channels, every uint16
+    value, reads that start and end inside strips, go back, and pick channels."""
+    pytest.importorskip("deflate")
+    from silkjax.io.images import RowReader, write_image
+
+    rng = np.random.default_rng(3)
+    v = rng.integers(0, 65536, (61, 1090, 3)).astype(np.uint16)
+    v[:60, :1090].reshape(-1)[:65536] = np.arange(65536, dtype=np.uint16)
+    cases = []
+    for order in ("II", "MM"):
+        for predictor in (1, 2):
+            for C in (1, 3):
+                p = tmp_path / f"{order}_{predictor}_{C}.tif"
+                _write_tiff(p, np.ascontiguousarray(v[..., :C]), order, predictor, 7)
+                cases.append(p)
+    p = tmp_path / "oiio.tif"  # OpenImageIO's own zip TIFF
+    write_image(p, v / 65535.0, bits=16)
+    cases.append(p)
+    for p in cases:
+        ref = _oiio_float(p)
+        rr = RowReader(p)
+        assert rr._fast is not None, p
+        got = np.concatenate([rr.read(y, min(61, y + 10)) for y in range(0, 61, 10)])
+        assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), ref.view(np.uint32))
+        assert np.array_equal(rr.read(3, 5), ref[3:5])  # backwards, inside one strip
+        if ref.shape[2] == 3:
+            g = RowReader(p, channels=["G", "B"]).read(6, 30)
+            assert np.array_equal(g, ref[6:30, :, 1:3])
+            assert np.array_equal(RowReader(p, channels=["B", "R"]).read(0, 9), ref[:9, :, [2, 0]])
+        rr.close()
+
+
+def test_row_reader_damaged_strip_and_other_tiffs(tmp_path):
+    """A damaged strip is a DataError naming the file; a TIFF the fast path does not handle
+    (8-bit, float, tiled) is left to OpenImageIO."""
+    pytest.importorskip("deflate")
+    import OpenImageIO as oiio
+
+    from silkjax.io.images import RowReader, _TiffStrips, write_exr, write_image
+
+    v = np.random.default_rng(4).integers(0, 65536, (40, 50, 3)).astype(np.uint16)
+    p = tmp_path / "a.tif"
+    _write_tiff(p, v, "II", 2, 8)
+    b = bytearray(p.read_bytes())
+    b[8 + 30 : 8 + 60] = bytes(30)  # inside the first strip's deflate stream
+    p.write_bytes(bytes(b))
+    with pytest.raises(DataError, match=r"a\.tif.*cannot read pixels"):
+        RowReader(p).read(0, 8)
+    for name, write in (
+        ("eight.tif", lambda q: write_image(q, v / 65535.0, bits=8)),
+        ("float.tif", lambda q: write_exr(q, v / 65535.0)),
+    ):
+        q = tmp_path / name
+        write(q)
+        rr = RowReader(q, colorspace="linear")
+        assert rr._fast is None
+        assert np.array_equal(rr.read(0, 40), _oiio_float(q))
+    s = oiio.ImageSpec(50, 40, 3, oiio.UINT16)
+    s.tile_width = s.tile_height = 16
+    q = str(tmp_path / "tiled.tif")
+    out = oiio.ImageOutput.create(q)
+    out.open(q, s)
+    out.write_image(v)
+    out.close()
+    assert _TiffStrips.probe(q, 50, 40, 3) is None  # tiles: OpenImageIO's (read_image)

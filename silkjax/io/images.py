@@ -14,6 +14,7 @@ Pixel values come back as float32 ``(H, W, C)``, top row first:
 from __future__ import annotations
 
 import os
+import struct
 
 import numpy as np
 
@@ -347,6 +348,7 @@ class RowReader:
 
         self.path = os.fspath(path)
         self._inp = None
+        self._fast = None
         self._raw = None
         self._tmp = None
         if is_raw(self.path):
@@ -374,6 +376,17 @@ class RowReader:
             self._ch = (self._index[0], self._index[0] + len(self._index))
             self._index = None
         self._srgb = colorspace == "srgb" or (colorspace == "auto" and spec.format == oiio.UINT8)
+        if (
+            spec.format == oiio.UINT16
+            and self._inp.format_name() == "tiff"
+            and spec.tile_width == 0
+            and (spec.x, spec.y) == (0, 0)
+            and self._inp.current_subimage() == 0
+        ):  # the common 16-bit strip TIFF: decoded with libdeflate (identical values)
+            self._fast = _TiffStrips.probe(self.path, spec.width, spec.height, spec.nchannels)
+            if self._fast is not None:
+                self._inp.close()
+                self._inp = None
 
     def read(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` as float32 ``(y1 − y0, W, C)``."""
@@ -381,13 +394,16 @@ class RowReader:
 
         if not 0 <= y0 < y1 <= self.height:
             raise DataError(self.path, f"rows {(y0, y1)} outside the image's 0..{self.height}")
-        if self._inp is None:
+        if self._fast is not None:
+            px = self._fast.read(y0, y1, *self._ch)
+        elif self._inp is None:
             return self._read_raw(y0, y1)
-        c0, c1 = self._ch
-        px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, c0, c1, oiio.FLOAT)
-        if px is None:
-            raise DataError(self.path, f"cannot read pixels: {self._inp.geterror()}")
-        px = np.asarray(px, dtype=np.float32).reshape(-1, self.width, c1 - c0)
+        else:
+            c0, c1 = self._ch
+            px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, c0, c1, oiio.FLOAT)
+            if px is None:
+                raise DataError(self.path, f"cannot read pixels: {self._inp.geterror()}")
+            px = np.asarray(px, dtype=np.float32).reshape(-1, self.width, c1 - c0)
         if self._index is not None:
             px = px[:, :, self._index]
         return _srgb_to_linear(px) if self._srgb else px
@@ -417,6 +433,9 @@ class RowReader:
         if self._inp is not None:
             self._inp.close()
             self._inp = None
+        if self._fast is not None:
+            self._fast.close()
+            self._fast = None
         if self._raw is not None:
             del self._raw
             self._raw = None
@@ -429,3 +448,152 @@ class RowReader:
             self.close()
         except Exception:
             pass
+
+
+# --- a faster decoder for the capture's common case: 16-bit deflate-compressed strip TIFFs ------
+
+_TIFF_TYPES = {3: ("H", 2), 4: ("I", 4)}  # SHORT, LONG: what the tags read here use
+_U16_SCALE = np.float32(1.0 / 65535.0)
+"""OpenImageIO's uint16 -> float conversion: ``float32(v) * float32(1 / 65535)`` (bit for bit)."""
+
+
+def _deflate():
+    try:
+        import deflate  # libdeflate: ~2.3x zlib's inflate speed, releases the GIL
+
+        return deflate
+    except ImportError:  # pragma: no cover - optional speed-up
+        return None
+
+
+class _TiffStrips:
+    """Rows of a strip-organised, deflate-compressed (zip), unsigned 16-bit TIFF with 1 or 3
+    samples per pixel and no extra samples (what cameras' and silkjax's own 16-bit exports
+    are), decoded with libdeflate and NumPy instead of OpenImageIO/libtiff: zlib's inflate is
+    ~75 % of libtiff's time on these files, libdeflate inflates ~2.3x faster, and the values are
+    OpenImageIO's bit for bit (``v * float32(1/65535)``, horizontal predictor undone modulo
+    2^16). :meth:`probe` returns ``None`` for any other file (tiles, other compressions or bit
+    depths, big-endian BigTIFF, orientation, extra samples …), which OpenImageIO then reads.
+    The last decoded strip is kept, so forward reads of bands shorter than a strip decode each
+    strip once."""
+
+    def __init__(self, path, fd, width, height, spp, rps, offsets, counts, predictor, order):
+        self.path, self._fd = path, fd
+        self.width, self.height, self.spp, self.rps = width, height, spp, rps
+        self._offsets, self._counts, self._predictor = offsets, counts, predictor
+        self._dtype = np.dtype(order + "u2")
+        self._lib = _deflate()
+        self._last: tuple[int, np.ndarray] | None = None
+
+    @classmethod
+    def probe(cls, path: str, width: int, height: int, nchannels: int) -> _TiffStrips | None:
+        if _deflate() is None:
+            return None
+        try:
+            f = open(path, "rb")
+        except OSError:
+            return None
+        try:
+            tags = cls._tags(f)
+        except (OSError, ValueError, struct.error):
+            tags = None
+        if tags is None:
+            f.close()
+            return None
+        order, t = tags
+        one = lambda k, d=None: t[k][0] if k in t and len(t[k]) == 1 else d  # noqa: E731
+        spp = one(277, 1)
+        rps = min(one(278, 2**32 - 1), height)
+        offsets, counts = t.get(273), t.get(279)
+        ok = (
+            one(256) == width
+            and one(257) == height
+            and spp == nchannels
+            and spp in (1, 3)
+            and t.get(258, [1] * spp) == [16] * spp
+            and one(259) in (8, 32946)  # Adobe deflate, old-style deflate
+            and one(262) in (1, 2)  # BlackIsZero, RGB (not MinIsWhite, palette, YCbCr)
+            and one(284, 1) == 1  # interleaved samples
+            and one(317, 1) in (1, 2)  # no predictor, horizontal differencing
+            and t.get(339, [1] * spp) == [1] * spp  # unsigned integers
+            and one(274, 1) == 1  # top-left orientation
+            and 338 not in t  # no extra (alpha) samples: OpenImageIO may premultiply them
+            and not any(k in t for k in (322, 323, 324, 325))  # strips, not tiles
+            and offsets is not None
+            and counts is not None
+            and len(offsets) == len(counts) == -(-height // rps)
+        )
+        if not ok:
+            f.close()
+            return None
+        return cls(path, f, width, height, spp, rps, offsets, counts, one(317, 1), order)
+
+    @staticmethod
+    def _tags(f) -> tuple[str, dict[int, list[int]]] | None:
+        """The first IFD's SHORT/LONG tags of a classic TIFF, or None (BigTIFF, not a TIFF)."""
+        head = f.read(8)
+        if len(head) < 8 or head[:2] not in (b"II", b"MM"):
+            return None
+        bo = "<" if head[:2] == b"II" else ">"
+        magic, ifd = struct.unpack(bo + "HI", head[2:])
+        if magic != 42:
+            return None
+        f.seek(ifd)
+        (n,) = struct.unpack(bo + "H", f.read(2))
+        raw = f.read(12 * n)
+        if len(raw) < 12 * n:
+            return None
+        tags: dict[int, list[int]] = {}
+        for k in range(n):
+            tag, typ, count, value = struct.unpack(bo + "HHI4s", raw[12 * k : 12 * k + 12])
+            if typ not in _TIFF_TYPES:
+                continue
+            code, size = _TIFF_TYPES[typ]
+            if count * size <= 4:
+                data = value[: count * size]
+            else:
+                (off,) = struct.unpack(bo + "I", value)
+                f.seek(off)
+                data = f.read(count * size)
+                if len(data) < count * size:
+                    return None
+            tags[tag] = list(struct.unpack(f"{bo}{count}{code}", data))
+        return bo, tags
+
+    def _strip(self, s: int) -> np.ndarray:
+        """Strip `s` as native uint16 ``(rows, W, spp)``."""
+        if self._last is not None and self._last[0] == s:
+            return self._last[1]
+        rows = min(self.rps, self.height - s * self.rps)
+        n = rows * self.width * self.spp * 2
+        data = os.pread(self._fd.fileno(), self._counts[s], self._offsets[s])
+        try:
+            buf = self._lib.zlib_decompress(data, n)
+        except Exception as e:  # deflate.DeflateError: a damaged or truncated file
+            raise DataError(
+                self.path, f"cannot read pixels: strip {s} does not decode ({e})"
+            ) from None
+        if len(buf) != n:
+            raise DataError(
+                self.path, f"cannot read pixels: strip {s} holds {len(buf)} bytes, not {n}"
+            )
+        a = np.frombuffer(buf, self._dtype).reshape(rows, self.width, self.spp)
+        if self._dtype != np.dtype(np.uint16):
+            a = a.astype(np.uint16)
+        if self._predictor == 2:  # horizontal differencing, per sample, modulo 2^16
+            np.cumsum(a, axis=1, dtype=np.uint16, out=a)
+        self._last = (s, a)
+        return a
+
+    def read(self, y0: int, y1: int, c0: int, c1: int) -> np.ndarray:
+        """Rows ``y0:y1``, channels ``c0:c1`` as float32 ``(y1 − y0, W, c1 − c0)``."""
+        out = np.empty((y1 - y0, self.width, c1 - c0), np.float32)
+        for s in range(y0 // self.rps, (y1 - 1) // self.rps + 1):
+            a, top = self._strip(s), s * self.rps
+            r0, r1 = max(y0, top), min(y1, top + len(a))
+            np.multiply(a[r0 - top : r1 - top, :, c0:c1], _U16_SCALE, out=out[r0 - y0 : r1 - y0])
+        return out
+
+    def close(self) -> None:
+        self._last = None
+        self._fd.close()
