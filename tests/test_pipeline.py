@@ -415,7 +415,8 @@ def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monk
     """The fit stage's one compiled correction per tile (tiles.load_tile) gives what correcting
     frame by frame does (load_tile_frames): the same values (the translated comb shots to float
     rounding), masks and padding, every tile including the short last one; with the comb
-    translation's halo each frame is still opened once (overlapping rows kept, not re-decoded)."""
+    translation's halo each frame is still opened once (overlapping rows kept, not re-decoded);
+    the raw rows' buffers, reused from tile to tile, leave nothing of one tile in the next."""
     from silkjax.io import images
     from silkjax.io.capture import read_capture
     from silkjax.pipeline.frames import FrameReader
@@ -453,6 +454,14 @@ def test_tile_program_matches_the_frame_by_frame_correction(shifted, align, monk
             else:
                 np.testing.assert_array_equal(u, v, err_msg=k)
         assert a.w[:P].mean() > 0.9 and a.Y[:P].max() > 0.05  # real observations, not zeros
+        raw = ctx.scratch["raw"]  # the raw-row buffers kept for the next tile: no output in them
+        assert not any(np.may_share_memory(getattr(a, k), r) for k in ("y", "w", "Y", "Wt") for r in raw)  # fmt: skip
+        if y0 == 0:
+            first = a
+    # the first tile again, into the buffers the last one filled: the same bits
+    again = load_tile(cap, FrameReader(cap), ctx, 0, rows, SETTINGS)
+    for k in ("y", "w", "Y", "Wt"):
+        np.testing.assert_array_equal(getattr(again, k), getattr(first, k), err_msg=k)
     fast.close(), slow.close()
     assert _tile_program()._cache_size() == compiled + 1  # one compile for every tile
 

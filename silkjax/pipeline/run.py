@@ -8,7 +8,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import asdict
 
 import numpy as np
@@ -346,8 +346,23 @@ def _run(
     wait_s: list[float] = []  # per tile: waiting for the reader thread
     todo = [i for i in range(n_tiles) if i not in done]
     rows_of = lambda i: (i * tile_rows, min(H, (i + 1) * tile_rows))  # noqa: E731
-    with bars.bar(H * W, "fit", "px") as bar, ThreadPoolExecutor(1) as pool:
+    with (
+        bars.bar(H * W, "fit", "px") as bar,
+        ThreadPoolExecutor(1) as pool,
+        ThreadPoolExecutor(1) as writer,
+    ):
         bar.update(sum(min(tile_rows, H - i * tile_rows) * W for i in done))
+        # the writer thread saves a fitted tile while the next one is fitted; its checkpoint
+        # comes once the file is there, before the next tile's save starts
+        saving = None
+
+        def saved() -> None:
+            j, job = saving
+            job.result()
+            y0, y1 = rows_of(j)
+            bar.update((y1 - y0) * W)
+            checkpoint(f"fit:{j}")
+
         # the reader thread reads and corrects the next tile while this one is fitted
         if rect is None:
             load = lambda i: pool.submit(load_tile, cap, reader, ctx, *rows_of(i), settings)  # noqa: E731
@@ -372,16 +387,23 @@ def _run(
                     res = solve_tile(cap, tctx, inp, settings)
                 solve_s.append(time.perf_counter() - ts)
                 wait_s.append(tw)
-                _state.save_npz(os.path.join(tiles_dir, f"tile_{i:05d}.npz"), **res)
-                y0, y1 = rows_of(i)
-                bar.update((y1 - y0) * W)
-                checkpoint(f"fit:{i}")
+                if saving is not None:
+                    saved()
+                path = os.path.join(tiles_dir, f"tile_{i:05d}.npz")
+                saving = (i, writer.submit(_state.save_npz, path, **res))
                 new += 1
                 if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
+                    saved()
+                    saving = None
                     raise KeyboardInterrupt
+            if saving is not None:
+                saved()
+                saving = None
         finally:
             if pending is not None:
                 pending.cancel()
+            if saving is not None:  # an error elsewhere: the tile in hand is finished first
+                wait([saving[1]])
     reader.close()
     t = stage("fit", t)
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,7 +62,8 @@ class FitContext:
     shots are translated by ``(2,)`` (None: not aligned), the sample view `geometries`, light and view directions `L`, `V`
     ``(J, 3)``, the photometric-stereo `lights` ``(K, 3)``, the spectral `calibration`, the
     `illuminant` spectrum ``(W,)`` and `cmfs` ``(W, 3)``, the report's `sample_pixels`
-    (row, column) and the `settings`.
+    (row, column) and the `settings`; `scratch` holds the buffers :func:`load_tile` reuses from
+    one tile to the next (filled by the run's tiles, not part of its inputs).
     """
 
     tile_pixels: int
@@ -76,6 +77,7 @@ class FitContext:
     cmfs: object
     sample_pixels: list[tuple[int, int]]
     settings: FitSettings
+    scratch: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 @dataclass
@@ -117,23 +119,32 @@ def load_tile(cap, reader, ctx: FitContext, y0: int, y1: int, settings: FitSetti
         dst[: a - r0] = px[:1]
         dst[b - r0 :] = px[-1:]
 
-    R = np.empty((len(frames), RH, W, 3), np.float32)
-    with ThreadPoolExecutor(READ_THREADS) as pool:  # decoding releases the GIL
-        list(pool.map(lambda k: put(R[k], reader.raw(frames[k], a, b)), range(len(frames))))
-    D = np.empty((len(dark_frames), RH, W, 3), np.float32)
-    for k, f in enumerate(dark_frames):
-        put(D[k], reader.dark(f, a, b))
-    y, w, Y, Wt = _tile_program()(
-        R,
-        D,
-        np.asarray([f.exposure_s for f in frames], np.float32),
-        np.asarray([math.cos(math.radians(f.theta_l)) for f in frames], np.float32),
-        np.float32(cap.white_reflectance),
-        np.float32(cap.saturation),
-        np.int32((y1 - y0) * W),
-        None if ctx.shift is None else np.asarray(-ctx.shift, np.float32),
-        lay,
-    )
+    shapes = ((len(frames), RH, W, 3), (len(dark_frames), RH, W, 3))
+    # the raw rows go into buffers kept from the last tile (a fresh ~60 MB array a tile costs its
+    # page faults and the kernel's zeroing of every page), aligned so that the compiled program
+    # reads them in place instead of copying them; a second reader at once gets its own
+    bufs = ctx.scratch.pop("raw", None)
+    if bufs is None or tuple(x.shape for x in bufs) != shapes:
+        bufs = tuple(_aligned_empty(sh) for sh in shapes)
+    R, D = bufs
+    try:
+        with ThreadPoolExecutor(READ_THREADS) as pool:  # decoding releases the GIL
+            list(pool.map(lambda k: put(R[k], reader.raw(frames[k], a, b)), range(len(frames))))
+        for k, f in enumerate(dark_frames):
+            put(D[k], reader.dark(f, a, b))
+        y, w, Y, Wt = _run_tile_program(
+            R,
+            D,
+            np.asarray([f.exposure_s for f in frames], np.float32),
+            np.asarray([math.cos(math.radians(f.theta_l)) for f in frames], np.float32),
+            np.float32(cap.white_reflectance),
+            np.float32(cap.saturation),
+            np.int32((y1 - y0) * W),
+            None if ctx.shift is None else np.asarray(-ctx.shift, np.float32),
+            lay,
+        )
+    finally:
+        ctx.scratch["raw"] = bufs
     y, w = np.asarray(y), np.asarray(w)
     N = None
     if cap.normals == "photometric":
@@ -274,6 +285,32 @@ def _tile_program():
     import jax
 
     return jax.jit(_correct_tile, static_argnames=("lay",))
+
+
+ALIGN = 64
+"""Byte alignment of :func:`load_tile`'s raw buffers (what JAX's CPU client needs to read a
+NumPy array in place)."""
+
+
+def _aligned_empty(shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+    """An uninitialised C-contiguous array whose data start at a multiple of :data:`ALIGN`
+    bytes."""
+    n = math.prod(shape) * np.dtype(dtype).itemsize
+    raw = np.empty(n + ALIGN, np.uint8)
+    off = -raw.ctypes.data % ALIGN
+    return raw[off : off + n].view(dtype).reshape(shape)
+
+
+def _run_tile_program(R, D, *args):
+    """:func:`_tile_program` on the raw rows `R` and darks `D` read in place (no copy into
+    JAX's buffers: they are aliased, so they must not change until this returns), finished:
+    returns ``(y, w, Y, Wt)`` as NumPy arrays, none of which shares memory with `R` or `D`."""
+    import jax
+
+    Rj, Dj = (jax.device_put(a, may_alias=True) for a in (R, D))
+    out = jax.block_until_ready(_tile_program()(Rj, Dj, *args))
+    del Rj, Dj
+    return tuple(np.asarray(o) for o in out)
 
 
 def _given_normals(cap, y0: int, y1: int, P_pad: int) -> np.ndarray:
