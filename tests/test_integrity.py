@@ -478,3 +478,37 @@ def test_space_estimate_counts_the_model_family_maps(synthetic_capture):
     channels = sum(len(c) for c, _ in map_files(cap, FitSettings(model="auto")).values())
     assert channels > 10
     assert auto - paper == 2 * 4 * channels * SIZE * SIZE
+
+
+def test_lights_found_in_the_scan_equal_the_lights_stages_own_read(ds):
+    """The scan finds the light on each open ball frame in its one read (issue 14 item 3); the
+    lights stage takes them and gives exactly what it computes from its own read of the ball
+    frames, and falls back to that read when the scan found none (a rectified reader, a ball
+    box that differs)."""
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline.checks import preflight
+    from silkjax.pipeline.frames import FrameReader
+    from silkjax.pipeline.lights import ball_box, calibrate_lights
+    from silkjax.pipeline.progress import StageProgress
+    from silkjax.pipeline.scan import scan
+
+    cap = read_capture(ds)
+    pre = preflight(cap)
+    reader = FrameReader(cap)
+    scan(cap, reader, StageProgress(None), ball_mask=pre.ball_mask)
+    balls = cap.of("ball", "open")
+    assert balls and set(reader.ball_lights) == {f.path for f in balls}
+    box = ball_box(pre.ball_mask)
+    assert all(b == box for b, _ in reader.ball_lights.values())
+    fresh = calibrate_lights(cap, FrameReader(cap), mask=pre.ball_mask)
+    # the stage must use the scan's directions: poisoned ones show up in its result
+    poisoned = FrameReader(cap)
+    poisoned.ball_lights = {p: (b, -L) for p, (b, L) in reader.ball_lights.items()}
+    got = calibrate_lights(cap, poisoned, mask=pre.ball_mask, accept=["lights"])
+    assert np.array_equal(got.lights, -fresh.lights)
+    used = calibrate_lights(cap, reader, mask=pre.ball_mask)
+    assert np.array_equal(used.lights, fresh.lights) and used.deviation_deg == fresh.deviation_deg
+    # found in another box (another mask): read again
+    reader.ball_lights = {p: ((0, 1, 0, 1), -L) for p, (_, L) in reader.ball_lights.items()}
+    again = calibrate_lights(cap, reader, mask=pre.ball_mask)
+    assert np.array_equal(again.lights, fresh.lights)

@@ -22,6 +22,10 @@ class FrameReader:
         self._open: dict = {}
         self._last: dict[str, int] = {}
         self._kept: dict[str, tuple[int, np.ndarray]] = {}
+        self.ball_lights: dict[str, tuple[tuple[int, int, int, int], np.ndarray]] = {}
+        """Per ball frame path, the light direction the scan found on it and the ball box
+        (:func:`silkjax.pipeline.lights.ball_box`) it was found in: the lights stage uses
+        them instead of reading the ball frames again."""
 
     def raw(self, frame, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of a frame ``(y1 − y0, W, 3)``, as read (no correction). Reads go

@@ -47,6 +47,32 @@ def ball_precision_deg(radius_px: float, nominal: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 / (max(radius_px, 1e-6) * n_z))
 
 
+def ball_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """The rows ``y0:y1`` and columns ``x0:x1`` the lights stage reads of each ball frame: the
+    ball mask's bounding box, two columns wider on each side (within the frame)."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    y0, y1 = int(rows[0]), int(rows[-1]) + 1
+    x0, x1 = max(0, int(cols[0]) - 2), min(mask.shape[1], int(cols[-1]) + 3)
+    return y0, y1, x0, x1
+
+
+def ball_grey(rows: np.ndarray, x0: int, x1: int) -> np.ndarray:
+    """Grey float64 ``(h, x1 − x0)`` of raw rows ``(h, W, 3)``, columns ``x0:x1``: the channel
+    mean (element-wise, so any band of rows gives the same values as the whole box)."""
+    a = rows[:, x0:x1].astype(np.float64)
+    return (a[..., 0] + a[..., 1] + a[..., 2]) / 3  # = mean(axis=2), without its slow path
+
+
+def ball_light(grey: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The light direction ``(3,)`` found on one ball frame's grey box (:func:`ball_grey` of
+    the :func:`ball_box` rows) with the mask's box: what :func:`calibrate_lights` computes for
+    that frame (:func:`silkjax.photometric.lights_from_ball` treats each image on its own)."""
+    from silkjax import photometric
+
+    return photometric.lights_from_ball(grey[None], mask)[0]
+
+
 def calibrate_lights(
     cap, reader: FrameReader, *, mask: np.ndarray | None = None, accept=frozenset()
 ) -> Lights:
@@ -78,25 +104,27 @@ def calibrate_lights(
         raise PipelineError(
             f"{cap.ball_mask}: the ball mask marks {int(m.sum())} pixels; it must mark the ball"
         )
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
-    y0, y1 = int(rows[0]), int(rows[-1]) + 1
-    x0, x1 = max(0, int(cols[0]) - 2), min(m.shape[1], int(cols[-1]) + 3)
-    # only the ball's bounding box, in grey: bounded memory for large frames; the frames decoded
-    # READ_THREADS at a time (decoding releases the GIL; each frame read once, by one thread)
-    from concurrent.futures import ThreadPoolExecutor
-
-    from silkjax.pipeline.tiles import READ_THREADS
-
-    def grey(f) -> np.ndarray:
-        a = reader.raw(f, y0, y1)[:, x0:x1].astype(np.float64)
-        return (a[..., 0] + a[..., 1] + a[..., 2]) / 3  # = mean(axis=2), without its slow path
-
+    box = ball_box(m)
+    y0, y1, x0, x1 = box
     frames = list(dict.fromkeys(balls[f.light_angles] for f in ps))  # each ball frame once
-    with ThreadPoolExecutor(READ_THREADS) as pool:
-        read = dict(zip(frames, pool.map(grey, frames)))
-    imgs = np.stack([read[balls[f.light_angles]] for f in ps])
-    L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
+    found = getattr(reader, "ball_lights", {})  # a rectified reader has none
+    if all(found.get(f.path, (None,))[0] == box for f in frames):
+        # found by the scan in its one read of each frame (ball_light: the same computation)
+        L = np.stack([found[balls[f.light_angles].path][1] for f in ps])
+    else:
+        # only the ball's bounding box, in grey: bounded memory for large frames; the frames
+        # decoded READ_THREADS at a time (decoding releases the GIL; each read by one thread)
+        from concurrent.futures import ThreadPoolExecutor
+
+        from silkjax.pipeline.tiles import READ_THREADS
+
+        def grey(f) -> np.ndarray:
+            return ball_grey(reader.raw(f, y0, y1), x0, x1)
+
+        with ThreadPoolExecutor(READ_THREADS) as pool:
+            read = dict(zip(frames, pool.map(grey, frames)))
+        imgs = np.stack([read[balls[f.light_angles]] for f in ps])
+        L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
     dev = np.degrees(np.arccos(np.clip(np.sum(L * nominal, axis=1), -1, 1)))
     radius = photometric.fit_circle(m[y0:y1, x0:x1])[2]
     prec = ball_precision_deg(radius, nominal)

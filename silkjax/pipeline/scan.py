@@ -62,15 +62,25 @@ class _FrameStats:
     lowest: float = 0.0
     crop: np.ndarray | None = None
     digest: str = ""
+    ball_light: np.ndarray | None = None
 
 
-def _frame_stats(cap, f, band_rows: int, c: int) -> _FrameStats:
+def _frame_stats(cap, f, band_rows: int, c: int, ball=None) -> _FrameStats:
     """One frame read band by band (a reader of its own: this runs in a scan thread): counts of
-    non-finite, saturated and negative pixels, the sum of its levels, its content hash and, for
-    a sample frame, the central ``(c, c)`` grey crop."""
+    non-finite, saturated and negative pixels, the sum of its levels, its content hash, for
+    a sample frame the central ``(c, c)`` grey crop and, for an open-shot ball frame with `ball`
+    ``(box, mask box)`` given, the light direction found on the ball
+    (:func:`silkjax.pipeline.lights.ball_light`; ``None`` where that fails: the lights stage
+    then reads the frame itself and says why)."""
+    from silkjax.pipeline.lights import ball_grey, ball_light
+
     H, W = cap.height, cap.width
     cy0, cx0 = (H - c) // 2, (W - c) // 2
     st = _FrameStats(crop=np.zeros((c, c), np.float32) if f.kind == "sample" else None)
+    grey = None
+    if ball is not None and f.kind == "ball" and f.shot == "open":
+        (by0, by1, bx0, bx1), _ = ball
+        grey = np.empty((by1 - by0, bx1 - bx0), np.float64)
     # SHA-256 (hardware-accelerated on current CPUs: ~1.5 GB/s here against blake2b's 0.8;
     # 200 MB of decoded pixels a 4096^2 frame), truncated to 128 bits as before
     digest = hashlib.sha256()
@@ -108,10 +118,40 @@ def _frame_stats(cap, f, band_rows: int, c: int) -> _FrameStats:
                 a, b = max(y0, cy0), min(y1, cy0 + c)
                 if a < b:
                     st.crop[a - cy0 : b - cy0] = px[a - y0 : b - y0, cx0 : cx0 + c].mean(axis=2)
+            if grey is not None:
+                a, b = max(y0, by0), min(y1, by1)
+                if a < b:
+                    grey[a - by0 : b - by0] = ball_grey(px[a - y0 : b - y0], bx0, bx1)
     finally:
         reader.close()
     st.digest = digest.hexdigest()[:32]
+    if grey is not None and not st.bad:
+        try:
+            st.ball_light = ball_light(grey, ball[1])
+        except Exception:  # the lights stage reads the frame again and reports the problem
+            st.ball_light = None
     return st
+
+
+def _ball(cap, mask: np.ndarray | None):
+    """``(ball box, the mask's box)`` for the lights the scan finds on the ball frames, or
+    ``None`` (no ball frames, no photometric-stereo frames, an unusable mask: the lights
+    stage reads and reports)."""
+    from silkjax.pipeline.lights import ball_box
+
+    if cap.ball_mask is None or not cap.of("ps", "open") or not cap.of("ball", "open"):
+        return None
+    try:
+        if mask is None:
+            from silkjax.io.images import read_image
+
+            mask = read_image(cap.ball_mask, colorspace="linear").max(axis=2) > 0.5
+        if mask.shape != (cap.height, cap.width) or mask.sum() < 50:
+            return None
+        y0, y1, x0, x1 = box = ball_box(mask)
+        return box, mask[y0:y1, x0:x1]
+    except Exception:  # the lights stage reads the mask again and names the problem
+        return None
 
 
 def scan(
@@ -123,22 +163,26 @@ def scan(
     accept: frozenset[str] = frozenset(),
     checkpoint=None,
     plausible: bool = True,
+    ball_mask: np.ndarray | None = None,
 ) -> ScanResult:
     """Read every frame once: non-finite pixels, all-saturated frames, negative levels and the
     :func:`plausibility` checks are errors; returns per-frame statistics, content hashes and
     central grey crops of the sample views for registration. `plausible=False` leaves
-    :func:`plausibility` to the caller."""
+    :func:`plausibility` to the caller. The light directions on the mirrored ball's frames
+    are found in the same read and left in ``reader.ball_lights`` for the lights stage
+    (`ball_mask`: the ball's mask ``(H, W)`` where already read; else it is read here)."""
     H, W = cap.height, cap.width
     c = min(512, H, W)
     res = ScanResult()
     frames = list(cap.frames)
+    ball = _ball(cap, ball_mask)
     with (
         progress.bar(len(frames), "scan", "frame") as bar,
         ThreadPoolExecutor(SCAN_THREADS) as pool,
     ):
         # frames are read SCAN_THREADS at a time (decoding releases the GIL); their results are
         # checked and recorded in frames.csv order, so errors and checkpoints come as before
-        submit = lambda k: pool.submit(_frame_stats, cap, frames[k], band_rows, c)  # noqa: E731
+        submit = lambda k: pool.submit(_frame_stats, cap, frames[k], band_rows, c, ball)  # noqa: E731
         pending = [submit(k) for k in range(min(SCAN_THREADS, len(frames)))]
         for k, f in enumerate(frames):
             st = pending.pop(0).result()
@@ -176,6 +220,8 @@ def scan(
                 "mean": mean / max(total * 3, 1),
             }
             res.hashes[f.file] = st.digest
+            if st.ball_light is not None:
+                reader.ball_lights[f.path] = (ball[0], st.ball_light)
             if crop is not None:
                 res.crops[f.path] = crop
             bar.update(1)
