@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PatchStats", "extract_patches", "homography"]
+__all__ = ["PatchStats", "extract_patches", "homography", "patch_pixels", "patch_stats"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,109 @@ def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return np.append(h, 1.0).reshape(3, 3)
 
 
+def _check(corners, fraction: float, H: int, W: int, name: str) -> np.ndarray:
+    c = np.asarray(corners, float)
+    if c.shape != (4, 2):
+        raise ValueError(f"{name}: `corners` must have shape (4, 2), got {c.shape}")
+    if not 0 < fraction <= 1:
+        raise ValueError(f"{name}: `fraction` must be in (0, 1], got {fraction}")
+    inside = (c[:, 0] >= -0.5) & (c[:, 0] <= W - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= H - 0.5)
+    if not inside.all():
+        raise ValueError(f"{name}: corners {c[~inside].tolist()} lie outside the {W}×{H} image")
+    return c
+
+
+def patch_pixels(
+    corners: np.ndarray,
+    rows: int,
+    cols: int,
+    shape: tuple[int, int],
+    *,
+    fraction: float = 0.5,
+    _name: str = "patch_pixels",
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The pixels :func:`extract_patches` samples of each patch: per patch (row-major from the
+    first corner) its rows and columns ``(n_k,)`` each, in row-major order. Arguments as
+    :func:`extract_patches`'s; `shape` is the image's ``(H, W)``.
+
+    Each pixel centre is mapped to the unit square by the inverse homography and kept where it
+    falls in the central `fraction` of a cell; only the pixels in the bounding box of each
+    patch's central part (its four corners mapped forward, one pixel wider) are tested.
+    """
+    H, W = int(shape[0]), int(shape[1])
+    c = _check(corners, fraction, H, W, _name)
+    unit = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    Hinv = homography(c, unit)
+    Hfwd = homography(unit, c)
+    x0, y0 = np.floor(c.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(c.max(axis=0)).astype(int)
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, W - 1), min(y1, H - 1)
+    half = fraction / 2
+    out = []
+    for k in range(rows * cols):
+        r, q = divmod(k, cols)
+        us = np.array([q + 0.5 - half, q + 0.5 + half]) / cols
+        vs = np.array([r + 0.5 - half, r + 0.5 + half]) / rows
+        pts = np.array([[u, v, 1.0] for u in us for v in vs]).T
+        m = Hfwd @ pts
+        px, py = m[0] / m[2], m[1] / m[2]
+        bx0, bx1 = max(x0, int(np.floor(px.min())) - 1), min(x1, int(np.ceil(px.max())) + 1)
+        by0, by1 = max(y0, int(np.floor(py.min())) - 1), min(y1, int(np.ceil(py.max())) + 1)
+        if bx0 > bx1 or by0 > by1:
+            out.append((np.zeros(0, int), np.zeros(0, int)))
+            continue
+        # the same per-pixel test as over the chart's whole bounding box (row-major order kept)
+        ys, xs = np.mgrid[by0 : by1 + 1, bx0 : bx1 + 1]
+        p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0)
+        qq = Hinv @ p
+        u, v = qq[0] / qq[2], qq[1] / qq[2]
+        cu, cv = u * cols, v * rows
+        col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
+        central = (
+            (np.abs(cu - col - 0.5) <= half)
+            & (np.abs(cv - row - 0.5) <= half)
+            & (col >= 0)
+            & (col < cols)
+            & (row >= 0)
+            & (row < rows)
+            & (row * cols + col == k)
+        )
+        sel = np.flatnonzero(central)
+        out.append((ys.ravel()[sel], xs.ravel()[sel]))
+    return out
+
+
+def patch_stats(
+    values: list[np.ndarray], cols: int, *, clip_sigma: float = 3.0, min_pixels: int = 4
+) -> PatchStats:
+    """:class:`PatchStats` of each patch's sampled pixel values ``(n_k, C)`` float64 (in
+    :func:`patch_pixels`'s order): the robust mean and spread of :func:`extract_patches`."""
+    n = len(values)
+    C = values[0].shape[1] if n else 0
+    means, stds = np.zeros((n, C)), np.zeros((n, C))
+    counts, rejected = np.zeros(n, int), np.zeros(n, int)
+    for k, vals in enumerate(values):
+        if len(vals) < min_pixels:
+            raise ValueError(
+                f"extract_patches: patch {k} (row {k // cols}, column {k % cols}) covers "
+                f"{len(vals)} pixels, fewer than {min_pixels}: check the corners and rows×cols"
+            )
+        keep = np.ones(len(vals), bool)
+        for _ in range(3):
+            med = np.median(vals[keep], axis=0)
+            mad = 1.4826 * np.median(np.abs(vals[keep] - med), axis=0)
+            scale = np.maximum(mad, 1e-6 * np.maximum(np.abs(med), 1e-3))
+            new = np.all(np.abs(vals - med) <= clip_sigma * scale, axis=1)
+            if new.sum() < min_pixels or np.array_equal(new, keep):
+                break
+            keep = new
+        kept = vals[keep]
+        means[k], stds[k] = kept.mean(axis=0), kept.std(axis=0, ddof=1) if len(kept) > 1 else 0.0
+        counts[k], rejected[k] = len(kept), len(vals) - len(kept)
+    return PatchStats(means, stds, counts, rejected)
+
+
 def extract_patches(
     image: np.ndarray,
     corners: np.ndarray,
@@ -69,77 +172,20 @@ def extract_patches(
     - `clip_sigma`: rejection threshold in robust (MAD) standard deviations.
     - `min_pixels`: a patch with fewer usable pixels raises ``ValueError``.
 
-    **Returns:** :class:`PatchStats`.
+    **Returns:** :class:`PatchStats` (the pixels of :func:`patch_pixels`, statistics of
+    :func:`patch_stats`).
     """
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[:, :, None]
     if img.ndim != 3:
         raise ValueError(f"extract_patches: `image` must be (H, W, C), got {img.shape}")
-    c = np.asarray(corners, float)
-    if c.shape != (4, 2):
-        raise ValueError(f"extract_patches: `corners` must have shape (4, 2), got {c.shape}")
-    if not 0 < fraction <= 1:
-        raise ValueError(f"extract_patches: `fraction` must be in (0, 1], got {fraction}")
-    H, W, C = img.shape
-    inside = (c[:, 0] >= -0.5) & (c[:, 0] <= W - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= H - 0.5)
-    if not inside.all():
-        raise ValueError(
-            f"extract_patches: corners {c[~inside].tolist()} lie outside the {W}×{H} image"
-        )
-    unit = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
-    Hinv = homography(c, unit)
-    x0, y0 = np.floor(c.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(c.max(axis=0)).astype(int)
-    x0, y0 = max(x0, 0), max(y0, 0)
-    x1, y1 = min(x1, W - 1), min(y1, H - 1)
-    half = fraction / 2
-    n = rows * cols
-    # the chart's bounding box in bands of rows (a 4096² frame's chart would otherwise take
-    # several GB of float64 coordinates), keeping each patch's central pixels in row-major order
-    parts: list[list[np.ndarray]] = [[] for _ in range(n)]
-    band = max(1, 2**20 // max(x1 - x0 + 1, 1))
-    for b0 in range(y0, y1 + 1, band):
-        ys, xs = np.mgrid[b0 : min(b0 + band, y1 + 1), x0 : x1 + 1]
-        p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0)
-        q = Hinv @ p
-        u, v = q[0] / q[2], q[1] / q[2]
-        cu, cv = u * cols, v * rows
-        col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
-        central = (
-            (np.abs(cu - col - 0.5) <= half)
-            & (np.abs(cv - row - 0.5) <= half)
-            & (col >= 0)
-            & (col < cols)
-            & (row >= 0)
-            & (row < rows)
-        )
-        sel = np.flatnonzero(central)
-        k_sel = (row * cols + col).ravel()[sel]
-        pix = img[ys.ravel()[sel], xs.ravel()[sel]].astype(np.float64)
-        order = np.argsort(k_sel, kind="stable")
-        ks, starts = np.unique(k_sel[order], return_index=True)
-        for k, chunk in zip(ks, np.split(pix[order], starts[1:])):
-            parts[k].append(chunk)
-    means, stds = np.zeros((n, C)), np.zeros((n, C))
-    counts, rejected = np.zeros(n, int), np.zeros(n, int)
-    for k in range(n):
-        vals = np.concatenate(parts[k]) if parts[k] else np.zeros((0, C))
-        if len(vals) < min_pixels:
-            raise ValueError(
-                f"extract_patches: patch {k} (row {k // cols}, column {k % cols}) covers "
-                f"{len(vals)} pixels, fewer than {min_pixels}: check the corners and rows×cols"
-            )
-        keep = np.ones(len(vals), bool)
-        for _ in range(3):
-            med = np.median(vals[keep], axis=0)
-            mad = 1.4826 * np.median(np.abs(vals[keep] - med), axis=0)
-            scale = np.maximum(mad, 1e-6 * np.maximum(np.abs(med), 1e-3))
-            new = np.all(np.abs(vals - med) <= clip_sigma * scale, axis=1)
-            if new.sum() < min_pixels or np.array_equal(new, keep):
-                break
-            keep = new
-        kept = vals[keep]
-        means[k], stds[k] = kept.mean(axis=0), kept.std(axis=0, ddof=1) if len(kept) > 1 else 0.0
-        counts[k], rejected[k] = len(kept), len(vals) - len(kept)
-    return PatchStats(means, stds, counts, rejected)
+    regions = patch_pixels(
+        corners, rows, cols, img.shape[:2], fraction=fraction, _name="extract_patches"
+    )
+    return patch_stats(
+        [img[ys, xs].astype(np.float64) for ys, xs in regions],
+        cols,
+        clip_sigma=clip_sigma,
+        min_pixels=min_pixels,
+    )

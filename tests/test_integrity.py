@@ -512,3 +512,33 @@ def test_lights_found_in_the_scan_equal_the_lights_stages_own_read(ds):
     reader.ball_lights = {p: ((0, 1, 0, 1), -L) for p, (_, L) in reader.ball_lights.items()}
     again = calibrate_lights(cap, reader, mask=pre.ball_mask)
     assert np.array_equal(again.lights, fresh.lights)
+
+
+def test_chart_read_in_patch_bands_equals_the_whole_chart(ds):
+    """The calibrate stage reads and corrects only the rows of the patches' central parts
+    (issue 14 item 3): its patch responses equal `extract_patches` on the corrected rows of the
+    whole chart, bit for bit."""
+    import math
+
+    from silkjax import chart
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline.calibrate import calibrate_chart
+    from silkjax.pipeline.checks import preflight
+    from silkjax.pipeline.frames import FrameReader
+
+    cap = read_capture(ds)
+    spec = cap.chart
+    corners = np.asarray(spec.corners, float)
+    y0 = max(0, int(math.floor(corners[:, 1].min())) - 1)
+    y1 = min(cap.height, int(math.ceil(corners[:, 1].max())) + 2)
+    reader = FrameReader(cap)
+    imgs = []
+    for shot in cap.shots:
+        f = cap.of("chart", shot)[0]
+        v, ok = reader.corrected(f, y0, y1, reader.white_level(shot, y0, y1))
+        imgs.append(np.where(ok, v / max(math.cos(math.radians(f.theta_l)), 1e-6), np.nan))
+    img = np.nan_to_num(np.concatenate(imgs, axis=2), nan=-1.0)
+    whole = chart.extract_patches(img, corners - [0.0, y0], spec.rows, spec.cols)
+    got = calibrate_chart(cap, FrameReader(cap), reference=preflight(cap).reference)
+    assert np.array_equal(got.chart.responses, whole.means)
+    assert np.array_equal(np.asarray(got.calibration.noise_std), whole.noise_std.astype(np.float32))

@@ -540,3 +540,33 @@ def test_row_reader_damaged_strip_and_other_tiffs(tmp_path):
     out.write_image(v)
     out.close()
     assert _TiffStrips.probe(q, 50, 40, 3) is None  # tiles: OpenImageIO's (read_image)
+
+
+def test_patch_pixels_equal_the_test_over_the_whole_chart():
+    """`chart.patch_pixels` tests only each patch's box (issue 14 item 3): it keeps exactly the
+    pixels, in the same row-major order, that the per-pixel test over the chart's whole bounding
+    box keeps, for perspective charts, odd grids and sampled fractions up to whole cells."""
+    from silkjax import chart
+
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        H, W = (int(x) for x in rng.integers(30, 200, 2))
+        c = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]]) + rng.normal(0, 0.04, (4, 2))
+        c = np.clip(c * [W - 1, H - 1], 0, [W - 1, H - 1])
+        rows, cols = (int(x) for x in rng.integers(1, 7, 2))
+        frac = float(rng.choice([0.3, 0.5, 0.77, 1.0]))
+        got = chart.patch_pixels(c, rows, cols, (H, W), fraction=frac)
+        Hinv = chart.homography(c, np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float))
+        x0, y0 = np.maximum(np.floor(c.min(axis=0)).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(c.max(axis=0)).astype(int), [W - 1, H - 1])
+        ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
+        q = Hinv @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+        cu, cv = q[0] / q[2] * cols, q[1] / q[2] * rows
+        col, row = np.floor(cu).astype(int), np.floor(cv).astype(int)
+        ok = (np.abs(cu - col - 0.5) <= frac / 2) & (np.abs(cv - row - 0.5) <= frac / 2)
+        ok &= (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        k = row * cols + col
+        for j, (gy, gx) in enumerate(got):
+            sel = ok & (k == j)
+            assert np.array_equal(gy, ys.ravel()[sel]) and np.array_equal(gx, xs.ravel()[sel])
+        assert sum(len(g[0]) for g in got) == ok.sum() > 0

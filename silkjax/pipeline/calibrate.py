@@ -48,6 +48,22 @@ class ChartCalibration:
     chart: ChartPatches | None
 
 
+def _row_bands(regions) -> list[tuple[int, int, list[int]]]:
+    """Row bands ``(a, b, patches)`` covering the pixel rows of every patch that has pixels:
+    each patch's rows lie in one band; overlapping or touching ranges share a band."""
+    spans = sorted(
+        (int(ys.min()), int(ys.max()) + 1, k) for k, (ys, _) in enumerate(regions) if ys.size
+    )
+    bands: list[list] = []
+    for a, b, k in spans:
+        if bands and a <= bands[-1][1]:
+            bands[-1][1] = max(bands[-1][1], b)
+            bands[-1][2].append(k)
+        else:
+            bands.append([a, b, [k]])
+    return [(a, b, ks) for a, b, ks in bands]
+
+
 def calibrate_chart(
     cap, reader: FrameReader, *, reference=None, accept: frozenset[str] = frozenset()
 ) -> ChartCalibration:
@@ -77,20 +93,31 @@ def calibrate_chart(
         corners = np.asarray(spec.corners, float)
         y0 = max(0, int(math.floor(corners[:, 1].min())) - 1)
         y1 = min(cap.height, int(math.ceil(corners[:, 1].max())) + 2)
-        imgs = []
-        for shot in cap.shots:
-            f = cap.of("chart", shot)[0]
-            v, ok = reader.corrected(f, y0, y1, reader.white_level(shot, y0, y1))
-            v = v / max(math.cos(math.radians(f.theta_l)), 1e-6)
-            imgs.append(np.where(ok, v, np.nan))
-        img = np.concatenate(imgs, axis=2)
+        local = corners - np.array([0.0, y0])  # the rows y0:y1 as the image of the patches
         try:
-            stats = chart.extract_patches(  # img is ours: no copy for the NaN fill
-                np.nan_to_num(img, nan=-1.0, copy=False),
-                corners - np.array([0.0, y0]),
-                spec.rows,
-                spec.cols,
+            regions = chart.patch_pixels(
+                local, spec.rows, spec.cols, (y1 - y0, cap.width), _name="extract_patches"
             )
+        except ValueError as e:
+            raise PipelineError(f"{os.path.join(cap.root, 'capture.toml')}: [chart] {e}") from None
+        # only the rows the patches' central parts cover are read and corrected (about half of
+        # the chart's), band by band; every step is per pixel, so the values are those of the
+        # whole chart's rows
+        vals = [np.zeros((0, 3 * len(cap.shots))) for _ in regions]  # empty: patch_stats says
+        for a, b, ks in _row_bands(regions):
+            imgs = []
+            for shot in cap.shots:
+                f = cap.of("chart", shot)[0]
+                lv = reader.white_level(shot, y0 + a, y0 + b)
+                v, ok = reader.corrected(f, y0 + a, y0 + b, lv)
+                v = v / max(math.cos(math.radians(f.theta_l)), 1e-6)
+                imgs.append(np.where(ok, v, np.nan))
+            img = np.nan_to_num(np.concatenate(imgs, axis=2), nan=-1.0, copy=False)
+            for k in ks:
+                ys, xs = regions[k]
+                vals[k] = img[ys - a, xs].astype(np.float64)
+        try:
+            stats = chart.patch_stats(vals, spec.cols)
         except ValueError as e:
             raise PipelineError(f"{os.path.join(cap.root, 'capture.toml')}: [chart] {e}") from None
         sat_patch = [k for k in range(spec.rows * spec.cols) if np.any(stats.means[k] < 0)]
