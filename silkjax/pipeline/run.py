@@ -28,7 +28,13 @@ from silkjax.pipeline.settings import (
     check_solver,
     resolve_solver,
 )
-from silkjax.pipeline.tiles import FitContext, load_tile, solve_tile, tile_rows_for
+from silkjax.pipeline.tiles import (
+    PREFETCH_TILES,
+    FitContext,
+    load_tile,
+    solve_tile,
+    tile_rows_for,
+)
 
 
 def _quiet(*_args) -> None:
@@ -372,13 +378,14 @@ def _run(
             load = lambda i: pool.submit(  # noqa: E731
                 load_tile_directions, rect, cap, ctx, *rows_of(i), settings
             )
-        pending = load(todo[0]) if todo else None
+        ahead = [load(j) for j in todo[:PREFETCH_TILES]]  # the reader's queue, in order
         try:
             for k, i in enumerate(todo):
                 tw = time.perf_counter()
-                inp = pending.result()
+                inp = ahead.pop(0).result()
                 tw = time.perf_counter() - tw
-                pending = load(todo[k + 1]) if k + 1 < len(todo) else None
+                if k + PREFETCH_TILES < len(todo):
+                    ahead.append(load(todo[k + PREFETCH_TILES]))
                 ts = time.perf_counter()
                 if rect is None:
                     res = solve_tile(cap, ctx, inp, settings)
@@ -400,8 +407,8 @@ def _run(
                 saved()
                 saving = None
         finally:
-            if pending is not None:
-                pending.cancel()
+            for job in ahead:
+                job.cancel()
             if saving is not None:  # an error elsewhere: the tile in hand is finished first
                 wait([saving[1]])
     reader.close()

@@ -500,6 +500,11 @@ READ_THREADS = 2
 """Frames :func:`load_tile` decodes at once (threads of the reader thread: with a fast fit
 kernel, decoding one frame after the other is what the fit stage waits for)."""
 
+PREFETCH_TILES = 2
+"""Tiles the fit stage's reader thread loads ahead of the one being fitted (one more tile's
+observations in memory, ~100 MB at 24 views: a tile that reads slower than the others, or a
+burst of other load on the reader's cores, is absorbed instead of stalling the fit)."""
+
 TILE_MEMORY = 512 * 2**20
 """Bytes a tile may take in the fit (observations, weights and the solver's Jacobians)."""
 
