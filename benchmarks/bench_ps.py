@@ -13,6 +13,14 @@
    given), trimmed, irls, robust, and NumPy's ``lstsq`` with all pixels as right-hand sides; the
    floor is the bytes that must move divided by the measured copy bandwidth.
 
+Threads (the comparison is between each library's defaults, and NumPy's best): XLA:CPU runs with
+its default thread pool (one thread per core; no XLA flags are set); NumPy's ``lstsq`` (LAPACK
+``gelsd`` in NumPy's bundled OpenBLAS) is timed both with one OpenBLAS thread and with
+OpenBLAS's default count (``OPENBLAS_NUM_THREADS`` if set, else one per core), switched at run
+time through OpenBLAS's own ``set_num_threads``, interleaved with the other calls; the baseline
+"numpy lstsq" of the ratios is the faster of the two in that run (on the loaded 2-core machine
+one thread is usually faster: OpenBLAS's second thread waits on a busy core).
+
 Writes benchmarks/results/ps.json.
 
     ./dev bench ps [--size 2048] [--lights 12] [--repeat 3]
@@ -31,6 +39,13 @@ from _results import write_results
 GREY = np.array([0.2989, 0.5870, 0.1140])
 OBJECTS = ("DiLiGenT_ballPNG_16bit", "DiLiGenT_crop8bit_catPNG")
 METHODS = ("lstsq", "trimmed", "irls", "irls_curve", "robust")
+
+
+def with_numpy_best(times):
+    """`times` with "numpy lstsq": the fastest of the NumPy thread settings timed."""
+    out = dict(times)
+    out["numpy lstsq"] = min(v for k, v in times.items() if k.startswith("numpy lstsq ("))
+    return out
 
 
 def best_of(fn, repeat):
@@ -54,6 +69,65 @@ def interleaved(fns, repeat):
             wall[k] = min(wall[k], time.perf_counter() - t)
             cpu[k] = min(cpu[k], time.process_time() - c)
     return wall, cpu
+
+
+def openblas_threads():
+    """``(get, set)`` of the thread count of the OpenBLAS that NumPy is linked with (found in
+    the process's loaded libraries, called through ctypes), or None where it cannot be
+    found (another BLAS, another platform): then NumPy is timed with its default only."""
+    import ctypes
+
+    import numpy.linalg  # noqa: F401  (loads the BLAS)
+
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and "/" in ln})
+    except OSError:
+        return None
+    names = [
+        ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+        ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+        ("openblas_get_num_threads", "openblas_set_num_threads"),
+    ]
+    for path in paths:
+        if "numpy" not in path:
+            continue
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, set_ in names:
+            if hasattr(lib, get) and hasattr(lib, set_):
+                getter, setter = getattr(lib, get), getattr(lib, set_)
+                getter.restype = ctypes.c_int
+                setter.argtypes = [ctypes.c_int]
+                return getter, setter
+    return None
+
+
+def numpy_variants(Y, L):
+    """The NumPy lstsq calls to time: ``{label: fn}`` with one OpenBLAS thread and with the
+    default count (one entry when the count cannot be switched or the default is 1)."""
+    blas = openblas_threads()
+    if blas is None:
+        return {"numpy lstsq (default threads)": lambda: numpy_normals(Y, L)}
+    get, set_ = blas
+    default = int(get())
+
+    def with_threads(n):
+        def fn():
+            set_(n)
+            try:
+                return numpy_normals(Y, L)
+            finally:
+                set_(default)
+
+        return fn
+
+    out = {"numpy lstsq (1 thread)": with_threads(1)}
+    if default > 1:
+        out[f"numpy lstsq ({default} threads)"] = with_threads(default)
+    return out
 
 
 def numpy_normals(Y, L):
@@ -101,20 +175,23 @@ def real_objects(repeat):
             rows[f"silkjax {meth}"] = dict(mean=float(e.mean()), median=float(np.median(e)))
         n_np, _ = numpy_normals(Y, L)
         e = angular(n_np, gt[m])
-        fns["numpy lstsq"] = lambda Y=Y, L=L: numpy_normals(Y, L)
-        rows["numpy lstsq"] = dict(mean=float(e.mean()), median=float(np.median(e)))
+        for k, fn in numpy_variants(Y, L).items():
+            fns[k] = fn
+            rows[k] = dict(mean=float(e.mean()), median=float(np.median(e)))
         wall, cpu = interleaved(fns, repeat)
+        wall, cpu = with_numpy_best(wall), with_numpy_best(cpu)
+        rows["numpy lstsq"] = dict(mean=float(e.mean()), median=float(np.median(e)))
         base, lst = wall["numpy lstsq"], wall["silkjax lstsq"]
         print(f"\n{name}: {Y.shape[0]} px x {Y.shape[1]} lights")
         print(
-            f"{'method':<22}{'mean deg':>9}{'median':>8}{'ms':>8}{'cpu ms':>8}{'ns/px':>7}"
+            f"{'method':<30}{'mean deg':>9}{'median':>8}{'ms':>8}{'cpu ms':>8}{'ns/px':>7}"
             f"{'vs numpy':>9}{'x lstsq':>8}"
         )
         for k, v in rows.items():
             v.update(seconds=wall[k], cpu_seconds=cpu[k], ratio_vs_numpy=base / wall[k])
             v["ratio_vs_silkjax_lstsq"] = wall[k] / lst
             print(
-                f"{k:<22}{v['mean']:>9.2f}{v['median']:>8.2f}{wall[k] * 1e3:>8.1f}"
+                f"{k:<30}{v['mean']:>9.2f}{v['median']:>8.2f}{wall[k] * 1e3:>8.1f}"
                 f"{cpu[k] * 1e3:>8.1f}{cpu[k] / Y.shape[0] * 1e9:>7.0f}"
                 f"{v['ratio_vs_numpy']:>9.2f}{v['ratio_vs_silkjax_lstsq']:>8.2f}"
             )
@@ -136,6 +213,14 @@ def main() -> None:
 
     load_start = os.getloadavg()
     print(f"load average at start: {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}")
+    blas = openblas_threads()
+    threads = dict(
+        xla="XLA:CPU default thread pool",
+        openblas_default=int(blas[0]()) if blas else None,
+        OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS"),
+        cpu_count=os.cpu_count(),
+    )
+    print(f"threads: {threads}")
     objects = real_objects(args.repeat)
 
     P, K = args.size * args.size, args.lights
@@ -165,8 +250,9 @@ def main() -> None:
         jax.block_until_ready(fn())
         compile_s[name] = time.perf_counter() - t
     fns = {k: (lambda fn=fn: jax.block_until_ready(fn())) for k, fn in paths.items()}
-    fns["numpy lstsq"] = lambda: numpy_normals(Y, L)
+    fns.update(numpy_variants(Y, L))
     timings, cpu = interleaved(fns, args.repeat)
+    timings, cpu = with_numpy_best(timings), with_numpy_best(cpu)
 
     big = np.empty(64 << 20, np.uint8)
     dst = np.empty_like(big)
@@ -182,12 +268,12 @@ def main() -> None:
         f"\nphotometric stereo, {args.size}x{args.size} px x {K} lights, float32, {jax.devices()[0].platform}"
     )
     print(
-        f"{'path':<30}{'seconds':>9}{'cpu s':>8}{'ns/px':>7}{'Mpx/s':>7}{'vs numpy':>9}"
+        f"{'path':<32}{'seconds':>9}{'cpu s':>8}{'ns/px':>7}{'Mpx/s':>7}{'vs numpy':>9}"
         f"{'x lstsq':>8}{'x floor':>8}"
     )
     for name, t in timings.items():
         print(
-            f"{name:<30}{t:>9.3f}{cpu[name]:>8.2f}{cpu[name] / P * 1e9:>7.0f}{P / t / 1e6:>7.1f}"
+            f"{name:<32}{t:>9.3f}{cpu[name]:>8.2f}{cpu[name] / P * 1e9:>7.0f}{P / t / 1e6:>7.1f}"
             f"{base / t:>9.2f}{t / lst:>8.2f}{t / floor_s:>8.1f}"
         )
     print(
@@ -212,6 +298,7 @@ def main() -> None:
         "copy_bandwidth_Bps": bandwidth,
         "compile_s": compile_s,
         "load_average": {"start": list(load_start), "end": list(load_end)},
+        "threads": threads,
     }
     path = write_results("ps", res)
     print(f"wrote {path}")

@@ -556,9 +556,10 @@ def _joint(
         pred = _shade(x, L)
         rho = jnp.linalg.norm(x, axis=-1)
         s = pred / jnp.where(rho > 0, rho, 1.0)[:, None]
-        res = grey - pred - c[:, None] * s * (s - 1.0)
+        curv = c[:, None] * s * (s - 1.0)
         m = jnp.where(w > 0, usable, 0.0)
-        sigma = _rms(m, res, 1e-3 * rho + tiny, 4 if fitted else 3) / kappa
+        sigma = _rms(m, (grey - curv) - pred, 1e-3 * rho + tiny, 4 if fitted else 3) / kappa
+        res = grey - pred - curv  # (the same sums as _joint_t's)
         u = res / (threshold * sigma[:, None])
         w = usable * jnp.where(
             pred > shadow * rho[:, None], jnp.square(jnp.maximum(1 - u * u, 0.0)), 0.0
@@ -581,7 +582,7 @@ def _joint(
 def _joint_t(
     grey: Array,
     L: Array,
-    usable: Array,
+    usable: Array | None,
     threshold: float,
     shadow: float,
     iterations: int,
@@ -590,12 +591,14 @@ def _joint_t(
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """:func:`_joint` for shared lights ``L (K, 3)``, light-major: ``grey``, ``usable`` and the
     returned weights ``(K, P)``, the per-pixel results with the pixel axis last
-    (``x``, ``n_b`` ``(3, P)``, ``gram`` ``(6, P)``). Every sum a step needs comes from two
-    matmuls, moments of the new weights ``Σ_k w_k l_k^c`` for the monomials of degree 2–4
-    (31 rows; the first six the Gram) and of weights × observations for degree 1–2 (9 rows),
-    contracted with the previous normal (``Σ w s^d l``, ``Σ w s^d``, ``Σ w s^d y``; exact,
-    since ``b`` is a polynomial in ``s = n·l``): a step is the prediction, one pass for the
-    noise scale, one for the new weights and the two matmuls."""
+    (``x``, ``n_b`` ``(3, P)``, ``gram`` ``(6, P)``). With `usable` None the usable readings
+    are the finite ones of `grey` (found inside every pass, no mask is stored). Every sum a
+    step needs comes from two matmuls, moments of the new weights ``Σ_k w_k l_k^c`` for the
+    monomials of degree 2–4 (31 rows; the first six the Gram) and of weights × observations
+    for degree 1–2 (9 rows), contracted with the previous normal (``Σ w s^d l``, ``Σ w s^d``,
+    ``Σ w s^d y``; exact, since ``b`` is a polynomial in ``s = n·l``), and the next step's
+    noise scale from the same pass (:func:`_joint`): a step is one elementwise pass over the
+    block and four matmuls."""
     dtype = grey.dtype
     tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
     kappa = _truncated_rms(threshold)
@@ -604,28 +607,47 @@ def _joint_t(
     TB = jnp.concatenate([L.T, LL], 0)  # (9, K)
     l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
     onesK = jnp.ones((1, grey.shape[0]), dtype)
-    g = LL @ usable
-    r = L.T @ (usable * grey)
-    x, _, det = _solve_joint(g, r, None, None, None, curve, False)
+
+    def rowsum(t):  # Σ over the lights as a ones-row matmul (faster than a reduction on XLA:CPU)
+        return (onesK @ t)[0]
+
+    if usable is None:
+        fin = jnp.isfinite(grey)
+        y = jnp.where(fin, grey, 0.0)
+        u = fin.astype(dtype)
+        uy = y  # 0 where not usable
+    else:
+        y, u = grey, usable
+        uy = u * y
+    g = LL @ u
+    x, _, det = _solve_joint(g, L.T @ uy, None, None, None, curve, False)
     c = jnp.zeros(grey.shape[1], dtype)
-    w, nb, fitted = usable, x, False
+    # the first step's noise scale: the least-squares residuals over the usable readings
+    res = y - (l0 * x[0] + l1 * x[1] + l2 * x[2])
+    num, den, dof = rowsum(u * res * res), g[0] + g[3] + g[5], 3  # Σ u = tr G (unit lights)
+    w, m, nb = u, u, x
     for i in range(iterations):
         pred = l0 * x[0] + l1 * x[1] + l2 * x[2]  # (K, P)
         rho = jnp.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
         inv_rho = 1.0 / jnp.where(rho > 0, rho, 1.0)
         s = pred * inv_rho
-        res = grey - pred - c * s * (s - 1.0)
-        m = jnp.where(w > 0, usable, 0.0)
-        num = (onesK @ (m * res * res))[0]
-        den = (onesK @ m)[0]
-        floor = 1e-3 * rho + tiny
-        dof = 4 if fitted else 3
-        sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(den - dof, 1.0)), floor) / kappa
-        u = res / (threshold * sigma)
-        w = usable * jnp.where(pred > shadow * rho, jnp.square(jnp.maximum(1.0 - u * u, 0.0)), 0.0)
+        curv = c * s * (s - 1.0)
+        if i > 0:  # this solution's residuals over the readings the previous weights kept
+            # (written as its own expression, so that XLA:CPU computes it inside this sum
+            # instead of storing the residuals for the weights' pass as well)
+            r1 = (y - curv) - pred
+            num = rowsum(m * r1 * r1)
+        sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(den - dof, 1.0)), 1e-3 * rho + tiny)
+        sigma = sigma / kappa
+        res = y - pred - curv
+        uu = res / (threshold * sigma)
+        w = u * jnp.where(pred > shadow * rho, jnp.square(jnp.maximum(1.0 - uu * uu, 0.0)), 0.0)
+        m = jnp.where(w > 0, u, 0.0)
+        den = rowsum(m)
+        dof = 4 if curve > 0 and i >= curve_from else 3  # that of the next solution
         fitted = curve > 0 and i >= curve_from
         mA = (TA if fitted else LL) @ w
-        mB = (TB if fitted else L.T) @ (w * grey)
+        mB = (TB if fitted else L.T) @ (w * y)
         nb = (x[0] * inv_rho, x[1] * inv_rho, x[2] * inv_rho)
         if fitted:
             s1 = _contract_partial(mA[:6], _M2, nb)  # Σ w s l
@@ -981,6 +1003,9 @@ def _normals(
         return (out[-2], albedo) + out[1:-2]
 
     P, K = grey.shape
+    if light_major:
+        opts = (threshold, shadow, iterations, curve, curve_from, min_observations)
+        return _robust_light_major(grey, L, *opts)
     c = min(CHUNK * CHUNK_LIGHTS // max(K, CHUNK_LIGHTS), P)
     nb = -(-P // c)
     pad = nb * c - P
@@ -1006,6 +1031,55 @@ def _normals(
         r.reshape((nb * c,) + r.shape[2:])[:P] for r in res
     )
     return PSResult(n, albedo, residual, ok, used, frac, std, conf)
+
+
+ROBUST_BLOCK = 1024
+"""Pixels per block of the single-band robust method with shared lights and no weights
+(:func:`_robust_light_major`), at 96 lights (other light counts: the same number of
+observations per block, ``ROBUST_BLOCK · 96 / K`` pixels, at most :data:`CHUNK`). A speed
+setting only; measured on the 2-core CI machine under load (DiLiGenT ball and cat, 96 lights):
+see benchmarks/README.md, "bench_ps.py"."""
+
+
+def _robust_light_major(
+    grey, L, threshold, shadow, iterations, curve, curve_from, min_observations
+):
+    """``method="robust"`` for one band, shared lights ``L (K, 3)`` and no weights: the raw
+    grey ``(P, K)`` is transposed once to ``(K, P)`` (one pass, no padded copy) and the blocks
+    are read from it in place (``(K, c)`` windows, the last one moved back to end at ``P``,
+    its overlap computed twice and written with the same values), each block light-major from
+    the raw readings to the per-pixel outputs (:func:`_joint_t`, :func:`_finish_t`). Returns
+    the :class:`PSResult`."""
+    P, K = grey.shape
+    c = min(max(ROBUST_BLOCK * 96 // K, 1), CHUNK * CHUNK_LIGHTS // max(K, CHUNK_LIGHTS), P)
+    nb = -(-P // c)
+    grey_t = grey.T
+    dtype = grey.dtype
+    opts = (threshold, shadow, iterations, curve, curve_from)
+
+    def body(i, outs):
+        start = jnp.minimum(i * c, P - c)
+        y_t = jax.lax.dynamic_slice_in_dim(grey_t, start, c, axis=1)
+        wk, x, a, nb_, gram, det = _joint_t(y_t, L, None, *opts)
+        out = _finish_t(y_t, L, None, wk, x, a, nb_, det, gram, threshold, shadow, min_observations)
+        vals = (out[-1],) + out[:-1]
+        return tuple(
+            jax.lax.dynamic_update_slice_in_dim(o, v.astype(o.dtype), start, axis=0)
+            for o, v in zip(outs, vals)
+        )
+
+    init = (
+        jnp.zeros((P, 3), dtype),
+        jnp.zeros((P,), dtype),
+        jnp.zeros((P,), dtype),
+        jnp.zeros((P,), bool),
+        jnp.zeros((P,), jnp.int32),
+        jnp.zeros((P,), dtype),
+        jnp.zeros((P,), dtype),
+        jnp.zeros((P,), dtype),
+    )
+    outs = jax.lax.fori_loop(0, nb, body, init)
+    return PSResult(*outs)
 
 
 def _pinv_solve(grey: Array, L: Array, pinv: Array) -> tuple[Array, Array, Array]:
@@ -1051,43 +1125,58 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
 
 def _finish_t(grey, L, usable, wk, x, c, nb, det, g, threshold, shadow, min_observations):
     """:func:`_finish` for ``method="robust"`` in the light-major layout of :func:`_joint_t`:
-    ``grey``, ``usable``, ``wk`` ``(K, P)``; ``x``, ``nb`` ``(3, P)``, ``c`` ``(P,)`` (the
-    fitted curve term ``c s (s − 1)``, ``s = nb·l``, is taken out of the observations: the
-    residuals are those of the linearised observations), ``g`` ``(6, P)``. No (K, P) array is
-    transposed or written: every sum over the lights is a reduction over the rows, in two
-    passes (the noise scale needs the first). Returns the per-pixel outputs of
-    :func:`_finish` with the normals ``(P, 3)``."""
+    ``grey``, ``usable``, ``wk`` ``(K, P)`` (`usable` None: the finite readings of `grey`);
+    ``x``, ``nb`` ``(3, P)``, ``c`` ``(P,)`` (the fitted curve term ``c s (s − 1)``,
+    ``s = nb·l``, is taken out of the observations: the residuals are those of the linearised
+    observations), ``g`` ``(6, P)``. No (K, P) array is transposed: every sum over the lights
+    is a ones-row matmul over the rows, in two rounds (the noise scale needs the first); the
+    two counts of the first round (readings used, readings lit) are summed as one array
+    ``used + B·lit`` (``B`` a power of two above K; exact: integer sums below 2**24 in float32).
+    Returns the per-pixel outputs of :func:`_finish` with the normals ``(P, 3)``."""
     dtype = grey.dtype
     tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+    K = grey.shape[0]
     l0, l1, l2 = L[:, 0:1], L[:, 1:2], L[:, 2:3]
+    if usable is None:
+        fin = jnp.isfinite(grey)
+        grey, seen = jnp.where(fin, grey, 0.0), fin
+    else:
+        seen = usable > 0
     pos = wk > 0
-    onesK = jnp.ones((1, grey.shape[0]), dtype)
+    onesK = jnp.ones((1, K), dtype)
 
     def rowsum(t):  # Σ over the lights as a ones-row matmul (faster than a reduction on XLA:CPU)
         return (onesK @ t.astype(dtype))[0]
 
-    used = rowsum(pos).astype(jnp.int32)
-    scale = (g[0] + g[3] + g[5]) ** 3 / 27.0  # Σ w = trace of the Gram (unit lights)
-    ok = (used >= min_observations) & (jnp.abs(det) > 1e-6 * jnp.maximum(scale, tiny))
     rho = jnp.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
-    ok = ok & (rho > 0) & jnp.all(jnp.isfinite(x), axis=0)
+    good = (rho > 0) & jnp.all(jnp.isfinite(x), axis=0)
     inv = 1.0 / jnp.where(rho > 0, rho, 1.0)
     n = (
-        jnp.where(ok, x[0] * inv, 0.0),
-        jnp.where(ok, x[1] * inv, 0.0),
-        jnp.where(ok, x[2] * inv, 1.0),
+        jnp.where(good, x[0] * inv, 0.0),
+        jnp.where(good, x[1] * inv, 0.0),
+        jnp.where(good, x[2] * inv, 1.0),
     )
     shading = l0 * n[0] + l1 * n[1] + l2 * n[2]  # (K, P)
     sb = jnp.clip(l0 * nb[0] + l1 * nb[1] + l2 * nb[2], 0.0, 1.0)
     r = grey - c * sb * (sb - 1.0) - rho * shading
     r2 = r * r
+    lit = seen & (shading > shadow)
+    B = 1 << int(K).bit_length()  # > K
+    if B * B <= 2 ** (jnp.finfo(dtype).nmant + 1):
+        both = rowsum(jnp.where(pos, 1.0, 0.0) + jnp.where(lit, float(B), 0.0))
+        n_lit = jnp.floor(both / B)
+        n_used = both - B * n_lit
+    else:
+        n_used, n_lit = rowsum(pos), rowsum(lit)
+    used = n_used.astype(jnp.int32)
+    scale = (g[0] + g[3] + g[5]) ** 3 / 27.0  # Σ w = trace of the Gram (unit lights)
+    ok = (used >= min_observations) & (jnp.abs(det) > 1e-6 * jnp.maximum(scale, tiny)) & good
     res = jnp.sqrt(rowsum(wk * r2) / jnp.maximum(g[0] + g[3] + g[5], 1.0))
     num = rowsum(jnp.where(pos, r2, 0.0))
-    sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(used - 3, 1.0)), 1e-3 * rho + tiny)
+    sigma = jnp.maximum(jnp.sqrt(num / jnp.maximum(n_used - 3, 1.0)), 1e-3 * rho + tiny)
     sigma = sigma / _truncated_rms(threshold)
-    lit = (usable > 0) & (shading > shadow)
     out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma)
-    frac = rowsum(out) / jnp.maximum(rowsum(lit), 1.0)
+    frac = rowsum(out) / jnp.maximum(n_lit, 1.0)
     return _tail(ok, n, rho, res, frac, used, g, det, dtype) + (jnp.stack(n, -1),)
 
 

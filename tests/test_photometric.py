@@ -282,13 +282,18 @@ def test_outlier_fraction_is_small_on_clean_gaussian_noise():
 
 
 def test_batch_equals_single_and_block_boundaries():
-    P = ps.CHUNK + 37  # two blocks, the second padded
+    """A pixel's result does not depend on the batch or block it is solved in (up to float32
+    rounding, which the reweighting amplifies: one pixel alone against the same pixel in a
+    16 421-pixel batch differs by up to 2.4e-5 in a normal component with the code before
+    issue 14 item 4's robust restructuring, 4.8e-5 = 0.003 deg after, measured over 35
+    pixels of this scene; the number of readings used is the same)."""
+    P = ps.CHUNK + 37  # several blocks, the last one shorter or overlapping
     Y, L, N, _ = _specular_scene(P, 12, 9)
     full = ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust")
     idx = [0, 1, ps.CHUNK - 1, ps.CHUNK, P - 1]
     for i in idx:
         one = ps.normals(jnp.asarray(Y[i : i + 1]), jnp.asarray(L), method="robust")
-        np.testing.assert_allclose(one.normals[0], full.normals[i], atol=2e-5)
+        np.testing.assert_allclose(one.normals[0], full.normals[i], atol=6e-5)
         np.testing.assert_allclose(one.confidence[0], full.confidence[i], atol=2e-5)
         assert int(one.num_used[0]) == int(full.num_used[i])
 
@@ -563,16 +568,18 @@ def test_per_pixel_lights_equal_shared_lights_when_all_the_same(K):
     group their sums differently (light-major matmuls, from ps.MOMENT_LIGHTS lights on
     moments, against per-pixel sums), and a rounding difference can tip a reading at the
     biweight or shadow cut: a few normals then move by up to ~0.03 deg (measured: 3 of 1800
-    components by up to 4.4e-4 at 12 lights), so the bound is 1e-3 with at most 1 % of the
-    components beyond 2e-4; a confidence moves by ~1/K where a reading tips at the outlier
-    cut."""
+    components by up to 4.4e-4 at 12 lights), and a pixel left with 5 usable readings for the
+    joint solve's 4 unknowns amplifies plain rounding (after issue 14 item 4's restructuring
+    of the shared-light sums: 2.4e-3 on one such pixel of 600, the same readings used), so
+    the bound is 3e-3 with at most 1 % of the components beyond 2e-4; a confidence moves by
+    ~1/K where a reading tips at the outlier cut."""
     assert 12 < ps.MOMENT_LIGHTS <= 48  # both sum paths of the shared-light IRLS are covered
     Y, L, N, _ = _specular_scene(600, K, 17)
     Lp = np.broadcast_to(L, (600, K, 3)).copy()
     for m in ("lstsq", "robust"):  # trimmed and irls share these per-pixel solves
         a = ps.normals(jnp.asarray(Y), jnp.asarray(L), method=m)
         b = ps.normals(jnp.asarray(Y), jnp.asarray(Lp), method=m)
-        np.testing.assert_allclose(np.asarray(b.normals), np.asarray(a.normals), atol=1e-3)
+        np.testing.assert_allclose(np.asarray(b.normals), np.asarray(a.normals), atol=3e-3)
         assert np.mean(np.abs(np.asarray(b.normals) - np.asarray(a.normals)) > 2e-4) < 0.01
         # one reading tipping at the outlier cut moves a confidence by about 1/K
         dc = np.abs(np.asarray(b.confidence) - np.asarray(a.confidence))
