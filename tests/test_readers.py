@@ -412,55 +412,20 @@ def test_capture_manifest_and_frames_list_with_bom_or_latin1(tmp_path):
 
 
 def _write_tiff(path, v: np.ndarray, order: str, predictor: int, rows_per_strip: int) -> None:
-    """A minimal zip-compressed uint16 strip TIFF written by hand, in either byte order."""
-    import struct
-    import zlib
+    """A zip-compressed uint16 strip TIFF in either byte order, written by tifffile (an
+    independent writer: OpenImageIO is the reference decoder)."""
+    import tifffile
 
-    H, W, C = v.shape
-    e = "<" if order == "II" else ">"
-    body = bytearray(order.encode() + struct.pack(e + "HI", 42, 0))
-    offsets, counts = [], []
-    for y in range(0, H, rows_per_strip):
-        a = v[y : y + rows_per_strip].astype(np.int64)
-        if predictor == 2:
-            a = np.diff(a, axis=1, prepend=0) % 65536
-        data = zlib.compress(a.astype(e + "u2").tobytes())
-        offsets.append(len(body))
-        counts.append(len(data))
-        body += data
-    arrays = {}
-    for tag, code, vals in ((258, "H", [16] * C), (273, "I", offsets), (279, "I", counts)):
-        if len(vals) * struct.calcsize(code) > 4:
-            arrays[tag] = len(body)
-            body += struct.pack(f"{e}{len(vals)}{code}", *vals)
-    short, long_ = 3, 4
-    entries = [
-        (256, long_, [W]),
-        (257, long_, [H]),
-        (258, short, [16] * C),
-        (259, short, [8]),
-        (262, short, [2 if C == 3 else 1]),
-        (273, long_, offsets),
-        (277, short, [C]),
-        (278, long_, [rows_per_strip]),
-        (279, long_, counts),
-        (284, short, [1]),
-        (317, short, [predictor]),
-    ]
-    if len(body) % 2:
-        body += b"\0"
-    ifd = len(body)
-    body[4:8] = struct.pack(e + "I", ifd)
-    body += struct.pack(e + "H", len(entries))
-    for tag, typ, vals in entries:
-        code = "H" if typ == short else "I"
-        if tag in arrays:
-            field = struct.pack(e + "I", arrays[tag])
-        else:
-            field = struct.pack(f"{e}{len(vals)}{code}", *vals).ljust(4, b"\0")
-        body += struct.pack(e + "HHI", tag, typ, len(vals)) + field
-    body += struct.pack(e + "I", 0)
-    path.write_bytes(bytes(body))
+    C = v.shape[2]
+    tifffile.imwrite(
+        path,
+        v if C == 3 else v[..., 0],
+        byteorder="<" if order == "II" else ">",
+        compression="zlib",
+        predictor=predictor == 2,
+        rowsperstrip=rows_per_strip,
+        photometric="rgb" if C == 3 else "minisblack",
+    )
 
 
 def _oiio_float(path) -> np.ndarray:
@@ -490,6 +455,11 @@ def test_row_reader_decodes_16_bit_strip_tiffs_like_openimageio(tmp_path):
                 p = tmp_path / f"{order}_{predictor}_{C}.tif"
                 _write_tiff(p, np.ascontiguousarray(v[..., :C]), order, predictor, 7)
                 cases.append(p)
+    import tifffile
+
+    p = tmp_path / "big.tif"  # BigTIFF: the structure is tifffile's to read
+    tifffile.imwrite(p, v, bigtiff=True, compression="zlib", predictor=True, rowsperstrip=9)
+    cases.append(p)
     p = tmp_path / "oiio.tif"  # OpenImageIO's own zip TIFF
     write_image(p, v / 65535.0, bits=16)
     cases.append(p)
@@ -518,8 +488,12 @@ def test_row_reader_damaged_strip_and_other_tiffs(tmp_path):
     v = np.random.default_rng(4).integers(0, 65536, (40, 50, 3)).astype(np.uint16)
     p = tmp_path / "a.tif"
     _write_tiff(p, v, "II", 2, 8)
+    import tifffile
+
+    with tifffile.TiffFile(p) as tf:
+        o = tf.pages[0].dataoffsets[0]
     b = bytearray(p.read_bytes())
-    b[8 + 30 : 8 + 60] = bytes(30)  # inside the first strip's deflate stream
+    b[o + 30 : o + 60] = bytes(30)  # inside the first strip's deflate stream
     p.write_bytes(bytes(b))
     with pytest.raises(DataError, match=r"a\.tif.*cannot read pixels"):
         RowReader(p).read(0, 8)

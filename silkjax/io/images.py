@@ -14,7 +14,6 @@ Pixel values come back as float32 ``(H, W, C)``, top row first:
 from __future__ import annotations
 
 import os
-import struct
 
 import numpy as np
 
@@ -452,7 +451,6 @@ class RowReader:
 
 # --- a faster decoder for the capture's common case: 16-bit deflate-compressed strip TIFFs ------
 
-_TIFF_TYPES = {3: ("H", 2), 4: ("I", 4)}  # SHORT, LONG: what the tags read here use
 _U16_SCALE = np.float32(1.0 / 65535.0)
 """OpenImageIO's uint16 -> float conversion: ``float32(v) * float32(1 / 65535)`` (bit for bit)."""
 
@@ -472,8 +470,9 @@ class _TiffStrips:
     are), decoded with libdeflate and NumPy instead of OpenImageIO/libtiff: zlib's inflate is
     ~75 % of libtiff's time on these files, libdeflate inflates ~2.3x faster, and the values are
     OpenImageIO's bit for bit (``v * float32(1/65535)``, horizontal predictor undone modulo
-    2^16). :meth:`probe` returns ``None`` for any other file (tiles, other compressions or bit
-    depths, big-endian BigTIFF, orientation, extra samples …), which OpenImageIO then reads.
+    2^16). The file's structure (byte order, tags, strip offsets) is read by tifffile;
+    :meth:`probe` returns ``None`` for any other file (tiles, other compressions or bit depths,
+    orientation, extra samples …), which OpenImageIO then reads.
     The last decoded strip is kept, so forward reads of bands shorter than a strip decode each
     strip once."""
 
@@ -487,78 +486,47 @@ class _TiffStrips:
 
     @classmethod
     def probe(cls, path: str, width: int, height: int, nchannels: int) -> _TiffStrips | None:
+        """The fast reader of `path`, or ``None`` where the file is not the common case (its
+        structure read by tifffile: any TIFF tifffile cannot parse is OpenImageIO's too)."""
         if _deflate() is None:
+            return None
+        try:
+            import tifffile
+        except ImportError:  # pragma: no cover - installed with silkjax
+            return None
+        try:
+            with tifffile.TiffFile(path) as tf:
+                p = tf.pages[0]
+                order = tf.byteorder
+                ok = (
+                    not p.is_tiled
+                    and (p.imagewidth, p.imagelength, p.imagedepth) == (width, height, 1)
+                    and p.samplesperpixel == nchannels
+                    and nchannels in (1, 3)
+                    and p.bitspersample == 16
+                    and p.sampleformat == tifffile.SAMPLEFORMAT.UINT
+                    and p.compression
+                    in (tifffile.COMPRESSION.ADOBE_DEFLATE, tifffile.COMPRESSION.DEFLATE)
+                    and p.photometric in (tifffile.PHOTOMETRIC.MINISBLACK, tifffile.PHOTOMETRIC.RGB)
+                    and (nchannels == 1 or p.planarconfig == tifffile.PLANARCONFIG.CONTIG)
+                    and p.predictor in (tifffile.PREDICTOR.NONE, tifffile.PREDICTOR.HORIZONTAL)
+                    and p.tags.valueof(274, 1) == 1  # top-left orientation
+                    and not p.extrasamples  # OpenImageIO may premultiply alpha
+                    and p.fillorder == 1
+                    and len(p.dataoffsets) == -(-height // min(p.rowsperstrip, height))
+                )
+                if not ok:
+                    return None
+                rps = min(p.rowsperstrip, height)
+                offsets, counts = list(p.dataoffsets), list(p.databytecounts)
+                predictor = int(p.predictor)
+        except Exception:  # not a TIFF tifffile reads: OpenImageIO decides
             return None
         try:
             f = open(path, "rb")
         except OSError:
             return None
-        try:
-            tags = cls._tags(f)
-        except (OSError, ValueError, struct.error):
-            tags = None
-        if tags is None:
-            f.close()
-            return None
-        order, t = tags
-        one = lambda k, d=None: t[k][0] if k in t and len(t[k]) == 1 else d  # noqa: E731
-        spp = one(277, 1)
-        rps = min(one(278, 2**32 - 1), height)
-        offsets, counts = t.get(273), t.get(279)
-        ok = (
-            one(256) == width
-            and one(257) == height
-            and spp == nchannels
-            and spp in (1, 3)
-            and t.get(258, [1] * spp) == [16] * spp
-            and one(259) in (8, 32946)  # Adobe deflate, old-style deflate
-            and one(262) in (1, 2)  # BlackIsZero, RGB (not MinIsWhite, palette, YCbCr)
-            and one(284, 1) == 1  # interleaved samples
-            and one(317, 1) in (1, 2)  # no predictor, horizontal differencing
-            and t.get(339, [1] * spp) == [1] * spp  # unsigned integers
-            and one(274, 1) == 1  # top-left orientation
-            and 338 not in t  # no extra (alpha) samples: OpenImageIO may premultiply them
-            and not any(k in t for k in (322, 323, 324, 325))  # strips, not tiles
-            and offsets is not None
-            and counts is not None
-            and len(offsets) == len(counts) == -(-height // rps)
-        )
-        if not ok:
-            f.close()
-            return None
-        return cls(path, f, width, height, spp, rps, offsets, counts, one(317, 1), order)
-
-    @staticmethod
-    def _tags(f) -> tuple[str, dict[int, list[int]]] | None:
-        """The first IFD's SHORT/LONG tags of a classic TIFF, or None (BigTIFF, not a TIFF)."""
-        head = f.read(8)
-        if len(head) < 8 or head[:2] not in (b"II", b"MM"):
-            return None
-        bo = "<" if head[:2] == b"II" else ">"
-        magic, ifd = struct.unpack(bo + "HI", head[2:])
-        if magic != 42:
-            return None
-        f.seek(ifd)
-        (n,) = struct.unpack(bo + "H", f.read(2))
-        raw = f.read(12 * n)
-        if len(raw) < 12 * n:
-            return None
-        tags: dict[int, list[int]] = {}
-        for k in range(n):
-            tag, typ, count, value = struct.unpack(bo + "HHI4s", raw[12 * k : 12 * k + 12])
-            if typ not in _TIFF_TYPES:
-                continue
-            code, size = _TIFF_TYPES[typ]
-            if count * size <= 4:
-                data = value[: count * size]
-            else:
-                (off,) = struct.unpack(bo + "I", value)
-                f.seek(off)
-                data = f.read(count * size)
-                if len(data) < count * size:
-                    return None
-            tags[tag] = list(struct.unpack(f"{bo}{count}{code}", data))
-        return bo, tags
+        return cls(path, f, width, height, nchannels, rps, offsets, counts, predictor, order)
 
     def _strip(self, s: int) -> np.ndarray:
         """Strip `s` as native uint16 ``(rows, W, spp)``."""
