@@ -196,12 +196,10 @@ def _heights_fc_l1(n: np.ndarray, conf: np.ndarray):
     return _heights_program()(n, conf)
 
 
-def heights(path: str, normal_map: np.ndarray, valid: np.ndarray, *, step: int) -> None:
-    """Height from the fitted normals by Frankot–Chellappa and by the outlier-robust L1
-    integration (:func:`silkjax.photometric.height_from_normals`), side by side, with colour
-    bars in pixels of the full-size map (the preview is decimated by `step`, and further to
-    at most :data:`HEIGHTS_MAX` px a side)."""
-    plt = _plt()
+def heights_data(normal_map: np.ndarray, valid: np.ndarray, *, step: int) -> dict:
+    """What :func:`heights` draws, without drawing (no matplotlib: it may run in a thread):
+    Frankot–Chellappa and L1 heights of the normals decimated to at most :data:`HEIGHTS_MAX`
+    px a side, the total decimation ``step`` and the decimated shape."""
     # integrated at most HEIGHTS_MAX px a side: the figure shows each panel ~450 px wide, and
     # the L1 integration costs ~3x more CPU at 1024^2 than at 512^2 (20 s against 6.4 s)
     k = max(1, math.ceil(max(valid.shape) / HEIGHTS_MAX))
@@ -209,12 +207,35 @@ def heights(path: str, normal_map: np.ndarray, valid: np.ndarray, *, step: int) 
     # failed pixels are filled from their neighbours
     conf = np.ascontiguousarray(np.asarray(valid, np.float32)[::k, ::k])
     fc, l1 = _heights_fc_l1(n, conf)
-    maps = {"Frankot–Chellappa": fc, "L1 (robust to outliers and steps)": l1}
-    step = step * k
-    H, W = conf.shape
+    return {
+        "maps": {
+            "Frankot–Chellappa": np.asarray(fc),
+            "L1 (robust to outliers and steps)": np.asarray(l1),
+        },
+        "step": step * k,
+        "shape": conf.shape,
+    }
+
+
+def heights(
+    path: str,
+    normal_map: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    *,
+    step: int = 1,
+    data: dict | None = None,
+) -> None:
+    """Height from the fitted normals by Frankot–Chellappa and by the outlier-robust L1
+    integration (:func:`silkjax.photometric.height_from_normals`), side by side, with colour
+    bars in pixels of the full-size map (the preview is decimated by `step`, and further to
+    at most :data:`HEIGHTS_MAX` px a side). `data`: :func:`heights_data` of the same
+    arguments, computed already."""
+    plt = _plt()
+    d = data if data is not None else heights_data(normal_map, valid, step=step)
+    H, W = d["shape"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 5 * H / W + 0.8))
-    for ax, (name, h) in zip(axes, maps.items()):
-        im = ax.imshow(np.asarray(h) * step, cmap="cividis", interpolation="nearest")
+    for ax, (name, h) in zip(axes, d["maps"].items()):
+        im = ax.imshow(np.asarray(h) * d["step"], cmap="cividis", interpolation="nearest")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03).set_label("height (px)")
         ax.set_title(f"height: {name}", fontsize=10)
         ax.set_axis_off()

@@ -112,6 +112,11 @@ def _tile_channels(name: str, t: dict, cal) -> np.ndarray:
     return col(t[key])
 
 
+def _load_tile(tiles_dir: str, i: int) -> dict[str, np.ndarray]:
+    with np.load(os.path.join(tiles_dir, f"tile_{i:05d}.npz")) as z:
+        return {k: z[k] for k in z.files}
+
+
 def _write_tile_rows(wr, channels, name, t, cal, h, W) -> None:
     """A tile's rows of one map: its channels from the tile's arrays, appended to writer `wr`."""
     wr.write_rows(channels(name, t, cal).reshape(h, W, -1))
@@ -177,41 +182,47 @@ def write_maps(
             progress.bar(n_tiles, "write maps", "tile") as bar,
             ThreadPoolExecutor(MAP_THREADS) as pool,
         ):
+            load = lambda i: _load_tile(tiles_dir, i)  # noqa: E731
+            nxt = load(0) if n_tiles else None
             for i in range(n_tiles):
                 y0 = i * tile_rows
                 h = min(tile_rows, H - y0)
-                with np.load(os.path.join(tiles_dir, f"tile_{i:05d}.npz")) as z:
-                    t = {k: z[k] for k in z.files}
+                t = nxt
                 # the maps are written in MAP_THREADS threads (EXR compression releases the GIL;
-                # a file's rows still go in order: one task per file per tile)
+                # a file's rows still go in order: one task per file per tile, a tile's tasks
+                # all finished before the next tile's start); meanwhile this thread takes the
+                # tile's previews and statistics and loads the next tile
                 jobs = [
                     pool.submit(_write_tile_rows, wr, _tile_channels, name, t, cal, h, W)
                     for name, wr in writers.items()
                 ]
-                wait(jobs)  # all finished before an error aborts the writers
+                try:
+                    rows = [r for r in range(h) if (y0 + r) % step == 0]
+                    for k in prev:
+                        a = t[k].reshape((h, W) + t[k].shape[1:])
+                        prev[k].append(a[rows, ::step])
+                    v = t["valid"].astype(bool)
+                    n_valid += int(v.sum())
+                    n_ps_invalid += int((~t["ps_valid"].astype(bool)).sum())
+                    counts += np.bincount(t["result"].astype(int), minlength=len(RESULT_NAMES))[
+                        : len(RESULT_NAMES)
+                    ]
+                    keep = np.flatnonzero(v)
+                    limit = max(64, SAMPLES_MAX // n_tiles)  # bounded whatever the number of tiles
+                    if keep.size > limit:
+                        keep = rng.choice(keep, limit, replace=False)
+                    for k in samples:
+                        a = t[k] if k != "beta" or t[k].ndim == 1 else t[k].mean(axis=1)
+                        samples[k].append(a[keep])
+                    for k in t:
+                        if k.startswith("obs") and k.endswith("_y"):
+                            j = int(k[3:-2])
+                            obs[j] = {"y": t[k], "w": t[f"obs{j}_w"]}
+                    nxt = load(i + 1) if i + 1 < n_tiles else None
+                finally:
+                    wait(jobs)  # all finished before an error aborts the writers
                 for j in jobs:
                     j.result()
-                rows = [r for r in range(h) if (y0 + r) % step == 0]
-                for k in prev:
-                    a = t[k].reshape((h, W) + t[k].shape[1:])
-                    prev[k].append(a[rows, ::step])
-                v = t["valid"].astype(bool)
-                n_valid += int(v.sum())
-                n_ps_invalid += int((~t["ps_valid"].astype(bool)).sum())
-                counts += np.bincount(t["result"].astype(int), minlength=len(RESULT_NAMES))[
-                    : len(RESULT_NAMES)
-                ]
-                keep = np.flatnonzero(v)
-                limit = max(64, SAMPLES_MAX // n_tiles)  # bounded whatever the number of tiles
-                if keep.size > limit:
-                    keep = rng.choice(keep, limit, replace=False)
-                for k in samples:
-                    a = t[k] if k != "beta" or t[k].ndim == 1 else t[k].mean(axis=1)
-                    samples[k].append(a[keep])
-                for k in t:
-                    if k.startswith("obs") and k.endswith("_y"):
-                        j = int(k[3:-2])
-                        obs[j] = {"y": t[k], "w": t[f"obs{j}_w"]}
                 bar.update(1)
                 if checkpoint is not None:
                     checkpoint(f"maps:{i}")

@@ -275,9 +275,10 @@ PAPER = (
 """The source paper whose model (eq. 1) and figures the report follows."""
 
 
-def _fig_illuminants(path, P, cal, cap, settings) -> None:
+def _illuminant_renders(P, cal, cap, settings) -> dict[str, np.ndarray]:
     """Thumbnails (at most 256 px a side) rendered under the museum illuminants, adapted to the
-    display white, and tungsten without adaptation (the lamp's colour as a camera sees it)."""
+    display white, and tungsten without adaptation (the lamp's colour as a camera sees it):
+    JAX only (no matplotlib), so it may run in a thread."""
     from silkjax import datasets
 
     s = max(1, -(-max(P["alpha"].shape) // 256))
@@ -289,27 +290,41 @@ def _fig_illuminants(path, P, cal, cap, settings) -> None:
     renders["A, not adapted"] = render_preview(
         T, cal, cap, settings, illuminant=datasets.illuminant("A"), adaptation="none"
     )
+    return renders
+
+
+def _fig_illuminants(path, P, cal, cap, settings, renders=None) -> None:
+    """The :func:`_illuminant_renders` side by side (`renders`: computed already)."""
     figures.illuminant_strip(
         path,
-        renders,
+        renders if renders is not None else _illuminant_renders(P, cal, cap, settings),
         "The fitted sample rendered under each illuminant (light at 30°, camera on the normal), "
         "adapted to the display white (CAT02); last: tungsten without adaptation",
     )
 
 
-def write_report(
-    out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx, checkpoint=None, *, rect=None
-) -> str:
-    from silkjax.pipeline import plots
-    from silkjax.pipeline import reflection as _reflection
-    from silkjax.pipeline.tables import calibration_table
+def _sample_colours(P, cal):
+    """The sample's colour clusters (:func:`colours.sample_colours`) of the preview's diffuse
+    spectra, or ``None`` without a valid pixel (NumPy and JAX: may run in a thread)."""
+    if not P["valid"].any():
+        return None
+    S = np.asarray(cal.mean) + np.asarray(P["coefficients"]) @ np.asarray(cal.basis).T
+    return colours.sample_colours(S, P["valid"].astype(bool))
 
-    write_previews(out, maps.preview, cal, cap, ctx.settings)
-    if checkpoint is not None:
-        checkpoint("report:previews")
-    figs = os.path.join(out, "previews")
-    P = maps.preview
+
+REPORT_THREADS = 2
+"""Threads that compute the report's data (previews, renders, heights, colour clusters: JAX,
+NumPy and PNG encoding release the GIL) while this thread draws the matplotlib figures."""
+
+
+def _draw_figures(out, figs, P, maps, cal, cap, ctx, chart_info, jobs, checkpoint):
+    """The report's figures, in this thread; `jobs` hold the data computed in the pool.
+    Returns the sample's colours (or ``None``) and whether the fit-curve and chart figures
+    were drawn."""
+    from silkjax.pipeline import plots
+
     H, W = P["alpha"].shape
+    settings = ctx.settings
     plots.needle_map(
         os.path.join(figs, "needle_map.png"),
         P["normals"],
@@ -318,7 +333,6 @@ def write_report(
         title=f"needle map: fitted normals projected on the sample plane (one in "
         f"{max(2, round(max(H, W) / NEEDLES)) * maps.step} px)",
     )
-    settings = ctx.settings
     figures.parameter_maps(
         os.path.join(figs, "parameter_maps.png"),
         P,
@@ -326,25 +340,58 @@ def write_report(
         result_names=RESULT_NAMES,
         result_messages=tuple(result_message(i) for i in range(len(RESULT_NAMES))),
     )
-    sample = None
-    if P["valid"].any():
-        S = np.asarray(cal.mean) + np.asarray(P["coefficients"]) @ np.asarray(cal.basis).T
-        sample = colours.sample_colours(S, P["valid"].astype(bool))
+    jobs["previews"].result()
+    if checkpoint is not None:
+        checkpoint("report:previews")
+    sample = jobs["colours"].result()
+    if sample is not None:
         with open(os.path.join(out, "colours.csv"), "w") as f:
             f.write(colours.colours_csv(sample))
         figures.colours_figure(
             os.path.join(figs, "colours.png"), sample, reference=colours.REFERENCE
         )
         figures.cluster_map(os.path.join(figs, "clusters.png"), sample, reference=colours.REFERENCE)
-    _fig_illuminants(os.path.join(figs, "illuminants.png"), P, cal, cap, settings)
-    figures.heights(os.path.join(figs, "heights.png"), P["normals"], P["valid"], step=maps.step)
-    have_curves = _fig_fit_curves(
-        os.path.join(figs, "fit_curves.png"), maps, ctx, cap, ctx.settings
+    _fig_illuminants(
+        os.path.join(figs, "illuminants.png"), P, cal, cap, settings, jobs["renders"].result()
     )
+    figures.heights(os.path.join(figs, "heights.png"), data=jobs["heights"].result())
+    have_curves = _fig_fit_curves(os.path.join(figs, "fit_curves.png"), maps, ctx, cap, settings)
     have_chart = _fig_chart(os.path.join(figs, "chart_spectra.png"), chart_info, cal)
     _fig_hist(os.path.join(figs, "histograms.png"), maps)
     if checkpoint is not None:
         checkpoint("report:figures")
+    return sample, have_curves, have_chart
+
+
+def write_report(
+    out, cap, cal, chart_info, maps, lights, reg, scan, summary, ctx, checkpoint=None, *, rect=None
+) -> str:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from silkjax.pipeline import reflection as _reflection
+    from silkjax.pipeline.tables import calibration_table
+
+    figs = os.path.join(out, "previews")
+    os.makedirs(figs, exist_ok=True)
+    P = maps.preview
+    settings = ctx.settings
+    with ThreadPoolExecutor(REPORT_THREADS) as pool:
+        # the data of the figures computed beside them (each figure the same as computed in
+        # turn); matplotlib only in this thread, the figures drawn in their old order
+        jobs = {
+            "previews": pool.submit(write_previews, out, P, cal, cap, settings),
+            "colours": pool.submit(_sample_colours, P, cal),
+            "heights": pool.submit(figures.heights_data, P["normals"], P["valid"], step=maps.step),
+            "renders": pool.submit(_illuminant_renders, P, cal, cap, settings),
+        }
+        try:
+            sample, have_curves, have_chart = _draw_figures(
+                out, figs, P, maps, cal, cap, ctx, chart_info, jobs, checkpoint
+            )
+        except BaseException:
+            for j in jobs.values():
+                j.cancel()
+            raise
     esc = html.escape
     rows = "".join(
         f"<tr><td>{esc(k)}</td><td>{esc(str(v))}</td></tr>"
