@@ -907,10 +907,9 @@ def _normals(
     shared = method == "lstsq" and weights is None and not per_pixel
     pinv = None if per_pixel else jnp.linalg.pinv(L)  # (3, K)
     # the robust method on one band with shared lights and no weights runs light-major (K, c)
-    # from start to end: its blocks get the raw grey transposed once for the whole input,
-    # with the padding, instead of a transpose inside the block, which XLA:CPU fuses into,
-    # and so repeats in, every pass that reads the block (1.4x faster on the DiLiGenT
-    # objects, identical normals, albedo and flags; the other outputs to float rounding)
+    # from start to end (:func:`_robust_light_major`): the raw grey transposed once for the
+    # whole input instead of a transpose inside the block, which XLA:CPU fuses into, and so
+    # repeats in, every pass that reads the block
     light_major = method == "robust" and not per_pixel and weights is None and not multi
     # the other methods find the usable observations inside the block (no whole-image passes
     # before it: least squares 1.5-2x faster at 96 lights, the same results), except the
@@ -940,12 +939,6 @@ def _normals(
 
     def block(args):
         opts = (threshold, shadow, iterations, curve, curve_from)
-        if light_major:
-            y_t, u_t = usable_of(args["grey_t"], None)
-            wk, x, a, nb, gram, det = _joint_t(y_t, L_shared, u_t, *opts)
-            fin = (threshold, shadow, min_observations)
-            out = _finish_t(y_t, L_shared, u_t, wk, x, a, nb, det, gram, *fin)
-            return (out[-1],) + out[:-1]
         if prepared:
             g_, u_ = args["grey"], args["weights"]
         else:
@@ -1015,13 +1008,9 @@ def _normals(
         return a.reshape((nb, c) + a.shape[1:])
 
     L_shared = L
-    args = {}
-    if light_major:
-        args["grey_t"] = jnp.swapaxes(split(grey), 1, 2)
-    else:
-        args["grey"] = split(grey)
-        if w_in is not None:
-            args["weights"] = split(w_in)
+    args = {"grey": split(grey)}
+    if w_in is not None:
+        args["weights"] = split(w_in)
     if multi:
         args["bands"] = split(y)
     if per_pixel:
