@@ -466,7 +466,7 @@ def test_row_reader_decodes_16_bit_strip_tiffs_like_openimageio(tmp_path):
     for p in cases:
         ref = _oiio_float(p)
         rr = RowReader(p)
-        assert rr._fast is not None, p
+        assert rr._fast is not None and rr.unsigned, p
         got = np.concatenate([rr.read(y, min(61, y + 10)) for y in range(0, 61, 10)])
         assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), ref.view(np.uint32))
         assert np.array_equal(rr.read(3, 5), ref[3:5])  # backwards, inside one strip
@@ -504,7 +504,7 @@ def test_row_reader_damaged_strip_and_other_tiffs(tmp_path):
         q = tmp_path / name
         write(q)
         rr = RowReader(q, colorspace="linear")
-        assert rr._fast is None
+        assert rr._fast is None and rr.unsigned == (name == "eight.tif")
         assert np.array_equal(rr.read(0, 40), _oiio_float(q))
     s = oiio.ImageSpec(50, 40, 3, oiio.UINT16)
     s.tile_width = s.tile_height = 16

@@ -354,6 +354,7 @@ class RowReader:
             info = image_info(self.path, demosaic=demosaic)
             self.width, self.height, self._demosaic = info.width, info.height, demosaic
             self._raw_channels = channels
+            self.unsigned = True
             _pick(self.path, np.zeros((1, 1, 3), np.float32), RAW_CHANNELS, channels)
             return
         self._inp = _open(self.path)
@@ -375,6 +376,9 @@ class RowReader:
             self._ch = (self._index[0], self._index[0] + len(self._index))
             self._index = None
         self._srgb = colorspace == "srgb" or (colorspace == "auto" and spec.format == oiio.UINT8)
+        self.unsigned = spec.format in (oiio.UINT8, oiio.UINT16)
+        """Whether the file stores unsigned integers (8/16-bit, camera RAW): every value read
+        is then finite and non-negative."""
         if (
             spec.format == oiio.UINT16
             and self._inp.format_name() == "tiff"

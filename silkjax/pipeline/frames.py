@@ -61,6 +61,12 @@ class FrameReader:
         self._keep(frame.path, y1, px, y0)
         return px
 
+    def unsigned(self, frame) -> bool:
+        """Whether `frame`'s file (read with :meth:`raw` already) stores unsigned integers:
+        its values are finite and non-negative (:attr:`silkjax.io.images.RowReader.unsigned`)."""
+        rr = self._open.get(frame.path)
+        return bool(rr is not None and getattr(rr, "unsigned", False))
+
     def _keep(self, path: str, last: int, px: np.ndarray, y0: int) -> None:
         """Remember that the file at `path` was read up to row `last`, and the last
         :data:`KEEP_ROWS` rows of `px` (rows ``y0:``) that end there."""

@@ -90,25 +90,34 @@ def _frame_stats(cap, f, band_rows: int, c: int, ball=None) -> _FrameStats:
             y1 = min(H, y0 + band_rows)
             px = np.ascontiguousarray(reader.raw(f, y0, y1))
             digest.update(memoryview(px).cast("B"))  # the decoded pixels' bytes, no copy
+            # unsigned integer files (16-bit TIFF, 8-bit, RAW) hold finite, non-negative values:
+            # only the saturation test's channel extreme is needed for them
+            unsigned = reader.unsigned(f)
             # per-pixel channel minimum and maximum as element-wise operations on the channel
             # planes: NumPy's reductions over a last axis of 3 are ~15x slower
-            low, high = px[..., 0], px[..., 0]
-            for k in range(1, px.shape[2]):
-                low, high = np.minimum(low, px[..., k]), np.maximum(high, px[..., k])
-            fin = np.isfinite(low) & np.isfinite(high)  # NaN propagates; +-inf shows in one
-            if not fin.all():
-                nb = np.argwhere(~fin)
-                st.bad += len(nb)
-                if st.first is None:
-                    st.first = (int(nb[0][0]) + y0, int(nb[0][1]))
-                continue
+            extreme = np.minimum if f.kind != "white" else np.maximum
+            if unsigned:
+                low = high = px[..., 0]
+                for k in range(1, px.shape[2]):
+                    low = high = extreme(low, px[..., k])
+            else:
+                low, high = px[..., 0], px[..., 0]
+                for k in range(1, px.shape[2]):
+                    low, high = np.minimum(low, px[..., k]), np.maximum(high, px[..., k])
+                fin = np.isfinite(low) & np.isfinite(high)  # NaN propagates; +-inf shows in one
+                if not fin.all():
+                    nb = np.argwhere(~fin)
+                    st.bad += len(nb)
+                    if st.first is None:
+                        st.first = (int(nb[0][0]) + y0, int(nb[0][1]))
+                    continue
             # saturated: every channel (any channel of a white frame) at or above the level
             s = (low if f.kind != "white" else high) >= cap.saturation
             st.sat += int(s.sum())
             st.total += s.size
             st.mean += float(px.sum(dtype=np.float64))
-            nn = low < NEGATIVE
-            if nn.any():
+            nn = None if unsigned else low < NEGATIVE
+            if nn is not None and nn.any():
                 st.neg += int(nn.sum())
                 st.lowest = min(st.lowest, float(low.min()))
                 if st.neg_first is None:
