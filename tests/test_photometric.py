@@ -290,7 +290,8 @@ def test_batch_equals_single_and_block_boundaries():
     P = ps.CHUNK + 37  # several blocks, the last one shorter or overlapping
     Y, L, N, _ = _specular_scene(P, 12, 9)
     full = ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust")
-    idx = [0, 1, ps.CHUNK - 1, ps.CHUNK, P - 1]
+    b = ps.ROBUST_BLOCK * 96 // 12  # the robust method's blocks at 12 lights
+    idx = [0, 1, b - 1, b, ps.CHUNK - 1, ps.CHUNK, P - b, P - 1]  # P - b: the last, moved block
     for i in idx:
         one = ps.normals(jnp.asarray(Y[i : i + 1]), jnp.asarray(L), method="robust")
         np.testing.assert_allclose(one.normals[0], full.normals[i], atol=6e-5)
