@@ -263,7 +263,15 @@ def _run(
     _state.atomic_json(_state.state_path(out), doc)
     checkpoint("state")
     reader = FrameReader(cap)
-    sc = scan(cap, reader, bars, accept=accept, checkpoint=checkpoint, plausible=False)
+    sc = scan(
+        cap,
+        reader,
+        bars,
+        accept=accept,
+        checkpoint=checkpoint,
+        plausible=False,
+        ball_mask=pre.ball_mask,
+    )
     if doc.get("frames") is None:
         doc["frames"] = sc.hashes
         _state.atomic_json(_state.state_path(out), doc)

@@ -150,6 +150,8 @@ def _ball(cap, mask: np.ndarray | None):
 
     if cap.ball_mask is None or not cap.of("ps", "open") or not cap.of("ball", "open"):
         return None
+    if getattr(cap, "rig", None) is not None:  # perspective: the lights come from rectified frames
+        return None
     try:
         if mask is None:
             from silkjax.io.images import read_image
