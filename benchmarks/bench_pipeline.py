@@ -57,8 +57,16 @@ def child_fit(dataset: str, out: str, *, perspective: bool = False, solver: str 
     from silkjax.pipeline import FitSettings, fit_capture
     from silkjax.pipeline.recovery import recovery
 
-    s = fit_capture(dataset, out, FitSettings(solver=solver))
+    marks: list[tuple[str, float, float]] = []  # (checkpoint, CPU s of the process, VmHWM GiB)
+    cpu0 = time.process_time()
+    s = fit_capture(
+        dataset,
+        out,
+        FitSettings(solver=solver),
+        checkpoint=lambda name: marks.append((name, time.process_time(), _vmhwm_gib())),
+    )
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    cpu_s, hwm = _stage_cpu(marks, cpu0, list(s["timings_s"]))
     has_truth = os.path.isdir(os.path.join(dataset, "truth"))
     r = recovery(dataset, out) if has_truth else None
     stage = {"rectification": s["rectification"]} if perspective else {"fit_stage": s["fit_stage"]}
@@ -66,6 +74,8 @@ def child_fit(dataset: str, out: str, *, perspective: bool = False, solver: str 
         json.dumps(
             {
                 "timings_s": s["timings_s"],
+                "cpu_s": cpu_s,
+                "peak_rss_gib_by_stage": hwm,
                 **stage,
                 "total_s": s["total_s"],
                 "peak_rss_gib": rss,
@@ -78,12 +88,59 @@ def child_fit(dataset: str, out: str, *, perspective: bool = False, solver: str 
     )
 
 
-def print_stages(timings: dict, total: float, scan: float) -> None:
-    """The stage table: seconds and x the scan per stage, then the total."""
-    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8}")
+def _vmhwm_gib() -> float:
+    """The process's peak resident memory so far (``VmHWM``), GiB (0 where unreadable)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return 0.0
+
+
+_STAGE_END = {
+    "scan": "scan:",
+    "rectify": "rectify",
+    "calibrate": "calibrate",
+    "lights": "lights",
+    "register": "register",
+    "fit": "fit:",
+    "write maps": "maps:",
+    "report": "summary",
+}
+"""The checkpoint that ends each stage (its last one where a name ends in ':')."""
+
+
+def _stage_cpu(marks, cpu0: float, stages: list[str]) -> tuple[dict, dict]:
+    """CPU seconds of the fit process (all threads) and its peak RSS (GiB) at the end of each
+    stage, from the checkpoints' marks: load-robust where wall times are not."""
+    cpu, hwm, prev = {}, {}, cpu0
+    for stage in stages:
+        key = _STAGE_END.get(stage, "state" if stage == "validate" else None)
+        hits = [
+            m
+            for m in marks
+            if key and (m[0] == key or (key.endswith(":") and m[0].startswith(key)))
+        ]
+        if not hits:
+            continue
+        cpu[stage], hwm[stage] = hits[-1][1] - prev, hits[-1][2]
+        prev = hits[-1][1]
+    return cpu, hwm
+
+
+def print_stages(timings: dict, total: float, scan: float, cpu: dict | None = None) -> None:
+    """The stage table: seconds and x the scan per stage (and the CPU seconds of all threads
+    where `cpu` is given), then the total."""
+    cpu = cpu or {}
+    print(f"{'stage':<12} {'seconds':>8} {'x scan':>8} {'CPU s':>8}")
     for k, v in timings.items():
-        print(f"{k:<12} {v:8.1f} {v / scan:8.1f}")
-    print(f"{'total':<12} {total:8.1f} {total / scan:8.1f}")
+        c = f"{cpu[k]:8.1f}" if k in cpu else f"{'':>8}"
+        print(f"{k:<12} {v:8.1f} {v / scan:8.1f} {c}")
+    c = f"{sum(cpu.values()):8.1f}" if cpu else ""
+    print(f"{'total':<12} {total:8.1f} {total / scan:8.1f} {c}")
 
 
 def print_recovery(r: dict | None) -> None:
@@ -265,8 +322,9 @@ def _generate(me: str, ds: str, args) -> dict:
 
 def _report(args, g: dict, size_gb: float, f: dict, t: dict, scan: float) -> int:
     """Print the stage table and the fit stage's speed; write results/pipeline.json."""
-    print_stages(t, f["total_s"], scan)
-    print(f"peak RSS of the fit process: {f['peak_rss_gib']:.2f} GiB")
+    print_stages(t, f["total_s"], scan, f.get("cpu_s"))
+    at = max((f.get("peak_rss_gib_by_stage") or {"?": 0}).items(), key=lambda kv: kv[1])[0]
+    print(f"peak RSS of the fit process: {f['peak_rss_gib']:.2f} GiB (reached by the end of {at})")
     fs = f["fit_stage"]
     print(
         f"fit stage: {fs['tiles_fitted']} tiles of {fs['tile_pixels']} px; kernel (normals, TS "
@@ -290,6 +348,8 @@ def _report(args, g: dict, size_gb: float, f: dict, t: dict, scan: float) -> int
             "dataset_gb": size_gb,
             "simulate_s": g["seconds"],
             "timings_s": t,
+            "cpu_s": f.get("cpu_s"),
+            "peak_rss_gib_by_stage": f.get("peak_rss_gib_by_stage"),
             "total_s": f["total_s"],
             "total_over_scan": f["total_s"] / scan,
             "peak_rss_gib": f["peak_rss_gib"],
