@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
@@ -722,6 +724,7 @@ def normals(
     curve: float = ROBUST_CURVE,
     curve_from: int | None = None,
     min_observations: int = 3,
+    threads: int | None = None,
 ) -> PSResult:
     """Per-pixel normals and albedo by Lambertian photometric stereo.
 
@@ -777,6 +780,13 @@ def normals(
       and ``"robust"`` (default :data:`ROBUST_CURVE_FROM`, for ``"robust"``
       :data:`JOINT_CURVE_FROM`; ``curve=0`` gives the plain IRLS).
     - `min_observations`: pixels with fewer usable observations are not valid.
+    - `threads`: pixel groups computed concurrently for concrete (not traced) input, each
+      group its own call of the same jitted program from its own thread (XLA:CPU runs one
+      program's independent blocks one after another, on one core). Default
+      ``SILKJAX_PS_THREADS`` if set (>= 1), else the CPUs this process may run on (at most
+      :data:`MAX_THREADS`). Groups are whole blocks, at least :data:`MIN_GROUP_BLOCKS` each,
+      so the results are bitwise those of one call; small inputs, and every call under a
+      trace (jit, vmap, grad), run as one program. A speed setting only.
 
     **Returns:** :class:`PSResult`. Every output is finite; invalid pixels get normal
     ``(0, 0, 1)``, albedo 0 and confidence 0.
@@ -833,11 +843,7 @@ def normals(
             _check_lights(np.asarray(lights, np.float64), "normals")
         else:
             _check_pixel_lights(np.asarray(lights, np.float64), "normals")
-    return _normals(
-        y,
-        lights,
-        weights,
-        band_weights,
+    kw = dict(
         method=method,
         drop_dark=drop_dark,
         drop_bright=drop_bright,
@@ -848,6 +854,91 @@ def normals(
         curve_from=curve_from,
         min_observations=min_observations,
     )
+    traced = any(isinstance(a, jax.core.Tracer) for a in (y, lights, weights, band_weights))
+    per_pixel = len(jnp.shape(lights)) == 3
+    bounds = [] if traced else _groups(y.shape, method, per_pixel, weights is not None, threads)
+    if len(bounds) < 2:
+        return _normals(y, lights, weights, band_weights, **kw)
+
+    def group(b):
+        lo, hi = b
+        sl = lambda a: None if a is None else a[lo:hi]  # noqa: E731
+        res = _normals(
+            y[lo:hi], sl(lights) if per_pixel else lights, sl(weights), band_weights, **kw
+        )
+        return jax.block_until_ready(res)
+
+    # a pool per call (no state kept between calls); the first group runs in this thread
+    with ThreadPoolExecutor(len(bounds) - 1) as pool:
+        rest = [pool.submit(group, b) for b in bounds[1:]]
+        parts = [group(bounds[0])] + [f.result() for f in rest]
+    return _concat(parts)
+
+
+MAX_THREADS = 8
+"""Most pixel groups :func:`normals` computes concurrently by default."""
+
+MIN_GROUP_BLOCKS = 4
+"""Fewest blocks per pixel group of :func:`normals` (below it, one program). Measured on the
+2-core CI machine under load: see benchmarks/README.md, "bench_ps.py"."""
+
+
+def ps_threads(threads: int | None = None) -> int:
+    """Pixel groups :func:`normals` computes concurrently: `threads` if given, else
+    ``SILKJAX_PS_THREADS`` if set, else the CPUs this process may run on (at most
+    :data:`MAX_THREADS`). Raises `ValueError` unless it is a positive integer."""
+    if threads is None:
+        env = os.environ.get("SILKJAX_PS_THREADS")
+        if env:
+            try:
+                threads = int(env)
+            except ValueError:
+                raise ValueError(
+                    f"SILKJAX_PS_THREADS must be a positive integer, got {env!r}"
+                ) from None
+            if threads < 1:
+                raise ValueError(f"SILKJAX_PS_THREADS must be a positive integer, got {env!r}")
+            return threads
+        try:
+            n = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            n = os.cpu_count() or 1
+        return max(1, min(n, MAX_THREADS))
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"normals: `threads` must be a positive integer, got {threads!r}")
+    return threads
+
+
+def _block_pixels(K: int, method: str, per_pixel: bool, weighted: bool, multi: bool) -> int:
+    """Pixels per block of :func:`_normals` for a large input (as its code picks them)."""
+    c = CHUNK * CHUNK_LIGHTS // max(K, CHUNK_LIGHTS)
+    if method == "robust" and not per_pixel and not weighted and not multi:
+        c = min(max(ROBUST_BLOCK * 96 // K, 1), c)
+    return c
+
+
+def _groups(shape, method, per_pixel, weighted, threads) -> list[tuple[int, int]]:
+    """``[(start, stop)]`` pixel groups of :func:`normals`: whole blocks, the first groups
+    of equal size (one compiled shape), the last one the rest (at least as many blocks);
+    ``[]`` where one program is run."""
+    P, K = shape[0], shape[1]
+    n = ps_threads(threads)
+    c = _block_pixels(K, method, per_pixel, weighted, len(shape) == 3)
+    nb = -(-P // c)
+    g = min(n, nb // MIN_GROUP_BLOCKS)
+    # the last group keeps at least one whole block (a shorter input gets shorter blocks)
+    while g >= 2 and P - (g - 1) * (nb // g) * c < c:
+        g -= 1
+    if g < 2:
+        return []
+    size = (nb // g) * c
+    starts = [i * size for i in range(g)]
+    return [(s, starts[i + 1] if i + 1 < g else P) for i, s in enumerate(starts)]
+
+
+@jax.jit
+def _concat(parts):
+    return jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
 
 
 CHUNK = 16384

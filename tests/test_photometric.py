@@ -1,5 +1,6 @@
 """Photometric stereo on real measured data (DiLiGenT, UW chrome ball) and synthetic scenes."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -703,3 +704,73 @@ def test_non_finite_observations_are_left_out_like_weight_zero(method):
     assert np.mean(d < 1e-4) >= 0.99, np.sort(d)[-10:]
     assert np.mean(np.asarray(a.num_used) == np.asarray(b.num_used)) >= 0.99
     assert int(np.asarray(a.num_used)[0]) <= 11 and int(np.asarray(a.num_used)[1]) <= 11
+
+
+def _same(a, b):
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))
+    )
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_pixel_groups_in_threads_are_bitwise_one_call(dtype, monkeypatch):
+    """Concrete input split into pixel groups computed in threads gives bitwise the results
+    of one call, for the robust method and least squares, with NaN readings, a pixel count
+    that is not a multiple of the block, float32 and float64; ``SILKJAX_PS_THREADS`` sets the
+    number of groups like the keyword."""
+    from jax import config
+
+    monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS", 1)  # small input, still split
+    P, K = 2 * 2048 + 37, 96  # robust: 5 blocks of 1024 px, lstsq: 3 of 2048
+    Y, L, _, _ = _specular_scene(P, K, 21)
+    rng = np.random.default_rng(3)
+    Y[rng.random(Y.shape) < 0.02] = np.nan
+    Y[7, :] = np.nan  # a pixel with no readings at all
+    prev = config.read("jax_enable_x64")
+    config.update("jax_enable_x64", dtype == "float64")
+    try:
+        Yj, Lj = jnp.asarray(Y.astype(dtype)), jnp.asarray(L.astype(dtype))
+        for m in ("robust", "lstsq"):
+            assert len(ps._groups(Yj.shape, m, False, False, 2)) == 2
+            one = ps.normals(Yj, Lj, method=m, threads=1)
+            assert one.normals.dtype == jnp.dtype(dtype)
+            two = ps.normals(Yj, Lj, method=m, threads=2)
+            assert _same(one, two), m
+            monkeypatch.setenv("SILKJAX_PS_THREADS", "3")
+            assert _same(one, ps.normals(Yj, Lj, method=m)), m
+            monkeypatch.delenv("SILKJAX_PS_THREADS")
+            assert bool(jnp.all(jnp.isfinite(two.normals))) and not bool(two.valid[7])
+    finally:
+        config.update("jax_enable_x64", prev)
+
+
+def test_pixel_groups_only_for_concrete_large_input(monkeypatch):
+    """Under a trace (jit) the call stays one program; small input is not split; a bad
+    thread count is a clear error."""
+    monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS", 1)
+    Y, L, _, _ = _specular_scene(2 * 2048 + 37, 96, 22)
+    calls = []
+    inner = ps._normals
+
+    def counting(*a, **k):
+        calls.append(a[0].shape)
+        return inner(*a, **k)
+
+    monkeypatch.setattr(ps, "_normals", counting)
+    eager = ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust", threads=2)
+    assert len(calls) == 2
+    calls.clear()
+    traced = jax.jit(lambda y: ps.normals(y, jnp.asarray(L), method="robust", threads=2))(Y)
+    assert calls == [Y.shape]
+    # one program inside the caller's jit: the same blocks, XLA's fusion and so its rounding
+    # may differ (float32, the reweighting amplifies it)
+    np.testing.assert_allclose(traced.normals, eager.normals, atol=1e-4)
+    calls.clear()
+    ps.normals(jnp.asarray(Y[:1000]), jnp.asarray(L), method="robust", threads=2)
+    assert calls == [(1000, 96)]
+    with pytest.raises(ValueError, match="threads"):
+        ps.normals(jnp.asarray(Y), jnp.asarray(L), threads=0)
+    monkeypatch.setenv("SILKJAX_PS_THREADS", "two")
+    with pytest.raises(ValueError, match="SILKJAX_PS_THREADS"):
+        ps.normals(jnp.asarray(Y), jnp.asarray(L))
