@@ -19,7 +19,11 @@ its default thread pool (one thread per core; no XLA flags are set); NumPy's ``l
 OpenBLAS's default count (``OPENBLAS_NUM_THREADS`` if set, else one per core), switched at run
 time through OpenBLAS's own ``set_num_threads``, interleaved with the other calls; the baseline
 "numpy lstsq" of the ratios is the faster of the two in that run (on the loaded 2-core machine
-one thread is usually faster: OpenBLAS's second thread waits on a busy core).
+one thread is usually faster: OpenBLAS's second thread waits on a busy core). silkjax's
+``normals`` splits a large concrete input into pixel groups computed in threads (one per CPU,
+``SILKJAX_PS_THREADS``; lstsq only when asked); lstsq and robust are also timed with
+``threads=1`` (one program) and ``threads=N`` (N the CPUs, bitwise the same results) in the
+same interleaved rounds.
 
 Writes benchmarks/results/ps.json.
 
@@ -173,6 +177,14 @@ def real_objects(repeat):
             e = angular(np.asarray(r.normals), gt[m])
             fns[f"silkjax {meth}"] = fn
             rows[f"silkjax {meth}"] = dict(mean=float(e.mean()), median=float(np.median(e)))
+            if meth in ("lstsq", "robust"):  # 1 and N pixel groups (bitwise the same results)
+                for t in sorted({1, ps.ps_threads()}):
+                    one = lambda meth=meth, Yj=Yj, Lj=Lj, t=t: jax.block_until_ready(
+                        ps.normals(Yj, Lj, method=meth, threads=t)
+                    )
+                    one()
+                    fns[f"silkjax {meth} (threads={t})"] = one
+                    rows[f"silkjax {meth} (threads={t})"] = dict(rows[f"silkjax {meth}"])
         n_np, _ = numpy_normals(Y, L)
         e = angular(n_np, gt[m])
         for k, fn in numpy_variants(Y, L).items():
@@ -182,7 +194,8 @@ def real_objects(repeat):
         wall, cpu = with_numpy_best(wall), with_numpy_best(cpu)
         rows["numpy lstsq"] = dict(mean=float(e.mean()), median=float(np.median(e)))
         base, lst = wall["numpy lstsq"], wall["silkjax lstsq"]
-        print(f"\n{name}: {Y.shape[0]} px x {Y.shape[1]} lights")
+        groups = {m: max(1, len(ps._groups(Y.shape, m, False, False, None))) for m in METHODS}
+        print(f"\n{name}: {Y.shape[0]} px x {Y.shape[1]} lights, pixel groups {groups}")
         print(
             f"{'method':<30}{'mean deg':>9}{'median':>8}{'ms':>8}{'cpu ms':>8}{'ns/px':>7}"
             f"{'vs numpy':>9}{'x lstsq':>8}"
@@ -195,7 +208,7 @@ def real_objects(repeat):
                 f"{cpu[k] * 1e3:>8.1f}{cpu[k] / Y.shape[0] * 1e9:>7.0f}"
                 f"{v['ratio_vs_numpy']:>9.2f}{v['ratio_vs_silkjax_lstsq']:>8.2f}"
             )
-        out[name] = dict(pixels=int(Y.shape[0]), lights=int(Y.shape[1]), rows=rows)
+        out[name] = dict(pixels=int(Y.shape[0]), lights=int(Y.shape[1]), groups=groups, rows=rows)
     return out
 
 
@@ -219,6 +232,7 @@ def main() -> None:
         openblas_default=int(blas[0]()) if blas else None,
         OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS"),
         cpu_count=os.cpu_count(),
+        silkjax_ps_threads=ps.ps_threads(),
     )
     print(f"threads: {threads}")
     objects = real_objects(args.repeat)
@@ -245,6 +259,11 @@ def main() -> None:
         "silkjax irls_curve": lambda: ps.normals(Yj, Lj, method="irls_curve"),
         "silkjax robust": lambda: ps.normals(Yj, Lj, method="robust"),
     }
+    for t in sorted({1, ps.ps_threads()}):
+        paths[f"silkjax lstsq (threads={t})"] = lambda t=t: ps.normals(Yj, Lj, threads=t)
+        paths[f"silkjax robust (threads={t})"] = lambda t=t: ps.normals(
+            Yj, Lj, method="robust", threads=t
+        )
     for name, fn in paths.items():
         t = time.perf_counter()
         jax.block_until_ready(fn())
