@@ -21,7 +21,7 @@ time through OpenBLAS's own ``set_num_threads``, interleaved with the other call
 "numpy lstsq" of the ratios is the faster of the two in that run (on the loaded 2-core machine
 one thread is usually faster: OpenBLAS's second thread waits on a busy core). silkjax's
 ``normals`` splits a large concrete input into pixel groups computed in threads (one per CPU,
-``SILKJAX_PS_THREADS``; lstsq only when asked); lstsq and robust are also timed with
+``SILKJAX_PS_THREADS``); lstsq and robust are also timed with
 ``threads=1`` (one program) and ``threads=N`` (N the CPUs, bitwise the same results) in the
 same interleaved rounds.
 

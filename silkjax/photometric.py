@@ -786,8 +786,11 @@ def normals(
       ``SILKJAX_PS_THREADS`` if set (>= 1), else the CPUs this process may run on (at most
       :data:`MAX_THREADS`). Groups are whole blocks, at least :data:`MIN_GROUP_BLOCKS` each,
       so the results are bitwise those of one call; small inputs, and every call under a
-      trace (jit, vmap, grad), run as one program, and so does ``"lstsq"`` unless `threads`
-      or ``SILKJAX_PS_THREADS`` is given (:data:`SPLIT_METHODS`). A speed setting only.
+      trace (jit, vmap, grad), run as one program. A speed setting only: it pays where the
+      cores are free (DiLiGenT cat, 2-core machine at load 0.3-1.7: robust 1.8x, lstsq 1.3x faster
+      than one program); on a machine loaded by other work it gains nothing (robust) or costs
+      (lstsq, memory-bound: up to 1.35x slower at load 4 on 2 cores); set ``threads=1``
+      there.
 
     **Returns:** :class:`PSResult`. Every output is finite; invalid pixels get normal
     ``(0, 0, 1)``, albedo 0 and confidence 0.
@@ -881,14 +884,9 @@ MAX_THREADS = 8
 
 MIN_GROUP_BLOCKS = 6
 """Fewest blocks per pixel group of :func:`normals` (below it, one program). Measured on the
-2-core CI machine under load (robust, 96 lights: 2 groups of 4 blocks 0.92-0.96x one call, of
-6 blocks 1.13x): see benchmarks/README.md, "bench_ps.py"."""
-
-SPLIT_METHODS = ("trimmed", "irls", "irls_curve", "robust")
-"""Methods :func:`normals` splits into pixel groups by default. Least squares is split only
-when asked (`threads` or ``SILKJAX_PS_THREADS`` given): it is memory-bound and measured slower
-in two groups on the loaded 2-core machine (DiLiGenT cat 46 against 34 ms, 1024² x 12 lights
-0.27 against 0.24 s)."""
+2-core CI machine at load 3 (robust, 96 lights: 2 groups of 4 blocks 0.92-0.96x one call, of
+6 blocks 1.13x; least squares, 2 groups of 4 blocks of 2048 px: 1.05x at load 0.3-1.7): see
+benchmarks/README.md, "bench_ps.py"."""
 
 
 def ps_threads(threads: int | None = None) -> int:
@@ -930,8 +928,6 @@ def _groups(shape, method, per_pixel, weighted, threads) -> list[tuple[int, int]
     of equal size (one compiled shape), the last one the rest (at least as many blocks);
     ``[]`` where one program is run."""
     P, K = shape[0], shape[1]
-    if method not in SPLIT_METHODS and threads is None and not os.environ.get("SILKJAX_PS_THREADS"):
-        return []
     n = ps_threads(threads)
     c = _block_pixels(K, method, per_pixel, weighted, len(shape) == 3)
     nb = -(-P // c)

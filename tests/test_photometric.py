@@ -746,8 +746,8 @@ def test_pixel_groups_in_threads_are_bitwise_one_call(dtype, monkeypatch):
 
 
 def test_pixel_groups_only_for_concrete_large_input(monkeypatch):
-    """Under a trace (jit) the call stays one program; small input, and least squares unless
-    asked, are not split; a bad thread count is a clear error."""
+    """Under a trace (jit) the call stays one program; small input is not split; a bad
+    thread count is a clear error."""
     monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS", 1)
     Y, L, _, _ = _specular_scene(2 * 2048 + 37, 96, 22)
     calls = []
@@ -769,10 +769,6 @@ def test_pixel_groups_only_for_concrete_large_input(monkeypatch):
     calls.clear()
     ps.normals(jnp.asarray(Y[:1000]), jnp.asarray(L), method="robust", threads=2)
     assert calls == [(1000, 96)]
-    calls.clear()
-    monkeypatch.delenv("SILKJAX_PS_THREADS", raising=False)
-    ps.normals(jnp.asarray(Y), jnp.asarray(L))  # least squares: split only when asked
-    assert calls == [Y.shape]
     with pytest.raises(ValueError, match="threads"):
         ps.normals(jnp.asarray(Y), jnp.asarray(L), threads=0)
     monkeypatch.setenv("SILKJAX_PS_THREADS", "two")
