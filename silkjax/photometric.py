@@ -784,7 +784,8 @@ def normals(
       group its own call of the same jitted program from its own thread (XLA:CPU runs one
       program's independent blocks one after another, on one core). Default
       ``SILKJAX_PS_THREADS`` if set (>= 1), else the CPUs this process may run on (at most
-      :data:`MAX_THREADS`). Groups are whole blocks, at least :data:`MIN_GROUP_BLOCKS` each,
+      :data:`MAX_THREADS`). Groups are whole blocks, at least :data:`MIN_GROUP_BLOCKS` each
+      (least squares :data:`MIN_GROUP_BLOCKS_LSTSQ`),
       so the results are bitwise those of one call; small inputs, and every call under a
       trace (jit, vmap, grad), run as one program. A speed setting only: it pays where the
       cores are free (DiLiGenT cat, 2-core machine at load 0.3-1.7: robust 1.8x, lstsq 1.3x faster
@@ -882,11 +883,16 @@ def normals(
 MAX_THREADS = 8
 """Most pixel groups :func:`normals` computes concurrently by default."""
 
-MIN_GROUP_BLOCKS = 6
-"""Fewest blocks per pixel group of :func:`normals` (below it, one program). Measured on the
-2-core CI machine at load 3 (robust, 96 lights: 2 groups of 4 blocks 0.92-0.96x one call, of
-6 blocks 1.13x; least squares, 2 groups of 4 blocks of 2048 px: 1.05x at load 0.3-1.7): see
-benchmarks/README.md, "bench_ps.py"."""
+MIN_GROUP_BLOCKS = 4
+"""Fewest blocks per pixel group of :func:`normals` (below it, one program), least squares:
+:data:`MIN_GROUP_BLOCKS_LSTSQ`. Measured on the 2-core CI machine, robust at 96 lights (1024-px
+blocks), 2 groups against one call: 2 blocks each 0.98x, 4 blocks 1.08x at load 1.8 (at load
+3: 0.92-0.96x; 8 blocks each 1.09-1.48x): see benchmarks/README.md, "bench_ps.py"."""
+
+MIN_GROUP_BLOCKS_LSTSQ = 8
+""":data:`MIN_GROUP_BLOCKS` for ``"lstsq"`` (2048-px blocks at 96 lights, memory-bound): 2
+groups against one call, 1 block each 0.54x, 2 blocks 0.80x, 4 blocks 0.90-1.05x at load
+1.4-1.8; DiLiGenT cat (11 blocks each) 1.11-1.31x."""
 
 
 def ps_threads(threads: int | None = None) -> int:
@@ -931,7 +937,7 @@ def _groups(shape, method, per_pixel, weighted, threads) -> list[tuple[int, int]
     n = ps_threads(threads)
     c = _block_pixels(K, method, per_pixel, weighted, len(shape) == 3)
     nb = -(-P // c)
-    g = min(n, nb // MIN_GROUP_BLOCKS)
+    g = min(n, nb // (MIN_GROUP_BLOCKS_LSTSQ if method == "lstsq" else MIN_GROUP_BLOCKS))
     # the last group keeps at least one whole block (a shorter input gets shorter blocks)
     while g >= 2 and P - (g - 1) * (nb // g) * c < c:
         g -= 1

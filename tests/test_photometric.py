@@ -721,7 +721,8 @@ def test_pixel_groups_in_threads_are_bitwise_one_call(dtype, monkeypatch):
     number of groups like the keyword."""
     from jax import config
 
-    monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS", 1)  # small input, still split
+    monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS", 1)
+    monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS_LSTSQ", 1)  # small input, still split
     P, K = 2 * 2048 + 37, 96  # robust: 5 blocks of 1024 px, lstsq: 3 of 2048
     Y, L, _, _ = _specular_scene(P, K, 21)
     rng = np.random.default_rng(3)
@@ -749,6 +750,7 @@ def test_pixel_groups_only_for_concrete_large_input(monkeypatch):
     """Under a trace (jit) the call stays one program; small input is not split; a bad
     thread count is a clear error."""
     monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS", 1)
+    monkeypatch.setattr(ps, "MIN_GROUP_BLOCKS_LSTSQ", 1)
     Y, L, _, _ = _specular_scene(2 * 2048 + 37, 96, 22)
     calls = []
     inner = ps._normals
