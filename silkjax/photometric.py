@@ -782,7 +782,7 @@ def normals(
     - `min_observations`: pixels with fewer usable observations are not valid.
     - `threads`: pixel groups computed concurrently for concrete (not traced) input, each
       group its own call of the same jitted program from its own thread (XLA:CPU runs one
-      program's independent blocks one after another, on one core). Default
+      program's independent blocks one after another). Default
       ``SILKJAX_PS_THREADS`` if set (>= 1), else the CPUs this process may run on (at most
       :data:`MAX_THREADS`). Groups are whole blocks, at least :data:`MIN_GROUP_BLOCKS` each
       (least squares :data:`MIN_GROUP_BLOCKS_LSTSQ`),
