@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
@@ -899,23 +898,11 @@ def ps_threads(threads: int | None = None) -> int:
     """Pixel groups :func:`normals` computes concurrently: `threads` if given, else
     ``SILKJAX_PS_THREADS`` if set, else the CPUs this process may run on (at most
     :data:`MAX_THREADS`). Raises `ValueError` unless it is a positive integer."""
+    from silkjax._cpus import env_threads, usable_cpus
+
     if threads is None:
-        env = os.environ.get("SILKJAX_PS_THREADS")
-        if env:
-            try:
-                threads = int(env)
-            except ValueError:
-                raise ValueError(
-                    f"SILKJAX_PS_THREADS must be a positive integer, got {env!r}"
-                ) from None
-            if threads < 1:
-                raise ValueError(f"SILKJAX_PS_THREADS must be a positive integer, got {env!r}")
-            return threads
-        try:
-            n = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            n = os.cpu_count() or 1
-        return max(1, min(n, MAX_THREADS))
+        n = env_threads("SILKJAX_PS_THREADS")
+        return min(usable_cpus(), MAX_THREADS) if n is None else n
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"normals: `threads` must be a positive integer, got {threads!r}")
     return threads

@@ -137,21 +137,10 @@ def compiler() -> list[str] | None:
 def threads() -> int:
     """Threads the kernel uses per call: ``SILKJAX_NATIVE_THREADS`` if set (>= 1), else the
     number of CPUs this process may run on."""
-    env = os.environ.get("SILKJAX_NATIVE_THREADS")
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise ValueError(
-                f"SILKJAX_NATIVE_THREADS must be a positive integer, got {env!r}"
-            ) from None
-        if n < 1:
-            raise ValueError(f"SILKJAX_NATIVE_THREADS must be a positive integer, got {env!r}")
-        return n
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+    from silkjax._cpus import env_threads, usable_cpus
+
+    n = env_threads("SILKJAX_NATIVE_THREADS")
+    return usable_cpus() if n is None else n
 
 
 def _cpu_fingerprint() -> str:

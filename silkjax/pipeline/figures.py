@@ -217,25 +217,16 @@ def heights_data(normal_map: np.ndarray, valid: np.ndarray, *, step: int) -> dic
     }
 
 
-def heights(
-    path: str,
-    normal_map: np.ndarray | None = None,
-    valid: np.ndarray | None = None,
-    *,
-    step: int = 1,
-    data: dict | None = None,
-) -> None:
+def heights(path: str, data: dict) -> None:
     """Height from the fitted normals by Frankot–Chellappa and by the outlier-robust L1
     integration (:func:`silkjax.photometric.height_from_normals`), side by side, with colour
-    bars in pixels of the full-size map (the preview is decimated by `step`, and further to
-    at most :data:`HEIGHTS_MAX` px a side). `data`: :func:`heights_data` of the same
-    arguments, computed already."""
+    bars in pixels of the full-size map: `data` is :func:`heights_data` of the preview (its
+    heights, the preview's decimation times their own, their shape)."""
     plt = _plt()
-    d = data if data is not None else heights_data(normal_map, valid, step=step)
-    H, W = d["shape"]
+    H, W = data["shape"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 5 * H / W + 0.8))
-    for ax, (name, h) in zip(axes, d["maps"].items()):
-        im = ax.imshow(np.asarray(h) * d["step"], cmap="cividis", interpolation="nearest")
+    for ax, (name, h) in zip(axes, data["maps"].items()):
+        im = ax.imshow(np.asarray(h) * data["step"], cmap="cividis", interpolation="nearest")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03).set_label("height (px)")
         ax.set_title(f"height: {name}", fontsize=10)
         ax.set_axis_off()

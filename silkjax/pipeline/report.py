@@ -293,11 +293,11 @@ def _illuminant_renders(P, cal, cap, settings) -> dict[str, np.ndarray]:
     return renders
 
 
-def _fig_illuminants(path, P, cal, cap, settings, renders=None) -> None:
-    """The :func:`_illuminant_renders` side by side (`renders`: computed already)."""
+def _fig_illuminants(path, renders: dict[str, np.ndarray]) -> None:
+    """The :func:`_illuminant_renders` side by side."""
     figures.illuminant_strip(
         path,
-        renders if renders is not None else _illuminant_renders(P, cal, cap, settings),
+        renders,
         "The fitted sample rendered under each illuminant (light at 30°, camera on the normal), "
         "adapted to the display white (CAT02); last: tungsten without adaptation",
     )
@@ -351,9 +351,7 @@ def _draw_figures(out, figs, P, maps, cal, cap, ctx, chart_info, jobs, checkpoin
             os.path.join(figs, "colours.png"), sample, reference=colours.REFERENCE
         )
         figures.cluster_map(os.path.join(figs, "clusters.png"), sample, reference=colours.REFERENCE)
-    _fig_illuminants(
-        os.path.join(figs, "illuminants.png"), P, cal, cap, settings, jobs["renders"].result()
-    )
+    _fig_illuminants(os.path.join(figs, "illuminants.png"), jobs["renders"].result())
     figures.heights(os.path.join(figs, "heights.png"), data=jobs["heights"].result())
     have_curves = _fig_fit_curves(os.path.join(figs, "fit_curves.png"), maps, ctx, cap, settings)
     have_chart = _fig_chart(os.path.join(figs, "chart_spectra.png"), chart_info, cal)
