@@ -724,6 +724,7 @@ def normals(
     curve_from: int | None = None,
     min_observations: int = 3,
     threads: int | None = None,
+    kernel: str = "jax",
 ) -> PSResult:
     """Per-pixel normals and albedo by Lambertian photometric stereo.
 
@@ -791,6 +792,24 @@ def normals(
       than one program); on a machine loaded by other work it gains nothing (robust) or costs
       (lstsq, memory-bound: up to 1.35x slower at load 4 on 2 cores); set ``threads=1``
       there.
+    - `kernel`: ``"jax"`` (the default and the reference: the pure-JAX kernels above),
+      ``"native"`` or ``"auto"``. ``"native"`` runs ``method="robust"`` in the optional C++
+      kernel of :mod:`silkjax.native` (compiled with the system C++ compiler on first use,
+      cached; ``ps_robust.cc``): the same start, joint IRLS, cuts and diagnostics, with the sums
+      taken directly per pixel, several pixels per SIMD vector, the pixels spread over
+      `threads` threads (default ``SILKJAX_NATIVE_THREADS`` if set, else the CPUs this
+      process may run on). It covers one band or several (the grey solve natively, then the
+      per-band albedo from its shading), with or without `weights`, float32 and float64, on
+      host (concrete) arrays; results agree with the JAX path to float rounding (float64: to
+      ~1e-11 deg; float32: normals ~3e-3 deg at the 99th percentile, both float32 paths
+      being that far from the float64 result), except where a reading tips at a cut (a few
+      pixels in 10 000 change `num_used`), and invalid pixels always get the normal
+      ``(0, 0, 1)``. Measured on the 2-core CI machine, DiLiGenT ball / cat (96 lights): 3x
+      NumPy's lstsq on one thread, 2.7x the JAX robust path; see benchmarks/README.md,
+      "bench_ps.py". Other methods, per-pixel lights and traced input (jit, vmap, grad)
+      raise a ``ValueError`` naming them; a kernel that cannot be built raises
+      :class:`silkjax.native.NativeUnavailableError` saying why. ``"auto"``: the native
+      kernel where it covers the call, runs on a CPU backend and can be built, else JAX.
 
     **Returns:** :class:`PSResult`. Every output is finite; invalid pixels get normal
     ``(0, 0, 1)``, albedo 0 and confidence 0.
@@ -812,7 +831,11 @@ def normals(
     Wu et al., "Robust photometric stereo via low-rank matrix completion and recovery", ACCV
     2010.
     """
-    y = jnp.asarray(intensities)
+    if kernel not in KERNELS:
+        raise ValueError(f"normals: `kernel` must be one of {KERNELS}, got {kernel!r}")
+    # the native kernel reads a NumPy input in place (no copy to a JAX buffer first)
+    y = intensities if kernel != "jax" and isinstance(intensities, np.ndarray) else None
+    y = jnp.asarray(intensities) if y is None else y
     if y.ndim not in (2, 3):
         raise ValueError(
             f"normals: `intensities` must have shape (P, K) or (P, K, B), got {y.shape}"
@@ -860,6 +883,15 @@ def normals(
     )
     traced = any(isinstance(a, jax.core.Tracer) for a in (y, lights, weights, band_weights))
     per_pixel = len(jnp.shape(lights)) == 3
+    if kernel != "jax":
+        why = _native_problem(method, per_pixel, traced)
+        if why is None and kernel == "auto":
+            why = _native_unavailable()
+        if why is None:
+            return _normals_native(y, lights, weights, band_weights, threads=threads, **kw)
+        if kernel == "native":
+            raise ValueError(f"normals(kernel='native'): {why}; use kernel='jax'")
+        y = jnp.asarray(y)
     bounds = [] if traced else _groups(y.shape, method, per_pixel, weights is not None, threads)
     if len(bounds) < 2:
         return _normals(y, lights, weights, band_weights, **kw)
@@ -877,6 +909,95 @@ def normals(
         rest = [pool.submit(group, b) for b in bounds[1:]]
         parts = [group(bounds[0])] + [f.result() for f in rest]
     return _concat(parts)
+
+
+KERNELS = ("jax", "native", "auto")
+"""`kernel` choices of :func:`normals`."""
+
+
+def _native_problem(method: str, per_pixel: bool, traced: bool) -> str | None:
+    """Why the native kernel does not cover this call (one clause), or None."""
+    if method != "robust":
+        return f"only method='robust' has a native kernel, not method={method!r}"
+    if per_pixel:
+        return (
+            "per-pixel lights (P, K, 3) are not supported, only lights (K, 3) shared by all pixels"
+        )
+    if traced:
+        return (
+            "traced input (under jit, vmap or grad) is not supported: the kernel runs on host "
+            "arrays"
+        )
+    return None
+
+
+def _native_unavailable() -> str | None:
+    """Why ``kernel="auto"`` leaves a covered call to JAX: not on a CPU, or the native kernel
+    cannot be built here; None where it runs."""
+    if jax.default_backend() != "cpu":
+        return f"JAX's default device is a {jax.default_backend()}"
+    from silkjax import native
+
+    return None if native.ps_available() else "the native kernel is not available"
+
+
+def _normals_native(
+    y,
+    lights,
+    weights,
+    band_weights,
+    *,
+    threads: int | None,
+    method: str,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    curve: float,
+    curve_from: int,
+    min_observations: int,
+    **_,
+) -> PSResult:
+    """``method="robust"`` through the native kernel (:func:`silkjax.native.ps_robust_arrays`):
+    the inputs prepared as :func:`_normals` prepares them (dtype, unit lights, the grey signal
+    of several bands), the kernel on host arrays, the results as a :class:`PSResult`. Raises
+    :class:`silkjax.native.NativeUnavailableError` where the kernel cannot be built."""
+    from silkjax import native
+
+    dt = np.result_type(y)
+    dt = jax.dtypes.canonicalize_dtype(dt if np.issubdtype(dt, np.floating) else np.float32)
+    L = jnp.asarray(lights, dt)
+    L = np.asarray(L / jnp.linalg.norm(L, axis=-1, keepdims=True))
+    bands = None
+    if np.ndim(y) == 3:
+        yj = jnp.asarray(y, dt)
+        bw = jnp.ones((yj.shape[2],), dt) if band_weights is None else jnp.asarray(band_weights, dt)
+        grey = np.asarray(yj @ bw / jnp.sum(bw))
+        bands = np.asarray(yj)
+    else:
+        grey = np.asarray(y, dt)
+    w = None
+    if weights is not None:
+        w = np.asarray(weights, dt)
+        if w.shape != grey.shape:
+            raise ValueError(f"normals: `weights` must have shape {grey.shape}, got {w.shape}")
+    n = native.threads() if threads is None else ps_threads(threads)
+    out = native.ps_robust_arrays(
+        grey,
+        L,
+        w,
+        bands,
+        threshold=threshold,
+        shadow=shadow,
+        iterations=iterations,
+        curve=curve,
+        curve_from=curve_from,
+        min_observations=min_observations,
+        kappa=_truncated_rms(threshold),
+        outlier_cut=OUTLIER_CUT,
+        confidence_scale=CONFIDENCE_SCALE,
+        threads=n,
+    )
+    return PSResult(**{k: jnp.asarray(v) for k, v in out.items()})
 
 
 MAX_THREADS = 8

@@ -156,7 +156,8 @@ def _cpu_fingerprint() -> str:
     return platform.machine() + "|" + platform.processor() + "|" + flags
 
 
-def _build_key(cxx: list[str], include: str) -> str:
+def _build_key(cxx: list[str], include: str, source: Path = SOURCE, extra: tuple = ()) -> str:
+    """Cache key of a build of `source` (the fit's by default) with :func:`_flags` plus `extra`."""
     import jaxlib
 
     try:
@@ -166,9 +167,10 @@ def _build_key(cxx: list[str], include: str) -> str:
     except (OSError, subprocess.SubprocessError):
         version = []
     h = hashlib.sha256()
+    flags = _flags() + list(extra)
     for part in (
-        SOURCE.read_bytes(),
-        repr((cxx, _flags(), version, include)).encode(),
+        source.read_bytes(),
+        repr((cxx, flags, version, include)).encode(),
         jaxlib.__version__.encode(),
         _cpu_fingerprint().encode(),
     ):
@@ -181,18 +183,28 @@ LIBRARY = "silkjax_ts_fit.so"
 """File name of the built kernel."""
 
 
-def _cached_library(cxx: list[str], include: str) -> Path:
-    """Where the build for this source, compiler, flags, jaxlib and CPU is cached."""
-    return cache_dir() / _build_key(cxx, include) / LIBRARY
+def _cached_library(
+    cxx: list[str], include: str, source: Path = SOURCE, library: str = LIBRARY, extra: tuple = ()
+) -> Path:
+    """Where the build of `source` for this compiler, flags, jaxlib and CPU is cached."""
+    return cache_dir() / _build_key(cxx, include, source, extra) / library
 
 
-def _build(cxx: list[str], include: str, out: Path) -> None:
-    """Compile the kernel to ``out`` (temporary name in the same folder, then rename)."""
+def _build(
+    cxx: list[str],
+    include: str,
+    out: Path,
+    source: Path = SOURCE,
+    extra: tuple = (),
+    what: str = "the kernel",
+) -> None:
+    """Compile `source` (the fit's kernel by default) to ``out`` (temporary name in the same
+    folder, then rename)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out.parent)
     os.close(fd)
     try:
-        cmd = [*cxx, *_flags(), "-I", include, str(SOURCE), "-o", tmp]
+        cmd = [*cxx, *_flags(), *extra, "-I", include, str(source), "-o", tmp]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if proc.returncode != 0:
             log = out.with_suffix(".log")
@@ -201,13 +213,49 @@ def _build(cxx: list[str], include: str, out: Path) -> None:
                 proc.stderr.strip().splitlines() or ["(no output)"]
             )
             raise NativeUnavailableError(
-                f"silkjax.native: building the kernel with {cxx[0]} failed: {lines[0].strip()} "
+                f"silkjax.native: building {what} with {cxx[0]} failed: {lines[0].strip()} "
                 f"(full log: {log})"
             )
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _library(
+    cxx: list[str],
+    include: str,
+    source: Path = SOURCE,
+    library: str = LIBRARY,
+    extra: tuple = (),
+    what: str = "the kernel",
+) -> Path:
+    """The built library of `source`: the cached build, else built now (into the cache, or a
+    temporary folder with ``SILKJAX_NATIVE_CACHE=0`` or a read-only cache)."""
+    if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+        lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / library
+    else:
+        lib_path = _cached_library(cxx, include, source, library, extra)
+    if not lib_path.exists():
+        try:
+            _build(cxx, include, lib_path, source, extra, what)
+        except OSError as e:  # read-only cache: build in a temporary folder
+            if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+                raise
+            lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / library
+            try:
+                _build(cxx, include, lib_path, source, extra, what)
+            except OSError:
+                raise e from None
+    return lib_path
+
+
+def _no_compiler(what: str) -> str:
+    return (
+        "silkjax.native: no C++ compiler found (set CXX, or install one: "
+        "`apt-get install g++` on Debian/Ubuntu, `xcode-select --install` on macOS); "
+        f"{what} compiles its kernel with it on first use"
+    )
 
 
 class _NpCall(ctypes.Structure):
@@ -238,27 +286,9 @@ def _load() -> str:
 
         cxx = compiler()
         if cxx is None:
-            return (
-                "silkjax.native: no C++ compiler found (set CXX, or install one: "
-                "`apt-get install g++` on Debian/Ubuntu, `xcode-select --install` on macOS); "
-                "method='native' compiles its kernel with it on first use"
-            )
+            return _no_compiler("method='native'")
         include = jax.ffi.include_dir()
-        if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-            lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / LIBRARY
-        else:
-            lib_path = _cached_library(cxx, include)
-        if not lib_path.exists():
-            try:
-                _build(cxx, include, lib_path)
-            except OSError as e:  # read-only cache: build in a temporary folder
-                if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-                    raise
-                lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / LIBRARY
-                try:
-                    _build(cxx, include, lib_path)
-                except OSError:
-                    raise e from None
+        lib_path = _library(cxx, include)
         lib = ctypes.CDLL(str(lib_path))
         fit_np = lib.silkjax_ts_fit_np
         fit_np.argtypes = [ctypes.POINTER(_NpCall)]
@@ -513,4 +543,163 @@ def fit_arrays(
             )
         if progress is not None:
             progress(hi, P)
+    return out
+
+
+# --- photometric stereo: normals(method="robust", kernel="native") -----------------------------
+
+PS_SOURCE = Path(__file__).with_name("ps_robust.cc")
+"""The robust photometric-stereo kernel's C++ source (shipped as package data)."""
+
+PS_LIBRARY = "silkjax_ps_robust.so"
+"""File name of the built photometric-stereo kernel."""
+
+PS_EXTRA_FLAGS = ("-ffp-contract=fast",)
+"""Flags of the photometric-stereo kernel beyond :data:`FLAGS`: fused multiply-adds in its sums
+(still no ``-ffast-math``)."""
+
+PS_BLOCK_READINGS = 24576
+"""Readings per scheduling block of the photometric-stereo kernel's threads (256 pixels at 96
+lights, 2048 at 12)."""
+
+
+class _PsCall(ctypes.Structure):
+    """ps_robust.cc's ``PsCall`` (every field 8 bytes, in this order)."""
+
+    _fields_ = [
+        *((f, ctypes.c_int64) for f in ("P", "K", "B", "f64", "threads", "iterations")),
+        *((f, ctypes.c_int64) for f in ("curve_from", "min_obs", "has_w", "block")),
+        *((f, ctypes.c_double) for f in ("threshold", "shadow", "curve", "kappa")),
+        *((f, ctypes.c_double) for f in ("outlier_cut", "conf_scale")),
+        *((f, ctypes.c_void_p) for f in ("y", "w", "L", "bands")),
+        *((f, ctypes.c_void_p) for f in ("normals", "albedo", "residual", "outlier_fraction")),
+        *((f, ctypes.c_void_p) for f in ("std_error", "confidence", "valid", "num_used")),
+    ]
+
+
+@functools.lru_cache(maxsize=1)
+def _load_ps() -> str:
+    """Build (once per machine) and load the photometric-stereo kernel; returns "" on success
+    or the reason it is unavailable."""
+    what = "the photometric-stereo kernel"
+    try:
+        import jax
+
+        cxx = compiler()
+        if cxx is None:
+            return _no_compiler("normals(kernel='native')")
+        lib_path = _library(cxx, jax.ffi.include_dir(), PS_SOURCE, PS_LIBRARY, PS_EXTRA_FLAGS, what)
+        lib = ctypes.CDLL(str(lib_path))
+        fn = lib.silkjax_ps_robust_np
+        fn.argtypes = [ctypes.POINTER(_PsCall)]
+        fn.restype = ctypes.c_int64
+        _LIB["ps_robust_np"] = fn
+        return ""
+    except NativeUnavailableError as e:
+        return str(e)
+    except (OSError, subprocess.SubprocessError, AttributeError) as e:
+        return f"silkjax.native: {what} could not be built or loaded: {e}"
+
+
+def ps_needs_build() -> bool:
+    """:func:`needs_build` for the photometric-stereo kernel."""
+    cxx = compiler()
+    if _load_ps.cache_info().currsize or cxx is None:
+        return False
+    if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
+        return True
+    import jax
+
+    path = _cached_library(cxx, jax.ffi.include_dir(), PS_SOURCE, PS_LIBRARY, PS_EXTRA_FLAGS)
+    return not path.exists()
+
+
+def ps_available() -> bool:
+    """True when the photometric-stereo kernel is built (or could be built now) and loaded."""
+    return _load_ps() == ""
+
+
+def ps_require() -> None:
+    """Build/load the photometric-stereo kernel or raise :class:`NativeUnavailableError`."""
+    reason = _load_ps()
+    if reason:
+        raise NativeUnavailableError(reason)
+
+
+def ps_robust_arrays(
+    grey: np.ndarray,
+    lights: np.ndarray,
+    weights: np.ndarray | None,
+    bands: np.ndarray | None,
+    *,
+    threshold: float,
+    shadow: float,
+    iterations: int,
+    curve: float,
+    curve_from: int,
+    min_observations: int,
+    kappa: float,
+    outlier_cut: float,
+    confidence_scale: float,
+    threads: int,
+) -> dict[str, np.ndarray]:
+    """``photometric.normals(method="robust")`` per pixel in C++ on host arrays: the same
+    least-squares start, joint biweight IRLS and diagnostics (see ps_robust.cc), the pixels
+    spread over `threads` threads in blocks of :data:`PS_BLOCK_READINGS` readings.
+
+    **Arguments:** `grey` ``(P, K)`` float32 or float64 (non-finite readings are left out);
+    `lights` ``(K, 3)`` unit directions of the same dtype; `weights` None or ``(P, K)`` of the
+    same dtype (clipped at 0; non-finite ones 0); `bands` None or ``(P, K, B)`` of the same
+    dtype, whose per-band albedo is fitted from the grey solve's shading; the options as
+    :func:`silkjax.photometric.normals` takes them, `kappa` the noise scale's consistency
+    factor, `outlier_cut` and `confidence_scale` the diagnostics' constants.
+
+    **Returns:** the :class:`silkjax.photometric.PSResult` fields as NumPy arrays.
+    """
+    ps_require()
+    dt = np.dtype(grey.dtype)
+    if dt not in (np.float32, np.float64):
+        raise ValueError(f"silkjax.native: dtype must be float32 or float64, got {dt}")
+    P, K = grey.shape
+    y = np.ascontiguousarray(grey)
+    L = np.ascontiguousarray(lights, dt)
+    w = None if weights is None else np.ascontiguousarray(weights, dt)
+    bd = None if bands is None else np.ascontiguousarray(bands, dt)
+    B = 0 if bd is None else bd.shape[2]
+    out = {
+        "normals": np.empty((P, 3), dt),
+        "albedo": np.empty((P, B) if B else (P,), dt),
+        "residual": np.empty(P, dt),
+        "valid": np.empty(P, np.uint8),
+        "num_used": np.empty(P, np.int32),
+        "outlier_fraction": np.empty(P, dt),
+        "std_error": np.empty(P, dt),
+        "confidence": np.empty(P, dt),
+    }
+    c = _PsCall(
+        P=P,
+        K=K,
+        B=B,
+        f64=int(dt == np.float64),
+        threads=int(threads),
+        iterations=int(iterations),
+        curve_from=int(curve_from),
+        min_obs=int(min_observations),
+        has_w=int(w is not None),
+        block=max(1, PS_BLOCK_READINGS // K),
+        threshold=float(threshold),
+        shadow=float(shadow),
+        curve=float(curve),
+        kappa=float(kappa),
+        outlier_cut=float(outlier_cut),
+        conf_scale=float(confidence_scale),
+        y=y.ctypes.data,
+        w=None if w is None else w.ctypes.data,
+        L=L.ctypes.data,
+        bands=None if bd is None else bd.ctypes.data,
+        **{k: v.ctypes.data for k, v in out.items()},
+    )
+    if _LIB["ps_robust_np"](ctypes.byref(c)) != 0:
+        raise ValueError(f"silkjax.native: the kernel refused its arguments (P={P}, K={K})")
+    out["valid"] = out["valid"].view(np.bool_)
     return out
