@@ -197,31 +197,32 @@ struct Outs {
 // One block of W pixels starting at p0 (n <= W of them real).
 template <typename T>
 void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* lx, const T* ly,
-           const T* lz, int64_t p0, int n, Scratch<T>& s, const Outs& out) {
+           const T* lz, const T* const* ll, int64_t p0, int n, Scratch<T>& s, const Outs& out) {
   typedef V_t<T> V;
   typedef M_t<T> M;
   constexpr int W = lanes<T>();
   const int K = o.K;
   const V zero{}, one = splat<T>(1);
   const V tiny = splat<T>(std::numeric_limits<T>::min());
-  // transpose in: y (0 where not finite), u (usable weight)
+  // transpose in: y (0 where not finite), u (usable weight); lanes past the end read pixel
+  // p0 again (their outputs are not written)
+  const T* rows[W];
+  const T* wrows[W];
   for (int j = 0; j < W; ++j) {
-    if (j >= n) {
-      for (int k = 0; k < K; ++k) s.y[k][j] = s.u[k][j] = T(0);
-      continue;
-    }
-    const T* yp = Y + (p0 + j) * int64_t(K);
-    const T* wp = o.has_w ? Wt + (p0 + j) * int64_t(K) : nullptr;
-    for (int k = 0; k < K; ++k) {
-      const T v = yp[k];
-      const bool fin = std::isfinite(v);
-      s.y[k][j] = fin ? v : T(0);
-      T u = fin ? T(1) : T(0);
-      if (wp) {
-        const T wv = wp[k];
-        u = (fin && std::isfinite(wv)) ? std::max(wv, T(0)) : T(0);
-      }
-      s.u[k][j] = u;
+    rows[j] = Y + (p0 + (j < n ? j : 0)) * int64_t(K);
+    wrows[j] = o.has_w ? Wt + (p0 + (j < n ? j : 0)) * int64_t(K) : nullptr;
+  }
+  for (int k = 0; k < K; ++k) {
+    V v;
+    for (int j = 0; j < W; ++j) v[j] = rows[j][k];
+    const M fin = vfinite<T>(v);
+    s.y[k] = sel<T>(fin, v, zero);
+    if (o.has_w) {
+      V wv;
+      for (int j = 0; j < W; ++j) wv[j] = wrows[j][k];
+      s.u[k] = sel<T>(fin & vfinite<T>(wv), vmax<T>(wv, zero), zero);
+    } else {
+      s.u[k] = sel<T>(fin, one, zero);
     }
   }
   V* __restrict yy = s.y.data();
@@ -232,12 +233,12 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
   for (int k = 0; k < K; ++k) {
     const T a = lx[k], b = ly[k], c = lz[k];
     const V u = uu[k], uy = u * yy[k];
-    g[0] += u * (a * a);
-    g[1] += u * (a * b);
-    g[2] += u * (a * c);
-    g[3] += u * (b * b);
-    g[4] += u * (b * c);
-    g[5] += u * (c * c);
+    g[0] += u * ll[0][k];
+    g[1] += u * ll[1][k];
+    g[2] += u * ll[2][k];
+    g[3] += u * ll[3][k];
+    g[4] += u * ll[4][k];
+    g[5] += u * ll[5][k];
     r[0] += uy * a;
     r[1] += uy * b;
     r[2] += uy * c;
@@ -271,7 +272,7 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
     V sigma = vmax<T>(vsqrt<T>(num / vmax<T>(den - splat<T>(dof), one)),
                       splat<T>(T(1e-3)) * rho + tiny);
     sigma = sigma / kappa;
-    const V ts = thr * sigma;
+    const V inv_ts = one / (thr * sigma);
     const V cut = shd * rho;
     const bool fitted = o.curve > 0 && it >= o.curve_from;
     dof = fitted ? 4 : 3;
@@ -284,18 +285,18 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
         const V sk = pred * inv_rho;
         const V s1 = sk - one;
         const V res = yy[k] - pred - cv * sk * s1;
-        const V t = res / ts;
+        const V t = res * inv_ts;
         const V tk = vmax<T>(one - t * t, zero);
         const V w = sel<T>(pred > cut, uu[k] * (tk * tk), zero);
         ww[k] = w;
         den += sel<T>(w > zero, uu[k], zero);
         const V wy = w * yy[k], bb = sk * s1, wb = w * bb;
-        G[0] += w * (a * a);
-        G[1] += w * (a * b);
-        G[2] += w * (a * c);
-        G[3] += w * (b * b);
-        G[4] += w * (b * c);
-        G[5] += w * (c * c);
+        G[0] += w * ll[0][k];
+        G[1] += w * ll[1][k];
+        G[2] += w * ll[2][k];
+        G[3] += w * ll[3][k];
+        G[4] += w * ll[4][k];
+        G[5] += w * ll[5][k];
         R[0] += wy * a;
         R[1] += wy * b;
         R[2] += wy * c;
@@ -311,18 +312,18 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
         const V pred = a * x[0] + b * x[1] + c * x[2];
         const V sk = pred * inv_rho;
         const V res = yy[k] - pred - cv * sk * (sk - one);
-        const V t = res / ts;
+        const V t = res * inv_ts;
         const V tk = vmax<T>(one - t * t, zero);
         const V w = sel<T>(pred > cut, uu[k] * (tk * tk), zero);
         ww[k] = w;
         den += sel<T>(w > zero, uu[k], zero);
         const V wy = w * yy[k];
-        G[0] += w * (a * a);
-        G[1] += w * (a * b);
-        G[2] += w * (a * c);
-        G[3] += w * (b * b);
-        G[4] += w * (b * c);
-        G[5] += w * (c * c);
+        G[0] += w * ll[0][k];
+        G[1] += w * ll[1][k];
+        G[2] += w * ll[2][k];
+        G[3] += w * ll[3][k];
+        G[4] += w * ll[4][k];
+        G[5] += w * ll[5][k];
         R[0] += wy * a;
         R[1] += wy * b;
         R[2] += wy * c;
@@ -474,11 +475,19 @@ int64_t run(const PsCall* c) {
             int(c->min_obs),   c->has_w != 0,  T(c->threshold),    T(c->shadow),
             T(c->curve),       T(c->kappa),    T(c->outlier_cut),  T(c->conf_scale)};
   const T* L = static_cast<const T*>(c->L);
-  std::vector<T> lx(c->K), ly(c->K), lz(c->K);
+  std::vector<T> lx(c->K), ly(c->K), lz(c->K), prods(6 * c->K);
   for (int64_t k = 0; k < c->K; ++k) {
     lx[k] = L[3 * k];
     ly[k] = L[3 * k + 1];
     lz[k] = L[3 * k + 2];
+  }
+  // l_a l_b in the Gram's order (00, 01, 02, 11, 12, 22)
+  const T* lv[3] = {lx.data(), ly.data(), lz.data()};
+  const int ia[6] = {0, 0, 0, 1, 1, 2}, ib[6] = {0, 1, 2, 1, 2, 2};
+  const T* ll[6];
+  for (int m = 0; m < 6; ++m) {
+    for (int64_t k = 0; k < c->K; ++k) prods[m * c->K + k] = lv[ia[m]][k] * lv[ib[m]][k];
+    ll[m] = prods.data() + m * c->K;
   }
   Outs out{c->normals, c->albedo,     c->residual, c->outlier_fraction,
            c->std_error, c->confidence, c->valid,    c->num_used};
@@ -496,7 +505,7 @@ int64_t run(const PsCall* c) {
       if (b0 >= P) break;
       const int64_t b1 = std::min(b0 + blk, P);
       for (int64_t p = b0; p < b1; p += W)
-        block<T>(o, Y, Wt, Bn, lx.data(), ly.data(), lz.data(), p, int(std::min<int64_t>(W, b1 - p)),
+        block<T>(o, Y, Wt, Bn, lx.data(), ly.data(), lz.data(), ll, p, int(std::min<int64_t>(W, b1 - p)),
                  s, out);
     }
   };
