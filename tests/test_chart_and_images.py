@@ -60,6 +60,40 @@ def test_exr_round_trip_and_no_overwrite(tmp_path):
         write_exr(p, a)
 
 
+def test_exr_compressions_are_lossless_and_lossy_ones_refused(tmp_path):
+    """Every compression write_exr and RowWriter accept reads back bit for bit (noisy floats,
+    a constant, extremes) and is what the file's header says; lossy or unknown ones and bad
+    zip levels are refused naming the file (issue 14 item 3: the maps' per-map choice)."""
+    import OpenImageIO as oiio
+
+    from silkjax.io.images import EXR_COMPRESSIONS, RowWriter
+
+    rng = np.random.default_rng(2)
+    a = rng.normal(0, 1, (37, 19, 4)).astype(np.float32)
+    a[:, :, 1] = 1.55
+    a[0, :3, 2] = [np.finfo(np.float32).max, np.finfo(np.float32).tiny, -0.0]
+    for comp in (*EXR_COMPRESSIONS, "zip:1", "zip:9", "zips:3", None):
+        tag = str(comp).replace(":", "_")
+        p, q = tmp_path / f"w_{tag}.exr", tmp_path / f"r_{tag}.exr"
+        write_exr(p, a, ["a", "b", "c", "d"], compression=comp)
+        with RowWriter(q, 19, 37, ["a", "b", "c", "d"], compression=comp) as wr:
+            for y in range(0, 37, 16):  # bands that do not match OpenEXR's 16-row blocks
+                wr.write_rows(a[y : y + 16])
+        for f in (p, q):
+            back = read_image(f, channels=["a", "b", "c", "d"])
+            assert back.tobytes() == a.tobytes(), (comp, f)
+            inp = oiio.ImageInput.open(str(f))
+            stored = inp.spec().get_string_attribute("compression")
+            inp.close()
+            assert stored == (comp or "zip").split(":")[0], (comp, stored)
+    for bad in ("pxr24", "b44", "dwaa", "zip:0", "zip:12", "none:1", "lzw"):
+        with pytest.raises(ValueError, match=r"bad\.exr: EXR compression .* lossless"):
+            write_exr(tmp_path / "bad.exr", a, compression=bad)
+        with pytest.raises(ValueError, match=r"bad\.exr: EXR compression"):
+            RowWriter(tmp_path / "bad.exr", 19, 37, ["a"], compression=bad)
+        assert not (tmp_path / "bad.exr").exists()
+
+
 def test_png_16bit_stays_16bit_and_8bit_is_linearised(tmp_path):
     ramp = (np.arange(65536, dtype=np.float64).reshape(256, 256, 1) / 65535.0).repeat(3, axis=2)
     write_image(tmp_path / "r16.png", ramp, bits=16)

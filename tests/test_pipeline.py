@@ -75,6 +75,33 @@ def test_outputs_are_complete_and_finite(fitted):
     assert doc["lights"]["source"] == "mirrored ball"
 
 
+def test_maps_are_compressed_by_the_per_map_rule(fitted, tmp_path):
+    """Each map's OpenEXR compression is `maps.map_compression`'s (none for the noisy fitted
+    floats, zip where it saves >= 10 %), and its values are those a zip file of the same
+    pixels holds, bit for bit (issue 14 item 3)."""
+    import OpenImageIO as oiio
+
+    from silkjax.pipeline.maps import map_compression
+
+    out = fitted[0]
+    maps = json.loads((out / "maps.json").read_text())["maps"]
+    seen = set()
+    for name, spec in maps.items():
+        inp = oiio.ImageInput.open(str(out / name))
+        stored = inp.spec().get_string_attribute("compression")
+        inp.close()
+        want = map_compression(name, fit_n=False)
+        assert stored == want.split(":")[0], (name, stored, want)
+        seen.add(stored)
+        img = read_image(out / name, channels=spec["channels"])
+        write_exr(tmp_path / name, img, spec["channels"], compression="zip")
+        back = read_image(tmp_path / name, channels=spec["channels"])
+        assert back.tobytes() == img.tobytes(), name
+    assert seen == {"none", "zip"}
+    assert map_compression("n.exr", fit_n=True) == "none"
+    assert map_compression("n.exr", fit_n=False) == "zip"
+
+
 def test_killed_run_resumes_from_finished_tiles(
     dataset, fitted, tmp_path, monkeypatch, no_figure_drawing
 ):

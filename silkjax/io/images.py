@@ -28,7 +28,30 @@ __all__ = [
     "read_image",
     "write_image",
     "write_exr",
+    "EXR_COMPRESSIONS",
 ]
+
+EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz")
+"""The lossless OpenEXR compressions :func:`write_exr` and :class:`RowWriter` accept (every
+OpenEXR reader decodes them); ``"zip"`` and ``"zips"`` may name a zlib level, ``"zip:1"`` …
+``"zip:9"`` (the level changes the bytes, not the values). OpenEXR's lossy ones (``pxr24``,
+``b44``, ``dwaa`` …) are refused."""
+
+
+def _exr_compression(path: str, compression: str | None) -> str | None:
+    """`compression` checked (``None``: OpenImageIO's default, zip)."""
+    if compression is None:
+        return None
+    name, _, level = compression.partition(":")
+    ok = name in EXR_COMPRESSIONS and (
+        not level or (name in ("zip", "zips") and level.isdigit() and 1 <= int(level) <= 9)
+    )
+    if not ok:
+        raise ValueError(
+            f"{path}: EXR compression {compression!r} is not one of the lossless "
+            f"{', '.join(EXR_COMPRESSIONS)} (zip and zips may take a level, e.g. 'zip:1')"
+        )
+    return compression
 
 
 class ImageInfo:
@@ -173,10 +196,17 @@ def _read_raw_image(path: str, rows, channels, demosaic: str) -> np.ndarray:
 
 
 def _write(
-    path: str, pixels: np.ndarray, channel_names, metadata: dict | None, fmt: str, force: bool
+    path: str,
+    pixels: np.ndarray,
+    channel_names,
+    metadata: dict | None,
+    fmt: str,
+    force: bool,
+    compression: str | None = None,
 ) -> None:
     import OpenImageIO as oiio
 
+    compression = _exr_compression(path, compression)
     refuse_overwrite(path, force)
     a = np.asarray(pixels)
     if a.ndim == 2:
@@ -192,6 +222,8 @@ def _write(
         spec.channelnames = tuple(channel_names)
     for k, v in (metadata or {}).items():
         spec.attribute(k, str(v))
+    if compression is not None:
+        spec.attribute("compression", compression)
     root, ext = os.path.splitext(path)
     tmp = f"{root}.tmp{os.getpid()}{ext}"
     out = oiio.ImageOutput.create(tmp)
@@ -220,10 +252,14 @@ def write_exr(
     metadata: dict | None = None,
     half: bool = False,
     force: bool = False,
+    compression: str | None = None,
 ) -> None:
     """Write a multichannel float EXR atomically (temporary file, then rename). Refuses to
-    overwrite an existing file unless `force`."""
-    _write(os.fspath(path), pixels, channel_names, metadata, "half" if half else "float", force)
+    overwrite an existing file unless `force`. `compression`: one of :data:`EXR_COMPRESSIONS`
+    (``None``: zip at OpenEXR's default level)."""
+    path = os.fspath(path)
+    fmt = "half" if half else "float"
+    _write(path, pixels, channel_names, metadata, fmt, force, compression)
 
 
 def write_image(
@@ -246,7 +282,8 @@ class RowWriter:
 
     The file appears atomically at :meth:`close` (a temporary file is renamed); rows must be
     written top to bottom and cover the image exactly. Use as a context manager; on an exception
-    the temporary file is removed and nothing is left at `path`.
+    the temporary file is removed and nothing is left at `path`. `compression`: one of
+    :data:`EXR_COMPRESSIONS` (``None``: zip at OpenEXR's default level).
     """
 
     def __init__(
@@ -259,16 +296,20 @@ class RowWriter:
         metadata: dict | None = None,
         half: bool = False,
         force: bool = False,
+        compression: str | None = None,
     ):
         import OpenImageIO as oiio
 
         self.path = os.fspath(path)
+        compression = _exr_compression(self.path, compression)
         refuse_overwrite(self.path, force)
         self.width, self.height, self.channels = width, height, len(channel_names)
         spec = oiio.ImageSpec(width, height, self.channels, oiio.HALF if half else oiio.FLOAT)
         spec.channelnames = tuple(channel_names)
         for k, v in (metadata or {}).items():
             spec.attribute(k, str(v))
+        if compression is not None:
+            spec.attribute("compression", compression)
         root, ext = os.path.splitext(self.path)
         self._tmp = f"{root}.tmp{os.getpid()}{ext}"
         self._out = oiio.ImageOutput.create(self._tmp)
@@ -333,6 +374,12 @@ class RowReader:
     first :meth:`read` into a 16-bit temporary file mapped in memory (deleted at
     :meth:`close`), so that many open RAW frames do not all stay in memory, and rows are served
     from there.
+
+    `hasher` (an object with ``update(bytes)``, e.g. ``xxhash.xxh3_128()``), where given, is fed
+    every byte of the file once, in file order, by the end of :meth:`finish_hash`: a 16-bit
+    strip TIFF's compressed strips as :meth:`read` fetches them anyway (and the bytes between
+    them), any other file read once more at :meth:`finish_hash`. The hash is the file's, not
+    its pixels': a reader that decodes the same pixels from other bytes sees another hash.
     """
 
     def __init__(
@@ -342,6 +389,7 @@ class RowReader:
         channels: tuple[str, ...] | list[str] | None = None,
         colorspace: str = "auto",
         demosaic: str = "linear",
+        hasher=None,
     ):
         import OpenImageIO as oiio
 
@@ -350,6 +398,8 @@ class RowReader:
         self._fast = None
         self._raw = None
         self._tmp = None
+        self._hasher = hasher
+        self._hash_inline = False
         if is_raw(self.path):
             info = image_info(self.path, demosaic=demosaic)
             self.width, self.height, self._demosaic = info.width, info.height, demosaic
@@ -390,6 +440,8 @@ class RowReader:
             if self._fast is not None:
                 self._inp.close()
                 self._inp = None
+                self._fast.hasher = hasher
+                self._hash_inline = hasher is not None
 
     def read(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` as float32 ``(y1 − y0, W, C)``."""
@@ -431,6 +483,20 @@ class RowReader:
             del rgb
         px = np.asarray(self._raw[y0:y1], np.float32) / np.float32(65535.0)
         return _pick(self.path, px, RAW_CHANNELS, self._raw_channels)
+
+    def finish_hash(self) -> None:
+        """Feed the `hasher` the file's bytes it has not seen yet (to the end of the file)."""
+        if self._hasher is None:
+            return
+        if self._hash_inline:
+            if self._fast is None:
+                raise ValueError(f"RowReader({self.path}): finish_hash after close")
+            self._fast.feed_hash_to(None)
+        else:
+            with open(self.path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 22), b""):
+                    self._hasher.update(block)
+        self._hasher = None
 
     def close(self) -> None:
         if self._inp is not None:
@@ -487,6 +553,10 @@ class _TiffStrips:
         self._dtype = np.dtype(order + "u2")
         self._lib = _deflate()
         self._last: tuple[int, np.ndarray] | None = None
+        self.hasher = None
+        """Where given (:class:`RowReader`'s `hasher`): fed the file's bytes ``0:_hashed`` in
+        order, the strips as they are read and the bytes before them."""
+        self._hashed = 0
 
     @classmethod
     def probe(cls, path: str, width: int, height: int, nchannels: int) -> _TiffStrips | None:
@@ -539,6 +609,10 @@ class _TiffStrips:
         rows = min(self.rps, self.height - s * self.rps)
         n = rows * self.width * self.spp * 2
         data = os.pread(self._fd.fileno(), self._counts[s], self._offsets[s])
+        if self.hasher is not None and self._offsets[s] + len(data) > self._hashed:
+            self.feed_hash_to(self._offsets[s])
+            self.hasher.update(memoryview(data)[self._hashed - self._offsets[s] :])
+            self._hashed = self._offsets[s] + len(data)
         try:
             buf = self._lib.zlib_decompress(data, n)
         except Exception as e:  # deflate.DeflateError: a damaged or truncated file
@@ -556,6 +630,17 @@ class _TiffStrips:
             np.cumsum(a, axis=1, dtype=np.uint16, out=a)
         self._last = (s, a)
         return a
+
+    def feed_hash_to(self, end: int | None) -> None:
+        """Feed the hasher the file's bytes from where it stopped to offset `end` (``None``:
+        the end of the file)."""
+        while end is None or self._hashed < end:
+            n = 1 << 22 if end is None else min(1 << 22, end - self._hashed)
+            block = os.pread(self._fd.fileno(), n, self._hashed)
+            if not block:
+                break
+            self.hasher.update(block)
+            self._hashed += len(block)
 
     def read(self, y0: int, y1: int, c0: int, c1: int) -> np.ndarray:
         """Rows ``y0:y1``, channels ``c0:c1`` as float32 ``(y1 − y0, W, c1 − c0)``."""

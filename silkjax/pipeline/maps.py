@@ -18,6 +18,37 @@ NORMAL_AXES = "x right, y up, z out of the sample (towards a camera on its norma
 PREVIEW_MAX = 1024
 MAP_THREADS = 2
 """Map files written at once (each tile's rows of the EXR maps, in threads)."""
+UNCOMPRESSED = frozenset(
+    {
+        "diffuse.exr",
+        "diffuse_bands.exr",
+        "spectra.exr",
+        "alpha.exr",
+        "beta.exr",
+        "mu.exr",
+        "normals.exr",
+        "rms.exr",
+    }
+)
+"""Maps written without compression: per-pixel fitted floats whose noisy low mantissa bits
+leave OpenEXR's zip (lossless) 0.3-6 % of the bytes to save at 5-30x the CPU time of writing
+them uncompressed (benchmarks/README.md, bench_pipeline, 2026-12-16 night); so is n.exr when
+the refractive index is fitted. The rule: zip where it saves >= 10 % of the bytes, else none."""
+ZIP_LEVEL = {"std.exr": "zip:1"}
+"""Maps kept in zip at a zlib level other than OpenEXR's default (4): std.exr's level 1 takes
+16 % less CPU for 0.4 % more bytes; on the near-constant maps (valid.exr, a fixed n.exr) level
+1 is slower than the default."""
+
+
+def map_compression(name: str, fit_n: bool) -> str:
+    """The OpenEXR compression of output map `name` (:data:`UNCOMPRESSED`, :data:`ZIP_LEVEL`;
+    `fit_n`: whether the refractive index is fitted, making n.exr noisy). Lossless either
+    way: the values read back are the same bits."""
+    if name in UNCOMPRESSED or (name == "n.exr" and fit_n):
+        return "none"
+    return ZIP_LEVEL.get(name, "zip")
+
+
 SAMPLES_MAX = 1_000_000
 """Valid pixels kept (a uniform sample over the tiles) for the summary medians and histograms."""
 RESULT_NAMES = (
@@ -151,9 +182,17 @@ def write_maps(
     step = max(1, math.ceil(max(H, W) / PREVIEW_MAX))
     files = _map_files(cap, cal, settings)
     meta = {"silkjax:normal_axes": NORMAL_AXES, "silkjax:dataset": cap.name}
+    fit_n = settings.fit_refractive_index
+    fit_n = bool(cap.fit_refractive_index if fit_n is None else fit_n)
     writers = {
         n: RowWriter(
-            os.path.join(out, n), W, H, ch, metadata={**meta, "silkjax:content": desc}, force=True
+            os.path.join(out, n),
+            W,
+            H,
+            ch,
+            metadata={**meta, "silkjax:content": desc},
+            force=True,
+            compression=map_compression(n, fit_n),
         )
         for n, (ch, desc) in files.items()
     }
