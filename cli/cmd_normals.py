@@ -7,6 +7,37 @@ import os
 
 from silkjax_cli.common import CLIError, busy, check_out_dir
 
+KERNELS = ("auto", "jax", "native")
+"""``--kernel`` choices."""
+
+
+def _kernel(choice: str, method: str) -> str:
+    """The kernel that runs: ``"auto"`` resolved (the native robust kernel where the method is
+    ``robust``, JAX runs on a CPU and the kernel builds here; else ``"jax"``); ``"native"``
+    checked (the robust method only; a kernel that cannot be built is an error)."""
+    if choice not in KERNELS:
+        raise CLIError(f"--kernel {choice!r}: choose one of {', '.join(KERNELS)}")
+    if choice == "jax" or (choice == "auto" and method != "robust"):
+        return "jax"
+    if method != "robust":
+        raise CLIError(
+            f"--kernel native: only --method robust has a native kernel, not {method!r}; "
+            "use --kernel jax or auto"
+        )
+    import jax
+
+    from silkjax import native
+
+    if choice == "auto":
+        if jax.default_backend() != "cpu" or native.compiler() is None:
+            return "jax"
+        return "native" if native.ps_available() else "jax"
+    try:
+        native.ps_require()
+    except native.NativeUnavailableError as e:
+        raise CLIError(f"--kernel native: {e}; use --kernel jax or auto") from None
+    return "native"
+
 
 def cmd_normals(args: argparse.Namespace) -> int:
     check_out_dir(args.out, args.force)
@@ -18,11 +49,13 @@ def cmd_normals(args: argparse.Namespace) -> int:
     from silkjax import photometric
     from silkjax.io.images import write_exr
     from silkjax.io.ps import read_ps_folder, write_normal_map
+    from silkjax.native import NativeUnavailableError
     from silkjax.pipeline import plots
 
     methods = getattr(photometric, "METHODS", ("lstsq", "robust"))
     if args.method not in methods:
         raise CLIError(f"--method {args.method!r}: choose one of {', '.join(methods)}")
+    kernel = _kernel(args.kernel, args.method)
     t0 = time.perf_counter()
     data = read_ps_folder(args.images, lights=args.lights)
     K, H, W, C = data.images.shape
@@ -50,10 +83,16 @@ def cmd_normals(args: argparse.Namespace) -> int:
     grey = data.images @ (np.array([0.2989, 0.5870, 0.1140]) if C == 3 else np.full(C, 1 / C))
     idx = np.flatnonzero(data.mask.ravel())
     Y = grey.reshape(K, -1)[:, idx].T
-    with busy(f"photometric stereo ({args.method}) on {idx.size} pixels"):
-        res = photometric.normals(
-            jnp.asarray(Y, jnp.float32), jnp.asarray(lights, jnp.float32), method=args.method
-        )
+    with busy(f"photometric stereo ({args.method}, {kernel} kernel) on {idx.size} pixels"):
+        try:
+            res = photometric.normals(
+                np.asarray(Y, np.float32),
+                np.asarray(lights, np.float32),
+                method=args.method,
+                kernel=kernel,
+            )
+        except NativeUnavailableError as e:
+            raise CLIError(f"--kernel native: {e}; use --kernel jax or auto") from None
         res.normals.block_until_ready()
     nmap = np.zeros((H * W, 3), np.float32)
     nmap[:, 2] = 1.0
@@ -83,7 +122,7 @@ def cmd_normals(args: argparse.Namespace) -> int:
     plots.needle_map(os.path.join(args.out, "needle_map.png"), nmap, data.mask)
     n_valid = int(valid.sum())
     print(
-        f"normals for {n_valid} of {idx.size} masked pixels ({args.method}); "
+        f"normals for {n_valid} of {idx.size} masked pixels ({args.method}, {kernel} kernel); "
         f"{idx.size - n_valid} not valid (fewer than 3 usable lights)"
     )
     print(
@@ -119,6 +158,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="robust",
         help="a method of silkjax.photometric.normals: lstsq (least squares), robust to shadows "
         "and highlights (default), or another the library offers (listed on a wrong name)",
+    )
+    n.add_argument(
+        "--kernel",
+        default="auto",
+        help="photometric-stereo kernel: auto (default: the optional native C++ kernel for "
+        "--method robust where it builds here, else JAX), jax, or native",
     )
     n.add_argument("--out", required=True, help="output folder")
     n.add_argument("--force", action="store_true", help="write into an existing output folder")

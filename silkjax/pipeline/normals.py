@@ -24,6 +24,7 @@ def ps_normals(
     method: str,
     *,
     return_confidence: bool = False,
+    kernel: str = "jax",
 ):
     """Normals from the photometric-stereo observations ``Y (P, K, 3)`` with usable mask
     ``Wt (P, K)`` and light directions `lights` ``(K, 3)`` shared by all pixels or ``(P, K, 3)``
@@ -32,6 +33,10 @@ def ps_normals(
     stereo where a pixel is too grey (:data:`CHROMA_MIN`) — the ``"trimmed"`` solve, with which
     that threshold was chosen; ``"robust"``/``"irls"``/``"trimmed"``/``"lstsq"``: that method of
     :func:`silkjax.photometric.normals` on the grey signal.
+
+    `kernel`: :func:`silkjax.photometric.normals`'s ``kernel`` for the ``"robust"`` solve
+    (``"auto"``: its native kernel where it covers the call, the run's ``--solver`` allowing
+    it; the other methods always run in JAX).
 
     Returns ``(normals (P, 3), valid (P,), albedo (P,))``, and with `return_confidence` a fourth
     entry, the photometric-stereo confidence ``(P,)`` in [0, 1]
@@ -48,6 +53,7 @@ def ps_normals(
         weights=jnp.asarray(Wt),
         # the grey fallback is the trimmed solve CHROMA_MIN was chosen with
         method="trimmed" if method == "suv" else method,
+        kernel=kernel if method == "robust" else "jax",
     )
     if method != "suv":
         out = (np.asarray(grey.normals), np.asarray(grey.valid), np.asarray(grey.albedo))

@@ -420,7 +420,13 @@ def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> d
     confidence = None  # photometric-stereo confidence: the refine prior's per-pixel weight
     if inp.Y is not None:
         N, ps_valid, albedo, confidence = ps_normals(
-            inp.Y, inp.Wt, ctx.lights, settings.ps_method, return_confidence=True
+            inp.Y,
+            inp.Wt,
+            ctx.lights,
+            settings.ps_method,
+            return_confidence=True,
+            # the native robust solve where the run's --solver allows a native kernel
+            kernel="jax" if settings.solver == "batched" else "auto",
         )
     elif inp.normals is not None:
         N = inp.normals
