@@ -963,7 +963,7 @@ def _normals_native(
     :class:`silkjax.native.NativeUnavailableError` where the kernel cannot be built."""
     from silkjax import native
 
-    dt = np.result_type(y)
+    dt = np.dtype(y.dtype)
     dt = jax.dtypes.canonicalize_dtype(dt if np.issubdtype(dt, np.floating) else np.float32)
     L = jnp.asarray(lights, dt)
     L = np.asarray(L / jnp.linalg.norm(L, axis=-1, keepdims=True))
