@@ -171,6 +171,56 @@ def test_touched_frame_resumes_and_other_options_are_named(ds, tmp_path):
         fit_capture(ds, out, SETTINGS, checkpoint=kill_at("lights"))
 
 
+def test_frame_hash_kinds_old_states_resume_and_unknown_ones_are_refused(ds, tmp_path):
+    """A run's state names how its frames were hashed (issue 14 item 3): XXH3-128 of the file
+    bytes now; a state written before that field existed (SHA-256 of the decoded pixels) is
+    checked its own way, so it resumes and still sees an edited frame; a kind this silkjax
+    does not know is refused in one line, leaving the folder as it was."""
+    import hashlib
+
+    import xxhash
+
+    from silkjax.io.capture import read_capture
+    from silkjax.pipeline.scan import FRAME_HASH
+
+    out = tmp_path / "out"
+    with pytest.raises(Kill):
+        fit_capture(ds, out, SETTINGS, checkpoint=kill_at("calibrate"))
+    sp = out / PARTIAL / "run.json"
+    state = json.loads(sp.read_text())
+    assert state["frame_hash"] == FRAME_HASH
+    cap = read_capture(ds)
+    assert set(state["frames"]) == {f.file for f in cap.frames}
+    for name, h in state["frames"].items():
+        assert h == xxhash.xxh3_128((ds / name).read_bytes()).hexdigest(), name
+    # the state of a run started before the field: the decoded pixels' SHA-256, no frame_hash
+    legacy = {
+        f.file: hashlib.sha256(
+            read_image(f.path, channels=cap.channels[f.path]).tobytes()
+        ).hexdigest()[:32]
+        for f in cap.frames
+    }
+    old = {k: v for k, v in state.items() if k != "frame_hash"} | {"frames": legacy}
+    sp.write_text(json.dumps(old))
+    with pytest.raises(Kill):  # its frames check out: the run gets past the scan
+        fit_capture(ds, out, SETTINGS, checkpoint=kill_at("lights"))
+    assert json.loads(sp.read_text())["frames"] == legacy
+    target = ds / frame(ds, "sample", k=2)
+    original = target.read_bytes()
+    img = read_image(target)
+    img[3, 5] = 0.5 * img[3, 5] + 0.01
+    rewrite(target, img)
+    with pytest.raises(InputChanged, match=f"{target.name} changed since the interrupted"):
+        fit_capture(ds, out, SETTINGS)
+    target.write_bytes(original)
+    sp.write_text(json.dumps(old | {"frame_hash": "blake3:future"}))
+    before = sorted(os.listdir(out))
+    with pytest.raises(InputChanged, match=r"hashed its frames as 'blake3:future'.*--force") as e:
+        fit_capture(ds, out, SETTINGS)
+    assert "\n" not in str(e.value)
+    assert sorted(os.listdir(out)) == before and json.loads(sp.read_text())["frames"] == legacy
+
+
 # ---------------------------------------------------------------------------------------------
 # 2: implausible data stop before fitting, naming the frame and the evidence
 

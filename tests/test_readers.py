@@ -516,6 +516,40 @@ def test_row_reader_damaged_strip_and_other_tiffs(tmp_path):
     assert _TiffStrips.probe(q, 50, 40, 3) is None  # tiles: OpenImageIO's (read_image)
 
 
+def test_row_reader_hashes_the_file_bytes_in_any_read_order(tmp_path):
+    """A RowReader's `hasher` ends up fed the whole file once, in file order (the scan's frame
+    hash, issue 14 item 3): from the compressed strips of a 16-bit TIFF as they are read (all
+    of them, some, backwards, none), and by reading the file for any other format."""
+    pytest.importorskip("deflate")
+    xxhash = pytest.importorskip("xxhash")
+    from silkjax.io.images import RowReader, write_exr
+
+    v = np.random.default_rng(5).integers(0, 65536, (45, 70, 3)).astype(np.uint16)
+    tif = tmp_path / "a.tif"
+    _write_tiff(tif, v, "II", 2, 8)
+    exr = tmp_path / "a.exr"
+    write_exr(exr, v / 65535.0)
+    for p, reads in (
+        (tif, [(0, 10), (10, 45)]),  # forward through every strip
+        (tif, [(20, 30)]),  # the strips above and below are the gaps and the tail
+        (tif, [(30, 45), (0, 8)]),  # backwards: bytes already hashed are not fed twice
+        (tif, []),
+        (exr, [(0, 45)]),  # not the fast path: the file is read at finish_hash
+    ):
+        h = xxhash.xxh3_128()
+        rr = RowReader(p, hasher=h)
+        assert (rr._fast is not None) == (p == tif)
+        for y0, y1 in reads:
+            rr.read(y0, y1)
+        rr.finish_hash()
+        rr.close()
+        assert h.hexdigest() == xxhash.xxh3_128(p.read_bytes()).hexdigest(), (p, reads)
+    rr = RowReader(tif, hasher=xxhash.xxh3_128())
+    rr.close()
+    with pytest.raises(ValueError, match="finish_hash after close"):
+        rr.finish_hash()
+
+
 def test_patch_pixels_equal_the_test_over_the_whole_chart():
     """`chart.patch_pixels` tests only each patch's box (issue 14 item 3): it keeps exactly the
     pixels, in the same row-major order, that the per-pixel test over the chart's whole bounding

@@ -20,7 +20,7 @@ from silkjax.pipeline.frames import FrameReader
 from silkjax.pipeline.lights import calibrate_lights
 from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
-from silkjax.pipeline.scan import plausibility, scan
+from silkjax.pipeline.scan import frame_hash_kind, plausibility, scan
 from silkjax.pipeline.settings import (
     ALIGN_AUTO_PX,
     FitSettings,
@@ -82,8 +82,9 @@ def fit_capture(
       kill would (for tests of resuming).
 
     Resuming: the run's state is written before the first stage and keys on the content of
-    every input (the small files' bytes, the frames' decoded pixels, hashed while the scan reads
-    them) and on `settings`; a changed input stops the run naming it. An error before any tile
+    every input (the small files' bytes, the frames' file bytes, hashed while the scan reads
+    them: :data:`silkjax.pipeline.scan.FRAME_HASH`; a run started before keeps its own kind) and
+    on `settings`; a changed input stops the run naming it. An error before any tile
     is fitted removes what the run created; after, the folder stays resumable.
 
     **Returns:**
@@ -260,6 +261,7 @@ def _run(
         "inputs": pre.inputs,
         "frames": None,
     }
+    frame_hash = frame_hash_kind(out, doc)  # a resumed run checks its frames its own way
     _state.atomic_json(_state.state_path(out), doc)
     checkpoint("state")
     reader = FrameReader(cap)
@@ -271,9 +273,10 @@ def _run(
         checkpoint=checkpoint,
         plausible=False,
         ball_mask=pre.ball_mask,
+        frame_hash=frame_hash,
     )
     if doc.get("frames") is None:
-        doc["frames"] = sc.hashes
+        doc["frames"], doc["frame_hash"] = sc.hashes, sc.frame_hash
         _state.atomic_json(_state.state_path(out), doc)
     else:
         _state.check_frames(out, doc, sc.hashes)  # a changed frame first: it explains the rest

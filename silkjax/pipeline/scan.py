@@ -24,12 +24,50 @@ class ScanResult:
 
     - `frames`: per frame path, ``{"file", "kind", "shot", "saturated_fraction", "mean"}``.
     - `crops`: per sample frame path, a central grey crop ``(c, c)`` for registration.
-    - `hashes`: per frame (name relative to the dataset), a hash of its decoded pixels.
+    - `hashes`: per frame (name relative to the dataset), its content hash (of the kind
+      `frame_hash` names: :data:`FRAME_HASHES`).
     """
 
     frames: dict[str, dict] = field(default_factory=dict)
     crops: dict[str, np.ndarray] = field(default_factory=dict)
     hashes: dict[str, str] = field(default_factory=dict)
+    frame_hash: str = ""
+
+
+FRAME_HASH = "xxh3-128:file"
+"""The frames' content hash: XXH3-128 of each frame file's bytes (hex, 32 digits). A 16-bit strip
+TIFF's bytes are hashed as the scan reads its compressed strips anyway (no second pass); any
+other file is read once more. ~8 GB/s against SHA-256's 1.3 on the decoded pixels, which are
+~2.3x the bytes (2026-12-16); it detects any edit of a frame between a kill and a resume (an
+edit of the file's metadata only counts too)."""
+LEGACY_FRAME_HASH = "sha256-128:pixels"
+"""How runs started before :data:`FRAME_HASH` hashed their frames (their saved state has no
+``frame_hash`` field): SHA-256 of the decoded float32 pixels, truncated to 128 bits. A resumed
+run of that kind is checked the same way, so it resumes as before."""
+FRAME_HASHES = (FRAME_HASH, LEGACY_FRAME_HASH)
+"""The frame hash kinds this silkjax computes."""
+
+
+def frame_hash_kind(out: str, state: dict) -> str:
+    """The frame hash kind of a run's state: its ``frame_hash`` field; a state without one
+    that holds frame hashes is :data:`LEGACY_FRAME_HASH`; a state without frame hashes yet (a
+    new run, or one killed in the scan) takes :data:`FRAME_HASH`.
+
+    **Raises:** :class:`silkjax.pipeline.state.InputChanged` (the folder is left as it is) for
+    a kind this silkjax does not compute.
+    """
+    from silkjax.pipeline.state import InputChanged
+
+    if state.get("frames") is None:
+        return FRAME_HASH
+    kind = state.get("frame_hash", LEGACY_FRAME_HASH)
+    if kind not in FRAME_HASHES:
+        raise InputChanged(
+            f"{out}: the interrupted run hashed its frames as {kind!r}, which this silkjax "
+            f"cannot check (it knows {', '.join(FRAME_HASHES)}); resume it with the silkjax "
+            "that started it, or pass --force to refit from scratch"
+        )
+    return kind
 
 
 NO_SIGNAL = 0.002
@@ -65,13 +103,16 @@ class _FrameStats:
     ball_light: np.ndarray | None = None
 
 
-def _frame_stats(cap, f, band_rows: int, c: int, ball=None) -> _FrameStats:
+def _frame_stats(
+    cap, f, band_rows: int, c: int, ball=None, frame_hash: str = FRAME_HASH
+) -> _FrameStats:
     """One frame read band by band (a reader of its own: this runs in a scan thread): counts of
-    non-finite, saturated and negative pixels, the sum of its levels, its content hash, for
-    a sample frame the central ``(c, c)`` grey crop and, for an open-shot ball frame with `ball`
-    ``(box, mask box)`` given, the light direction found on the ball
+    non-finite, saturated and negative pixels, the sum of its levels, its content hash (of kind
+    `frame_hash`), for a sample frame the central ``(c, c)`` grey crop and, for an open-shot
+    ball frame with `ball` ``(box, mask box)`` given, the light direction found on the ball
     (:func:`silkjax.pipeline.lights.ball_light`; ``None`` where that fails: the lights stage
     then reads the frame itself and says why)."""
+    from silkjax.io.images import RowReader
     from silkjax.pipeline.lights import ball_grey, ball_light
 
     H, W = cap.height, cap.width
@@ -81,18 +122,29 @@ def _frame_stats(cap, f, band_rows: int, c: int, ball=None) -> _FrameStats:
     if ball is not None and f.kind == "ball" and f.shot == "open":
         (by0, by1, bx0, bx1), _ = ball
         grey = np.empty((by1 - by0, bx1 - bx0), np.float64)
-    # SHA-256 (hardware-accelerated on current CPUs: ~1.5 GB/s here against blake2b's 0.8;
-    # 200 MB of decoded pixels a 4096^2 frame), truncated to 128 bits as before
-    digest = hashlib.sha256()
-    reader = FrameReader(cap)
+    pixels = frame_hash == LEGACY_FRAME_HASH
+    if pixels:  # the decoded pixels' bytes, as runs started before FRAME_HASH
+        digest = hashlib.sha256()
+    else:
+        import xxhash
+
+        digest = xxhash.xxh3_128()
+    # read forward through one open file, as FrameReader.raw does (the same values)
+    reader = RowReader(
+        f.path,
+        channels=cap.channels[f.path],
+        demosaic=cap.demosaic,
+        hasher=None if pixels else digest,
+    )
+    # unsigned integer files (16-bit TIFF, 8-bit, RAW) hold finite, non-negative values: only
+    # the saturation test's channel extreme is needed for them
+    unsigned = bool(getattr(reader, "unsigned", False))
     try:
         for y0 in range(0, H, band_rows):
             y1 = min(H, y0 + band_rows)
-            px = np.ascontiguousarray(reader.raw(f, y0, y1))
-            digest.update(memoryview(px).cast("B"))  # the decoded pixels' bytes, no copy
-            # unsigned integer files (16-bit TIFF, 8-bit, RAW) hold finite, non-negative values:
-            # only the saturation test's channel extreme is needed for them
-            unsigned = reader.unsigned(f)
+            px = np.ascontiguousarray(reader.read(y0, y1))
+            if pixels:
+                digest.update(memoryview(px).cast("B"))  # no copy
             # per-pixel channel minimum and maximum as element-wise operations on the channel
             # planes: NumPy's reductions over a last axis of 3 are ~15x slower
             extreme = np.minimum if f.kind != "white" else np.maximum
@@ -131,6 +183,7 @@ def _frame_stats(cap, f, band_rows: int, c: int, ball=None) -> _FrameStats:
                 a, b = max(y0, by0), min(y1, by1)
                 if a < b:
                     grey[a - by0 : b - by0] = ball_grey(px[a - y0 : b - y0], bx0, bx1)
+        reader.finish_hash()
     finally:
         reader.close()
     st.digest = digest.hexdigest()[:32]
@@ -175,16 +228,21 @@ def scan(
     checkpoint=None,
     plausible: bool = True,
     ball_mask: np.ndarray | None = None,
+    frame_hash: str = FRAME_HASH,
 ) -> ScanResult:
     """Read every frame once: non-finite pixels, all-saturated frames, negative levels and the
     :func:`plausibility` checks are errors; returns per-frame statistics, content hashes and
     central grey crops of the sample views for registration. `plausible=False` leaves
     :func:`plausibility` to the caller. The light directions on the mirrored ball's frames
     are found in the same read and left in ``reader.ball_lights`` for the lights stage
-    (`ball_mask`: the ball's mask ``(H, W)`` where already read; else it is read here)."""
+    (`ball_mask`: the ball's mask ``(H, W)`` where already read; else it is read here).
+    `frame_hash`: the kind of content hash (:data:`FRAME_HASHES`; a resumed run's own,
+    :func:`frame_hash_kind`)."""
+    if frame_hash not in FRAME_HASHES:
+        raise ValueError(f"scan: `frame_hash` must be one of {FRAME_HASHES}, got {frame_hash!r}")
     H, W = cap.height, cap.width
     c = min(512, H, W)
-    res = ScanResult()
+    res = ScanResult(frame_hash=frame_hash)
     frames = list(cap.frames)
     ball = _ball(cap, ball_mask)
     with (
@@ -193,7 +251,9 @@ def scan(
     ):
         # frames are read SCAN_THREADS at a time (decoding releases the GIL); their results are
         # checked and recorded in frames.csv order, so errors and checkpoints come as before
-        submit = lambda k: pool.submit(_frame_stats, cap, frames[k], band_rows, c, ball)  # noqa: E731
+        submit = lambda k: pool.submit(  # noqa: E731
+            _frame_stats, cap, frames[k], band_rows, c, ball, frame_hash
+        )
         pending = [submit(k) for k in range(min(SCAN_THREADS, len(frames)))]
         for k, f in enumerate(frames):
             st = pending.pop(0).result()

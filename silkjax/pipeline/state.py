@@ -1,8 +1,10 @@
 """The output folder of a fit: its resumable state in ``.partial/``, atomic writes, debris.
 
 The state (``.partial/run.json``) is written before the first stage. It holds the settings, the
-content hash of every input that is not a frame, and after the scan the hash of every frame's
-decoded pixels: a run resumes only on the same inputs and options; a changed input is named.
+content hash of every input that is not a frame, and after the scan the content hash of every
+frame (``frames``, of the kind ``frame_hash`` names: :data:`silkjax.pipeline.scan.FRAME_HASHES`;
+a state without that field hashed the decoded pixels): a run resumes only on the same inputs and
+options; a changed input is named.
 """
 
 from __future__ import annotations
@@ -200,7 +202,7 @@ def check_frames(out: str, state: dict, hashes: dict[str, str]) -> None:
     changed = _differences(old, hashes)
     if changed:
         raise InputChanged(
-            f"{out}: {_describe(changed)} changed since the interrupted run (other pixels); pass "
+            f"{out}: {_describe(changed)} changed since the interrupted run (other content); pass "
             "--force to refit from scratch (or restore the frame to resume)"
         )
 
