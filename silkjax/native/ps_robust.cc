@@ -33,9 +33,12 @@
 #include <xmmintrin.h>
 #endif
 
+
 namespace {
 
-#if defined(__AVX512F__)
+#if defined(SILKJAX_PS_VEC_BYTES)
+constexpr int kVecBytes = SILKJAX_PS_VEC_BYTES;
+#elif defined(__AVX512F__)
 constexpr int kVecBytes = 64;
 #elif defined(__AVX__)
 constexpr int kVecBytes = 32;
@@ -150,11 +153,13 @@ inline void solve_joint(const V_t<T>* g, const V_t<T>* r, const V_t<T>* v, V_t<T
   typedef V_t<T> V;
   const V zero{}, one = splat<T>(1);
   Adj<T> a = adjugate<T>(g);
-  const V safe = sel<T>(vabs<T>(a.det) > zero, a.det, one);
+  // one division per pixel, then products (the JAX path divides each component: the same to
+  // an ulp)
+  const V rsafe = one / sel<T>(vabs<T>(a.det) > zero, a.det, one);
   auto inv = [&](const V* t, V* o) {
-    o[0] = (a.A * t[0] + a.B * t[1] + a.C * t[2]) / safe;
-    o[1] = (a.B * t[0] + a.E * t[1] + a.F * t[2]) / safe;
-    o[2] = (a.C * t[0] + a.F * t[1] + a.I * t[2]) / safe;
+    o[0] = (a.A * t[0] + a.B * t[1] + a.C * t[2]) * rsafe;
+    o[1] = (a.B * t[0] + a.E * t[1] + a.F * t[2]) * rsafe;
+    o[2] = (a.C * t[0] + a.F * t[1] + a.I * t[2]) * rsafe;
   };
   *det = a.det;
   V u[3];
@@ -206,20 +211,23 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
   const V tiny = splat<T>(std::numeric_limits<T>::min());
   // transpose in: y (0 where not finite), u (usable weight); lanes past the end read pixel
   // p0 again (their outputs are not written)
-  const T* rows[W];
-  const T* wrows[W];
+  // (scalar copies into the lanes, then the tests on whole vectors; lanes past the block's n
+  // pixels repeat pixel p0, their outputs are not written)
   for (int j = 0; j < W; ++j) {
-    rows[j] = Y + (p0 + (j < n ? j : 0)) * int64_t(K);
-    wrows[j] = o.has_w ? Wt + (p0 + (j < n ? j : 0)) * int64_t(K) : nullptr;
+    const int64_t row = (p0 + (j < n ? j : 0)) * int64_t(K);
+    const T* yp = Y + row;
+    for (int k = 0; k < K; ++k) s.y[k][j] = yp[k];
+    if (o.has_w) {
+      const T* wp = Wt + row;
+      for (int k = 0; k < K; ++k) s.u[k][j] = wp[k];
+    }
   }
   for (int k = 0; k < K; ++k) {
-    V v;
-    for (int j = 0; j < W; ++j) v[j] = rows[j][k];
+    const V v = s.y[k];
     const M fin = vfinite<T>(v);
     s.y[k] = sel<T>(fin, v, zero);
     if (o.has_w) {
-      V wv;
-      for (int j = 0; j < W; ++j) wv[j] = wrows[j][k];
+      const V wv = s.u[k];
       s.u[k] = sel<T>(fin & vfinite<T>(wv), vmax<T>(wv, zero), zero);
     } else {
       s.u[k] = sel<T>(fin, one, zero);
