@@ -997,7 +997,7 @@ def _normals_native(
         confidence_scale=CONFIDENCE_SCALE,
         threads=n,
     )
-    return PSResult(**{k: jnp.asarray(v) for k, v in out.items()})
+    return PSResult(**jax.device_put(out))  # one transfer call for the eight arrays
 
 
 MAX_THREADS = 8
