@@ -470,9 +470,16 @@ def test_row_reader_decodes_16_bit_strip_tiffs_like_openimageio(tmp_path):
         got = np.concatenate([rr.read(y, min(61, y + 10)) for y in range(0, 61, 10)])
         assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), ref.view(np.uint32))
         assert np.array_equal(rr.read(3, 5), ref[3:5])  # backwards, inside one strip
+        buf = np.full((9,) + ref.shape[1:], np.nan, np.float32)  # a caller's buffer is filled
+        assert rr.read(40, 49, out=buf) is buf and np.array_equal(buf, ref[40:49])
+        other = rr.read(49, 51, out=buf)  # a buffer of another shape is not used
+        assert other is not buf and np.array_equal(other, ref[49:51])
         if ref.shape[2] == 3:
             g = RowReader(p, channels=["G", "B"]).read(6, 30)
             assert np.array_equal(g, ref[6:30, :, 1:3])
+            buf = np.empty((24, ref.shape[1], 2), np.float32)
+            g = RowReader(p, channels=["G", "B"]).read(6, 30, out=buf)
+            assert g is buf and np.array_equal(buf, ref[6:30, :, 1:3])
             assert np.array_equal(RowReader(p, channels=["B", "R"]).read(0, 9), ref[:9, :, [2, 0]])
         rr.close()
 

@@ -443,14 +443,25 @@ class RowReader:
                 self._fast.hasher = hasher
                 self._hash_inline = hasher is not None
 
-    def read(self, y0: int, y1: int) -> np.ndarray:
-        """Rows ``y0:y1`` as float32 ``(y1 − y0, W, C)``."""
+    def read(self, y0: int, y1: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows ``y0:y1`` as float32 ``(y1 − y0, W, C)``. `out`, a float32 C-contiguous array of
+        that shape, may receive them (a band after band read reusing one buffer, so that no
+        fresh memory is faulted in for each); the returned array is `out` where it was used,
+        a new one otherwise."""
         import OpenImageIO as oiio
 
         if not 0 <= y0 < y1 <= self.height:
             raise DataError(self.path, f"rows {(y0, y1)} outside the image's 0..{self.height}")
         if self._fast is not None:
-            px = self._fast.read(y0, y1, *self._ch)
+            fits = (
+                out is not None
+                and self._index is None
+                and not self._srgb
+                and out.dtype == np.float32
+                and out.flags.c_contiguous
+                and out.shape == (y1 - y0, self.width, self._ch[1] - self._ch[0])
+            )
+            px = self._fast.read(y0, y1, *self._ch, out=out if fits else None)
         elif self._inp is None:
             return self._read_raw(y0, y1)
         else:
@@ -642,9 +653,11 @@ class _TiffStrips:
             self.hasher.update(block)
             self._hashed += len(block)
 
-    def read(self, y0: int, y1: int, c0: int, c1: int) -> np.ndarray:
-        """Rows ``y0:y1``, channels ``c0:c1`` as float32 ``(y1 − y0, W, c1 − c0)``."""
-        out = np.empty((y1 - y0, self.width, c1 - c0), np.float32)
+    def read(self, y0: int, y1: int, c0: int, c1: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows ``y0:y1``, channels ``c0:c1`` as float32 ``(y1 − y0, W, c1 − c0)`` (into `out`
+        where given)."""
+        if out is None:
+            out = np.empty((y1 - y0, self.width, c1 - c0), np.float32)
         for s in range(y0 // self.rps, (y1 - 1) // self.rps + 1):
             a, top = self._strip(s), s * self.rps
             r0, r1 = max(y0, top), min(y1, top + len(a))

@@ -139,19 +139,25 @@ def _frame_stats(
     # unsigned integer files (16-bit TIFF, 8-bit, RAW) hold finite, non-negative values: only
     # the saturation test's channel extreme is needed for them
     unsigned = bool(getattr(reader, "unsigned", False))
+    buf = np.empty((min(band_rows, H), W, len(cap.channels[f.path])), np.float32)
+    ext = np.empty(buf.shape[:2], np.float32)
     try:
         for y0 in range(0, H, band_rows):
             y1 = min(H, y0 + band_rows)
-            px = np.ascontiguousarray(reader.read(y0, y1))
+            # one buffer for every band (nothing below keeps a view of it)
+            px = np.ascontiguousarray(reader.read(y0, y1, out=buf[: y1 - y0]))
             if pixels:
                 digest.update(memoryview(px).cast("B"))  # no copy
             # per-pixel channel minimum and maximum as element-wise operations on the channel
             # planes: NumPy's reductions over a last axis of 3 are ~15x slower
             extreme = np.minimum if f.kind != "white" else np.maximum
             if unsigned:
-                low = high = px[..., 0]
-                for k in range(1, px.shape[2]):
-                    low = high = extreme(low, px[..., k])
+                low = px[..., 0]
+                if px.shape[2] > 1:  # into one buffer for every band
+                    low = extreme(low, px[..., 1], out=ext[: y1 - y0])
+                    for k in range(2, px.shape[2]):
+                        extreme(low, px[..., k], out=low)
+                high = low
             else:
                 low, high = px[..., 0], px[..., 0]
                 for k in range(1, px.shape[2]):
