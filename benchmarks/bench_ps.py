@@ -5,12 +5,15 @@
    median angular error against ``Normal_gt.mat`` for silkjax ``lstsq``, ``trimmed`` (the robust
    method before issue 17), ``irls`` (biweight IRLS), ``irls_curve`` (IRLS dividing out the
    shading curve, ``robust`` until the joint solve), ``robust`` (IRLS whose solves fit the
-   normal and the shading curve jointly, issue 17) and NumPy ``lstsq``, with wall and CPU times,
+   normal and the shading curve jointly, issue 17), the same ``robust`` through the optional
+   native C++ kernel (``kernel="native"``, with its default threads and with one) and NumPy
+   ``lstsq``, with wall and CPU times,
    the speed ratio against NumPy lstsq and the time ÷ silkjax lstsq, measured in the same run
    (calls interleaved, best of `--repeat` rounds). Skipped when the data are absent.
 2. Throughput on 2048×2048 pixels × 12 lights (synthetic Lambertian data, float32): silkjax's
    shared pseudo-inverse (no weights), per-pixel weighted closed-form 3×3 solves (weights
-   given), trimmed, irls, robust, and NumPy's ``lstsq`` with all pixels as right-hand sides; the
+   given), trimmed, irls, robust (JAX and native), and NumPy's ``lstsq`` with all pixels as
+   right-hand sides; the
    floor is the bytes that must move divided by the measured copy bandwidth.
 
 Threads (the comparison is between each library's defaults, and NumPy's best): XLA:CPU runs with
@@ -134,6 +137,29 @@ def numpy_variants(Y, L):
     return out
 
 
+def native_variants(Y, L):
+    """The native robust kernel's calls to time (``normals(method="robust",
+    kernel="native")`` on the NumPy arrays): ``{label: fn}`` with its default thread count and,
+    where that is above 1, with one thread; empty (and said) where it cannot be built."""
+    import jax
+
+    from silkjax import native
+    from silkjax import photometric as ps
+
+    if not native.ps_available():
+        print("native photometric-stereo kernel not available: its rows are skipped")
+        return {}
+    run = lambda t=None: jax.block_until_ready(  # noqa: E731
+        ps.normals(Y, L, method="robust", kernel="native", threads=t)
+    )
+    out = {"silkjax robust (native)": run}
+    n = native.threads()
+    if n > 1:
+        out["silkjax robust (native, threads=1)"] = lambda: run(1)
+        out[f"silkjax robust (native, threads={n})"] = lambda: run(n)
+    return out
+
+
 def numpy_normals(Y, L):
     x, *_ = np.linalg.lstsq(L, Y.T, rcond=None)
     rho = np.linalg.norm(x, axis=0)
@@ -185,6 +211,12 @@ def real_objects(repeat):
                     one()
                     fns[f"silkjax {meth} (threads={t})"] = one
                     rows[f"silkjax {meth} (threads={t})"] = dict(rows[f"silkjax {meth}"])
+            if meth == "robust":
+                for k, fn in native_variants(Y, L).items():  # the optional C++ kernel
+                    r = fn()
+                    e = angular(np.asarray(r.normals), gt[m])
+                    fns[k] = fn
+                    rows[k] = dict(mean=float(e.mean()), median=float(np.median(e)))
         n_np, _ = numpy_normals(Y, L)
         e = angular(n_np, gt[m])
         for k, fn in numpy_variants(Y, L).items():
@@ -197,14 +229,14 @@ def real_objects(repeat):
         groups = {m: max(1, len(ps._groups(Y.shape, m, False, False, None))) for m in METHODS}
         print(f"\n{name}: {Y.shape[0]} px x {Y.shape[1]} lights, pixel groups {groups}")
         print(
-            f"{'method':<30}{'mean deg':>9}{'median':>8}{'ms':>8}{'cpu ms':>8}{'ns/px':>7}"
+            f"{'method':<36}{'mean deg':>9}{'median':>8}{'ms':>8}{'cpu ms':>8}{'ns/px':>7}"
             f"{'vs numpy':>9}{'x lstsq':>8}"
         )
         for k, v in rows.items():
             v.update(seconds=wall[k], cpu_seconds=cpu[k], ratio_vs_numpy=base / wall[k])
             v["ratio_vs_silkjax_lstsq"] = wall[k] / lst
             print(
-                f"{k:<30}{v['mean']:>9.2f}{v['median']:>8.2f}{wall[k] * 1e3:>8.1f}"
+                f"{k:<36}{v['mean']:>9.2f}{v['median']:>8.2f}{wall[k] * 1e3:>8.1f}"
                 f"{cpu[k] * 1e3:>8.1f}{cpu[k] / Y.shape[0] * 1e9:>7.0f}"
                 f"{v['ratio_vs_numpy']:>9.2f}{v['ratio_vs_silkjax_lstsq']:>8.2f}"
             )
@@ -222,6 +254,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
+    from silkjax import native
     from silkjax import photometric as ps
 
     load_start = os.getloadavg()
@@ -233,6 +266,7 @@ def main() -> None:
         OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS"),
         cpu_count=os.cpu_count(),
         silkjax_ps_threads=ps.ps_threads(),
+        silkjax_native_threads=native.threads(),
     )
     print(f"threads: {threads}")
     objects = real_objects(args.repeat)
@@ -264,6 +298,7 @@ def main() -> None:
         paths[f"silkjax robust (threads={t})"] = lambda t=t: ps.normals(
             Yj, Lj, method="robust", threads=t
         )
+    paths.update(native_variants(Y, L))
     for name, fn in paths.items():
         t = time.perf_counter()
         jax.block_until_ready(fn())
@@ -287,12 +322,12 @@ def main() -> None:
         f"\nphotometric stereo, {args.size}x{args.size} px x {K} lights, float32, {jax.devices()[0].platform}"
     )
     print(
-        f"{'path':<32}{'seconds':>9}{'cpu s':>8}{'ns/px':>7}{'Mpx/s':>7}{'vs numpy':>9}"
+        f"{'path':<36}{'seconds':>9}{'cpu s':>8}{'ns/px':>7}{'Mpx/s':>7}{'vs numpy':>9}"
         f"{'x lstsq':>8}{'x floor':>8}"
     )
     for name, t in timings.items():
         print(
-            f"{name:<32}{t:>9.3f}{cpu[name]:>8.2f}{cpu[name] / P * 1e9:>7.0f}{P / t / 1e6:>7.1f}"
+            f"{name:<36}{t:>9.3f}{cpu[name]:>8.2f}{cpu[name] / P * 1e9:>7.0f}{P / t / 1e6:>7.1f}"
             f"{base / t:>9.2f}{t / lst:>8.2f}{t / floor_s:>8.1f}"
         )
     print(
