@@ -804,9 +804,9 @@ def normals(
       ~1e-11 deg; float32: normals ~3e-3 deg at the 99th percentile, both float32 paths
       being that far from the float64 result), except where a reading tips at a cut (a few
       pixels in 10 000 change `num_used`), and invalid pixels always get the normal
-      ``(0, 0, 1)``. Measured on the 2-core CI machine, DiLiGenT ball / cat (96 lights): 3x
-      NumPy's lstsq on one thread, 2.7x the JAX robust path; see benchmarks/README.md,
-      "bench_ps.py". Other methods, per-pixel lights and traced input (jit, vmap, grad)
+      ``(0, 0, 1)``. Measured on the 2-core CI machine, DiLiGenT ball / cat (96 lights), one
+      thread: 3.5x / 4.6x NumPy's lstsq, 3.6-3.8x the JAX robust path (~4-5 ns of CPU per
+      reading); see benchmarks/README.md, "bench_ps.py". Other methods, per-pixel lights and traced input (jit, vmap, grad)
       raise a ``ValueError`` naming them; a kernel that cannot be built raises
       :class:`silkjax.native.NativeUnavailableError` saying why. ``"auto"``: the native
       kernel where it covers the call, runs on a CPU backend and can be built, else JAX.
