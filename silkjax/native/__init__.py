@@ -33,6 +33,12 @@ thread slowed by other load takes fewer).
 :func:`available` says whether the kernel could be built and loaded; when it could not,
 ``method="native"`` raises :class:`NativeUnavailableError` with the reason (no compiler: how
 to install one).
+
+A second kernel, ``ps_robust.cc`` (its own library and cache key, built the same way on first
+use, with ``-ffp-contract=fast`` added), runs ``photometric.normals(method="robust",
+kernel="native")``: :func:`ps_robust_arrays` on host arrays through ``ctypes``;
+:func:`ps_available`, :func:`ps_require` and :func:`ps_needs_build` are its
+:func:`available`, :func:`require` and :func:`needs_build` (which stay those of the fit).
 """
 
 from __future__ import annotations
@@ -58,6 +64,11 @@ __all__ = [
     "fit_arrays",
     "threads",
     "SOURCE",
+    "ps_available",
+    "ps_require",
+    "ps_needs_build",
+    "ps_robust_arrays",
+    "PS_SOURCE",
 ]
 
 SOURCE = Path(__file__).with_name("ts_fit.cc")
