@@ -202,6 +202,8 @@ def test_native_refuses_what_it_does_not_cover(built):
         ps.normals(Y, Lp, method="robust", kernel="native")
     with pytest.raises(ValueError, match="traced input"):
         jax.jit(lambda y: ps.normals(y, L, method="robust", kernel="native").normals)(Y)
+    with pytest.raises(ValueError, match="`threads` must be a positive integer"):
+        ps.normals(Y, L, method="robust", kernel="native", threads=0)
     with pytest.raises(ValueError, match="`kernel` must be one of"):
         ps.normals(Y, L, method="robust", kernel="c++")
     # "auto" runs JAX where the native kernel does not cover the call, the kernel where it does
@@ -259,3 +261,33 @@ def test_native_diligent_accuracy_is_the_jax_paths(built, data_dir, name, expect
     ea, eb = (float(jnp.mean(ps.angular_error(r.normals, gt))) for r in (a, b))
     assert abs(ea - expected) < 0.01 and abs(eb - ea) < 0.01, (ea, eb)
     _compare(a, b, p99=5e-3, median=5e-4)
+
+
+def test_cli_normals_kernel(built, tmp_path, capsys):
+    """`silkjax normals --kernel`: auto takes the native robust kernel, jax the reference (the
+    same maps to float rounding); native with another method, or an unknown kernel, stops
+    with one line and writes nothing."""
+    from silkjax.io.images import read_image
+    from silkjax_cli.cmd_example import example_normals
+    from silkjax_cli.main import main
+
+    d = tmp_path / "ps"
+    example_normals(str(d))
+    maps = {}
+    for k in ("auto", "jax"):
+        out = tmp_path / k
+        assert main(["normals", "--images", str(d), "--kernel", k, "--out", str(out)]) == 0
+        printed = capsys.readouterr().out
+        assert ("native kernel" if k == "auto" else "jax kernel") in printed, printed
+        maps[k] = read_image(out / "normals.exr")
+    d_deg = _angle(maps["auto"].reshape(-1, 3), maps["jax"].reshape(-1, 3))
+    assert np.percentile(d_deg, 99) < 5e-3, np.percentile(d_deg, [50, 99, 100])
+    for args, msg in (
+        (["--kernel", "native", "--method", "lstsq"], "--kernel native: only --method robust"),
+        (["--kernel", "cuda"], "--kernel 'cuda': choose one of auto, jax, native"),
+    ):
+        out = tmp_path / "bad"
+        assert main(["normals", "--images", str(d), *args, "--out", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert msg in err, err
+        assert not out.exists()
