@@ -291,3 +291,40 @@ def test_cli_normals_kernel(built, tmp_path, capsys):
         err = capsys.readouterr().err
         assert msg in err, err
         assert not out.exists()
+
+
+def test_fit_pipeline_takes_the_native_kernel_unless_solver_batched(built, monkeypatch):
+    """`silkjax fit --ps-method robust`: the tile's photometric stereo runs natively with
+    `--solver auto` (or native), in JAX with `--solver batched`."""
+    from types import SimpleNamespace
+
+    from silkjax.pipeline import FitSettings, tiles
+
+    Y, L, _ = _scene(64, 12, seed=2)
+    calls = []
+    real = native.ps_robust_arrays
+    monkeypatch.setattr(
+        native, "ps_robust_arrays", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+
+    class Stop(Exception):
+        pass
+
+    def stop(*a, **k):
+        raise Stop
+
+    monkeypatch.setattr(tiles, "fit_tile_models", stop)
+    P, J = Y.shape[0], 5
+    inp = SimpleNamespace(
+        y0=0, y1=1, y=np.ones((P, J, 3), np.float32), w=np.ones((P, J, 3), np.float32),
+        Y=np.repeat(np.nan_to_num(Y)[:, :, None], 3, axis=2), Wt=np.ones((P, 12), np.float32),
+        normals=None,
+    )  # fmt: skip
+    cap = SimpleNamespace(width=P, fit_refractive_index=False, refractive_index=1.5)
+    ctx = SimpleNamespace(tile_pixels=P, lights=L, L=np.zeros((J, 3)), V=np.zeros((J, 3)))
+    for solver, expect in (("auto", 1), ("native", 1), ("batched", 0)):
+        calls.clear()
+        settings = FitSettings(normals="refine", ps_method="robust", solver=solver)
+        with pytest.raises(Stop):
+            tiles.solve_tile(cap, ctx, inp, settings)
+        assert len(calls) == expect, solver
