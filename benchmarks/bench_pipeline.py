@@ -12,6 +12,13 @@ is printed too (the numbers must stay within the dataset issue's targets at this
     ./dev bench pipeline [--size 1024] [--views 24] [--solver auto|batched|native]
     ./dev bench pipeline --dataset DIR [--solver batched]   # fit an existing simulated capture
     ./dev bench pipeline --perspective [--size 128] [--views 24]   # the perspective row
+    ./dev bench pipeline --exr FIT_DIR   # the maps' EXR compression options, per map
+
+``--exr FIT_DIR`` measures OpenEXR's lossless compressions on the maps of a finished fit
+folder instead (each map written whole, one thread: CPU seconds, bytes as % of the raw floats,
+values read back bit for bit), with the option the rule of
+:func:`silkjax.pipeline.maps.map_compression` picks (zip where it saves >= 10 %, else none)
+beside the one the fit used; writes benchmarks/results/pipeline_exr.json.
 
 ``--dataset DIR`` fits a capture written earlier (``silkjax simulate`` or
 :func:`silkjax.io.synthetic.write_synthetic_capture`: a 4096² one takes ~20 minutes to
@@ -232,6 +239,12 @@ def main() -> int:
         default="auto",
         help="the fit's Torrance-Sparrow kernel (silkjax fit --solver; default auto)",
     )
+    ap.add_argument(
+        "--exr",
+        default=None,
+        metavar="FIT_DIR",
+        help="measure OpenEXR's lossless compressions on the maps of this finished fit folder",
+    )
     ap.add_argument("--_generate", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--_fit", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument(
@@ -246,6 +259,8 @@ def main() -> int:
         "'{\"supersample\": 1}'",
     )
     args = ap.parse_args()
+    if args.exr is not None:
+        return exr_options(args.exr)
     if args.perspective:  # the perspective row (perspective_row)
         if args._generate:
             child_generate(args._generate[0], args.size, args.views, json.loads(args.rig or "{}"))
@@ -297,6 +312,62 @@ def main() -> int:
         f"solver {args.solver} ({(f.get('solver') or {}).get('kernel', '?')} ran)"
     )
     return _report(args, g, size_gb, f, t, scan)
+
+
+EXR_OPTIONS = ("zip", "zip:1", "zips", "rle", "none", "piz")
+"""The lossless compressions :func:`exr_options` compares ("zip": OpenEXR's default level)."""
+
+
+def exr_options(folder: str, repeats: int = 2) -> int:
+    """Per map of fit folder `folder`: CPU seconds (best of `repeats`) and size of writing it
+    whole with each of :data:`EXR_OPTIONS`, the values read back bit for bit; the rule's pick
+    (zip, at its faster level, where zip saves >= 10 % of the bytes against none, else none)
+    and the compression the fit wrote."""
+    import OpenImageIO as oiio
+
+    from silkjax.io.images import read_image, write_exr
+
+    with open(os.path.join(folder, "maps.json")) as f:
+        maps = json.load(f)["maps"]
+    rows = {}
+    print(f"OpenEXR compression per map of {folder}: CPU s of one write, size as % of raw floats")
+    print(f"| map | {' | '.join(EXR_OPTIONS)} | rule | the fit's |")
+    print("|---|" + "---|" * (len(EXR_OPTIONS) + 2))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, spec in maps.items():
+            px = read_image(os.path.join(folder, name), channels=spec["channels"])
+            inp = oiio.ImageInput.open(os.path.join(folder, name))
+            used = inp.spec().get_string_attribute("compression")
+            inp.close()
+            r = {}
+            for opt in EXR_OPTIONS:
+                p = os.path.join(tmp, opt.replace(":", "_") + "_" + name)
+                best = float("inf")
+                for _ in range(repeats):
+                    if os.path.exists(p):
+                        os.unlink(p)
+                    c = time.process_time()
+                    write_exr(p, px, spec["channels"], compression=opt)
+                    best = min(best, time.process_time() - c)
+                back = read_image(p, channels=spec["channels"])
+                if back.tobytes() != px.tobytes():
+                    raise AssertionError(f"{name}: {opt} did not read back bit for bit")
+                r[opt] = {"cpu_s": best, "bytes": os.path.getsize(p), "raw_bytes": px.nbytes}
+            saves = 1 - r["zip"]["bytes"] / r["none"]["bytes"]
+            zip_ = min(("zip", "zip:1"), key=lambda o: r[o]["cpu_s"])
+            rule = zip_ if saves >= 0.10 else "none"
+            rows[name] = {"options": r, "zip_saves": saves, "rule": rule, "written_as": used}
+            cells = " | ".join(
+                f"{r[o]['cpu_s']:.2f} s, {100 * r[o]['bytes'] / px.nbytes:.1f} %"
+                for o in EXR_OPTIONS
+            )
+            print(f"| {name} ({px.shape[2]}) | {cells} | {rule} | {used} |")
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _results import write_results
+
+    path = write_results("pipeline_exr", {"folder": os.path.abspath(folder), "maps": rows})
+    print(f"wrote {path}")
+    return 0
 
 
 def _generate(me: str, ds: str, args) -> dict:
