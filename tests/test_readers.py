@@ -484,6 +484,26 @@ def test_row_reader_decodes_16_bit_strip_tiffs_like_openimageio(tmp_path):
         rr.close()
 
 
+def test_tiff_predictor_undone_the_same_by_imagecodecs_and_numpy():
+    """imagecodecs' delta_decode (the fast path's) and NumPy's cumsum give the same samples,
+    modulo 2^16, for 1 and 3 samples per pixel and every uint16 value (issue 14 item 3)."""
+    from silkjax.io.images import _delta_decode, _undo_predictor
+
+    delta = _delta_decode()
+    if delta is None:
+        pytest.skip("imagecodecs is not installed: only the NumPy path runs")
+    rng = np.random.default_rng(6)
+    for spp in (1, 3):
+        a = rng.integers(0, 65536, (9, 70000 // spp, spp)).astype(np.uint16)
+        a.reshape(-1)[:65536] = np.arange(65536, dtype=np.uint16)
+        x, y = a.copy(), a.copy()
+        _undo_predictor(x, delta)
+        _undo_predictor(y, None)
+        assert np.array_equal(x, y) and x.dtype == np.uint16
+        ref = (np.cumsum(a.astype(np.int64), axis=1) % 65536).astype(np.uint16)
+        assert np.array_equal(y, ref)
+
+
 def test_row_reader_damaged_strip_and_other_tiffs(tmp_path):
     """A damaged strip is a DataError naming the file; a TIFF the fast path does not handle
     (8-bit, float, tiled) is left to OpenImageIO."""

@@ -545,13 +545,33 @@ def _deflate():
         return None
 
 
+def _delta_decode():
+    """imagecodecs' ``delta_decode`` (C: ~3x NumPy's cumsum along the rows of a strip), or
+    ``None`` where imagecodecs is not installed (NumPy then undoes the predictor)."""
+    try:
+        from imagecodecs import delta_decode
+
+        return delta_decode
+    except ImportError:  # pragma: no cover - optional speed-up
+        return None
+
+
+def _undo_predictor(a: np.ndarray, delta_decode=None) -> None:
+    """Undo TIFF's horizontal predictor in place: native uint16 ``(rows, W, spp)``, each
+    sample the sum modulo 2^16 of its row's samples so far (the same values either way)."""
+    if delta_decode is not None:
+        delta_decode(a, axis=-2, dist=1, out=a)
+    else:
+        np.cumsum(a, axis=1, dtype=np.uint16, out=a)
+
+
 class _TiffStrips:
     """Rows of a strip-organised, deflate-compressed (zip), unsigned 16-bit TIFF with 1 or 3
     samples per pixel and no extra samples (what cameras' and silkjax's own 16-bit exports
     are), decoded with libdeflate and NumPy instead of OpenImageIO/libtiff: zlib's inflate is
     ~75 % of libtiff's time on these files, libdeflate inflates ~2.3x faster, and the values are
     OpenImageIO's bit for bit (``v * float32(1/65535)``, horizontal predictor undone modulo
-    2^16). The file's structure (byte order, tags, strip offsets) is read by tifffile;
+    2^16, by imagecodecs where installed: :func:`_undo_predictor`). The file's structure (byte order, tags, strip offsets) is read by tifffile;
     :meth:`probe` returns ``None`` for any other file (tiles, other compressions or bit depths,
     orientation, extra samples …), which OpenImageIO then reads.
     The last decoded strip is kept, so forward reads of bands shorter than a strip decode each
@@ -563,6 +583,7 @@ class _TiffStrips:
         self._offsets, self._counts, self._predictor = offsets, counts, predictor
         self._dtype = np.dtype(order + "u2")
         self._lib = _deflate()
+        self._delta = _delta_decode()
         self._last: tuple[int, np.ndarray] | None = None
         self.hasher = None
         """Where given (:class:`RowReader`'s `hasher`): fed the file's bytes ``0:_hashed`` in
@@ -638,7 +659,7 @@ class _TiffStrips:
         if self._dtype != np.dtype(np.uint16):
             a = a.astype(np.uint16)
         if self._predictor == 2:  # horizontal differencing, per sample, modulo 2^16
-            np.cumsum(a, axis=1, dtype=np.uint16, out=a)
+            _undo_predictor(a, self._delta)
         self._last = (s, a)
         return a
 
