@@ -1,6 +1,7 @@
 """Choose the hyper-parameters of ``silkjax.photometric.normals(method="robust")`` on SYNTHETIC
 scenes only (issue 17): the number of reweighting steps ``iterations`` and the step
-``curve_from`` from which the joint solve fits the shading curve (``method="robust"``), and,
+``curve_from`` from which the joint solve fits the shading curve and the fewest readings
+``curve_min`` with which a pixel fits it (``method="robust"``), and,
 for the curve-dividing IRLS it replaced (``method="irls_curve"``), the shading-curve bound
 ``curve`` and ``curve_from`` (the biweight cut, shadow cut and the IRLS step count were chosen
 earlier on the same kind of scenes, see ``silkjax/photometric.py``).
@@ -162,10 +163,14 @@ def main() -> None:
         rows[label] = score(**kw)
     rows["irls_curve (8 steps, curve 1 from 2)"] = score(method="irls_curve")
     for start in (0, 1, 2):
-        for steps in (3, 4, 5, 6) if start == 1 else (4, 5):
+        for steps in (3, 4, 5, 6) if start == 1 else (3, 4, 5) if start == 0 else (4, 5):
             rows[f"robust from={start} iterations={steps}"] = score(
                 method="robust", curve_from=start, iterations=steps
             )
+    # the fewest readings in use for which a step fits the curve (ROBUST_CURVE_MIN), at the
+    # chosen steps; its own rule: the lowest mean
+    for cmin in (0, 5, 6, 7, 8, 9, 10, 12):
+        rows[f"robust curve_min={cmin}"] = score(method="robust", curve_min=cmin)
     if not args.quick:
         for curve in (0.25, 0.5, 1.0):
             for start in (1, 2, 3, 4):
@@ -179,11 +184,14 @@ def main() -> None:
     # the joint solve's rule: the fewest steps (each costs ~0.6 of a least-squares solve) whose
     # mean is below the curve-dividing IRLS's, from the best curve_from at that step count
     ref = rows["irls_curve (8 steps, curve 1 from 2)"][0]
-    fit = [k for k in rows if k.startswith("robust") and rows[k][0] < ref]
+    fit = [k for k in rows if "iterations=" in k and rows[k][0] < ref]
     if fit:
         steps = min(int(k.split("iterations=")[1]) for k in fit)
         pick = min((k for k in fit if k.endswith(f"={steps}")), key=lambda k: rows[k][0])
         print(f"chosen (fewest steps below irls_curve's {ref:.3f}): {pick} ({rows[pick][0]:.3f})")
+    cm = [k for k in rows if "curve_min=" in k]
+    pick = min(cm, key=lambda k: rows[k][0])
+    print(f"curve_min (lowest mean): {pick} ({rows[pick][0]:.3f})")
     for prefix in ("robust", "irls_curve"):
         keys = [k for k in rows if k.startswith(prefix)]
         best = min(keys, key=lambda k: rows[k][0])

@@ -104,7 +104,9 @@ SYNTHETIC scenes of ``benchmarks/choose_ps_robust.py`` only (24 scenes, mean err
 :data:`JOINT_CURVE_FROM` = 1): 3 steps 2.36 deg, 4 2.27, 5 2.23, 6 2.20, 8 2.18 (the
 curve-dividing ``"irls_curve"``, 8 steps: 2.31; it needs 12 to reach 2.24). 4 is the fewest
 steps that are better than ``"irls_curve"`` on these scenes; each further step costs about 0.6
-of a least-squares solve."""
+of a least-squares solve. These figures predate :data:`ROBUST_CURVE_MIN`: re-run with it, the
+same rule would pick 3 steps from step 0 (2.214 deg; 4 steps from 1, kept: 2.185) — not
+changed, see benchmarks/README.md, "bench_ps.py", the curve gate."""
 
 JOINT_CURVE_FROM = 1
 """Reweighting step of ``method="robust"`` from which the solves fit the shading curve (the
@@ -126,6 +128,20 @@ scenes only (``benchmarks/choose_ps_robust.py``, the 24 scenes of :data:`ROBUST_
 mean error 2.31 deg at bound 1 from step 2, 2.40 at bound 0.5, 2.52 at 0.25, 2.79 without the
 curve (the IRLS of ``method="irls"``); the DiLiGenT objects the tests use were not used to
 choose it."""
+
+ROBUST_CURVE_MIN = 8.0
+"""Fewest readings in use (the usable weights of the readings the step's biweight keeps,
+summed: a count without `weights`) for which a step of ``method="robust"`` fits the shading
+curve; pixels with fewer take that step's 3×3 Lambertian solve (``c = 0``, σ with 3 degrees of
+freedom). The joint solve has 4 unknowns: with 3–7 readings the curve term absorbs noise and
+the normal swings (1 % noise, 12 lights, readings kept at random: with 3 / 5 / 7 readings the
+95th percentile error was 25 / 7.4 / 2.4 deg against plain IRLS's 12 / 1.9 / 1.2, some valid
+albedos 30-270× the true one). Chosen on the SYNTHETIC scenes of
+``benchmarks/choose_ps_robust.py`` only (24 scenes; mean error; the 96-light scenes are the
+same at every value): 0 (the curve everywhere, before) 2.274 deg, 5 2.263, 6 2.229, 7 2.199,
+**8 2.185**, 9 2.194, 10 2.243, 12 2.553; on the same scenes with each pixel's readings cut
+at random to 3–16 (others NaN): 10.26, 9.16, 9.10, 9.11, 9.17, 9.26, 9.34, 9.47 deg. 8 is
+twice the unknowns of the joint solve."""
 
 ROBUST_CURVE_FROM = 2
 """Reweighting step of ``"irls_curve"`` from which the shading curve is fitted: the first
@@ -489,7 +505,7 @@ def _contract_partial(moments: Array, monomials, n: tuple[Array, Array, Array]) 
     return out
 
 
-def _solve_joint(g, r, v, beta, q, curve: float, joint: bool):
+def _solve_joint(g, r, v, beta, q, curve: float, joint: bool, allow=None):
     """The weighted least squares of :func:`_joint` per pixel in closed form: with ``G`` the
     Gram ``(6, …)`` of the lights (upper triangle), ``r = Σ w y l``, ``v = Σ w b l``,
     ``beta = Σ w b²``, ``q = Σ w b y`` (``b = s (s − 1)``), the 4×4 system
@@ -497,7 +513,8 @@ def _solve_joint(g, r, v, beta, q, curve: float, joint: bool):
     ``z = G⁻¹ v``, ``c = (q − v·u) / (beta − v·z)``, ``x = u − c z``. ``c`` is clipped to
     ``|c| ≤ curve ρ`` (``|a| ≤ curve``, ``ρ`` the albedo of the unclipped solution), ``x``
     then solved for the clipped ``c`` (exact: ``x = G⁻¹ (r − c v)`` for fixed ``c``); ``c = 0``
-    where the complement is singular. Without `joint` the 3×3 solve, ``c = 0``. Returns
+    where the complement is singular, and where `allow` (a per-pixel boolean, optional) is
+    False: there the 3×3 solve. Without `joint` the 3×3 solve, ``c = 0``. Returns
     ``(x (3 arrays), c, det)``."""
     (A, Bc, C, E, F, I), det = adjugate_sym3(*(g[j] for j in range(6)))
     safe = jnp.where(jnp.abs(det) > 0, det, 1.0)
@@ -515,6 +532,8 @@ def _solve_joint(g, r, v, beta, q, curve: float, joint: bool):
     z = inv(v)
     den = beta - (v[0] * z[0] + v[1] * z[1] + v[2] * z[2])
     good = den > 1e-6 * beta
+    if allow is not None:
+        good = good & allow
     c = (q - (v[0] * u[0] + v[1] * u[1] + v[2] * u[2])) / jnp.where(good, den, 1.0)
     c = jnp.where(good, c, 0.0)
     x = tuple(u[m] - c * z[m] for m in range(3))
@@ -533,6 +552,7 @@ def _joint(
     iterations: int,
     curve: float,
     curve_from: int,
+    curve_min: float = 0.0,
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """The reweighting of ``method="robust"``: Tukey's biweight IRLS with the attached-shadow
     model whose solves, from step `curve_from` on, fit the pixel's shading curve jointly with
@@ -542,6 +562,9 @@ def _joint(
     is one 4×4 weighted least squares (:func:`_solve_joint`), so the normal and the curve move
     together instead of alternating. Residuals, the noise scale σ, the biweight and the shadow
     cut as in :func:`_irls` (σ with 4 degrees of freedom removed once the curve is fitted).
+    The curve is fitted only in pixels whose new weights keep at least `curve_min` readings
+    (the usable weights of the readings with weight > 0 summed; :data:`ROBUST_CURVE_MIN`);
+    the others take the 3×3 Lambertian solve of that step.
 
     Direct sums in the input layout: ``grey``, ``usable`` ``(P, K)`` with shared ``(K, 3)``
     or per-pixel ``(P, K, 3)`` lights (see :func:`_joint_t` for the light-major one with
@@ -552,20 +575,22 @@ def _joint(
     kappa = _truncated_rms(threshold)
     x, det, g = _wsolve(grey, L, usable)
     c = jnp.zeros(grey.shape[0], dtype)
-    w, nb, fitted = usable, x, False
+    w, nb, dof = usable, x, 3
     for i in range(iterations):
         pred = _shade(x, L)
         rho = jnp.linalg.norm(x, axis=-1)
         s = pred / jnp.where(rho > 0, rho, 1.0)[:, None]
         curv = c[:, None] * s * (s - 1.0)
         m = jnp.where(w > 0, usable, 0.0)
-        sigma = _rms(m, (grey - curv) - pred, 1e-3 * rho + tiny, 4 if fitted else 3) / kappa
+        sigma = _rms(m, (grey - curv) - pred, 1e-3 * rho + tiny, dof) / kappa
         res = grey - pred - curv  # (the same sums as _joint_t's)
         u = res / (threshold * sigma[:, None])
         w = usable * jnp.where(
             pred > shadow * rho[:, None], jnp.square(jnp.maximum(1 - u * u, 0.0)), 0.0
         )
         fitted = curve > 0 and i >= curve_from
+        allow = jnp.sum(jnp.where(w > 0, usable, 0.0), axis=-1) >= curve_min
+        dof = jnp.where(allow, 4.0, 3.0) if fitted else 3  # that of the next solution
         g = _gram(w, L)
         r = _back(w * grey, L)
         b = jnp.clip(s, 0.0, 1.0)
@@ -575,7 +600,7 @@ def _joint(
         beta = jnp.sum(wb * b, axis=-1)
         q = jnp.sum(wb * grey, axis=-1)
         nb = x / jnp.where(rho > 0, rho, 1.0)[:, None]
-        xs, c, det = _solve_joint(g.T, r.T, v.T, beta, q, curve, fitted)
+        xs, c, det = _solve_joint(g.T, r.T, v.T, beta, q, curve, fitted, allow)
         x = jnp.stack(xs, -1)
     return w, x, c, nb, g, det
 
@@ -589,6 +614,7 @@ def _joint_t(
     iterations: int,
     curve: float,
     curve_from: int,
+    curve_min: float = 0.0,
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """:func:`_joint` for shared lights ``L (K, 3)``, light-major: ``grey``, ``usable`` and the
     returned weights ``(K, P)``, the per-pixel results with the pixel axis last
@@ -645,8 +671,9 @@ def _joint_t(
         w = u * jnp.where(pred > shadow * rho, jnp.square(jnp.maximum(1.0 - uu * uu, 0.0)), 0.0)
         m = jnp.where(w > 0, u, 0.0)
         den = rowsum(m)
-        dof = 4 if curve > 0 and i >= curve_from else 3  # that of the next solution
         fitted = curve > 0 and i >= curve_from
+        allow = den >= curve_min  # readings enough to fit the curve too
+        dof = jnp.where(allow, 4.0, 3.0) if fitted else 3  # that of the next solution
         mA = (TA if fitted else LL) @ w
         mB = (TB if fitted else L.T) @ (w * y)
         nb = (x[0] * inv_rho, x[1] * inv_rho, x[2] * inv_rho)
@@ -658,7 +685,8 @@ def _joint_t(
             S3 = _contract(mA[6:16], _M3, nb)
             S4 = _contract(mA[16:31], _M4, nb)
             q = _contract(mB[3:9], _M2, nb) - _contract(mB[:3], _M1, nb)  # Σ w b y
-            x, c, det = _solve_joint(mA[:6], mB[:3], v, S4 - 2.0 * S3 + S2, q, curve, True)
+            beta = S4 - 2.0 * S3 + S2
+            x, c, det = _solve_joint(mA[:6], mB[:3], v, beta, q, curve, True, allow)
         else:
             x, c, det = _solve_joint(mA[:6], mB[:3], None, None, None, curve, False)
         g = mA[:6]
@@ -722,6 +750,7 @@ def normals(
     iterations: int | None = None,
     curve: float = ROBUST_CURVE,
     curve_from: int | None = None,
+    curve_min: float | None = None,
     min_observations: int = 3,
     threads: int | None = None,
     kernel: str = "jax",
@@ -778,7 +807,10 @@ def normals(
       :data:`ROBUST_ITERATIONS`, for ``"robust"`` :data:`JOINT_ITERATIONS`); `curve` (in
       [0, 1]) and `curve_from`: the shading-curve bound and first step of ``"irls_curve"``
       and ``"robust"`` (default :data:`ROBUST_CURVE_FROM`, for ``"robust"``
-      :data:`JOINT_CURVE_FROM`; ``curve=0`` gives the plain IRLS).
+      :data:`JOINT_CURVE_FROM`; ``curve=0`` gives the plain IRLS); `curve_min`: ``"robust"``
+      fits the curve only in pixels whose current weights keep at least this many readings
+      (default :data:`ROBUST_CURVE_MIN`, 8: twice the joint solve's unknowns), the others
+      take the Lambertian step.
     - `min_observations`: pixels with fewer usable observations are not valid.
     - `threads`: pixel groups computed concurrently for concrete (not traced) input, each
       group its own call of the same jitted program from its own thread (XLA:CPU runs one
@@ -879,6 +911,7 @@ def normals(
         iterations=iterations,
         curve=curve,
         curve_from=curve_from,
+        curve_min=ROBUST_CURVE_MIN if curve_min is None else float(curve_min),
         min_observations=min_observations,
     )
     traced = any(isinstance(a, jax.core.Tracer) for a in (y, lights, weights, band_weights))
@@ -954,6 +987,7 @@ def _normals_native(
     iterations: int,
     curve: float,
     curve_from: int,
+    curve_min: float,
     min_observations: int,
     **_,
 ) -> PSResult:
@@ -991,6 +1025,7 @@ def _normals_native(
         iterations=iterations,
         curve=curve,
         curve_from=curve_from,
+        curve_min=curve_min,
         min_observations=min_observations,
         kappa=_truncated_rms(threshold),
         outlier_cut=OUTLIER_CUT,
@@ -1093,6 +1128,7 @@ def _normals(
     iterations: int,
     curve: float,
     curve_from: int,
+    curve_min: float,
     min_observations: int,
 ) -> PSResult:
     if not jnp.issubdtype(y.dtype, jnp.floating):
@@ -1149,7 +1185,7 @@ def _normals(
         return g, jnp.where(jnp.isfinite(w_raw), jnp.maximum(w_raw, 0.0), 0.0) * finite
 
     def block(args):
-        opts = (threshold, shadow, iterations, curve, curve_from)
+        opts = (threshold, shadow, iterations, curve, curve_from, curve_min)
         if prepared:
             g_, u_ = args["grey"], args["weights"]
         else:
@@ -1208,7 +1244,7 @@ def _normals(
 
     P, K = grey.shape
     if light_major:
-        opts = (threshold, shadow, iterations, curve, curve_from, min_observations)
+        opts = (threshold, shadow, iterations, curve, curve_from, curve_min, min_observations)
         return _robust_light_major(grey, L, *opts)
     c = min(CHUNK * CHUNK_LIGHTS // max(K, CHUNK_LIGHTS), P)
     nb = -(-P // c)
@@ -1242,7 +1278,7 @@ see benchmarks/README.md, "bench_ps.py"."""
 
 
 def _robust_light_major(
-    grey, L, threshold, shadow, iterations, curve, curve_from, min_observations
+    grey, L, threshold, shadow, iterations, curve, curve_from, curve_min, min_observations
 ):
     """``method="robust"`` for one band, shared lights ``L (K, 3)`` and no weights: the raw
     grey ``(P, K)`` is transposed once to ``(K, P)`` (one pass, no padded copy) and the blocks
@@ -1255,7 +1291,7 @@ def _robust_light_major(
     nb = -(-P // c)
     grey_t = grey.T
     dtype = grey.dtype
-    opts = (threshold, shadow, iterations, curve, curve_from)
+    opts = (threshold, shadow, iterations, curve, curve_from, curve_min)
 
     def body(i, outs):
         start = jnp.minimum(i * c, P - c)
@@ -1377,7 +1413,8 @@ def _finish_t(grey, L, usable, wk, x, c, nb, det, g, threshold, shadow, min_obse
     sigma = sigma / _truncated_rms(threshold)
     out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma)
     frac = rowsum(out) / jnp.maximum(n_lit, 1.0)
-    return _tail(ok, n, rho, res, frac, used, g, det, dtype) + (jnp.stack(n, -1),)
+    n_out = (jnp.where(ok, n[0], 0.0), jnp.where(ok, n[1], 0.0), jnp.where(ok, n[2], 1.0))
+    return _tail(ok, n, rho, res, frac, used, g, det, dtype) + (jnp.stack(n_out, -1),)
 
 
 def _tail(ok, n, rho, res, frac, used, g, det, dtype):

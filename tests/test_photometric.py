@@ -149,6 +149,57 @@ def test_too_few_lit_observations_are_flagged_and_finite():
     assert list(np.asarray(r.num_used)) == [2, 0, 6, 5, 6]
 
 
+def test_robust_invalid_pixels_get_the_default_normal():
+    """The single-band robust path without weights (light-major blocks) returns the
+    documented normal (0, 0, 1) for pixels invalid only by `min_observations` (it returned
+    their unnormalised solve's direction before)."""
+    rng = np.random.default_rng(3)
+    L = _lights(12, rng)
+    n = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
+    Y = np.tile(0.8 * np.maximum(L @ n, 0), (4, 1)).astype(np.float32)
+    Y[0, 5:] = np.nan  # 5 usable readings, valid with min_observations 5 only
+    r = ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust", min_observations=6)
+    assert list(np.asarray(r.valid)) == [False, True, True, True]
+    np.testing.assert_allclose(np.asarray(r.normals)[0], [0, 0, 1])
+    assert float(np.asarray(r.albedo)[0]) == 0.0
+
+
+def test_robust_fits_the_curve_only_with_enough_readings():
+    """With 5 readings per pixel (12 lights, 1 % noise, the others missing) the joint solve's
+    4 unknowns would absorb the noise: measured before :data:`ps.ROBUST_CURVE_MIN`, the 95th
+    percentile error was 7.4 deg against plain IRLS's 1.9, and some valid albedos far above
+    the true ones. Such pixels now take the Lambertian solve: robust within 10 % of IRLS there,
+    and the same as before where every pixel has all 12 readings."""
+    rng = np.random.default_rng(0)
+    K, P = 12, 2000
+    L = _lights(K, rng)
+    n = rng.normal(size=(P, 3))
+    n[:, 2] = np.abs(n[:, 2]) + 1
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rho = rng.uniform(0.3, 1, P)
+    Y = rho[:, None] * np.maximum(n @ L.T, 0) * (1 + 0.01 * rng.normal(size=(P, K)))
+    sparse = Y.copy()
+    for p in range(P):
+        sparse[p, rng.permutation(K)[5:]] = np.nan
+    args = (jnp.asarray(sparse, jnp.float32), jnp.asarray(L, jnp.float32))
+    rob, irls = (ps.normals(*args, method=m) for m in ("robust", "irls"))
+    p95 = [
+        float(np.percentile(np.asarray(ps.angular_error(r.normals, n))[np.asarray(r.valid)], 95))
+        for r in (rob, irls)
+    ]
+    assert p95[0] <= 1.1 * p95[1], p95
+    ok = np.asarray(rob.valid)
+    assert np.percentile(np.asarray(rob.albedo)[ok] / rho[ok], 99.9) < 1.5
+    full = (jnp.asarray(Y, jnp.float32), args[1])
+    a = ps.normals(*full, method="robust")
+    b = ps.normals(*full, method="robust", curve_min=0)
+    used = np.asarray(a.num_used)
+    same = used >= ps.ROBUST_CURVE_MIN + 1  # (a reading may tip at the biweight's cut)
+    assert same.mean() > 0.5
+    diff = np.abs(np.asarray(a.normals) - np.asarray(b.normals))[same]
+    assert diff.max() < 2e-5  # radians, ~1e-3 deg
+
+
 def test_multiband_albedo():
     rng = np.random.default_rng(3)
     L, N = _lights(10, rng, np.radians(40)), _normals(100, rng)

@@ -130,6 +130,22 @@ def test_native_float64_is_the_jax_arithmetic(built):
                 _compare(a, b, p99=1e-8, median=1e-9, strict=1e-7)
 
 
+def test_native_fits_the_curve_with_enough_readings_as_jax_does(built):
+    """float64, 12 lights, each pixel keeping 6-10 of its readings (the others NaN): the
+    curve gate (:data:`ps.ROBUST_CURVE_MIN` readings in use) is the JAX path's, so the
+    Lambertian fallback of the pixels below it agrees too."""
+    with jax.enable_x64(True):
+        Y, L, _ = _scene(1500, 12, seed=5, dtype=np.float64)
+        rng = np.random.default_rng(5)
+        keep = rng.integers(6, 11, Y.shape[0])
+        for p in range(Y.shape[0]):
+            Y[p, rng.permutation(12)[keep[p] :]] = np.nan
+        a = ps.normals(jnp.asarray(Y), jnp.asarray(L), method="robust")
+        b = ps.normals(Y, L, method="robust", kernel="native")
+        assert np.mean(np.asarray(a.num_used) < ps.ROBUST_CURVE_MIN) > 0.3
+        _compare(a, b, p99=1e-8, median=1e-9, strict=1e-7)
+
+
 def test_native_weights_bands_nan_and_invalid_pixels(built):
     """Weights (fractional, zero, negative and NaN ones left out), NaN readings, pixels with
     too few usable readings, pixels with no signal; several bands (the grey solve natively,

@@ -9,7 +9,8 @@
 //     divided by the truncated-RMS consistency factor kappa), Tukey weights
 //     (1 - (r / (threshold sigma))^2)^2 cut at the attached shadow (n.l <= shadow), and the 4x4
 //     weighted least squares [G v; v' beta] (rho n, c) = (r, q) by its Schur complement with
-//     the clip |c| <= curve rho (from step `curve_from`; before it the 3x3 Lambertian solve);
+//     the clip |c| <= curve rho (from step `curve_from`; before it, and in pixels whose new
+//     weights keep fewer than `curve_min` readings, the 3x3 Lambertian solve, dof 3);
 //   - the diagnostics of _finish_t and the outputs of _tail (albedo, residual, valid, num_used,
 //     outlier_fraction, std_error, confidence, normals), and for several bands the per-band
 //     albedo from the shading with the fitted curve as a gain (photometric._normals).
@@ -123,7 +124,7 @@ template <typename T>
 struct Opts {
   int K, B, iterations, curve_from, min_obs;
   bool has_w;
-  T threshold, shadow, curve, kappa, outlier_cut, conf_scale;
+  T threshold, shadow, curve, kappa, outlier_cut, conf_scale, curve_min;
 };
 
 // Closed-form symmetric 3x3: adjugate (upper triangle) and determinant (_linalg.adjugate_sym3)
@@ -149,7 +150,8 @@ inline Adj<T> adjugate(const V_t<T>* g) {
 // _solve_joint: returns x (3), c; det of the Gram
 template <typename T>
 inline void solve_joint(const V_t<T>* g, const V_t<T>* r, const V_t<T>* v, V_t<T> beta, V_t<T> q,
-                        T curve, bool joint, V_t<T>* x, V_t<T>* c, V_t<T>* det) {
+                        T curve, bool joint, M_t<T> allow, V_t<T>* x, V_t<T>* c,
+                        V_t<T>* det) {
   typedef V_t<T> V;
   const V zero{}, one = splat<T>(1);
   Adj<T> a = adjugate<T>(g);
@@ -174,7 +176,7 @@ inline void solve_joint(const V_t<T>* g, const V_t<T>* r, const V_t<T>* v, V_t<T
   V z[3];
   inv(v, z);
   const V den = beta - (v[0] * z[0] + v[1] * z[1] + v[2] * z[2]);
-  const M_t<T> good = den > splat<T>(T(1e-6)) * beta;
+  const M_t<T> good = (den > splat<T>(T(1e-6)) * beta) & allow;
   V cc = (q - (v[0] * u[0] + v[1] * u[1] + v[2] * u[2])) / sel<T>(good, den, one);
   cc = sel<T>(good, cc, zero);
   V xx[3] = {u[0] - cc * z[0], u[1] - cc * z[1], u[2] - cc * z[2]};
@@ -252,7 +254,7 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
     r[2] += uy * c;
   }
   V x[3], cv = zero, det;
-  solve_joint<T>(g, r, nullptr, zero, zero, o.curve, false, x, &cv, &det);
+  solve_joint<T>(g, r, nullptr, zero, zero, o.curve, false, zero == zero, x, &cv, &det);
   V num = zero;
   for (int k = 0; k < K; ++k) {
     const V res = yy[k] - (lx[k] * x[0] + ly[k] * x[1] + lz[k] * x[2]);
@@ -260,7 +262,7 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
     ww[k] = uu[k];
   }
   V den = g[0] + g[3] + g[5];
-  T dof = 3;
+  V dof = splat<T>(3);
   V nb[3] = {x[0], x[1], x[2]};
   const V kappa = splat<T>(o.kappa), thr = splat<T>(o.threshold), shd = splat<T>(o.shadow);
   for (int it = 0; it < o.iterations; ++it) {
@@ -277,13 +279,12 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
         num += m * r1 * r1;
       }
     }
-    V sigma = vmax<T>(vsqrt<T>(num / vmax<T>(den - splat<T>(dof), one)),
+    V sigma = vmax<T>(vsqrt<T>(num / vmax<T>(den - dof, one)),
                       splat<T>(T(1e-3)) * rho + tiny);
     sigma = sigma / kappa;
     const V inv_ts = one / (thr * sigma);
     const V cut = shd * rho;
     const bool fitted = o.curve > 0 && it >= o.curve_from;
-    dof = fitted ? 4 : 3;
     V G[6] = {}, R[3] = {}, Vv[3] = {}, beta = zero, q = zero;
     den = zero;
     if (fitted) {
@@ -337,8 +338,11 @@ void block(const Opts<T>& o, const T* Y, const T* Wt, const T* Bands, const T* l
         R[2] += wy * c;
       }
     }
+    // the curve only where the new weights keep curve_min readings (photometric.ROBUST_CURVE_MIN)
+    const M allow = den >= splat<T>(o.curve_min);
+    dof = fitted ? sel<T>(allow, splat<T>(4), splat<T>(3)) : splat<T>(3);
     for (int m = 0; m < 3; ++m) nb[m] = x[m] * inv_rho;
-    solve_joint<T>(G, R, Vv, beta, q, o.curve, fitted, x, &cv, &det);
+    solve_joint<T>(G, R, Vv, beta, q, o.curve, fitted, allow, x, &cv, &det);
     for (int m = 0; m < 6; ++m) g[m] = G[m];
   }
   // _finish_t: diagnostics with the curve term taken out of the observations
@@ -467,7 +471,7 @@ struct FlushDenormals {
 struct PsCall {
   int64_t P, K, B;  // B: bands of `bands` for the per-band albedo (0: one band)
   int64_t f64, threads, iterations, curve_from, min_obs, has_w, block;
-  double threshold, shadow, curve, kappa, outlier_cut, conf_scale;
+  double threshold, shadow, curve, kappa, outlier_cut, conf_scale, curve_min;
   const void *y, *w, *L, *bands;  // y, w (P, K); L (K, 3) unit; bands (P, K, B)
   void *normals, *albedo, *residual, *outlier_fraction, *std_error, *confidence;
   uint8_t* valid;
@@ -481,7 +485,8 @@ int64_t run(const PsCall* c) {
   constexpr int W = lanes<T>();
   Opts<T> o{int(c->K),         int(c->B),      int(c->iterations), int(c->curve_from),
             int(c->min_obs),   c->has_w != 0,  T(c->threshold),    T(c->shadow),
-            T(c->curve),       T(c->kappa),    T(c->outlier_cut),  T(c->conf_scale)};
+            T(c->curve),       T(c->kappa),    T(c->outlier_cut),  T(c->conf_scale),
+            T(c->curve_min)};
   const T* L = static_cast<const T*>(c->L);
   std::vector<T> lx(c->K), ly(c->K), lz(c->K), prods(6 * c->K);
   for (int64_t k = 0; k < c->K; ++k) {
