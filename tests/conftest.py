@@ -142,6 +142,7 @@ FILE_SECONDS = {
     "test_fit.py": 47,
     "test_perspective_kernels.py": 41,
     "test_native.py": 32,
+    "test_ps_native.py": 26,
     "test_spectral.py": 26,
     "test_shift_reference.py": 21,
     "test_integrity.py": 20,
