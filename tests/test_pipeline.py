@@ -549,6 +549,13 @@ def test_solver_setting_and_its_errors(dataset, fitted, tmp_path, capsys, monkey
     # the default fit ran the native kernel, said so, and recorded it (not "auto")
     assert summary["solver"]["kernel"] == "native" and summary["settings"]["solver"] == "native"
     assert any(x.startswith("fit kernel: native (auto") for x in lines), lines
+    # the default --ps-method suv has no native kernel: the normals ran in JAX, said so
+    assert summary["normals_kernel"] == {
+        "method": "suv",
+        "kernel": "jax",
+        "why": "--ps-method suv runs in JAX",
+    }, summary.get("normals_kernel")
+    assert "photometric-stereo kernel: jax (--ps-method suv runs in JAX)" in lines, lines
     out = tmp_path / "batched"
 
     class Stop(Exception):

@@ -338,6 +338,13 @@ def test_fit_pipeline_takes_the_native_kernel_unless_solver_batched(built, monke
     )  # fmt: skip
     cap = SimpleNamespace(width=P, fit_refractive_index=False, refractive_index=1.5)
     ctx = SimpleNamespace(tile_pixels=P, lights=L, L=np.zeros((J, 3)), V=np.zeros((J, 3)))
+    from silkjax.pipeline.normals import ps_kernel
+
+    assert ps_kernel("robust", "auto") == ("native", "the native robust kernel covers it")
+    assert ps_kernel("robust", "batched")[0] == ps_kernel("suv", "auto")[0] == "jax"
+    with monkeypatch.context() as m:
+        m.setattr(jax, "default_backend", lambda: "gpu")
+        assert ps_kernel("robust", "native") == ("jax", "JAX's default device is a gpu")
     for solver, expect in (("auto", 1), ("native", 1), ("batched", 0)):
         calls.clear()
         settings = FitSettings(normals="refine", ps_method="robust", solver=solver)

@@ -18,6 +18,7 @@ from silkjax.pipeline.calibrate import calibrate_chart
 from silkjax.pipeline.errors import PipelineError
 from silkjax.pipeline.frames import FrameReader
 from silkjax.pipeline.lights import calibrate_lights
+from silkjax.pipeline.normals import ps_kernel as _ps_kernel
 from silkjax.pipeline.progress import ProgressFn, StageProgress
 from silkjax.pipeline.register import register
 from silkjax.pipeline.scan import frame_hash_kind, plausibility, scan
@@ -245,6 +246,10 @@ def _run(
 
     if not uses_family(settings):
         echo(f"fit kernel: {settings.solver}" + (f" ({solver_why})" if solver_why else ""))
+    ps_kernel = None
+    if cap.normals == "photometric":
+        ps_kernel = _ps_kernel(settings.ps_method, settings.solver)
+        echo(f"photometric-stereo kernel: {ps_kernel[0]} ({ps_kernel[1]})")
     t = stage("validate", t)
     tiles_dir = _state.tiles_dir(out)
     os.makedirs(tiles_dir, exist_ok=True)
@@ -432,6 +437,12 @@ def _run(
     summary = _maps.summarise(cap, maps, lights, reg, timings, settings)
     summary["registration_note"] = reg_note
     summary["solver"] = {"kernel": settings.solver, "why": solver_why}
+    if ps_kernel is not None:
+        summary["normals_kernel"] = {
+            "method": settings.ps_method,
+            "kernel": ps_kernel[0],
+            "why": ps_kernel[1],
+        }
     if rect is not None:
         summary["rectification"] = rect.summary()
     with bars.bar(3, "report", "step") as rbar:  # previews, figures, the page

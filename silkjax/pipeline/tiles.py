@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from silkjax.pipeline.errors import PipelineError
-from silkjax.pipeline.normals import ps_normals
+from silkjax.pipeline.normals import ps_kernel, ps_normals
 from silkjax.pipeline.reflection import fit_tile_models, uses_family
 from silkjax.pipeline.settings import FitSettings, resolve_solver
 
@@ -426,7 +426,7 @@ def solve_tile(cap, ctx: FitContext, inp: TileInput, settings: FitSettings) -> d
             settings.ps_method,
             return_confidence=True,
             # the native robust solve where the run's --solver allows a native kernel
-            kernel="jax" if settings.solver == "batched" else "auto",
+            kernel=ps_kernel(settings.ps_method, settings.solver)[0],
         )
     elif inp.normals is not None:
         N = inp.normals
