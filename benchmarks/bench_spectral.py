@@ -4,8 +4,12 @@ A 4096×4096 six-band image (random reflectance factors) is turned into 61-sampl
 chunks written into one preallocated (H·W, 61) float32 array (what `silkjax spectra` does), with
 the default calibration of the demo (rawtoaces chart, Nikon D5100 + comb filter). The floor is
 the bytes that must move (responses in, spectra out) at this machine's copy bandwidth, measured
-in the same run. XLA's default flags (no XLA_FLAGS are set). Prints a table; writes
-benchmarks/results/spectral.json.
+in the same run. The kernel is compute-bound where that bandwidth is high (F × 61
+multiply-adds a pixel, F = 28 features at degree 2), so a second floor is measured too: the
+"GEMM floor", OpenBLAS's sgemm (NumPy's ``matmul``) of the same (P, F) · (F, 61) product on
+features computed beforehand, written chunk by chunk into the same preallocated output, with
+one OpenBLAS thread and with one per CPU (the faster counts). XLA's default flags (no
+XLA_FLAGS are set). Prints a table; writes benchmarks/results/spectral.json.
 
     ./dev bench spectral [--size 4096] [--repeat 3] [--chunk 16384]
 """
@@ -89,6 +93,29 @@ def main() -> None:
             numpy_estimate(mtx, mean, pairs, part, ref[: len(part)])
             out[s : s + chunk] = ref[: len(part)]
 
+    feats = np.asarray(spectral.features(jnp.asarray(img), cal.degree))  # (P, F)
+    fmtx = np.asarray(
+        (cal.weights @ cal.basis.T).at[B].add(cal.mean), np.float32
+    )  # estimate's (F, 61)
+    from bench_ps import openblas_threads
+
+    blas = openblas_threads()
+
+    def run_gemm(n=None):
+        def fn():
+            default = None
+            if blas is not None and n is not None:
+                default = int(blas[0]())
+                blas[1](n)
+            try:
+                for s in range(0, P, chunk):
+                    np.matmul(feats[s : s + chunk], fmtx, out=out[s : s + chunk])
+            finally:
+                if default is not None:
+                    blas[1](default)
+
+        return fn
+
     timings = {}
     big = np.ones((P, 61), np.float32)  # copy bandwidth on an array the size of the result
     bw_best = float("inf")
@@ -100,10 +127,16 @@ def main() -> None:
     del big
     moved = P * B * 4 + P * 61 * 4  # responses in, spectra out
     floor_s = moved / bandwidth
+    # one thread and one per CPU (this script starts OpenBLAS with one, as the CLI does)
+    gemms = {"gemm floor (1 thread)": run_gemm(1)}
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if blas is not None and (cpus or 1) > 1:
+        gemms[f"gemm floor ({cpus} threads)"] = run_gemm(cpus)
     paths = (
         (f"silkjax ({chunk} px chunks)", run_jax),
         (f"silkjax ({big_chunk} px chunks)", lambda: run_jax(big_chunk)),
         ("numpy", run_numpy),
+        *gemms.items(),
     )
     for name, fn in paths:
         best = float("inf")
@@ -118,16 +151,21 @@ def main() -> None:
     max_diff = float(np.max(np.abs(s0 - ref[:4096])))
 
     base = timings["numpy"]
+    gemm_s = min(timings[k] for k in gemms)
     print(
         f"spectral estimation, {args.size}x{args.size} px x {B} bands -> 61 wavelengths, "
         f"degree {cal.degree}, {cal.n_basis} basis vectors, {jax.devices()[0].platform}"
     )
-    print(f"{'path':<32}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}{'x floor':>9}")
+    print(f"{'path':<32}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}{'x floor':>9}{'x gemm':>8}")
     for name, t in timings.items():
-        print(f"{name:<32}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}{t / floor_s:>9.2f}")
+        print(
+            f"{name:<32}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}{t / floor_s:>9.2f}"
+            f"{t / gemm_s:>8.2f}"
+        )
     print(
         f"memory floor {floor_s:.3f} s ({moved / 1e9:.2f} GB at {bandwidth / 1e9:.1f} GB/s copy "
-        f"bandwidth); compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}"
+        f"bandwidth); gemm floor {gemm_s:.3f} s ({P * fmtx.size / gemm_s / 1e9:.1f} G "
+        f"multiply-adds/s); compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}"
     )
     res = {
         "benchmark": "spectral_estimate",
@@ -142,6 +180,8 @@ def main() -> None:
         "floor_s": floor_s,
         "copy_bandwidth_Bps": bandwidth,
         "ratio_vs_floor": {k: v / floor_s for k, v in timings.items()},
+        "gemm_floor_s": gemm_s,
+        "ratio_vs_gemm_floor": {k: v / gemm_s for k, v in timings.items()},
         "compile_s": compile_s,
         "max_abs_diff": max_diff,
     }
