@@ -24,14 +24,10 @@ def _kernel(choice: str, method: str) -> str:
             f"--kernel native: only --method robust has a native kernel, not {method!r}; "
             "use --kernel jax or auto"
         )
-    import jax
-
-    from silkjax import native
+    from silkjax import native, photometric
 
     if choice == "auto":
-        if jax.default_backend() != "cpu" or native.compiler() is None:
-            return "jax"
-        return "native" if native.ps_available() else "jax"
+        return "jax" if photometric.native_problem(method) else "native"
     try:
         native.ps_require()
     except native.NativeUnavailableError as e:

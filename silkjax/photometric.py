@@ -40,6 +40,8 @@ __all__ = [
     "angular_error",
     "specular_free",
     "METHODS",
+    "KERNELS",
+    "native_problem",
     "HEIGHT_METHODS",
 ]
 
@@ -919,7 +921,7 @@ def normals(
     if kernel != "jax":
         why = _native_problem(method, per_pixel, traced)
         if why is None and kernel == "auto":
-            why = _native_unavailable()
+            why = native_problem(method)
         if why is None:
             return _normals_native(y, lights, weights, band_weights, threads=threads, **kw)
         if kernel == "native":
@@ -964,9 +966,14 @@ def _native_problem(method: str, per_pixel: bool, traced: bool) -> str | None:
     return None
 
 
-def _native_unavailable() -> str | None:
-    """Why ``kernel="auto"`` leaves a covered call to JAX: not on a CPU, or the native kernel
-    cannot be built here; None where it runs."""
+def native_problem(method: str = "robust") -> str | None:
+    """Why :func:`normals` with ``kernel="auto"`` would leave `method` (shared lights, host
+    arrays) to JAX, as one clause: a method without a native kernel, JAX's default device not
+    a CPU, or a native kernel that cannot be built here (this builds and loads it on a
+    machine's first use); None where the native kernel runs."""
+    why = _native_problem(method, False, False)
+    if why is not None:
+        return why
     if jax.default_backend() != "cpu":
         return f"JAX's default device is a {jax.default_backend()}"
     from silkjax import native

@@ -345,6 +345,12 @@ def test_fit_pipeline_takes_the_native_kernel_unless_solver_batched(built, monke
     with monkeypatch.context() as m:
         m.setattr(jax, "default_backend", lambda: "gpu")
         assert ps_kernel("robust", "native") == ("jax", "JAX's default device is a gpu")
+        # a first-use build is announced before the pause, as the fit kernel's
+        m.setattr(native, "ps_needs_build", lambda: True)
+        said = []
+        ps_kernel("robust", "auto", echo=said.append)
+        assert len(said) == 1 and "building the native photometric-stereo kernel" in said[0]
+        assert ps_kernel("suv", "auto", echo=said.append)[0] == "jax" and len(said) == 1
     for solver, expect in (("auto", 1), ("native", 1), ("batched", 0)):
         calls.clear()
         settings = FitSettings(normals="refine", ps_method="robust", solver=solver)

@@ -315,18 +315,24 @@ def _load() -> str:
         return f"silkjax.native: the kernel could not be built or loaded: {e}"
 
 
-def needs_build() -> bool:
-    """True when :func:`require` would compile the kernel now (a C++ compiler is there, the
-    kernel is not loaded and no cached build matches this source, compiler, jaxlib and CPU):
-    for a caller that wants to say so before the pause."""
+def _needs_build(load, source: Path, library: str, extra: tuple = ()) -> bool:
+    """Whether loading `source` through `load` (an ``lru_cache``'d loader) would compile it
+    now: see :func:`needs_build`."""
     cxx = compiler()
-    if _load.cache_info().currsize or cxx is None:
+    if load.cache_info().currsize or cxx is None:
         return False
     if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
         return True
     import jax
 
-    return not _cached_library(cxx, jax.ffi.include_dir()).exists()
+    return not _cached_library(cxx, jax.ffi.include_dir(), source, library, extra).exists()
+
+
+def needs_build() -> bool:
+    """True when :func:`require` would compile the kernel now (a C++ compiler is there, the
+    kernel is not loaded and no cached build matches this source, compiler, jaxlib and CPU):
+    for a caller that wants to say so before the pause."""
+    return _needs_build(_load, SOURCE, LIBRARY)
 
 
 def available() -> bool:
@@ -614,15 +620,7 @@ def _load_ps() -> str:
 
 def ps_needs_build() -> bool:
     """:func:`needs_build` for the photometric-stereo kernel."""
-    cxx = compiler()
-    if _load_ps.cache_info().currsize or cxx is None:
-        return False
-    if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-        return True
-    import jax
-
-    path = _cached_library(cxx, jax.ffi.include_dir(), PS_SOURCE, PS_LIBRARY, PS_EXTRA_FLAGS)
-    return not path.exists()
+    return _needs_build(_load_ps, PS_SOURCE, PS_LIBRARY, PS_EXTRA_FLAGS)
 
 
 def ps_available() -> bool:

@@ -17,24 +17,30 @@ best, 2.28 and 7.05). The synthetic silk dyes are at 0.28-0.42, where SUV remove
 bias."""
 
 
-def ps_kernel(method: str, solver: str) -> tuple[str, str]:
+def ps_kernel(method: str, solver: str, echo=None) -> tuple[str, str]:
     """The kernel the fit stage's photometric stereo takes, ``"native"`` or ``"jax"``, and why
     (one clause, for the run's log and ``summary.json``): the native robust kernel of
     :func:`silkjax.photometric.normals` for ``--ps-method robust`` unless ``--solver batched``,
-    where JAX runs on the CPU and the kernel builds here; JAX otherwise (the other methods
-    have no native kernel; the fit stage's lights are shared by all pixels)."""
+    where ``kernel="auto"`` would take it (:func:`silkjax.photometric.native_problem`); JAX
+    otherwise (the fit stage's lights are shared by all pixels). Loads the kernel, building it
+    on a machine's first use: `echo` (if given) is told first."""
+    from silkjax import photometric
+
     if method != "robust":
         return "jax", f"--ps-method {method} runs in JAX"
     if solver == "batched":
         return "jax", "--solver batched: the pure-JAX kernels"
-    import jax
+    if echo is not None:
+        from silkjax import native
 
-    if jax.default_backend() != "cpu":
-        return "jax", f"JAX's default device is a {jax.default_backend()}"
-    from silkjax import native
-
-    if not native.ps_available():
-        return "jax", "the native kernel cannot be built here"
+        if native.ps_needs_build():
+            echo(
+                "building the native photometric-stereo kernel with the C++ compiler (once "
+                f"per machine; cached in {native.cache_dir()})"
+            )
+    why = photometric.native_problem(method)
+    if why is not None:
+        return "jax", why
     return "native", "the native robust kernel covers it"
 
 

@@ -248,7 +248,7 @@ def _run(
         echo(f"fit kernel: {settings.solver}" + (f" ({solver_why})" if solver_why else ""))
     ps_kernel = None
     if cap.normals == "photometric":
-        ps_kernel = _ps_kernel(settings.ps_method, settings.solver)
+        ps_kernel = _ps_kernel(settings.ps_method, settings.solver, echo)
         echo(f"photometric-stereo kernel: {ps_kernel[0]} ({ps_kernel[1]})")
     t = stage("validate", t)
     tiles_dir = _state.tiles_dir(out)
