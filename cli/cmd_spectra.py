@@ -62,11 +62,13 @@ def cmd_spectra(args: argparse.Namespace) -> int:
     from silkjax import spectral
     from silkjax.colorimetry import WAVELENGTHS
     from silkjax.io.calibration import load_calibration
-    from silkjax.io.images import write_exr
+    from silkjax.io.images import RowWriter, check_exr_compression
     from silkjax.io.spectra import check_responses, read_responses_csv, write_spectra_csv
 
     cal = load_calibration(args.calibration)
     if args.responses:
+        if args.compression is not None:
+            raise CLIError("--compression: applies to an EXR of images (--open), not a CSV")
         resp = read_responses_csv(args.responses, cal.bands)
         check_responses(resp, live_columns=False)
         S = np.asarray(spectral.estimate(cal, resp.values.astype(np.float32)))
@@ -75,6 +77,15 @@ def cmd_spectra(args: argparse.Namespace) -> int:
         return 0
     if not args.open:
         raise CLIError("give --responses CSV, or --open IMAGE (and --comb IMAGE for six bands)")
+    if not args.out.lower().endswith(".exr"):
+        raise CLIError(
+            f"--out {args.out}: spectra of images are written as a 61-channel OpenEXR; give a "
+            "name ending in .exr (a CSV is for --responses)"
+        )
+    try:
+        compression = check_exr_compression(args.out, args.compression or "none")
+    except ValueError as e:
+        raise CLIError(f"--compression: {e}") from None
     shots = [("open", args.open)] + ([("comb", args.comb)] if args.comb else [])
     bands = tuple(f"{s}.{c}" for s, _ in shots for c in "RGB")
     if bands != tuple(cal.bands):
@@ -108,18 +119,39 @@ def cmd_spectra(args: argparse.Namespace) -> int:
             )
         imgs.append(img)
     stack = np.concatenate(imgs, axis=2)
-    H = stack.shape[0]
-    out = np.empty(stack.shape[:2] + (61,), np.float32)
-    step = max(1, (1 << 20) // stack.shape[1])  # about a megapixel per call: bounded memory
-    with busy(f"estimating spectra of {H}x{stack.shape[1]} pixels"):
-        for y in range(0, H, step):
-            out[y : y + step] = np.asarray(spectral.estimate(cal, stack[y : y + step]))
+    del imgs
+    H, W = stack.shape[:2]
     names = [f"S{int(w)}" for w in WAVELENGTHS]
-    write_exr(
-        args.out, out, names, metadata={"silkjax:wavelengths_nm": "400:700:5"}, force=args.force
-    )
-    print(f"estimated {out.shape[0]}x{out.shape[1]} pixels x 61 wavelengths -> {args.out}")
+    # bands of rows of about SPECTRA_CHUNK_PX pixels, each estimated and written straight to
+    # the file: no (H, W, 61) array in memory (4 GiB at 4096^2), no copy out of JAX's result,
+    # and one compiled shape (the last band padded to the same rows)
+    step = max(1, min(H, SPECTRA_CHUNK_PX // W))
+    with (
+        RowWriter(
+            args.out,
+            W,
+            H,
+            names,
+            metadata={"silkjax:wavelengths_nm": "400:700:5"},
+            force=args.force,
+            compression=compression,
+        ) as out,
+        busy(f"estimating spectra of {H}x{W} pixels and writing {args.out}"),
+    ):
+        for y in range(0, H, step):
+            band = stack[y : y + step]
+            n = band.shape[0]
+            if n < step:
+                band = np.concatenate([band, np.zeros((step - n,) + band.shape[1:], band.dtype)])
+            out.write_rows(np.asarray(spectral.estimate(cal, band))[:n])
+    print(f"estimated {H}x{W} pixels x 61 wavelengths -> {args.out}")
     return 0
+
+
+SPECTRA_CHUNK_PX = 1 << 16
+"""Pixels per `silkjax spectra` call of :func:`silkjax.spectral.estimate` (rounded to whole
+rows): 65 536 is the fastest of 16 384 … 2^20 in benchmarks/bench_spectral.py on 2 cores, and
+the band's 16 MiB of spectra stay in cache until they are written."""
 
 
 _FLOAT_FORMATS = ("half", "float", "double")
@@ -303,6 +335,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument(
         "--out", required=True, help="spectra CSV (patches) or multichannel EXR (images)"
+    )
+    s.add_argument(
+        "--compression",
+        default=None,
+        help="EXR compression of the spectra, lossless: none (default), piz, zip, zips, rle, "
+        "zip:1 … zip:9. Spectra of camera data carry its noise in the low bits: there zip saves "
+        "~7 %% for 10-15x the writing time, piz ~25-30 %% for ~8x (a 4096^2 image is 4 GiB)",
     )
     s.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     s.set_defaults(func=cmd_spectra)

@@ -127,6 +127,53 @@ def test_spectra_from_open_and_comb_images(calibration, chart_files, tmp_path):
     assert np.mean(np.abs(S[::3, ::3].reshape(24, 61) - cc)) < 0.03
 
 
+def test_spectra_images_streamed_in_bands_of_rows(
+    calibration, chart_files, tmp_path, monkeypatch, capsys
+):
+    """Bands of rows estimated and written one at a time (the last one padded) give the
+    whole-image estimate; --compression keeps the values bit for bit; bad names are refused
+    before anything is read or written."""
+    from silkjax import spectral
+    from silkjax.io.calibration import load_calibration
+    from silkjax_cli import cmd_spectra
+
+    _, A = chart_files
+    _, cc = datasets.colorchecker()
+    img = np.asarray(camera.responses(cc, A)).reshape(4, 6, 6).repeat(3, axis=0).repeat(3, axis=1)
+    write_exr(tmp_path / "open.exr", img[..., :3], ["R", "G", "B"])
+    write_exr(tmp_path / "comb.exr", img[..., 3:], ["R", "G", "B"])
+    monkeypatch.setattr(cmd_spectra, "SPECTRA_CHUNK_PX", 5 * 18)  # bands of 5, 5 and 2 rows
+    calls = []
+    estimate = spectral.estimate
+    monkeypatch.setattr(spectral, "estimate", lambda c, r: calls.append(r.shape) or estimate(c, r))
+    base = ("spectra", "--calibration", calibration, "--open", tmp_path / "open.exr")
+    base += ("--comb", tmp_path / "comb.exr")
+    names = [f"S{w}" for w in range(400, 701, 5)]
+    for comp, out in ((None, "none.exr"), ("piz", "piz.exr")):
+        extra = ("--compression", comp) if comp else ()
+        assert silk(*base, "--out", tmp_path / out, *extra) == 0
+    assert calls == [(5, 18, 6)] * 6  # one compiled shape
+    S = read_image(tmp_path / "none.exr", channels=names)
+    direct = np.asarray(estimate(load_calibration(calibration), jnp.asarray(img)))
+    np.testing.assert_allclose(S, direct, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(read_image(tmp_path / "piz.exr", channels=names), S)
+    from silkjax.io.images import image_info
+
+    assert image_info(tmp_path / "piz.exr").channels == tuple(names)
+    capsys.readouterr()
+    assert silk(*base, "--out", tmp_path / "lzw.exr", "--compression", "lzw") == 1
+    err = capsys.readouterr().err
+    assert "--compression: " in err and "'lzw' is not one of" in err
+    assert silk(*base, "--out", tmp_path / "s.png") == 1
+    assert "give a name ending in .exr" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "comb.exr",
+        "none.exr",
+        "open.exr",
+        "piz.exr",
+    ]
+
+
 def test_spectra_errors(calibration, tmp_path, capsys):
     write_exr(tmp_path / "open.exr", np.full((4, 4, 3), 0.5, np.float32), ["R", "G", "B"])
     assert (

@@ -29,6 +29,7 @@ __all__ = [
     "write_image",
     "write_exr",
     "EXR_COMPRESSIONS",
+    "check_exr_compression",
 ]
 
 EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz")
@@ -38,8 +39,9 @@ OpenEXR reader decodes them); ``"zip"`` and ``"zips"`` may name a zlib level, ``
 ``b44``, ``dwaa`` …) are refused."""
 
 
-def _exr_compression(path: str, compression: str | None) -> str | None:
-    """`compression` checked (``None``: OpenImageIO's default, zip)."""
+def check_exr_compression(path: str, compression: str | None) -> str | None:
+    """`compression` returned as given if it is one of :data:`EXR_COMPRESSIONS` (``None``:
+    OpenImageIO's default, zip); a :class:`ValueError` naming `path` otherwise."""
     if compression is None:
         return None
     name, _, level = compression.partition(":")
@@ -206,7 +208,7 @@ def _write(
 ) -> None:
     import OpenImageIO as oiio
 
-    compression = _exr_compression(path, compression)
+    compression = check_exr_compression(path, compression)
     refuse_overwrite(path, force)
     a = np.asarray(pixels)
     if a.ndim == 2:
@@ -301,7 +303,7 @@ class RowWriter:
         import OpenImageIO as oiio
 
         self.path = os.fspath(path)
-        compression = _exr_compression(self.path, compression)
+        compression = check_exr_compression(self.path, compression)
         refuse_overwrite(self.path, force)
         self.width, self.height, self.channels = width, height, len(channel_names)
         spec = oiio.ImageSpec(width, height, self.channels, oiio.HALF if half else oiio.FLOAT)
