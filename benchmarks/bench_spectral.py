@@ -8,10 +8,15 @@ in the same run. The kernel is compute-bound where that bandwidth is high (F × 
 multiply-adds a pixel, F = 28 features at degree 2), so a second floor is measured too: the
 "GEMM floor", OpenBLAS's sgemm (NumPy's ``matmul``) of the same (P, F) · (F, 61) product on
 features computed beforehand, written chunk by chunk into the same preallocated output, with
-one OpenBLAS thread and with one per CPU (the faster counts). XLA's default flags (no
-XLA_FLAGS are set). Prints a table; writes benchmarks/results/spectral.json.
+one OpenBLAS thread and with one per CPU (the faster counts). A third, the "arithmetic
+floor", is the multiply-add rate of XLA's own dot on this shape with nothing else to do (one
+65 536-pixel chunk of precomputed features kept in cache, multiplied P / 65 536 times); "x bound"
+divides by the larger of the memory and arithmetic floors. Rows: silkjax copying each chunk
+into the preallocated output (a caller filling one array), and silkjax with each 65 536-pixel
+result used in place (what `silkjax spectra` does, handing it to the EXR writer). XLA's
+default flags (no XLA_FLAGS are set). Prints a table; writes benchmarks/results/spectral.json.
 
-    ./dev bench spectral [--size 4096] [--repeat 3] [--chunk 16384]
+    ./dev bench spectral [--size 4096] [--repeat 3] [--chunk 16384] [--big-chunk 65536]
 """
 
 from __future__ import annotations
@@ -43,7 +48,12 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=4096)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--chunk", type=int, default=1 << 14)
-    ap.add_argument("--big-chunk", type=int, default=1 << 20, help="second silkjax row")
+    ap.add_argument(
+        "--big-chunk",
+        type=int,
+        default=1 << 16,
+        help="chunk of the second silkjax row (each result used in place, as silkjax spectra)",
+    )
     args = ap.parse_args()
 
     import itertools
@@ -78,6 +88,13 @@ def main() -> None:
         # chunks small enough that each result is still in cache when it is copied out
         for s in range(0, P, chunk):
             out[s : s + chunk] = np.asarray(spectral.estimate(cal, img[s : s + chunk]))
+
+    def run_jax_in_place(chunk=big_chunk):
+        # as `silkjax spectra`: each result used where JAX wrote it (the EXR writer reads it)
+        r = None
+        for s in range(0, P, chunk):
+            r = spectral.estimate(cal, img[s : s + chunk])
+        r.block_until_ready()
 
     mtx = np.asarray(cal.weights @ cal.basis.T, np.float32)
     mean = np.asarray(cal.mean, np.float32)
@@ -116,6 +133,21 @@ def main() -> None:
 
         return fn
 
+    # the arithmetic floor: XLA's own dot on features already computed, one chunk of them kept
+    # in cache and multiplied P / chunk times (no feature work, no result leaving the cache):
+    # the multiply-add rate of this (chunk, F) x (F, 61) product on this CPU
+    arith_chunk = min(1 << 16, P)
+    dot = jax.jit(lambda a, b: a @ b)
+    f_chunk, m_dev = jnp.asarray(feats[:arith_chunk]), jnp.asarray(fmtx)
+    dot(f_chunk, m_dev).block_until_ready()
+    n_dots = -(-P // arith_chunk)
+
+    def run_arith():
+        r = None
+        for _ in range(n_dots):
+            r = dot(f_chunk, m_dev)
+        r.block_until_ready()
+
     timings = {}
     big = np.ones((P, 61), np.float32)  # copy bandwidth on an array the size of the result
     bw_best = float("inf")
@@ -134,9 +166,10 @@ def main() -> None:
         gemms[f"gemm floor ({cpus} threads)"] = run_gemm(cpus)
     paths = (
         (f"silkjax ({chunk} px chunks)", run_jax),
-        (f"silkjax ({big_chunk} px chunks)", lambda: run_jax(big_chunk)),
+        (f"silkjax ({big_chunk} px, in place)", run_jax_in_place),
         ("numpy", run_numpy),
         *gemms.items(),
+        ("arithmetic floor (XLA dot)", run_arith),
     )
     for name, fn in paths:
         best = float("inf")
@@ -152,20 +185,27 @@ def main() -> None:
 
     base = timings["numpy"]
     gemm_s = min(timings[k] for k in gemms)
+    arith_s = timings["arithmetic floor (XLA dot)"] * P / (n_dots * arith_chunk)
+    bound_s = max(floor_s, arith_s)  # neither the bytes nor the multiply-adds can go faster
     print(
         f"spectral estimation, {args.size}x{args.size} px x {B} bands -> 61 wavelengths, "
         f"degree {cal.degree}, {cal.n_basis} basis vectors, {jax.devices()[0].platform}"
     )
-    print(f"{'path':<32}{'seconds':>10}{'Mpx/s':>10}{'vs numpy':>10}{'x floor':>9}{'x gemm':>8}")
+    print(
+        f"{'path':<34}{'seconds':>9}{'Mpx/s':>8}{'vs numpy':>9}{'x floor':>8}{'x gemm':>7}"
+        f"{'x bound':>8}"
+    )
     for name, t in timings.items():
         print(
-            f"{name:<32}{t:>10.3f}{P / t / 1e6:>10.1f}{base / t:>10.2f}{t / floor_s:>9.2f}"
-            f"{t / gemm_s:>8.2f}"
+            f"{name:<34}{t:>9.3f}{P / t / 1e6:>8.1f}{base / t:>9.2f}{t / floor_s:>8.2f}"
+            f"{t / gemm_s:>7.2f}{t / bound_s:>8.2f}"
         )
     print(
         f"memory floor {floor_s:.3f} s ({moved / 1e9:.2f} GB at {bandwidth / 1e9:.1f} GB/s copy "
         f"bandwidth); gemm floor {gemm_s:.3f} s ({P * fmtx.size / gemm_s / 1e9:.1f} G "
-        f"multiply-adds/s); compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}"
+        f"multiply-adds/s); arithmetic floor {arith_s:.3f} s ({P * fmtx.size / arith_s / 1e9:.1f} "
+        f"G multiply-adds/s in cache); bound = the larger floor, {bound_s:.3f} s; "
+        f"compile {compile_s:.2f} s; max |silkjax - numpy| = {max_diff:.2e}"
     )
     res = {
         "benchmark": "spectral_estimate",
@@ -182,6 +222,9 @@ def main() -> None:
         "ratio_vs_floor": {k: v / floor_s for k, v in timings.items()},
         "gemm_floor_s": gemm_s,
         "ratio_vs_gemm_floor": {k: v / gemm_s for k, v in timings.items()},
+        "arithmetic_floor_s": arith_s,
+        "bound_s": bound_s,
+        "ratio_vs_bound": {k: v / bound_s for k, v in timings.items()},
         "compile_s": compile_s,
         "max_abs_diff": max_diff,
     }
