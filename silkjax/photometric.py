@@ -919,7 +919,7 @@ def normals(
     traced = any(isinstance(a, jax.core.Tracer) for a in (y, lights, weights, band_weights))
     per_pixel = len(jnp.shape(lights)) == 3
     if kernel != "jax":
-        why = _native_problem(method, per_pixel, traced)
+        why = _native_problem(method, per_pixel, traced, y.dtype)
         if why is None and kernel == "auto":
             why = native_problem(method)
         if why is None:
@@ -950,8 +950,24 @@ KERNELS = ("jax", "native", "auto")
 """`kernel` choices of :func:`normals`."""
 
 
-def _native_problem(method: str, per_pixel: bool, traced: bool) -> str | None:
+def _native_dtype(dtype) -> np.dtype | None:
+    """The dtype the native kernel computes in for intensities of `dtype`, as the JAX path
+    does (:func:`_normals`: a float dtype kept, JAX-canonicalised, i.e. float64 is float32
+    unless x64 is enabled; any other, integers and bool, float32), or None where that is not
+    float32 or float64 (float16, bfloat16: the JAX path computes in them)."""
+    dt = np.dtype(dtype)
+    dt = jax.dtypes.canonicalize_dtype(dt if jnp.issubdtype(dt, jnp.floating) else np.float32)
+    dt = np.dtype(dt).newbyteorder("=")
+    return dt if dt in (np.dtype(np.float32), np.dtype(np.float64)) else None
+
+
+def _native_problem(method: str, per_pixel: bool, traced: bool, dtype=None) -> str | None:
     """Why the native kernel does not cover this call (one clause), or None."""
+    if dtype is not None and _native_dtype(dtype) is None:
+        return (
+            f"{np.dtype(dtype).name} intensities are not supported (float32 or float64; "
+            "integers run in float32)"
+        )
     if method != "robust":
         return f"only method='robust' has a native kernel, not method={method!r}"
     if per_pixel:
@@ -1004,8 +1020,7 @@ def _normals_native(
     :class:`silkjax.native.NativeUnavailableError` where the kernel cannot be built."""
     from silkjax import native
 
-    dt = np.dtype(y.dtype)
-    dt = jax.dtypes.canonicalize_dtype(dt if np.issubdtype(dt, np.floating) else np.float32)
+    dt = _native_dtype(y.dtype)
     L = jnp.asarray(lights, dt)
     L = np.asarray(L / jnp.linalg.norm(L, axis=-1, keepdims=True))
     bands = None

@@ -22,7 +22,11 @@ the system C++ compiler (``$CXX``, else ``c++``/``g++``/``clang++`` on ``PATH``;
 ``jax.ffi.include_dir()``) into ``$XDG_CACHE_HOME/silkjax/native/<key>/`` (default
 ``~/.cache/silkjax/native``), where ``<key>`` hashes the source, the flags, the compiler, the
 jaxlib version and the CPU (the build uses ``-march=native``). The library is written to a
-temporary name and renamed, so concurrent first uses are safe. ``SILKJAX_NATIVE_CACHE=0``
+temporary name, flushed to disk and renamed to a name carrying the SHA-256 digest of its bytes
+(``silkjax_ts_fit.<digest>.so``), so concurrent first uses are safe, and a cached library is
+loaded only while its bytes still match that digest: a damaged one (truncated by a crash or a
+full disk, a partial copy of the cache), which ``dlopen`` could turn into a SIGBUS that kills
+the process, is removed and built anew. ``SILKJAX_NATIVE_CACHE=0``
 builds into a temporary folder each process instead; ``SILKJAX_NATIVE_CXXFLAGS`` adds compiler
 flags. Threads per call: the CPUs this process
 may run on (``os.sched_getaffinity``), or ``SILKJAX_NATIVE_THREADS`` (read by every
@@ -191,14 +195,59 @@ def _build_key(cxx: list[str], include: str, source: Path = SOURCE, extra: tuple
 
 
 LIBRARY = "silkjax_ts_fit.so"
-"""File name of the built kernel."""
+"""File name of the built kernel (in the cache, with its digest inserted: :func:`_named`)."""
+
+DIGEST_HEX = 16
+"""Hex digits of the SHA-256 digest a cached build carries in its file name."""
 
 
-def _cached_library(
-    cxx: list[str], include: str, source: Path = SOURCE, library: str = LIBRARY, extra: tuple = ()
-) -> Path:
-    """Where the build of `source` for this compiler, flags, jaxlib and CPU is cached."""
-    return cache_dir() / _build_key(cxx, include, source, extra) / library
+def _named(library: str, digest: str) -> str:
+    """The file name of a build of `library` whose bytes hash to `digest`:
+    ``silkjax_ts_fit.<digest>.so``."""
+    stem, ext = os.path.splitext(library)
+    return f"{stem}.{digest}{ext}"
+
+
+def _file_digest(path: Path) -> str:
+    """The first :data:`DIGEST_HEX` hex digits of the SHA-256 of the file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:DIGEST_HEX]
+
+
+def _verified(folder: Path, library: str) -> Path | None:
+    """A build of `library` in `folder` whose bytes still hash to the digest in its name, or
+    None. A damaged one (truncated by a crash or a full disk, a partial copy of the cache: its
+    ``dlopen`` could kill the process with SIGBUS) is removed and not used; a file without a
+    digest in its name (an older silkjax's) is not used either."""
+    stem, ext = os.path.splitext(library)
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return None
+    for name in names:
+        digest = name[len(stem) + 1 : len(name) - len(ext)]
+        if not (
+            name == _named(library, digest)
+            and len(digest) == DIGEST_HEX
+            and all(ch in "0123456789abcdef" for ch in digest)
+        ):
+            continue
+        path = folder / name
+        try:
+            if _file_digest(path) == digest:
+                return path
+            path.unlink()  # damaged: build anew
+        except OSError:
+            pass
+    return None
+
+
+def _cache_folder(cxx: list[str], include: str, source: Path = SOURCE, extra: tuple = ()) -> Path:
+    """Where the builds of `source` for this compiler, flags, jaxlib and CPU are cached."""
+    return cache_dir() / _build_key(cxx, include, source, extra)
 
 
 def _build(
@@ -208,9 +257,10 @@ def _build(
     source: Path = SOURCE,
     extra: tuple = (),
     what: str = "the kernel",
-) -> None:
-    """Compile `source` (the fit's kernel by default) to ``out`` (temporary name in the same
-    folder, then rename)."""
+) -> Path:
+    """Compile `source` (the fit's kernel by default) into the folder of ``out`` (a temporary
+    name, flushed to disk, then renamed to ``out``'s name with the digest of its bytes,
+    :func:`_named`); returns the library's path."""
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out.parent)
     os.close(fd)
@@ -227,7 +277,11 @@ def _build(
                 f"silkjax.native: building {what} with {cxx[0]} failed: {lines[0].strip()} "
                 f"(full log: {log})"
             )
-        os.replace(tmp, out)
+        with open(tmp, "rb") as f:  # on disk before the name that says it is complete
+            os.fsync(f.fileno())
+        final = out.parent / _named(out.name, _file_digest(Path(tmp)))
+        os.replace(tmp, final)
+        return final
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -241,24 +295,24 @@ def _library(
     extra: tuple = (),
     what: str = "the kernel",
 ) -> Path:
-    """The built library of `source`: the cached build, else built now (into the cache, or a
-    temporary folder with ``SILKJAX_NATIVE_CACHE=0`` or a read-only cache)."""
+    """The built library of `source`: a cached build whose bytes match its digest
+    (:func:`_verified`), else built now (into the cache, or a temporary folder with
+    ``SILKJAX_NATIVE_CACHE=0`` or a read-only cache)."""
     if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-        lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / library
-    else:
-        lib_path = _cached_library(cxx, include, source, library, extra)
-    if not lib_path.exists():
+        tmp = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / library
+        return _build(cxx, include, tmp, source, extra, what)
+    folder = _cache_folder(cxx, include, source, extra)
+    found = _verified(folder, library)
+    if found is not None:
+        return found
+    try:
+        return _build(cxx, include, folder / library, source, extra, what)
+    except OSError as e:  # read-only cache: build in a temporary folder
+        tmp = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / library
         try:
-            _build(cxx, include, lib_path, source, extra, what)
-        except OSError as e:  # read-only cache: build in a temporary folder
-            if os.environ.get("SILKJAX_NATIVE_CACHE") == "0":
-                raise
-            lib_path = Path(tempfile.mkdtemp(prefix="silkjax-native-")) / library
-            try:
-                _build(cxx, include, lib_path, source, extra, what)
-            except OSError:
-                raise e from None
-    return lib_path
+            return _build(cxx, include, tmp, source, extra, what)
+        except OSError:
+            raise e from None
 
 
 def _no_compiler(what: str) -> str:
@@ -325,7 +379,7 @@ def _needs_build(load, source: Path, library: str, extra: tuple = ()) -> bool:
         return True
     import jax
 
-    return not _cached_library(cxx, jax.ffi.include_dir(), source, library, extra).exists()
+    return _verified(_cache_folder(cxx, jax.ffi.include_dir(), source, extra), library) is None
 
 
 def needs_build() -> bool:

@@ -1,0 +1,122 @@
+"""Fault injection on the native robust photometric-stereo kernel and its build: a damaged
+cached library, dtypes the kernel does not take, byte orders, the reasons ``kernel="auto"``
+gives for running JAX."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from silkjax import native
+from silkjax import photometric as ps
+
+needs_cxx = pytest.mark.skipif(
+    native.compiler() is None,
+    reason="no C++ compiler (set CXX or install g++; ./dev installs it): the optional native "
+    "kernel cannot be built here",
+)
+
+
+def _scene(P=40, K=12, seed=0):
+    rng = np.random.default_rng(seed)
+    L = rng.normal(size=(K, 3))
+    L[:, 2] = np.abs(L[:, 2]) + 0.4
+    L /= np.linalg.norm(L, axis=1, keepdims=True)
+    N = rng.normal(size=(P, 3)) * 0.4
+    N[:, 2] = 1.0
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    Y = rng.uniform(0.2, 0.9, (P, 1)) * np.maximum(N @ L.T, 0.0)
+    Y *= 1 + 0.01 * rng.standard_normal(Y.shape)
+    return Y.astype(np.float32), L.astype(np.float32)
+
+
+@needs_cxx
+def test_damaged_cached_library_is_rebuilt_not_loaded(tmp_path):
+    """A truncated library in the cache (a crash before the data reached the disk, a full disk,
+    a partial copy of ~/.cache) kept its ELF header: dlopen mapped it and the process died of
+    SIGBUS on `ps_available()` (so `silkjax normals` and `silkjax fit`, whose default
+    kernel="auto" asks it, died too). Now a cached build is used only while its bytes match the
+    digest in its name; a damaged one is removed and built anew, and `ps_needs_build` says so."""
+    native.ps_require()
+    import jax.ffi
+
+    cxx = native.compiler()
+    good = native._library(
+        cxx, jax.ffi.include_dir(), native.PS_SOURCE, native.PS_LIBRARY, native.PS_EXTRA_FLAGS
+    )
+    key = good.parent.name  # the cache key does not depend on where the cache is
+    folder = tmp_path / "silkjax" / "native" / key
+    folder.mkdir(parents=True)
+    data = good.read_bytes()
+    # damaged files under the names a build gets: this silkjax's (digest in the name) and the
+    # plain name the previous one used
+    for name in (good.name, native.PS_LIBRARY):
+        (folder / name).write_bytes(data[: len(data) // 3])
+    code = (
+        "from silkjax import native, photometric as ps\n"
+        "import numpy as np\n"
+        "print(native.ps_needs_build())\n"
+        "print(native.ps_available(), native._load_ps())\n"
+        "L = np.array([[0, 0, 1.0], [0.6, 0, 0.8], [0, 0.6, 0.8], [-0.6, 0, 0.8]])\n"
+        "r = ps.normals(np.ones((5, 4)), L, method='robust', kernel='native')\n"
+        "print(bool(r.valid.all()), native.ps_needs_build())\n"
+    )
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
+    env.pop("SILKJAX_NATIVE_CACHE", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    assert out.stdout.split() == ["True", "True", "True", "False"], out.stdout
+    built = [p for p in folder.iterdir() if p.suffix == ".so" and p.name != native.PS_LIBRARY]
+    assert len(built) == 1 and built[0].read_bytes() == data, [p.name for p in built]
+
+
+@needs_cxx
+def test_cached_library_name_carries_its_digest(tmp_path, monkeypatch):
+    """The build lands under a name with its bytes' digest; a file whose bytes no longer match
+    is removed by the lookup, one without a digest is ignored (not loaded, not removed)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    folder = tmp_path / "f"
+    folder.mkdir()
+    lib = "silkjax_ps_robust.so"
+    ok = folder / native._named(lib, "0" * native.DIGEST_HEX)
+    ok.write_bytes(b"x")
+    ok = ok.rename(folder / native._named(lib, native._file_digest(ok)))
+    bad = folder / native._named(lib, "f" * native.DIGEST_HEX)
+    bad.write_bytes(b"y")
+    (folder / lib).write_bytes(b"z")
+    (folder / "silkjax_ts_fit.0123456789abcdef.so").write_bytes(b"w")  # another kernel's
+    assert native._verified(folder, lib) == ok
+    ok.unlink()
+    assert native._verified(folder, lib) is None
+    assert sorted(p.name for p in folder.iterdir()) == [
+        lib,
+        "silkjax_ts_fit.0123456789abcdef.so",
+    ]
+
+
+@needs_cxx
+def test_auto_leaves_dtypes_the_kernel_does_not_take_to_jax():
+    """float16 / bfloat16 intensities: kernel="auto" raised the kernel's own "dtype must be
+    float32 or float64" (float16) or ran it in float32 (bfloat16: another output dtype than
+    the JAX path's). Now "auto" runs JAX there, the same result as kernel="jax", and
+    kernel="native" refuses in one line naming the dtype; integer intensities run natively in
+    float32 as the JAX path computes them."""
+    Y, L = _scene()
+    for dt in (np.float16, jax.numpy.bfloat16):
+        a = ps.normals(Y.astype(dt), L, method="robust", kernel="jax")
+        b = ps.normals(Y.astype(dt), L, method="robust", kernel="auto")
+        assert b.normals.dtype == a.normals.dtype == dt
+        np.testing.assert_array_equal(np.asarray(a.normals), np.asarray(b.normals))
+        name = np.dtype(dt).name
+        with pytest.raises(
+            ValueError, match=rf"normals\(kernel='native'\): {name} intensities are not supported"
+        ):
+            ps.normals(Y.astype(dt), L, method="robust", kernel="native")
+    Yi = (Y * 4000).astype(np.uint16)
+    c = ps.normals(Yi, L, method="robust", kernel="native")
+    d = ps.normals(Yi.astype(np.float32), L, method="robust", kernel="native")
+    assert c.normals.dtype == np.float32
+    np.testing.assert_array_equal(np.asarray(c.normals), np.asarray(d.normals))
