@@ -985,8 +985,8 @@ def _native_problem(method: str, per_pixel: bool, traced: bool, dtype=None) -> s
 def native_problem(method: str = "robust") -> str | None:
     """Why :func:`normals` with ``kernel="auto"`` would leave `method` (shared lights, host
     arrays) to JAX, as one clause: a method without a native kernel, JAX's default device not
-    a CPU, or a native kernel that cannot be built here (this builds and loads it on a
-    machine's first use); None where the native kernel runs."""
+    a CPU, or a native kernel that cannot be built here, saying why (this builds and loads it
+    on a machine's first use); None where the native kernel runs."""
     why = _native_problem(method, False, False)
     if why is not None:
         return why
@@ -994,7 +994,11 @@ def native_problem(method: str = "robust") -> str | None:
         return f"JAX's default device is a {jax.default_backend()}"
     from silkjax import native
 
-    return None if native.ps_available() else "the native kernel is not available"
+    try:
+        native.ps_require()
+    except native.NativeUnavailableError as e:  # why, for the run's log and summary.json
+        return "the native kernel is not available: " + str(e).removeprefix("silkjax.native: ")
+    return None
 
 
 def _normals_native(

@@ -120,3 +120,28 @@ def test_auto_leaves_dtypes_the_kernel_does_not_take_to_jax():
     d = ps.normals(Yi.astype(np.float32), L, method="robust", kernel="native")
     assert c.normals.dtype == np.float32
     np.testing.assert_array_equal(np.asarray(c.normals), np.asarray(d.normals))
+
+
+@needs_cxx
+def test_ps_robust_arrays_checks_the_shapes_it_reads():
+    """`native.ps_robust_arrays` (public) passed its arrays' pointers to the kernel without
+    checking their shapes against `grey`'s: lights of fewer rows, weights or bands of fewer
+    pixels were read out of bounds (garbage, or a crash). Now a ValueError names the argument."""
+    native.ps_require()
+    g = np.ones((10, 12), np.float32)
+    L = np.tile(np.float32([0, 0, 1]), (12, 1))
+    kw = dict(
+        threshold=2.5, shadow=0.05, iterations=4, curve=0.5, curve_from=1, curve_min=8.0,
+        min_observations=3, kappa=1.0, outlier_cut=3.0, confidence_scale=1.0, threads=1,
+    )  # fmt: skip
+    for args, what in (
+        ((g, L[:3], None, None), r"`lights` must have shape \(12, 3\)"),
+        ((g, L, np.ones((10, 11), np.float32), None), r"`weights` must have shape \(10, 12\)"),
+        ((g, L, None, np.ones((9, 12, 3), np.float32)), r"`bands` must have shape \(P, K, B\)"),
+        ((g, L, None, np.ones((10, 12), np.float32)), r"`bands` must have shape"),
+        ((g[:, :2], L[:2], None, None), r"`grey` must have shape \(P, K >= 3\)"),
+    ):
+        with pytest.raises(ValueError, match=r"ps_robust_arrays: " + what):
+            native.ps_robust_arrays(*args, **kw)
+    out = native.ps_robust_arrays(g, L, None, np.ones((10, 12, 3), np.float32), **kw)
+    assert out["albedo"].shape == (10, 3)

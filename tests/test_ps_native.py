@@ -245,12 +245,16 @@ def test_native_unavailable_is_a_clear_error(tmp_path):
         "    ps.normals(Y, L, method='robust', kernel='native')\n"
         "except native.NativeUnavailableError as e:\n"
         "    print(e)\n"
+        "print(ps.native_problem())\n"
     )
     env = {**os.environ, "CXX": str(tmp_path / "no-such-c++"), "XDG_CACHE_HOME": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
-    msg = out.stdout.strip()
+    msg, why = out.stdout.strip().splitlines()
     assert "no C++ compiler" in msg and "normals(kernel='native')" in msg, msg
+    # the CXX that is not there is named; 'auto' (the fit's summary.json) says why it ran JAX
+    assert f"CXX={env['CXX']!r} is not a command on PATH" in msg, msg
+    assert why.startswith("the native kernel is not available: no C++ compiler found"), why
 
 
 def _diligent(data_dir, name):
@@ -345,9 +349,12 @@ def test_fit_pipeline_takes_the_native_kernel_unless_solver_batched(built, monke
     with monkeypatch.context() as m:
         m.setattr(jax, "default_backend", lambda: "gpu")
         assert ps_kernel("robust", "native") == ("jax", "JAX's default device is a gpu")
-        # a first-use build is announced before the pause, as the fit kernel's
         m.setattr(native, "ps_needs_build", lambda: True)
         said = []
+        # no build where JAX's device is not a CPU: none announced
+        assert ps_kernel("robust", "auto", echo=said.append)[0] == "jax" and said == []
+        # a first-use build is announced before the pause, as the fit kernel's
+        m.setattr(jax, "default_backend", lambda: "cpu")
         ps_kernel("robust", "auto", echo=said.append)
         assert len(said) == 1 and "building the native photometric-stereo kernel" in said[0]
         assert ps_kernel("suv", "auto", echo=said.append)[0] == "jax" and len(said) == 1

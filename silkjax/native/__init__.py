@@ -316,8 +316,10 @@ def _library(
 
 
 def _no_compiler(what: str) -> str:
+    cxx = os.environ.get("CXX")
+    where = f"CXX={cxx!r} is not a command on PATH; set CXX to a C++ compiler" if cxx else "set CXX"
     return (
-        "silkjax.native: no C++ compiler found (set CXX, or install one: "
+        f"silkjax.native: no C++ compiler found ({where}, or install one: "
         "`apt-get install g++` on Debian/Ubuntu, `xcode-select --install` on macOS); "
         f"{what} compiles its kernel with it on first use"
     )
@@ -724,7 +726,23 @@ def ps_robust_arrays(
     dt = np.dtype(grey.dtype)
     if dt not in (np.float32, np.float64):
         raise ValueError(f"silkjax.native: dtype must be float32 or float64, got {dt}")
+    # the kernel reads these shapes as given: checked here (a wrong one would be read out of
+    # bounds)
+    where = "silkjax.native.ps_robust_arrays"
+    if grey.ndim != 2 or grey.shape[1] < 3:
+        raise ValueError(f"{where}: `grey` must have shape (P, K >= 3), got {grey.shape}")
     P, K = grey.shape
+    for name, a, shape in (
+        ("lights", lights, (K, 3)),
+        ("weights", weights, (P, K)),
+        ("bands", bands, (P, K, np.shape(bands)[-1] if np.ndim(bands) == 3 else -1)),
+    ):
+        if a is not None and np.shape(a) != shape:
+            want = "(P, K, B)" if name == "bands" else str(shape)
+            raise ValueError(
+                f"{where}: `{name}` must have shape {want} for `grey` {grey.shape}, got "
+                f"{np.shape(a)}"
+            )
     y = np.ascontiguousarray(grey)
     L = np.ascontiguousarray(lights, dt)
     w = None if weights is None else np.ascontiguousarray(weights, dt)

@@ -31,9 +31,12 @@ def ps_kernel(method: str, solver: str, echo=None) -> tuple[str, str]:
     if solver == "batched":
         return "jax", "--solver batched: the pure-JAX kernels"
     if echo is not None:
+        import jax
+
         from silkjax import native
 
-        if native.ps_needs_build():
+        # (no build where JAX's device is not a CPU: native_problem says so before loading)
+        if jax.default_backend() == "cpu" and native.ps_needs_build():
             echo(
                 "building the native photometric-stereo kernel with the C++ compiler (once "
                 f"per machine; cached in {native.cache_dir()})"
