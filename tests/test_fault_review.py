@@ -145,3 +145,55 @@ def test_ps_robust_arrays_checks_the_shapes_it_reads():
             native.ps_robust_arrays(*args, **kw)
     out = native.ps_robust_arrays(g, L, None, np.ones((10, 12, 3), np.float32), **kw)
     assert out["albedo"].shape == (10, 3)
+
+
+@needs_cxx
+def test_fit_tile_with_per_pixel_lamp_directions_runs_jax_not_a_crash(monkeypatch):
+    """A perspective capture with a near lamp gives each tile per-pixel photometric-stereo
+    directions ``(P, K, 3)`` (rectification.load_tile_directions). The tile asked
+    `ps_kernel`, which says "native" for --ps-method robust with --solver auto, and passed
+    kernel="native" to `photometric.normals`, which refuses per-pixel lights: the fit stopped
+    with a ValueError. Now `ps_normals` runs those in JAX (the results of kernel="jax"), and
+    `ps_kernel(per_pixel_lights=True)` says so."""
+    from types import SimpleNamespace
+
+    from silkjax.pipeline import FitSettings, tiles
+    from silkjax.pipeline.normals import ps_kernel, ps_normals
+
+    Y, L = _scene(P=24, K=12, seed=3)
+    P, J = Y.shape[0], 5
+    Lp = np.broadcast_to(L, (P, 12, 3)).copy()
+    Y3 = np.repeat(Y[:, :, None], 3, axis=2)
+    Wt = np.ones((P, 12), np.float32)
+    calls = []
+    real = native.ps_robust_arrays
+    monkeypatch.setattr(
+        native, "ps_robust_arrays", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    a = ps_normals(Y3, Wt, Lp, "robust", kernel="native")
+    b = ps_normals(Y3, Wt, Lp, "robust", kernel="jax")
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert calls == []
+    assert ps_kernel("robust", "auto", per_pixel_lights=True) == (
+        "jax",
+        "per-pixel lamp directions (a near lamp) run in JAX",
+    )
+
+    class Stop(Exception):
+        pass
+
+    def stop(*a, **k):
+        raise Stop
+
+    monkeypatch.setattr(tiles, "fit_tile_models", stop)
+    inp = SimpleNamespace(
+        y0=0, y1=1, y=np.ones((P, J, 3), np.float32), w=np.ones((P, J, 3), np.float32),
+        Y=Y3, Wt=Wt, normals=None,
+    )  # fmt: skip
+    cap = SimpleNamespace(width=P, fit_refractive_index=False, refractive_index=1.5)
+    ctx = SimpleNamespace(tile_pixels=P, lights=Lp, L=np.zeros((J, 3)), V=np.zeros((J, 3)))
+    settings = FitSettings(normals="refine", ps_method="robust", solver="auto")
+    with pytest.raises(Stop):  # past the photometric stereo, to the reflection fit
+        tiles.solve_tile(cap, ctx, inp, settings)
+    assert calls == []

@@ -17,19 +17,25 @@ best, 2.28 and 7.05). The synthetic silk dyes are at 0.28-0.42, where SUV remove
 bias."""
 
 
-def ps_kernel(method: str, solver: str, echo=None) -> tuple[str, str]:
+def ps_kernel(
+    method: str, solver: str, echo=None, *, per_pixel_lights: bool = False
+) -> tuple[str, str]:
     """The kernel the fit stage's photometric stereo takes, ``"native"`` or ``"jax"``, and why
     (one clause, for the run's log and ``summary.json``): the native robust kernel of
     :func:`silkjax.photometric.normals` for ``--ps-method robust`` unless ``--solver batched``,
     where ``kernel="auto"`` would take it (:func:`silkjax.photometric.native_problem`); JAX
-    otherwise (the fit stage's lights are shared by all pixels). Loads the kernel, building it
-    on a machine's first use: `echo` (if given) is told first."""
+    otherwise, and for `per_pixel_lights` (a perspective capture's near lamp: each pixel its
+    own directions, which the native kernel does not take; :func:`ps_normals` runs those in
+    JAX whatever its `kernel`). Loads the kernel, building it on a machine's first use: `echo`
+    (if given) is told first."""
     from silkjax import photometric
 
     if method != "robust":
         return "jax", f"--ps-method {method} runs in JAX"
     if solver == "batched":
         return "jax", "--solver batched: the pure-JAX kernels"
+    if per_pixel_lights:
+        return "jax", "per-pixel lamp directions (a near lamp) run in JAX"
     if echo is not None:
         import jax
 
@@ -65,8 +71,8 @@ def ps_normals(
     :func:`silkjax.photometric.normals` on the grey signal.
 
     `kernel`: :func:`silkjax.photometric.normals`'s ``kernel`` for the ``"robust"`` solve
-    (``"auto"``: its native kernel where it covers the call, the run's ``--solver`` allowing
-    it; the other methods always run in JAX).
+    with shared lights (``"auto"``: its native kernel where it covers the call, the run's
+    ``--solver`` allowing it); per-pixel lights and the other methods always run in JAX.
 
     Returns ``(normals (P, 3), valid (P,), albedo (P,))``, and with `return_confidence` a fourth
     entry, the photometric-stereo confidence ``(P,)`` in [0, 1]
@@ -77,13 +83,14 @@ def ps_normals(
     from silkjax import photometric
 
     L = jnp.asarray(lights, jnp.float32)
+    shared = L.ndim == 2  # the native kernel takes lights shared by all pixels only
     grey = photometric.normals(
         jnp.asarray(Y.mean(axis=2)),
         L,
         weights=jnp.asarray(Wt),
         # the grey fallback is the trimmed solve CHROMA_MIN was chosen with
         method="trimmed" if method == "suv" else method,
-        kernel=kernel if method == "robust" else "jax",
+        kernel=kernel if method == "robust" and shared else "jax",
     )
     if method != "suv":
         out = (np.asarray(grey.normals), np.asarray(grey.valid), np.asarray(grey.albedo))
