@@ -197,3 +197,44 @@ def test_fit_tile_with_per_pixel_lamp_directions_runs_jax_not_a_crash(monkeypatc
     with pytest.raises(Stop):  # past the photometric stereo, to the reflection fit
         tiles.solve_tile(cap, ctx, inp, settings)
     assert calls == []
+
+
+@needs_cxx
+@pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_AS is enforced on Linux")
+def test_kernel_survives_threads_and_memory_it_cannot_get():
+    """Under an address-space limit (``ulimit -v``, common on shared clusters) the kernel's
+    std::thread could not start and threw std::system_error out of the C entry: the Python
+    process aborted (SIGABRT). Now the threads it gets do the work (the same results: threads
+    do not change them), and where no scratch memory can be had a MemoryError says so."""
+    code = (
+        "import resource, numpy as np\n"
+        "from silkjax import native\n"
+        "native.ps_require()\n"
+        "rng = np.random.default_rng(0)\n"
+        "L = rng.normal(size=(12, 3)); L[:, 2] = abs(L[:, 2]) + 0.4\n"
+        "L = (L / np.linalg.norm(L, axis=1, keepdims=True)).astype(np.float32)\n"
+        "g = rng.uniform(0.1, 1.0, (100_000, 12)).astype(np.float32)\n"
+        "kw = dict(threshold=2.5, shadow=0.05, iterations=4, curve=0.5, curve_from=1,\n"
+        "          curve_min=8.0, min_observations=3, kappa=1.0, outlier_cut=3.0,\n"
+        "          confidence_scale=1.0)\n"
+        "ref = native.ps_robust_arrays(g, L, None, None, threads=1, **kw)\n"
+        "big = np.ones((4, 200_000), np.float32)\n"
+        "Lb = np.tile(np.float32([0, 0, 1]), (200_000, 1))\n"
+        "def limit(extra):\n"
+        "    resource.setrlimit(resource.RLIMIT_AS, (-1, -1))\n"
+        "    vm = int(open('/proc/self/status').read().split('VmSize:')[1].split()[0]) << 10\n"
+        "    resource.setrlimit(resource.RLIMIT_AS, (vm + extra, -1))\n"
+        "limit(8 << 20)  # no room for a thread's 25 MB of scratch (200 000 lights)\n"
+        "try:\n"
+        "    native.ps_robust_arrays(big, Lb, None, None, threads=4, **kw)\n"
+        "except MemoryError as e:\n"
+        "    print(e)\n"
+        "limit(200 << 20)  # room for a few of 64 threads' 8 MB stacks\n"
+        "out = native.ps_robust_arrays(g, L, None, None, threads=64, **kw)\n"
+        "print(all(np.array_equal(ref[k], out[k]) for k in ref))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    err, same = out.stdout.strip().splitlines()
+    assert same == "True", out.stdout
+    assert "photometric-stereo kernel ran out of memory (P=4, K=200000" in err, err

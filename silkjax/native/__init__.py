@@ -782,7 +782,13 @@ def ps_robust_arrays(
         bands=None if bd is None else bd.ctypes.data,
         **{k: v.ctypes.data for k, v in out.items()},
     )
-    if _LIB["ps_robust_np"](ctypes.byref(c)) != 0:
+    code = _LIB["ps_robust_np"](ctypes.byref(c))
+    if code == 2:
+        raise MemoryError(
+            f"silkjax.native: the photometric-stereo kernel ran out of memory (P={P}, K={K}, "
+            f"{threads} threads): free memory or raise the address-space limit (ulimit -v)"
+        )
+    if code != 0:
         raise ValueError(f"silkjax.native: the kernel refused its arguments (P={P}, K={K})")
     out["valid"] = out["valid"].view(np.bool_)
     return out

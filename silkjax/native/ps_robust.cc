@@ -27,6 +27,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <thread>
 #include <vector>
 
@@ -510,9 +511,17 @@ int64_t run(const PsCall* c) {
   const int64_t P = c->P;
   const int64_t blk = std::max<int64_t>(W, (c->block / W) * W);
   std::atomic<int64_t> next{0};
-  auto body = [&] {
+  // a thread that cannot allocate its scratch takes no block (the others take them all); no
+  // exception leaves a thread or this library (it would abort the Python process)
+  auto body = [&]() noexcept {
     FlushDenormals ftz;
-    Scratch<T> s(o.K);
+    std::unique_ptr<Scratch<T>> sp;
+    try {
+      sp.reset(new Scratch<T>(o.K));
+    } catch (...) {
+      return;
+    }
+    Scratch<T>& s = *sp;
     for (;;) {
       const int64_t b0 = next.fetch_add(blk);
       if (b0 >= P) break;
@@ -524,22 +533,31 @@ int64_t run(const PsCall* c) {
   };
   const int64_t nt = std::max<int64_t>(1, std::min<int64_t>(c->threads, (P + blk - 1) / blk));
   std::vector<std::thread> pool;
-  pool.reserve(nt - 1);
-  for (int64_t i = 1; i < nt; ++i) pool.emplace_back(body);
+  try {  // threads the system will not start (address space, process limits): fewer threads
+    pool.reserve(nt - 1);
+    for (int64_t i = 1; i < nt; ++i) pool.emplace_back(body);
+  } catch (...) {
+  }
   body();
   for (auto& th : pool) th.join();
-  return 0;
+  // every block taken was computed; none left means no thread could allocate its scratch
+  return next.load() >= P ? 0 : 2;
 }
 
 }  // namespace
 
-// Returns 0, or 1 for arguments it cannot take (the Python caller checks them first).
+// Returns 0, 1 for arguments it cannot take (the Python caller checks them first), or 2 where
+// memory ran out (nothing is thrown across this C boundary).
 extern "C" int64_t silkjax_ps_robust_np(const PsCall* c) {
   if (c->P < 0 || c->K < 3 || c->B < 0 || c->threads < 1 || c->iterations < 1 ||
       c->curve_from < 0 || c->block < 1)
     return 1;
   if (c->P == 0) return 0;
-  return c->f64 ? run<double>(c) : run<float>(c);
+  try {
+    return c->f64 ? run<double>(c) : run<float>(c);
+  } catch (...) {  // std::bad_alloc of the light tables
+    return 2;
+  }
 }
 
 // Lanes per vector for float32 / float64 (for the Python side's information).
