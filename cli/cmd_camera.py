@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from silkjax_cli.common import CLIError
+from silkjax_cli.common import CLIError, check_out
 
 # silkjax.io.camera_calibration's DEFAULT_MAX_RMS and DEFAULT_MIN_VIEWS (not imported here:
 # importing silkjax loads JAX, and `silkjax --help` must stay instant; a test pins them equal)
@@ -23,11 +23,7 @@ def cmd_calibrate_camera(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CLIError(f"--board: {e}") from None
     out = args.out
-    if os.path.exists(out) and not args.force:
-        raise CLIError(f"{out}: exists; pass --force to overwrite it")
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        raise CLIError(f"{out}: folder {parent} does not exist")
+    check_out(out, args.force)  # a new file (or --force) in a folder this user can write
     if args.min_views < 3:
         raise CLIError(f"--min-views {args.min_views}: at least 3 views are needed")
     paths = []

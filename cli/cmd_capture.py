@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from silkjax_cli.common import CLIError
+from silkjax_cli.common import CLIError, check_writable
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
@@ -37,6 +37,10 @@ def cmd_capture(args: argparse.Namespace) -> int:
         raise CLIError("give either --port (a real controller) or --simulate, not both")
     if not args.simulate and not args.port:
         raise CLIError("give --port (e.g. /dev/ttyUSB0 or socket://host:23), or --simulate")
+    if args.out and camera != "none":
+        if os.path.exists(args.out) and not os.path.isdir(args.out):
+            raise CLIError(f"{args.out}: is a file; expected a folder for the dataset")
+        check_writable(args.out)
     plan = read_plan(args.plan)
     sim = scene = None
     if camera == "simulated":
@@ -75,17 +79,25 @@ def cmd_capture(args: argparse.Namespace) -> int:
         tolerance=float(plan.rig["tolerance"]),
         poll_interval=0.01 if sim else 0.1,
     )
-    bar = tqdm(
-        total=len(plan.frames), desc="capture", unit="frame", file=sys.stderr, disable=args.quiet
-    )
+    bar = None  # drawn from the first frame on: a plan or folder refused prints no bar
 
     def progress(done, total, eta):
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(
+                total=len(plan.frames),
+                desc="capture",
+                unit="frame",
+                file=sys.stderr,
+                disable=args.quiet,
+            )
         bar.n = done
         bar.refresh()
 
     def prompt(message, frame):
         if sim is None and not args.yes:
-            bar.clear()
+            if bar is not None:
+                bar.clear()
             input(f"{message} (frame {frame.index + 1}: {frame.kind}), then press Enter ")
 
     from silkjax_rig.camera import Gphoto2Camera, SimulatedCamera
@@ -124,7 +136,8 @@ def cmd_capture(args: argparse.Namespace) -> int:
         )
         raise
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         if sim is not None:
             sim.stop()
     if camera == "none":

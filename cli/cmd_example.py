@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from silkjax_cli.common import CLIError, busy
+from silkjax_cli.common import CLIError, busy, check_writable
 
 EXAMPLES = ("calibrate", "spectra", "normals", "capture", "fit", "calibrate-camera")
 BANDS = ("open.R", "open.G", "open.B", "comb.R", "comb.G", "comb.B")
@@ -212,6 +212,7 @@ def cmd_example(args: argparse.Namespace) -> int:
     parent = os.path.dirname(os.path.abspath(d))
     if not os.path.isdir(parent):
         raise CLIError(f"{d}: folder {parent} does not exist")
+    check_writable(d)
     make = globals()[f"example_{args.name.replace('-', '_')}"]
     os.makedirs(d, exist_ok=True)
     try:

@@ -6,7 +6,15 @@ import argparse
 import os
 import sys
 
-from silkjax_cli.common import CLIError, check_out_dir, pair_arg, size_arg
+from silkjax_cli.common import (
+    CLIError,
+    busy,
+    check_out,
+    check_out_dir,
+    check_writable,
+    pair_arg,
+    size_arg,
+)
 
 
 class TqdmProgress:
@@ -84,6 +92,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from silkjax.pipeline import PARTIAL, fit_capture
     from silkjax.pipeline.tables import summary_table
 
+    if not os.path.exists(args.out) or os.path.isdir(args.out):
+        check_writable(args.out)  # before the dataset's validation, not at the first write
     bars = TqdmProgress(not args.quiet)
     try:
         summary = fit_capture(
@@ -115,8 +125,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from silkjax_cli import demo
 
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise CLIError(f"{args.out}: is a file; expected a new folder for the dataset")
     if os.path.exists(args.out) and os.listdir(args.out):
         raise CLIError(f"{args.out}: exists and is not empty; a dataset is never overwritten")
+    check_writable(args.out)
     s = demo.simulate(args.out, args)
     print(
         f"wrote a synthetic {args.weave} capture: {s['frames']} frames "
@@ -145,12 +158,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from silkjax.pipeline.recovery import recovery, recovery_table
     from silkjax_cli import demo
 
+    if args.json:
+        check_out(args.json, args.force)  # before minutes of work, not after
     weaves = ("satin", "twill") if args.weave == "all" else (args.weave,)
     cases = [(w, 6) for w in weaves] + [(weaves[0], 3)]  # plain RGB for comparison
     results = {}
-    for weave, bands in cases:
+    for i, (weave, bands) in enumerate(cases):
         args.weave, args.bands = weave, bands
-        with tempfile.TemporaryDirectory() as tmp:
+        with (
+            tempfile.TemporaryDirectory() as tmp,
+            busy(f"[{i + 1}/{len(cases)}] simulating and fitting {weave}, {bands} bands"),
+        ):
             ds, fd = os.path.join(tmp, "dataset"), os.path.join(tmp, "fit")
             demo.simulate(ds, args, quiet=True)
             fit_capture(ds, fd, FitSettings())
@@ -368,7 +386,11 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     )
     b.add_argument("what", choices=("recovery", "spectral"))
     b.add_argument("--out", default="silkjax-bench-spectral", help="spectral: output folder")
-    b.add_argument("--force", action="store_true", help="spectral: write into an existing folder")
+    b.add_argument(
+        "--force",
+        action="store_true",
+        help="spectral: write into an existing folder; recovery: overwrite --json",
+    )
     b.add_argument("--json", help="recovery: write the results to this JSON file")
     simulation_options(b)
     b.set_defaults(func=cmd_bench, weave="all")

@@ -124,6 +124,12 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    if args.screenshot is not None:
+        if args.frames is None:
+            raise CLIError("--screenshot needs --frames N: the frame to record, then quit")
+        check_out(args.screenshot, args.force)
+    if args.frames is not None and args.frames < 1:
+        raise CLIError(f"--frames {args.frames}: expected a whole number >= 1")
     from silkjax_cli import view
 
     return view.run(
@@ -213,6 +219,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--width", type=int, help="window size in pixels (default: up to 1024)")
     v.add_argument("--frames", type=int, help="quit after this many frames")
     v.add_argument("--screenshot", help="with --frames: write the last frame to this PNG")
+    v.add_argument("--force", action="store_true", help="overwrite --screenshot")
     v.add_argument(
         "--keys", default="", help="keys pressed at start, e.g. CI (cloth, next illuminant)"
     )

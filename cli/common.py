@@ -97,21 +97,57 @@ def band_list(text: str) -> list[str]:
     return b
 
 
+def _existing_folder(path: str) -> str:
+    """The folder a new file or folder at `path` is created in: `path` itself when it is a
+    folder, else its nearest existing ancestor (``os.makedirs`` creates the missing ones)."""
+    p = os.path.abspath(path)
+    if os.path.isdir(p):
+        return p
+    p = os.path.dirname(p)
+    while not os.path.exists(p):
+        p = os.path.dirname(p)
+    return p
+
+
+def _can_write(folder: str) -> bool:
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
+def check_writable(path: str) -> None:
+    """Refuse an output path whose folder this user cannot write into, before any work (the
+    write would otherwise fail at the end with an ``OSError``)."""
+    folder = _existing_folder(path)
+    if not os.path.isdir(folder):
+        raise CLIError(f"{path}: {folder} is a file, not a folder")
+    if not _can_write(folder):
+        raise CLIError(
+            f"{path}: no permission to write in {folder}; choose a folder you can write to"
+        )
+
+
 def check_out(path: str, force: bool) -> None:
+    """An output file: not a folder, new unless --force, in an existing folder this user can
+    write into."""
+    if os.path.isdir(path):
+        raise CLIError(f"{path}: is a folder; expected the name of a file to write")
     if os.path.exists(path) and not force:
         raise CLIError(f"{path}: already exists; pass --force to overwrite it")
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         raise CLIError(f"{path}: folder {parent} does not exist")
+    check_writable(path)
 
 
 def check_out_dir(path: str, force: bool) -> None:
     """An output folder must be new or empty unless --force: a run never mixes its files with
-    another run's."""
+    another run's. It must not be a file, and this user must be able to write there."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CLIError(f"{path}: is a file; expected a folder to write into")
     if os.path.exists(path) and os.listdir(path) and not force:
         raise CLIError(
             f"{path}: folder exists and is not empty; pass --force or choose another folder"
         )
+    check_writable(path)
 
 
 def direction_arg(text: str) -> tuple[float, float]:

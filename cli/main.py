@@ -88,6 +88,14 @@ def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.N
     return parser.parse_args(argv)
 
 
+def os_error_message(e: OSError) -> str:
+    """One line for an ``OSError``: the file it names and the system's reason."""
+    if e.filename is not None and e.strerror:
+        other = f" -> {e.filename2}" if e.filename2 is not None else ""
+        return f"{e.filename}{other}: {e.strerror}"
+    return str(e) or type(e).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parse(parser, argv)
@@ -115,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except ValueError as e:  # DataError and kernel argument errors name the file or argument
         print(f"silkjax {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # the system refused a read or a write: permission, full disk, ...
+        print(f"silkjax {args.command}: error: {os_error_message(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"silkjax {args.command}: interrupted", file=sys.stderr)

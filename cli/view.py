@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
+
+from silkjax_cli.common import CLIError
 
 ILLUMINANTS = ("D65", "A", "D50", "F2", "F11", "LED-B3", "LED-V1")
 SPACES = ("srgb", "display-p3")
@@ -61,6 +64,23 @@ class ViewerState:
         )
 
 
+def _glfw_reason(caught: list[warnings.WarningMessage]) -> str:
+    """GLFW's own error text from the warnings pyGLFW issued (e.g. "X11: The DISPLAY
+    environment variable is missing")."""
+    texts = []
+    for w in caught:
+        msg = w.message.args[0] if getattr(w.message, "args", None) else w.message
+        if isinstance(msg, bytes):
+            msg = msg.decode(errors="replace")
+        msg = str(msg)
+        if msg.startswith("(") and ") " in msg:  # "(65550) b'X11: ...'"
+            msg = msg.split(") ", 1)[1]
+        if msg.startswith(("b'", 'b"')):
+            msg = msg[2:-1]
+        texts.append(msg)
+    return "; ".join(dict.fromkeys(texts))
+
+
 def run(
     maps_dir: str,
     *,
@@ -87,17 +107,27 @@ def run(
     H, W = m["normals"].shape[:2]
     scale = min(1.0, (width or 1024) / max(H, W))
     ww, wh = max(64, int(W * scale)), max(64, int(H * scale))
-    if not glfw.init():
-        raise RuntimeError(
-            "silkjax view: cannot start GLFW (no display?); use silkjax render for images"
+    with warnings.catch_warnings(record=True) as caught:  # GLFW's reason, not a warning
+        warnings.simplefilter("always")
+        started = glfw.init()
+    if not started:
+        raise CLIError(
+            f"cannot open a window ({_glfw_reason(caught) or 'GLFW did not start'}): "
+            "on a machine without a screen use `silkjax render` for images, or "
+            "`xvfb-run silkjax view ... --frames N --screenshot FILE.png`"
         )
     try:
         glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
         glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
         glfw.window_hint(glfw.OPENGL_PROFILE, glfw.OPENGL_CORE_PROFILE)
-        window = glfw.create_window(ww, wh, "silkjax view", None, None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            window = glfw.create_window(ww, wh, "silkjax view", None, None)
         if not window:
-            raise RuntimeError("silkjax view: cannot open a window with OpenGL 3.3")
+            raise CLIError(
+                f"cannot open a window with OpenGL 3.3 ({_glfw_reason(caught) or 'no reason given'})"
+                "; `silkjax render --gpu` renders without a window"
+            )
         glfw.make_context_current(window)
         h = np.asarray(photometric.height_from_normals(jnp.asarray(m["normals"])))
         h = (h - h.min()) / H
@@ -107,7 +137,8 @@ def run(
         for k in keys:
             state.key(k)
         cmfs = datasets.cmfs()
-        last = {"pos": None, "t": time.perf_counter(), "frames": 0, "fps": 0.0}
+        t_start = time.perf_counter()
+        last = {"pos": None, "t": t_start, "frames": 0, "fps": 0.0}
 
         def on_key(win, key, scancode, action, mods):
             if action == glfw.PRESS:
@@ -152,7 +183,13 @@ def run(
                 last["fps"] = last["frames"] / (now - last["t"])
                 last["t"], last["frames"] = now, 0
                 glfw.set_window_title(window, state.title(last["fps"]))
-        print(f"{last['total']} frames, last {state.title(last['fps'])}")
+        n = last.get("total", 0)
+        elapsed = time.perf_counter() - t_start
+        # the title's rate is refreshed twice a second; a short run reports its own average
+        fps = last["fps"] or (n / elapsed if elapsed > 0 else 0.0)
+        print(f"{n} frames, last {state.title(fps)}")
+        if screenshot and n >= (frames or 0):
+            print(f"wrote {screenshot}")
         r.release()
     finally:
         glfw.terminate()
