@@ -16,6 +16,7 @@ IMAGE_EXTENSIONS = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg", ".dng")
 
 def cmd_calibrate_camera(args: argparse.Namespace) -> int:
     from silkjax.io import camera_calibration as cc
+    from silkjax.io.errors import DataError
     from silkjax.io.images import read_image
 
     try:
@@ -48,7 +49,11 @@ def cmd_calibrate_camera(args: argparse.Namespace) -> int:
         except (OSError, RuntimeError) as e:
             raise CLIError(f"{p}: cannot read image ({e})") from None
         images.append((p, cc.to_gray8(im)))
-    cal = cc.calibrate(images, spec, min_views=args.min_views, max_rms=args.max_rms)
+    try:
+        cal = cc.calibrate(images, spec, min_views=args.min_views, max_rms=args.max_rms)
+    except DataError as e:  # "calibrate-camera: ..." where no one file is to blame
+        msg = str(e)
+        raise CLIError(msg.removeprefix("calibrate-camera: ")) from None
     fx, fy = cal.matrix[0, 0], cal.matrix[1, 1]
     print(
         f"{len(cal.per_image_rms_px)} of {len(images)} views used, board {spec.text()}, "

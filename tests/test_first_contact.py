@@ -228,3 +228,26 @@ def test_capture_refusing_its_folder_draws_no_progress_bar(tmp_path, monkeypatch
         ["capture", plan, "--simulate", "--out", "taken"],
         "taken: exists and is not empty",
     )
+
+
+def test_a_folder_given_for_an_input_image(tmp_path):
+    """`--open images` (the folder) was OpenImageIO's 'could not find a format reader'."""
+    from silkjax.io.errors import DataError
+    from silkjax.io.images import read_image
+
+    with pytest.raises(DataError, match=r": is a folder, expected an image file$"):
+        read_image(str(tmp_path))
+
+
+def test_calibrate_camera_without_board_views_names_the_images(tmp_path, monkeypatch, capsys):
+    """The refusal was prefixed twice ('silkjax calibrate-camera: error: calibrate-camera: ...')."""
+    import numpy as np
+
+    from silkjax.io.images import write_image
+
+    for i in range(2):
+        write_image(str(tmp_path / f"blank_{i}.png"), np.zeros((48, 64, 3), np.float32), bits=8)
+    monkeypatch.chdir(tmp_path)
+    argv = ["calibrate-camera", ".", "--board", "9x6,square=20,marker=15", "--out", "cam.json"]
+    line = _refused(capsys, tmp_path, argv, "0 of 2 images show the board", "blank_0.png")
+    assert "error: calibrate-camera:" not in line

@@ -83,6 +83,8 @@ def _open(path: str):
 
     if not os.path.exists(path):
         raise DataError(path, "image file not found")
+    if os.path.isdir(path):
+        raise DataError(path, "is a folder, expected an image file")
     inp = oiio.ImageInput.open(path)
     if inp is None:
         raise DataError(path, f"cannot open image: {oiio.geterror() or 'unknown format'}")
