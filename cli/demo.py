@@ -86,7 +86,12 @@ def run(out_dir: str, args) -> int:
     # the anisotropic sample is fitted with its model (the paper's default otherwise)
     aniso = getattr(args, "reflection", "paper") == "anisotropic"
     settings = FitSettings(model="anisotropic") if aniso else FitSettings()
-    summary = fit_capture(ds, fit_dir, settings, force=True, progress=TqdmProgress(), echo=print)
+    bars = TqdmProgress()
+    try:
+        summary = fit_capture(ds, fit_dir, settings, force=True, progress=bars, echo=print)
+    except KeyboardInterrupt:
+        bars.close()  # the bar ends before main's "interrupted" line, not after it
+        raise
     print()
     print(summary_table(summary))
     r = recovery(ds, fit_dir)
