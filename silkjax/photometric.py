@@ -1378,7 +1378,9 @@ def _finish(grey, L, usable, wk, n_raw, det, g, threshold, shadow, min_observati
     sigma = _rms((wk > 0).astype(dtype), r, 1e-3 * rho + tiny, 3) / _truncated_rms(threshold)
     lit = (usable > 0) & (shading > shadow)
     out = lit & (jnp.abs(r) > OUTLIER_CUT * sigma[:, None])
-    frac = count(out) / jnp.maximum(count(lit), 1)
+    # in the float dtype (int32 / int32 divides in float32, even under x64)
+    fsum = lambda t: jnp.sum(t.astype(dtype), axis=-1)  # noqa: E731
+    frac = fsum(out) / jnp.maximum(fsum(lit), 1.0)
     return _tail(ok, (n[:, 0], n[:, 1], n[:, 2]), rho, res, frac, used, g.T, det, dtype) + (
         n,
         shading,

@@ -238,3 +238,26 @@ def test_kernel_survives_threads_and_memory_it_cannot_get():
     err, same = out.stdout.strip().splitlines()
     assert same == "True", out.stdout
     assert "photometric-stereo kernel ran out of memory (P=4, K=200000" in err, err
+
+
+def test_float64_outlier_fraction_is_not_rounded_to_float32():
+    """float64: the JAX path's outlier fraction (and so the confidence) outside the
+    light-major robust path was the ratio of two int32 counts, which JAX divides in float32:
+    2/11 came out 0.18181818723678589 (found against the native kernel, exact in float64).
+    Now every fraction is a ratio of counts to float64 rounding."""
+    Y, L = _scene(P=60, K=12, seed=5)
+    Y[np.random.default_rng(0).random(Y.shape) < 0.15] *= 3.0  # outliers to count
+    b = np.arange(1, 13)[:, None]
+    with jax.enable_x64(True):
+        Y64, L64 = np.float64(Y), np.float64(L)
+        for method, y in (
+            ("irls", Y64),
+            ("trimmed", Y64),
+            ("robust", np.stack([Y64, 0.5 * Y64], -1)),  # two bands: not the light-major path
+        ):
+            r = ps.normals(y, L64, method=method)
+            f = np.asarray(r.outlier_fraction)
+            assert f.dtype == np.float64 and f.max() > 0, method
+            # each a / b with b <= K lights: the nearest such ratio, to float64 rounding
+            err = np.min(np.abs(f * b - np.round(f * b)) / b, axis=0)
+            assert err.max() < 1e-15, (method, err.max())
