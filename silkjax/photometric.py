@@ -840,8 +840,9 @@ def normals(
       pixels in 10 000 change `num_used`), and invalid pixels always get the normal
       ``(0, 0, 1)``. Measured on the 2-core CI machine, DiLiGenT ball / cat (96 lights), one
       thread: 3.5x / 4.6x NumPy's lstsq, 3.6-3.8x the JAX robust path (~4-5 ns of CPU per
-      reading); see benchmarks/README.md, "bench_ps.py". Other methods, per-pixel lights and traced input (jit, vmap, grad)
-      raise a ``ValueError`` naming them; a kernel that cannot be built raises
+      reading); see benchmarks/README.md, "bench_ps.py". Other methods, per-pixel lights,
+      float16/bfloat16 intensities and traced input (jit, vmap, grad) raise a ``ValueError``
+      naming them; a kernel that cannot be built raises
       :class:`silkjax.native.NativeUnavailableError` saying why. ``"auto"``: the native
       kernel where it covers the call, runs on a CPU backend and can be built, else JAX.
 
