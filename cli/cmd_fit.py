@@ -10,7 +10,6 @@ from silkjax_cli.common import (
     CLIError,
     busy,
     check_out,
-    check_out_dir,
     check_writable,
     pair_arg,
     size_arg,
@@ -149,8 +148,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "spectral":
         from silkjax_cli import spectral_demo
 
-        check_out_dir(args.out, args.force)
-        return spectral_demo.run(args.out, force=args.force, camera=args.camera, shot=args.noise)
+        return spectral_demo.run(  # checks its folder first (and replaces its own earlier run)
+            args.out, force=args.force, camera=args.camera, shot=args.noise
+        )
     import json
     import tempfile
 

@@ -110,6 +110,10 @@ def plot(result: dict, path: str) -> None:
     plt.close(fig)
 
 
+OUTPUTS = ("calibration_6band.json", "spectra_estimated_vs_reference.png", "results.json")
+"""What :func:`run` writes into its folder."""
+
+
 def run(
     out_dir: str, *, force: bool = False, camera: str = "nikon5100", shot: float = 0.005
 ) -> int:
@@ -117,7 +121,9 @@ def run(
     from silkjax.pipeline.tables import table
     from silkjax_cli.main import check_out_dir
 
-    check_out_dir(out_dir, force)
+    # a folder holding only what an earlier run wrote is silkjax's own: a second run replaces it
+    own = os.path.isdir(out_dir) and set(os.listdir(out_dir)) <= set(OUTPUTS)
+    check_out_dir(out_dir, force or own)
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
     print(
@@ -144,10 +150,8 @@ def run(
     print("last column: trained on the 24 ColorChecker patches, tested on the 99 CIE 2017 samples")
     print(table(["camera", "RMSE", "GFC", "mean dE00", "max dE00", "CIE2017 dE00"], rows))
     print(f"\n6-band spectral RMSE is {r['rmse_reduction'] * 100:.0f} % below 3-band.")
-    save_calibration(
-        os.path.join(out_dir, "calibration_6band.json"), r["6-band"]["calibration"], force=True
-    )
-    fig = os.path.join(out_dir, "spectra_estimated_vs_reference.png")
+    save_calibration(os.path.join(out_dir, OUTPUTS[0]), r["6-band"]["calibration"], force=True)
+    fig = os.path.join(out_dir, OUTPUTS[1])
     plot(r, fig)
     summary = {
         k: v for k, v in r.items() if k in ("camera", "shot_noise", "draws", "rmse_reduction")
@@ -156,9 +160,11 @@ def run(
         summary[name] = {k: v for k, v in r[name].items() if k not in ("calibration", "estimates")}
         summary[name]["n_basis"] = r[name]["calibration"].n_basis
         summary[name]["degree"] = r[name]["calibration"].degree
-    with open(os.path.join(out_dir, "results.json"), "w") as f:
+    with open(os.path.join(out_dir, OUTPUTS[2]), "w") as f:
         json.dump(summary, f, indent=2)
     print(
-        f"wrote {out_dir}/calibration_6band.json, {fig}, results.json ({time.perf_counter() - t0:.0f} s)"
+        "wrote "
+        + ", ".join(os.path.join(out_dir, n) for n in OUTPUTS)
+        + f" ({time.perf_counter() - t0:.0f} s)"
     )
     return 0

@@ -251,3 +251,22 @@ def test_calibrate_camera_without_board_views_names_the_images(tmp_path, monkeyp
     argv = ["calibrate-camera", ".", "--board", "9x6,square=20,marker=15", "--out", "cam.json"]
     line = _refused(capsys, tmp_path, argv, "0 of 2 images show the board", "blank_0.png")
     assert "error: calibrate-camera:" not in line
+
+
+def test_bench_spectral_replaces_its_own_earlier_run_only(tmp_path, monkeypatch, capsys):
+    """A second `silkjax bench spectral` was refused ('folder exists'), where a second demo
+    replaces its folder; a folder with anything else in it is still refused."""
+    from silkjax_cli import spectral_demo
+
+    def reached(*a, **k):
+        raise RuntimeError("the experiment would run now")
+
+    monkeypatch.setattr(spectral_demo, "experiment", reached)
+    monkeypatch.chdir(tmp_path)
+    own = tmp_path / "silkjax-bench-spectral"
+    own.mkdir()
+    for name in spectral_demo.OUTPUTS:
+        (own / name).write_text("earlier run")
+    _refused(capsys, tmp_path, ["bench", "spectral"], "the experiment would run now")
+    (own / "notes.txt").write_text("mine")
+    _refused(capsys, tmp_path, ["bench", "spectral"], "silkjax-bench-spectral", "--force")
