@@ -344,6 +344,36 @@ def test_fit_recovers_the_truth_with_per_pixel_directions(capture, fitted, fitte
     assert not (fit_dir / ".partial").exists()
 
 
+def test_near_lamp_photometric_stereo_says_it_runs_in_jax(capture, tmp_path):
+    """--ps-method robust on a perspective capture: each pixel has its own lamp directions,
+    which the native robust kernel does not take; the run says JAX (and the tiles run JAX:
+    tests/test_fault_review.py), not the native kernel it would take for a distant lamp."""
+    from silkjax.pipeline import FitSettings, fit_capture
+
+    out, _ = capture
+
+    class Stop(Exception):
+        pass
+
+    def at_state(name):
+        if name == "state":
+            raise Stop
+
+    said: list[str] = []
+    with pytest.raises(Stop):
+        fit_capture(
+            out,
+            tmp_path / "fit",
+            FitSettings(ps_method="robust"),
+            checkpoint=at_state,
+            echo=said.append,
+        )
+    assert (
+        "photometric-stereo kernel: jax (per-pixel lamp directions (a near lamp) run in JAX)"
+        in said
+    ), said
+
+
 def _broken(capture, tmp_path, edit):
     out, _ = capture
     ds = tmp_path / "ds"

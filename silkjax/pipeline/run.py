@@ -248,7 +248,11 @@ def _run(
         echo(f"fit kernel: {settings.solver}" + (f" ({solver_why})" if solver_why else ""))
     ps_kernel = None
     if cap.normals == "photometric":
-        ps_kernel = _ps_kernel(settings.ps_method, settings.solver, echo)
+        # a perspective capture's near lamp gives each pixel its own directions (JAX only)
+        near_lamp = cap.rig is not None and not getattr(settings, "distant", False)
+        ps_kernel = _ps_kernel(
+            settings.ps_method, settings.solver, echo, per_pixel_lights=near_lamp
+        )
         echo(f"photometric-stereo kernel: {ps_kernel[0]} ({ps_kernel[1]})")
     t = stage("validate", t)
     tiles_dir = _state.tiles_dir(out)
