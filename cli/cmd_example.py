@@ -167,8 +167,8 @@ def example_normals(d: str) -> list[str]:
     with open(os.path.join(ball, "filenames.txt"), "w") as f:
         f.write("".join(n + "\n" for n in names))
     return [
-        f"silkjax normals --images {d} --out normals",
-        f"silkjax normals --images {d} --ball {d}/ball --out normals-from-ball",
+        f"silkjax normals --images {d} --out {_beside(d, 'normals')}",
+        f"silkjax normals --images {d} --ball {d}/ball --out {_beside(d, 'normals-from-ball')}",
     ]
 
 
@@ -177,14 +177,14 @@ def example_capture(d: str) -> list[str]:
 
     os.rmdir(d)  # write_example_plan makes it
     write_example_plan(d)  # 64x64 frames, as `silkjax capture --example`
-    return [f"silkjax capture {d}/plan.toml --simulate --out my-capture"]
+    return [f"silkjax capture {d}/plan.toml --simulate --out {_beside(d, 'capture')}"]
 
 
 def example_fit(d: str) -> list[str]:
     from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
 
     write_synthetic_capture(d, SimulationOptions(64, 64))  # a smaller ball misplaces the lights
-    return [f"silkjax fit {d} --out my-fit"]
+    return [f"silkjax fit {d} --out {_beside(d, 'fit')}"]
 
 
 def example_calibrate_camera(d: str) -> list[str]:
@@ -203,6 +203,12 @@ def example_calibrate_camera(d: str) -> list[str]:
         write_image(os.path.join(d, f"board_{i:02d}.png"), img.astype(np.float32), bits=16)
     spec = rig.board.text()
     return [f"silkjax calibrate-camera {d} --board {spec} --out camera.json"]
+
+
+def _beside(d: str, what: str) -> str:
+    """An output folder named after the example's folder (``sphere`` -> ``sphere-normals``), so
+    the printed lines do not collide with another example's outputs in the same folder."""
+    return f"{os.path.normpath(d)}-{what}"
 
 
 def cmd_example(args: argparse.Namespace) -> int:

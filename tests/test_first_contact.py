@@ -270,3 +270,16 @@ def test_bench_spectral_replaces_its_own_earlier_run_only(tmp_path, monkeypatch,
     _refused(capsys, tmp_path, ["bench", "spectral"], "the experiment would run now")
     (own / "notes.txt").write_text("mine")
     _refused(capsys, tmp_path, ["bench", "spectral"], "silkjax-bench-spectral", "--force")
+
+
+def test_example_hints_name_outputs_after_the_example(tmp_path, monkeypatch, capsys):
+    """The printed lines wrote into fixed folders (`normals`, `my-fit`, `my-capture`): the
+    second example of a kind, or `example capture` after the README's `my-capture`, printed a
+    line that stopped with 'folder exists'."""
+    monkeypatch.chdir(tmp_path)
+    hints = []
+    for d in ("a", "b"):
+        assert main(["example", "normals", d]) == 0
+        hints.append([ln.split("--out ")[1] for ln in capsys.readouterr().out.splitlines()[1:]])
+    assert hints == [["a-normals", "a-normals-from-ball"], ["b-normals", "b-normals-from-ball"]]
+    assert not any((tmp_path / h).exists() for hs in hints for h in hs)
