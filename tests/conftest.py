@@ -143,6 +143,7 @@ FILE_SECONDS = {
     "test_perspective_kernels.py": 41,
     "test_native.py": 32,
     "test_ps_native.py": 26,
+    "test_fault_review.py": 11,
     "test_spectral.py": 26,
     "test_shift_reference.py": 21,
     "test_integrity.py": 20,

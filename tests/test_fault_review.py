@@ -1,6 +1,6 @@
-"""Fault injection on the native robust photometric-stereo kernel and its build: a damaged
-cached library, dtypes the kernel does not take, byte orders, the reasons ``kernel="auto"``
-gives for running JAX."""
+"""Fault injection on the native kernels (robust photometric stereo; the fit kernel's thread
+start) and their build: a damaged cached library, dtypes the kernel does not take, byte orders,
+the reasons ``kernel="auto"`` gives for running JAX."""
 
 import os
 import subprocess
@@ -261,3 +261,33 @@ def test_float64_outlier_fraction_is_not_rounded_to_float32():
             # each a / b with b <= K lights: the nearest such ratio, to float64 rounding
             err = np.min(np.abs(f * b - np.round(f * b)) / b, axis=0)
             assert err.max() < 1e-15, (method, err.max())
+
+
+@needs_cxx
+def test_fit_kernel_survives_threads_it_cannot_start():
+    """The fit kernel (ts_fit.cc) started its threads as the robust kernel once did: under an
+    address-space limit (``ulimit -v``) std::thread threw std::system_error out of the C entry
+    and the Python process aborted ("terminate called after throwing ..."). Now the threads it
+    gets fit every pixel, with the results of one thread."""
+    code = (
+        "import os, resource, numpy as np\n"
+        "from silkjax import fit, native\n"
+        "native.require()\n"
+        "th = np.linspace(0.2, 1.0, 8)\n"
+        "L = np.stack([np.sin(th), 0 * th, np.cos(th)], 1).astype(np.float32)\n"
+        "V = np.stack([-np.sin(th[::-1]), 0 * th, np.cos(th[::-1])], 1).astype(np.float32)\n"
+        "N = np.tile(np.float32([0, 0, 1]), (5000, 1))\n"
+        "y = np.random.default_rng(0).uniform(0.05, 0.5, (5000, 8, 3)).astype(np.float32)\n"
+        "os.environ['SILKJAX_NATIVE_THREADS'] = '1'\n"
+        "ref = fit.fit_torrance_sparrow(y, L, V, N, method='native')\n"
+        "vm = int(open('/proc/self/status').read().split('VmSize:')[1].split()[0]) << 10\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (vm + (200 << 20), -1))  # < 64 x 8 MB stacks\n"
+        "os.environ['SILKJAX_NATIVE_THREADS'] = '64'\n"
+        "out = fit.fit_torrance_sparrow(y, L, V, N, method='native')\n"
+        "keys = ('diffuse', 'specular', 'roughness', 'rms', 'num_steps', 'result')\n"
+        "same = [np.array_equal(getattr(ref, k), getattr(out, k)) for k in keys]\n"
+        "print(all(same), int(np.asarray(out.result == 0).sum()) > 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    assert out.stdout.split() == ["True", "True"], out.stdout

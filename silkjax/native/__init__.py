@@ -605,7 +605,13 @@ def fit_arrays(
         for name in _NP_OUTPUTS:
             a = out[name]
             setattr(c, name, a.ctypes.data + lo * a.strides[0])
-        if fit_np(ctypes.byref(c)) != 0:
+        rc = fit_np(ctypes.byref(c))
+        if rc == 2:
+            raise MemoryError(
+                f"silkjax.native: out of memory fitting {hi - lo} pixels (no kernel thread "
+                "could allocate its work buffers: an address-space limit such as ulimit -v?)"
+            )
+        if rc != 0:
             raise ValueError(f"silkjax.native: the kernel refused its arguments (P={hi - lo})")
         if c.bad_normal >= 0:
             i = lo + int(c.bad_normal)

@@ -832,23 +832,35 @@ struct FlushDenormals {
 #endif
 };
 
+// Runs `body` on up to `threads` threads (the calling one included) taking blocks of pixels from
+// a shared counter. No exception leaves a thread or this library (it would abort the Python
+// process): a thread the system will not start (address space, process limits) is not there,
+// and a thread whose work memory cannot be allocated (fit_range allocates before its first
+// block) takes no block, the others take them all. Returns whether every block was taken.
 template <typename F>
-void run_threads(int64_t P, int64_t threads, int64_t block, F&& body) {
+bool run_threads(int64_t P, int64_t threads, int64_t block, F&& body) {
   std::atomic<int64_t> next{0};
   const int64_t nt = std::max<int64_t>(1, std::min<int64_t>(threads, (P + block - 1) / block));
-  std::vector<std::thread> pool;
-  pool.reserve(nt - 1);
-  for (int64_t i = 1; i < nt; ++i)
-    pool.emplace_back([&] {
-      FlushDenormals ftz;
-      body(&next);
-    });
-  {
+  auto guarded = [&]() noexcept {
     FlushDenormals ftz;
-    body(&next);
+    try {
+      body(&next);
+    } catch (...) {
+    }
+  };
+  std::vector<std::thread> pool;
+  try {
+    pool.reserve(nt - 1);
+    for (int64_t i = 1; i < nt; ++i) pool.emplace_back(guarded);
+  } catch (...) {
   }
+  guarded();
   for (auto& th : pool) th.join();
+  return next.load() >= P;
 }
+
+constexpr const char* kOutOfMemory =
+    "silkjax native fit: out of memory (no thread could allocate its work buffers)";
 
 template <ffi::DataType DT>
 ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, ffi::Buffer<DT> V,
@@ -899,7 +911,7 @@ ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, f
     up[p] = us;
     swp[p] = sw;
   };
-  run_threads(P, threads, kBlock, [&](std::atomic<int64_t>* next) {
+  const bool complete = run_threads(P, threads, kBlock, [&](std::atomic<int64_t>* next) {
     if (distribution == 0)
       fit_range<T, 0, T>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, emit, next, kBlock);
     else if (distribution == 1)
@@ -907,6 +919,7 @@ ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, f
     else
       fit_range<T, 2, T>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, int(G), o, emit, next, kBlock);
   });
+  if (!complete) return ffi::Error(ffi::ErrorCode::kResourceExhausted, kOutOfMemory);
   return ffi::Error::Success();
 }
 // ---------------------------------------------------------------------------------------------
@@ -987,7 +1000,7 @@ int64_t fit_np(NpCall* c) {
     c->result[p] = code;
   };
   const int G = int(c->G);
-  run_threads(c->P, c->threads, kBlock, [&](std::atomic<int64_t>* next) {
+  const bool complete = run_threads(c->P, c->threads, kBlock, [&](std::atomic<int64_t>* next) {
     if (c->distribution == 0)
       fit_range<T, 0, In>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, G, o, emit, next, kBlock);
     else if (c->distribution == 1)
@@ -996,20 +1009,25 @@ int64_t fit_np(NpCall* c) {
       fit_range<T, 2, In>(in, Y, Wt, Lp, Vp, Np, np_, sp, gp, gr, G, o, emit, next, kBlock);
   });
   c->bad_normal = bad.load() < c->P ? bad.load() : -1;
-  return 0;
+  return complete ? 0 : 2;
 }
 }  // namespace
 
-// Returns 0, or 1 for arguments it cannot take (the Python caller checks them first).
+// Returns 0, 1 for arguments it cannot take (the Python caller checks them first), or 2 where
+// memory ran out (nothing is thrown across this C boundary).
 extern "C" int64_t silkjax_ts_fit_np(NpCall* c) {
   if (c->P < 0 || c->J < 1 || c->B < 1 || c->B + 2 > 64 || c->G < 1 || c->distribution < 0 ||
       c->distribution > 2 || c->wmode < 0 || c->wmode > 2 || c->threads < 1)
     return 1;
   c->bad_normal = -1;
   if (c->P == 0) return 0;
-  if (c->t_f64)
-    return c->in_f64 ? fit_np<double, double>(c) : fit_np<double, float>(c);
-  return c->in_f64 ? fit_np<float, double>(c) : fit_np<float, float>(c);
+  try {
+    if (c->t_f64)
+      return c->in_f64 ? fit_np<double, double>(c) : fit_np<double, float>(c);
+    return c->in_f64 ? fit_np<float, double>(c) : fit_np<float, float>(c);
+  } catch (...) {  // std::bad_alloc before the threads start
+    return 2;
+  }
 }
 
 #define SILKJAX_BIND_RAW(DT)               \
