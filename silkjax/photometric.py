@@ -1514,8 +1514,11 @@ def _highlight(img: np.ndarray, mask: np.ndarray, radius: float) -> tuple[float,
     blurred = np.where(mask, _box_blur(img, k), -np.inf)  # a lone hot pixel cannot win
     y0, x0 = np.unravel_index(np.argmax(blurred), img.shape)
     w = max(3, int(round(radius / 8)))
-    ys, xs = np.mgrid[max(0, y0 - w) : y0 + w + 1, max(0, x0 - w) : x0 + w + 1]
-    ys, xs = ys[: img.shape[0] - max(0, y0 - w)], xs[:, : img.shape[1] - max(0, x0 - w)]
+    # the window clipped to the image on all four sides (a highlight near an edge of the box)
+    ys, xs = np.mgrid[
+        max(0, y0 - w) : min(img.shape[0], y0 + w + 1),
+        max(0, x0 - w) : min(img.shape[1], x0 + w + 1),
+    ]
     win = img[ys, xs] * mask[ys, xs]
     peak = win.max()
     floor = np.median(img[mask])

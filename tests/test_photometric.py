@@ -397,6 +397,30 @@ def test_lights_from_synthetic_chrome_ball_with_stray_pixels():
     assert err.max() < 1.0, err
 
 
+def test_lights_from_ball_with_the_brightest_blob_at_the_box_edge():
+    """The pipeline crops ball frames to the mask's bounding box, so the rim touches the image
+    edge. A bright reflection there (a chrome ball mirrors the room, most strongly at grazing)
+    put the highlight window across the edge: an IndexError (its row and column ranges were
+    clipped separately). Now the window is clipped on all sides: every frame gives a unit
+    direction, the reflection's frame a wrong one that calibrate_lights' check against the
+    nominal angles then names."""
+    rng = np.random.default_rng(5)
+    L = _lights(4, rng, np.radians(50))
+    imgs, mask = _chrome_ball(L)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    box = np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+    imgs, mask = imgs[:, box[0], box[1]], mask[box]
+    for k, (y, x) in enumerate(((-2, mask.shape[1] // 2), (mask.shape[0] // 2, -2))):
+        x, y = x % mask.shape[1], y % mask.shape[0]
+        imgs[k, max(0, y - 3) : y + 4, max(0, x - 3) : x + 4] = (
+            5.0 * mask[max(0, y - 3) : y + 4, max(0, x - 3) : x + 4]
+        )
+    est = ps.lights_from_ball(imgs, mask)
+    np.testing.assert_allclose(np.linalg.norm(est, axis=1), 1.0, atol=1e-9)
+    err = np.degrees(np.arccos(np.clip(np.sum(est * L, axis=1), -1, 1)))
+    assert err[2:].max() < 1.0 and err[:2].min() > 20, err
+
+
 def test_height_from_normals_recovers_a_smooth_surface():
     H = W = 64
     y, x = np.mgrid[0:H, 0:W]
