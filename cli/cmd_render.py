@@ -38,8 +38,24 @@ def read_render_maps(folder: str) -> dict:
     return m
 
 
+def check_image_out(path: str) -> None:
+    """Refuse, before rendering, an output name no image writer takes (no extension, .txt):
+    the write failed after the work, naming a temporary file."""
+    import OpenImageIO as oiio
+
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        oiio.geterror()  # clear it
+        ext = os.path.splitext(path)[1]
+        raise CLIError(
+            f"{path}: {'no file extension' if not ext else f'no image writer for {ext} files'}; "
+            "expected .png or .tif (display), or .exr (linear)"
+        )
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     check_out(args.out, args.force)
+    check_image_out(args.out)
 
     import jax.numpy as jnp
     import numpy as np
@@ -128,6 +144,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         if args.frames is None:
             raise CLIError("--screenshot needs --frames N: the frame to record, then quit")
         check_out(args.screenshot, args.force)
+        check_image_out(args.screenshot)
     if args.frames is not None and args.frames < 1:
         raise CLIError(f"--frames {args.frames}: expected a whole number >= 1")
     from silkjax_cli import view

@@ -283,3 +283,12 @@ def test_example_hints_name_outputs_after_the_example(tmp_path, monkeypatch, cap
         hints.append([ln.split("--out ")[1] for ln in capsys.readouterr().out.splitlines()[1:]])
     assert hints == [["a-normals", "a-normals-from-ball"], ["b-normals", "b-normals-from-ball"]]
     assert not any((tmp_path / h).exists() for hs in hints for h in hs)
+
+
+@pytest.mark.parametrize("name, why", [("silk", "no file extension"), ("silk.txt", ".txt")])
+def test_render_output_without_an_image_format(name, why, tmp_path, monkeypatch, capsys):
+    """`render --out silk` rendered, then failed naming a temporary file ('silk.tmp123')."""
+    monkeypatch.chdir(tmp_path)
+    _refused(capsys, tmp_path, ["render", "maps", "--out", name], f"{name}: ", why, ".png")
+    argv = ["view", "maps", "--frames", "1", "--screenshot", name]
+    _refused(capsys, tmp_path, argv, f"{name}: ", why)
