@@ -144,8 +144,22 @@ def _tile_channels(name: str, t: dict, cal) -> np.ndarray:
 
 
 def _load_tile(tiles_dir: str, i: int) -> dict[str, np.ndarray]:
-    with np.load(os.path.join(tiles_dir, f"tile_{i:05d}.npz")) as z:
-        return {k: z[k] for k in z.files}
+    """Tile `i`'s arrays (its run key left out). A damaged tile (a bad checksum, a truncated
+    member) is removed and named: the run stops, and run again it fits that tile again."""
+    import zipfile
+
+    from silkjax.pipeline.errors import PipelineError
+
+    path = os.path.join(tiles_dir, f"tile_{i:05d}.npz")
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files if not k.startswith("_")}
+    except (ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        os.unlink(path)
+        raise PipelineError(
+            f"{path}: damaged ({type(e).__name__}: {e}); it is removed: run the same command "
+            "again to fit that tile again"
+        ) from None
 
 
 def _write_tile_rows(wr, channels, name, t, cal, h, W) -> None:

@@ -114,13 +114,22 @@ def fit_capture(
     fit_n = cap.fit_refractive_index if settings.fit_refractive_index is None else settings.fit_refractive_index  # fmt: skip
     check_settings(settings, cap.refractive_index, fit_n)
     check_solver(settings, fit_n, echo)
-    was = None if force or not os.path.isdir(out) else _state.read_state(out)
+    was = None if force or not os.path.isdir(out) else _state.read_state(out, strict=False)
     resumed = ((was or {}).get("settings") or {}).get("solver")
     settings, solver_why = resolve_solver(settings, fit_n, resumed, echo)
     pre = preflight(cap, accepted)  # everything that needs no pixels, before `out` exists
     sdict = asdict(settings)
-    state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)
-    created = not os.path.exists(out)
+    _state.check_out_path(out, cap.root)
+    # one run at a time into a folder: a second one would remove the first one's files
+    lock = _state.OutputLock(out).claim()
+    created = lock.created
+    try:
+        state = _state.prepare_out(out, cap.root, pre.inputs, sdict, force)
+    except BaseException:
+        lock.release()
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     before = set() if created else set(os.listdir(out))
     try:
         return _run(
@@ -170,6 +179,8 @@ def fit_capture(
                 "again"
             ) from None
         raise
+    finally:
+        lock.release()
 
 
 def _fit_stage_stats(solve_s, wait_s, tile_px, fit_s, pixels) -> dict:
@@ -343,7 +354,10 @@ def _run(
         from silkjax.pipeline.rectification import mean_directions
 
         L, V = mean_directions(rect, geoms)  # the per-pixel ones go to each tile
-    tile_rows = min(settings.tile_rows or tile_rows_for(W, H, len(geoms), len(cap.bands)), H)
+    tile_rows = settings.tile_rows or tile_rows_for(W, H, len(geoms), len(cap.bands))
+    if state is not None and not settings.tile_rows and isinstance(doc.get("tile_rows"), int):
+        tile_rows = doc["tile_rows"] if doc["tile_rows"] > 0 else tile_rows  # its own tiles
+    tile_rows = min(tile_rows, H)
     n_tiles = math.ceil(H / tile_rows)
     sample_pixels = [(int(H * fy), int(W * fx)) for fy in (0.3, 0.7) for fx in (0.23, 0.5, 0.77)]
     ctx = FitContext(
@@ -359,19 +373,34 @@ def _run(
         sample_pixels=sample_pixels,
         settings=settings,
     )
-    done = {
-        i for i in range(n_tiles) if os.path.isfile(os.path.join(tiles_dir, f"tile_{i:05d}.npz"))
-    }
-    if state is not None and done:
+    rows_of = lambda i: (i * tile_rows, min(H, (i + 1) * tile_rows))  # noqa: E731
+    tile_path = lambda i: os.path.join(tiles_dir, f"tile_{i:05d}.npz")  # noqa: E731
+    key = _state.tile_key(doc, tile_rows, W)
+    present = [i for i in range(n_tiles) if os.path.isfile(tile_path(i))]
+    # a run started before its tiles carried a key: its unmarked tiles are its own
+    legacy = state is not None and "tile_key" not in doc and bool(present)
+    done = set()
+    for i in present:  # a tile is reused only where it is this run's, whole
+        y0, y1 = rows_of(i)
+        why = _state.tile_problem(tile_path(i), (y1 - y0) * W, None if legacy else key)
+        if why is None:
+            done.add(i)
+        else:
+            echo(f"{tile_path(i)}: {why}; fitting that tile again")
+            os.unlink(tile_path(i))
+    if state is not None and present:
         echo(f"resuming: {len(done)} of {n_tiles} tiles already fitted in {out}")
-    if doc.get("tiles") != n_tiles:
+    if (doc.get("tiles"), doc.get("tile_rows")) != (n_tiles, tile_rows) or (
+        not legacy and doc.get("tile_key") != key
+    ):
         doc.update(tile_rows=tile_rows, tiles=n_tiles)
+        if not legacy:
+            doc["tile_key"] = key
         _state.atomic_json(_state.state_path(out), doc)
     new = 0
     solve_s: list[float] = []  # per tile: normals, fit, spectra (the reads overlap them)
     wait_s: list[float] = []  # per tile: waiting for the reader thread
     todo = [i for i in range(n_tiles) if i not in done]
-    rows_of = lambda i: (i * tile_rows, min(H, (i + 1) * tile_rows))  # noqa: E731
     with (
         bars.bar(H * W, "fit", "px") as bar,
         ThreadPoolExecutor(1) as pool,
@@ -416,8 +445,8 @@ def _run(
                 wait_s.append(tw)
                 if saving is not None:
                     saved()
-                path = os.path.join(tiles_dir, f"tile_{i:05d}.npz")
-                saving = (i, writer.submit(_state.save_npz, path, **res))
+                res[_state.TILE_KEY] = np.asarray(key)
+                saving = (i, writer.submit(_state.save_npz, tile_path(i), **res))
                 new += 1
                 if stop_after_tiles is not None and new >= stop_after_tiles and i < n_tiles - 1:
                     saved()

@@ -9,10 +9,12 @@ options; a changed input is named.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
 import shutil
+import zipfile
 
 import numpy as np
 
@@ -53,13 +55,37 @@ def state_path(out: str) -> str:
     return os.path.join(out, PARTIAL, STATE)
 
 
-def read_state(out: str) -> dict | None:
+def read_state(out: str, strict: bool = True) -> dict | None:
+    """The saved state of an unfinished run in `out`, or ``None`` where it has none (no
+    ``.partial/run.json``: a new folder, or a run killed before its state was written).
+
+    **Raises:** :class:`PipelineError` naming the file (with `strict`; else ``None``) for a
+    state this silkjax cannot resume: damaged (not JSON) or of another schema (a newer
+    silkjax's run). Its folder must then be kept as it is, not taken for one without a state.
+    """
+    p = state_path(out)
     try:
-        with open(state_path(out)) as f:
+        with open(p) as f:
             doc = json.load(f)
-    except (OSError, ValueError):
+    except FileNotFoundError:
         return None
-    return doc if isinstance(doc, dict) and doc.get("schema") == STATE_SCHEMA else None
+    except (OSError, ValueError) as e:
+        if not strict:
+            return None
+        why = e.strerror if isinstance(e, OSError) and e.strerror else f"not JSON: {e}"
+        raise PipelineError(
+            f"{p}: the interrupted run's state is unreadable ({why}); pass --force to start "
+            "over (its fitted tiles are then removed), or choose another folder"
+        ) from None
+    schema = doc.get("schema") if isinstance(doc, dict) else None
+    if schema != STATE_SCHEMA:
+        if not strict:
+            return None
+        raise PipelineError(
+            f"{p}: a fit state of schema {schema!r}, this silkjax resumes {STATE_SCHEMA!r}; "
+            "resume it with the silkjax that started it, or pass --force to start over"
+        )
+    return doc
 
 
 def clean_debris(out: str) -> list[str]:
@@ -130,15 +156,9 @@ def _describe(names: list[str]) -> str:
     return shown + (f" and {len(names) - 3} more" if len(names) > 3 else "")
 
 
-def prepare_out(
-    out: str, dataset_root: str, inputs: dict[str, str], settings: dict, force: bool
-) -> dict | None:
-    """Check the output folder; returns the saved state of a resumable run or None.
-
-    Refuses: a folder inside (or equal to) the dataset; a finished fit, another run's partial
-    state, changed inputs or foreign files without `force` (which removes what an earlier fit
-    wrote there, and nothing else).
-    """
+def check_out_path(out: str, dataset_root: str) -> None:
+    """Refuse an output folder inside (or equal to) the dataset, or a path that is not a
+    folder."""
     o = os.path.realpath(out)
     d = os.path.realpath(dataset_root)
     if os.path.commonpath([o, d]) == d:
@@ -146,14 +166,64 @@ def prepare_out(
             f"{out}: the output folder is inside the dataset {dataset_root}; silkjax never "
             "writes into a dataset, choose a folder outside it"
         )
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise PipelineError(f"{out}: exists and is not a folder")
+
+
+class OutputLock:
+    """A run's hold on its output folder: an exclusive ``flock`` on the folder itself (no file
+    is added to it; the system drops it when the process ends, however it ends), so that a
+    second run into the same folder is refused instead of removing the first one's temporary
+    files and state under it. :meth:`claim` creates the folder where it is missing
+    (`created`)."""
+
+    def __init__(self, out: str):
+        self.out, self.fd, self.created = out, None, False
+
+    def claim(self) -> OutputLock:
+        try:
+            os.mkdir(self.out)
+            self.created = True
+        except FileExistsError:
+            pass
+        try:
+            import fcntl
+        except ImportError:  # no flock (Windows): no lock
+            return self
+        self.fd = os.open(self.out, os.O_RDONLY)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self.fd)
+            self.fd = None
+            raise PipelineError(
+                f"{self.out}: another silkjax fit is writing into this folder now; wait for it "
+                "to finish (or stop it) and run the command again, or choose another folder"
+            ) from None
+        return self
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def prepare_out(
+    out: str, dataset_root: str, inputs: dict[str, str], settings: dict, force: bool
+) -> dict | None:
+    """Check the output folder; returns the saved state of a resumable run or None.
+
+    Refuses: a folder inside (or equal to) the dataset; a finished fit, another run's partial
+    state, a state this silkjax cannot read (:func:`read_state`), changed inputs or foreign
+    files without `force` (which removes what an earlier fit wrote there, and nothing else).
+    """
+    d = os.path.realpath(dataset_root)
+    check_out_path(out, dataset_root)
     if not os.path.exists(out):
         return None
-    if not os.path.isdir(out):
-        raise PipelineError(f"{out}: exists and is not a folder")
     if force:
         remove_outputs(out)
         return None
-    state = read_state(out)
     if os.path.isfile(os.path.join(out, "summary.json")):
         # a finished fit (a kill between its summary and the removal of .partial leaves both)
         shutil.rmtree(os.path.join(out, PARTIAL), ignore_errors=True)
@@ -161,6 +231,7 @@ def prepare_out(
         raise PipelineError(
             f"{out}: holds a finished fit; pass --force to overwrite it or choose another folder"
         )
+    state = read_state(out)
     if state is not None:
         if os.path.realpath(state.get("dataset", "")) != d:
             raise PipelineError(
@@ -231,3 +302,52 @@ def save_npz(path: str, **arrays) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+TILE_KEY = "_key"
+"""The member of a tile file that holds the :func:`tile_key` of the run that fitted it."""
+_TILE_NEEDS = ("alpha", "valid", "result")
+
+
+def tile_key(doc: dict, tile_rows: int, width: int) -> str:
+    """What a run's tiles are fitted from: its settings, the hashes of its inputs and frames
+    and its tile size (hex, 32 digits; not the dataset's location). A tile whose key differs
+    is another run's."""
+    ident = {k: doc.get(k) for k in ("settings", "inputs", "frames", "frame_hash")}
+    ident.update(tile_rows=int(tile_rows), width=int(width))
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def tile_problem(path: str, pixels: int, key: str | None) -> str | None:
+    """Why the tile file `path` cannot be reused by a run whose tiles hold `pixels` pixels and
+    carry `key` (``None``: a run started before tiles carried one, whose unmarked tiles are
+    its own), or ``None`` where it can. Reads the file's directory and array headers only."""
+    try:
+        with np.load(path) as z:
+            names = set(z.files)
+            missing = [n for n in _TILE_NEEDS if n not in names]
+            if missing:
+                return f"not a fitted tile (no {', '.join(missing)})"
+            if TILE_KEY in names:
+                own = str(z[TILE_KEY])
+                if own != key:
+                    return "fitted by another run (other inputs, options or tile size)"
+            elif key is not None:
+                return "fitted by another run (it carries no run key)"
+            for n in names - {TILE_KEY}:
+                if n.startswith("obs"):
+                    continue
+                with z.zip.open(n + ".npy") as f:
+                    version = np.lib.format.read_magic(f)
+                    read = (
+                        np.lib.format.read_array_header_1_0
+                        if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0
+                    )
+                    shape = read(f)[0]
+                if not shape or shape[0] != pixels:
+                    got = shape[0] if shape else "no"
+                    return f"holds {got} pixels per array ({n}), this run's tile {pixels}"
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        return f"unreadable ({type(e).__name__}: {e})"
+    return None
