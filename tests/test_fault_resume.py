@@ -194,6 +194,13 @@ def test_disk_full_while_writing_a_map_resumes_to_the_same_maps(
     same_maps(out, synthetic_fit[0])
 
 
+def test_output_in_a_folder_not_made_yet(ds, tmp_path):
+    out = tmp_path / "new" / "deeper" / "out"
+    with pytest.raises(Kill):
+        fit_capture(ds, out, SETTINGS, checkpoint=kill_at("state"))
+    assert (out / PARTIAL / "run.json").is_file()
+
+
 def test_a_second_run_into_the_same_folder_is_refused(
     ds, synthetic_fit, tmp_path, no_figure_drawing
 ):

@@ -182,6 +182,7 @@ class OutputLock:
 
     def claim(self) -> OutputLock:
         try:
+            os.makedirs(os.path.dirname(os.path.abspath(self.out)), exist_ok=True)
             os.mkdir(self.out)
             self.created = True
         except FileExistsError:
