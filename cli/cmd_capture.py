@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from silkjax_cli.common import CLIError, check_writable
+from silkjax_cli.common import CLIError, Interrupted, check_writable
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
@@ -129,12 +129,17 @@ def cmd_capture(args: argparse.Namespace) -> int:
     except SessionError as e:
         raise CLIError(str(e)) from None
     except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()  # before the line below, not after it
+            bar = None
+        if camera == "none":
+            raise
         print(
             f"silkjax capture: interrupted; the frames taken are journalled in {args.out}: run "
             "the same command with --resume to continue",
             file=sys.stderr,
         )
-        raise
+        raise Interrupted from None
     finally:
         if bar is not None:
             bar.close()

@@ -8,6 +8,7 @@ import sys
 
 from silkjax_cli.common import (
     CLIError,
+    Interrupted,
     busy,
     check_out,
     check_writable,
@@ -112,6 +113,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 "the same command again to resume",
                 file=sys.stderr,
             )
+            raise Interrupted from None
         raise
     print()
     print(summary_table(summary))

@@ -18,6 +18,10 @@ class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 1."""
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, after the command has said what was kept and how to go on (main adds no line)."""
+
+
 def floats(text: str) -> list[float]:
     try:
         return [float(x) for x in text.split(",") if x.strip()]

@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from silkjax_cli.common import CLIError, check_out_dir  # noqa: F401  (re-exported: older imports)
+# check_out_dir: re-exported for older imports
+from silkjax_cli.common import CLIError, Interrupted, check_out_dir  # noqa: F401
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,8 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:  # the system refused a read or a write: permission, full disk, ...
         print(f"silkjax {args.command}: error: {os_error_message(e)}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"silkjax {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        if not isinstance(e, Interrupted):  # else the command has said what to do next
+            print(f"silkjax {args.command}: interrupted", file=sys.stderr)
         return 130
 
 

@@ -292,3 +292,18 @@ def test_render_output_without_an_image_format(name, why, tmp_path, monkeypatch,
     _refused(capsys, tmp_path, ["render", "maps", "--out", name], f"{name}: ", why, ".png")
     argv = ["view", "maps", "--frames", "1", "--screenshot", name]
     _refused(capsys, tmp_path, argv, f"{name}: ", why)
+
+
+def test_an_interrupted_fit_says_how_to_resume_once(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during a fit printed its resume advice and then a second 'interrupted' line."""
+    import silkjax.pipeline as pipeline
+
+    def interrupted(dataset, out, *a, **k):
+        os.makedirs(os.path.join(out, pipeline.PARTIAL))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "fit_capture", interrupted)
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", "capture", "--out", "fit", "--quiet"]) == 130
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "run the same command again to resume" in lines[0], lines
