@@ -160,6 +160,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from silkjax.pipeline.recovery import recovery, recovery_table
     from silkjax_cli import demo
 
+    if args.bands is not None:
+        raise CLIError(
+            f"--bands {args.bands}: bench recovery fits both, six bands and plain RGB (3)"
+        )
     if args.json:
         check_out(args.json, args.force)  # before minutes of work, not after
     weaves = ("satin", "twill") if args.weave == "all" else (args.weave,)
@@ -387,7 +391,12 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
         "against three bands on held-out ColorChecker patches.",
     )
     b.add_argument("what", choices=("recovery", "spectral"))
-    b.add_argument("--out", default="silkjax-bench-spectral", help="spectral: output folder")
+    b.add_argument(
+        "--out",
+        default="silkjax-bench-spectral",
+        help="spectral: output folder (default ./silkjax-bench-spectral; a second run replaces "
+        "what the first wrote there)",
+    )
     b.add_argument(
         "--force",
         action="store_true",
@@ -401,3 +410,6 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
             a_.choices = ("satin", "twill", "all")
             a_.default = "all"
             a_.help = "weave, or all (default)"
+        if a_.dest == "bands":  # recovery runs 6 bands and 3; a --bands would be ignored
+            a_.default = None
+            a_.help = argparse.SUPPRESS

@@ -307,3 +307,9 @@ def test_an_interrupted_fit_says_how_to_resume_once(tmp_path, monkeypatch, capsy
     assert main(["fit", "capture", "--out", "fit", "--quiet"]) == 130
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "run the same command again to resume" in lines[0], lines
+
+
+def test_bench_recovery_refuses_a_bands_it_would_ignore(tmp_path, monkeypatch, capsys):
+    """`bench recovery --bands 3` was accepted and ignored (it fits six bands and three)."""
+    monkeypatch.chdir(tmp_path)
+    _refused(capsys, tmp_path, ["bench", "recovery", "--bands", "3"], "--bands 3", "both")
