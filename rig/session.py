@@ -8,7 +8,10 @@ frame follow from the arms and the turntable (:func:`arm_directions`).
 Each frame is written atomically (temporary file, fsync, rename) and then journalled
 (``capture-journal.jsonl``, one fsynced JSON line per frame). ``resume=True`` continues after a
 crash, a dropped link or an alarm without retaking journalled frames (a journalled frame whose
-file is missing or altered is retaken, and said so). ``frames.csv`` and ``capture.toml`` are
+file is missing or altered is retaken, and said so; a journal line cut by a crash is removed
+before the next record). After each exposure the controller's state and position are read
+again: a frame exposed while an alarm, a reset or a move happened is not kept (the stop names
+it; the resume takes it again). ``frames.csv`` and ``capture.toml`` are
 written when the last frame is in: a dataset without them is unfinished.
 
 Before anything moves or is written, the controller is connected and its settings checked, and
@@ -447,7 +450,17 @@ class Session:
         """Create the folder, the journal's header and the copies of the plan's files."""
         out = self.out
         os.makedirs(os.path.join(out, "images"), exist_ok=True)
-        if not os.path.exists(os.path.join(out, JOURNAL)):
+        jpath = os.path.join(out, JOURNAL)
+        if os.path.exists(jpath):
+            # a last line cut by a crash (no newline) is removed, else the next record would
+            # be appended to it and lost with it (that frame is retaken: _journal skipped it)
+            with open(jpath, "rb+") as f:
+                data = f.read()
+                if data and not data.endswith(b"\n"):
+                    f.truncate(data.rfind(b"\n") + 1)
+                    f.flush()
+                    os.fsync(f.fileno())
+        if not os.path.exists(jpath) or os.path.getsize(jpath) == 0:
             _fsync_write(
                 os.path.join(out, JOURNAL),
                 json.dumps({"plan": self.plan.digest, "frames": len(self.plan.frames)}) + "\n",
@@ -501,6 +514,34 @@ class Session:
                 f"{pwm:g}) before {f.file}"
             )
         self.filter_state = got
+
+    def _still(self, f: PlannedFrame) -> None:
+        """After `f`'s exposure: the controller's state and position read again. Raises what
+        :meth:`Grbl.status` raises (an alarm or a reset that came during the exposure) or
+        :class:`~silkjax_rig.grbl.GrblPositionError` where an axis is no longer where the move
+        left it."""
+        from silkjax_rig.grbl import GrblPositionError, GrblPositionUnknown
+
+        st = self.grbl.status()
+        self.grbl._check_state(st, f"during the exposure of {f.file}")
+        if not self.grbl.position_verified:  # a reset or a lost-position alarm meanwhile
+            why = getattr(self.grbl, "_lost", None) or "the position is no longer verified"
+            raise GrblPositionUnknown(
+                f"during the exposure of {f.file}: {why}; the frame is not kept. Home the axes "
+                "([rig] home = true) or confirm the position to continue"
+            )
+        now = self.grbl.rig_position(st)
+        tol = getattr(self.grbl, "tolerance", 1e-3)
+        moved = [
+            f"{ax} {self.position[ax]:g} -> {v:g} deg"
+            for ax, v in now.items()
+            if ax in self.position and abs(v - self.position[ax]) > tol
+        ]
+        if moved:
+            raise GrblPositionError(
+                f"the arms moved during the exposure of {f.file} ({', '.join(moved)}); the frame "
+                "is not kept"
+            )
 
     def _connect(self, todo: list[PlannedFrame]) -> None:
         """Connect and check settings, check every target against the soft-limit travel, then
@@ -582,9 +623,17 @@ class Session:
                             os.path.dirname(f.file),
                             f".{os.path.basename(f.file)}.tmp.tif",
                         )
-                        self.camera.capture(tmp, exposure_s=f.exposure_s)
-                        with open(tmp, "rb") as fh:
-                            os.fsync(fh.fileno())
+                        try:
+                            self.camera.capture(tmp, exposure_s=f.exposure_s)
+                            # the arms must still be where the frame says: an alarm, a reset
+                            # or a move during the exposure discards it (retaken on resume)
+                            self._still(f)
+                            with open(tmp, "rb") as fh:
+                                os.fsync(fh.fileno())
+                        except BaseException:
+                            if os.path.exists(tmp):
+                                os.unlink(tmp)
+                            raise
                         os.replace(tmp, final)
                 except GrblConnectionError as e:
                     if reconnects > 0:

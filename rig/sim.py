@@ -293,6 +293,12 @@ class SimulatedGrbl:
         with self._lock:
             self._send(text)
 
+    def reset_now(self) -> None:
+        """A reset now, as the reset button, a brown-out or a watchdog would (0x18's effect:
+        motion cleared, ALARM:3 if it moved, a banner)."""
+        with self._lock:
+            self._soft_reset(time.monotonic())
+
     def trigger_alarm(self, code: int = 1) -> None:
         """Raise an alarm now (1: a hard limit switch closes; as GRBL's limit interrupt, only
         outside the Alarm state)."""

@@ -596,3 +596,70 @@ def test_damaged_journal_is_one_clear_error(small_plan, tmp_path):
             s._journal()
     (out / JOURNAL).write_text(f'{head}\n{good}\n{{"index": 1, "fi')  # cut by a crash
     assert list(s._journal()) == [0]
+
+
+def test_a_journal_line_cut_by_a_crash_does_not_swallow_the_next_record(small_plan, tmp_path):
+    """A crash in the middle of a journal append leaves a last line without its newline; the
+    resume retakes that frame and appends its record. Appended straight after the cut line,
+    the record was merged into it (one line that is not JSON), so the next resume lost it and
+    retook that frame again. Now the cut line is removed first: each frame taken once more at
+    most, every journal line a record."""
+    from silkjax_rig.session import JOURNAL, SessionError
+
+    out = str(tmp_path / "c")
+    with pytest.raises(SessionError, match="link to the controller lost"):
+        run_session(small_plan, out, drop_after=8)
+    jp = os.path.join(out, JOURNAL)
+    text = open(jp).read()
+    n0 = len(journal(out))
+    cut = text[: text.rindex("\n", 0, len(text) - 1) + 1]  # the last record ...
+    open(jp, "w").write(cut + text[len(cut) : len(cut) + 20])  # ... cut by a crash
+    with pytest.raises(SessionError, match="link to the controller lost"):
+        run_session(small_plan, out, drop_after=8, resume=True)
+    lines = open(jp).read().splitlines()
+    for ln in lines:
+        json.loads(ln)  # every line whole
+    n1 = len(lines) - 1
+    assert n1 > n0
+    summary, taken = run_session(small_plan, out, resume=True)
+    assert taken == summary["frames"] - n1  # no journalled frame retaken
+    assert sorted(r["index"] for r in journal(out)) == list(range(summary["frames"]))
+
+
+@pytest.mark.parametrize("fault", ["alarm", "reset"])
+def test_an_alarm_or_reset_during_an_exposure_discards_that_frame(small_plan, tmp_path, fault):
+    """A hard limit (ALARM:1) or a controller reset while the camera exposes: the arm may not
+    have been where the journal would say. The position is read again after each exposure;
+    the frame is not kept nor journalled, the stop names it, and the resume takes it (with
+    the position re-verified by homing)."""
+    from silkjax_rig.camera import SimulatedCamera
+    from silkjax_rig.session import SessionError
+
+    real = SimulatedCamera.capture
+    n = {"k": 0}
+
+    def capture(self, path, *, exposure_s):
+        n["k"] += 1
+        if n["k"] == 5:
+            sim = run_session.sim_now
+            if fault == "alarm":
+                sim.trigger_alarm(1)
+            else:
+                sim.reset_now()
+        real(self, path, exposure_s=exposure_s)
+
+    out = str(tmp_path / "c")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(SimulatedCamera, "capture", capture)
+    try:
+        with pytest.raises(SessionError, match=r"at frame 5/") as e:
+            run_session(small_plan, out, setup=lambda sim: setattr(run_session, "sim_now", sim))
+    finally:
+        mp.undo()
+    assert "4 frames are captured" in str(e.value), e.value
+    rec = journal(out)
+    assert [r["index"] for r in rec] == [0, 1, 2, 3]
+    files = [f for f in os.listdir(os.path.join(out, "images"))]
+    assert sorted(files) == sorted(r["file"].split("/")[1] for r in rec), files
+    summary, taken = run_session(small_plan, out, resume=True)
+    assert taken == summary["frames"] - 4
