@@ -25,6 +25,7 @@ The plan format is documented in ``docs/capture-format.md`` ("Capture plans").
 
 from __future__ import annotations
 
+import filecmp
 import hashlib
 import itertools
 import json
@@ -473,11 +474,17 @@ class Session:
             for k in keys:
                 rel = self.plan.manifest.get(table, {}).get(k)
                 if rel:
-                    dst = os.path.join(out, rel)
-                    if not os.path.exists(dst):
-                        os.makedirs(os.path.dirname(dst) or out, exist_ok=True)
-                        shutil.copyfile(os.path.join(base, rel), dst + ".tmp")
-                        os.replace(dst + ".tmp", dst)
+                    dst, src = os.path.join(out, rel), os.path.join(base, rel)
+                    if os.path.exists(dst) and filecmp.cmp(src, dst, shallow=False):
+                        continue
+                    if os.path.exists(dst):  # edited next to the plan since the capture began
+                        self.echo(
+                            f"{dst}: updated from {src}, which changed since this capture "
+                            f"started ([{table}] {k})"
+                        )
+                    os.makedirs(os.path.dirname(dst) or out, exist_ok=True)
+                    shutil.copyfile(src, dst + ".tmp")
+                    os.replace(dst + ".tmp", dst)
 
     def _targets(self, f: PlannedFrame) -> dict[str, float]:
         r = self.plan.rig

@@ -663,3 +663,31 @@ def test_an_alarm_or_reset_during_an_exposure_discards_that_frame(small_plan, tm
     assert sorted(files) == sorted(r["file"].split("/")[1] for r in rec), files
     summary, taken = run_session(small_plan, out, resume=True)
     assert taken == summary["frames"] - 4
+
+
+def test_a_plan_file_edited_before_the_resume_reaches_the_dataset(small_plan, tmp_path):
+    """The files a plan names are copied into the dataset when the capture starts; one edited
+    next to the plan before a resume (a corrected chart reference) replaced the copy only in
+    a new capture: the resumed dataset kept the old one silently. Now the copy is updated and
+    the resume says so; an edit of the plan itself is still refused."""
+    from silkjax_rig.session import SessionError
+
+    plan = copy_plan(small_plan, tmp_path, lambda t: t)
+    out = str(tmp_path / "c")
+    with pytest.raises(SessionError, match="link to the controller lost"):
+        run_session(plan, out, drop_after=6)
+    ref = os.path.join(os.path.dirname(plan), "chart_reference.csv")
+    copy = os.path.join(out, "chart_reference.csv")
+    assert open(copy).read() == open(ref).read()
+    lines = open(ref).read().splitlines()
+    cells = lines[3].split(",")
+    cells[5] = "0.4321"
+    open(ref, "w").write("\n".join(lines[:3] + [",".join(cells)] + lines[4:]) + "\n")
+    said: list[str] = []
+    run_session(plan, out, resume=True, messages=said)
+    assert open(copy).read() == open(ref).read()
+    assert any("chart_reference.csv: updated from" in m for m in said), said
+    with open(plan, "a") as f:
+        f.write("\n# edited\n")
+    with pytest.raises(SessionError, match="another plan"):
+        run_session(plan, out, resume=True)
