@@ -53,9 +53,31 @@ def check_image_out(path: str) -> None:
         )
 
 
+def gl_context():
+    """A headless OpenGL context for ``--gpu`` (EGL, else an X display, as
+    :class:`silkjax.viewer.GPURenderer` tries them), or a one-line error saying what is missing
+    (moderngl raised a bare ``Exception`` with a traceback)."""
+    import moderngl
+
+    try:
+        return moderngl.create_standalone_context(backend="egl")
+    except Exception as egl:
+        try:
+            return moderngl.create_standalone_context()
+        except Exception as x11:
+            raise CLIError(
+                f"--gpu: no OpenGL context (EGL: {egl}; X11: {x11}): install Mesa's EGL "
+                "(Debian: libegl1 libgl1-mesa-dri; ./dev does it when run as root), or drop "
+                "--gpu for the JAX renderer"
+            ) from None
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     check_out(args.out, args.force)
     check_image_out(args.out)
+    if args.gpu and args.appearance != "none":
+        raise CLIError("--appearance runs in the JAX reference renderer; drop --gpu")
+    ctx = gl_context() if args.gpu else None  # before the maps are read
 
     import jax.numpy as jnp
     import numpy as np
@@ -86,12 +108,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     cm = datasets.cmfs()
     linear = args.space == "linear" or args.out.lower().endswith(".exr")
     space = "srgb" if args.space == "linear" else args.space
-    if args.gpu and args.appearance != "none":
-        raise CLIError("--appearance runs in the JAX reference renderer; drop --gpu")
     if args.gpu:
         from silkjax.viewer import GPURenderer
 
-        g = GPURenderer.from_maps(m)
+        g = GPURenderer.from_maps(m, ctx=ctx)
         img = g.render(L, V, E, cm, space=space, adaptation=args.adaptation, encode=not linear)
     else:
         maps = render.RenderMaps.from_maps(m)

@@ -313,3 +313,16 @@ def test_bench_recovery_refuses_a_bands_it_would_ignore(tmp_path, monkeypatch, c
     """`bench recovery --bands 3` was accepted and ignored (it fits six bands and three)."""
     monkeypatch.chdir(tmp_path)
     _refused(capsys, tmp_path, ["bench", "recovery", "--bands", "3"], "--bands 3", "both")
+
+
+def test_render_gpu_without_opengl_says_what_to_install(tmp_path, monkeypatch, capsys):
+    """No EGL and no X display: moderngl's bare Exception was a two-part traceback."""
+    import moderngl
+
+    def no_gl(**kw):
+        raise Exception("requested device index 0, but found 0 devices")  # moderngl's own type
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", no_gl)
+    monkeypatch.chdir(tmp_path)
+    argv = ["render", "maps", "--gpu", "--out", "silk.png"]
+    _refused(capsys, tmp_path, argv, "--gpu: no OpenGL context", "found 0 devices", "drop --gpu")
