@@ -388,7 +388,8 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
         help="recovery of the synthetic sample's truth, or the 3- vs 6-band spectral comparison",
         description="recovery: simulate and fit satin, twill and a plain-RGB capture and print "
         "how well each recovers the ground truth; spectral: the chart-only comparison of six "
-        "against three bands on held-out ColorChecker patches.",
+        "against three bands on held-out ColorChecker patches (of the options below it takes "
+        "--out, --force, --camera and --noise; the others are recovery's).",
     )
     b.add_argument("what", choices=("recovery", "spectral"))
     b.add_argument(
