@@ -432,6 +432,18 @@ class Session:
             self.echo(
                 f"retaking {len(retake)} journalled frame(s) whose file is missing or changed: {', '.join(retake[:5])}"
             )
+        unjournalled = [
+            f.file
+            for f in self.plan.frames
+            if f.index not in done
+            and f.file not in retake
+            and os.path.isfile(os.path.join(out, f.file))
+        ]
+        if unjournalled:  # a stop between a frame's rename and its journal line
+            self.echo(
+                f"retaking {len(unjournalled)} frame(s) written but not journalled when the "
+                f"capture stopped (its position was not recorded): {', '.join(unjournalled[:5])}"
+            )
         base = os.path.dirname(self.plan.path)
         for table, keys in COPIED.items():
             for k in keys:

@@ -614,8 +614,11 @@ def test_a_journal_line_cut_by_a_crash_does_not_swallow_the_next_record(small_pl
     n0 = len(journal(out))
     cut = text[: text.rindex("\n", 0, len(text) - 1) + 1]  # the last record ...
     open(jp, "w").write(cut + text[len(cut) : len(cut) + 20])  # ... cut by a crash
+    lost = json.loads(text[len(cut) :])["file"]
+    said: list[str] = []
     with pytest.raises(SessionError, match="link to the controller lost"):
-        run_session(small_plan, out, drop_after=8, resume=True)
+        run_session(small_plan, out, drop_after=8, resume=True, messages=said)
+    assert any("written but not journalled" in m and lost in m for m in said), said
     lines = open(jp).read().splitlines()
     for ln in lines:
         json.loads(ln)  # every line whole
