@@ -216,3 +216,26 @@ def test_a_second_run_into_the_same_folder_is_refused(
     fit_capture(ds, out, SETTINGS, checkpoint=second)
     assert len(seen) == 1 and str(out) in seen[0] and "\n" not in seen[0], seen
     same_maps(out, synthetic_fit[0])
+
+
+def test_a_resume_keeps_its_own_automatic_tile_size(
+    ds, synthetic_fit, tmp_path, monkeypatch, no_figure_drawing
+):
+    """Without --tile-rows the tile size is chosen from the memory budget; a resume (by a
+    silkjax whose budget or rule changed) keeps the size its tiles were fitted with."""
+    import silkjax.pipeline.run as run
+    import silkjax.pipeline.state as st
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(run, "tile_rows_for", lambda *a: 16)
+    with pytest.raises(Kill):
+        fit_capture(ds, out, FitSettings(), checkpoint=kill_at("fit:1"))
+    monkeypatch.setattr(run, "tile_rows_for", lambda *a: 32)
+    saved: list[str] = []
+    real = st.save_npz
+    monkeypatch.setattr(
+        st, "save_npz", lambda p, **a: (saved.append(os.path.basename(p)), real(p, **a))
+    )
+    fit_capture(ds, out, FitSettings())
+    assert saved == ["tile_00002.npz", "tile_00003.npz"], saved
+    same_maps(out, synthetic_fit[0])
