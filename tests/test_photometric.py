@@ -505,6 +505,9 @@ def test_ps_folder_errors(tmp_path):
     write_image(d / "b.png", np.zeros((5, 4, 3)), bits=8)
     with pytest.raises(DataError, match=r"b\.png: image is 4x5x3, the first image a\.png is 4x4x3"):
         read_ps_folder(d)
+    # a missing lights file is named before any image is decoded (here b.png would fail)
+    with pytest.raises(DataError, match=r"nope\.txt: cannot read"):
+        read_ps_folder(d, lights=tmp_path / "nope.txt")
 
 
 def test_relative_intensities_from_matte_reference():

@@ -190,6 +190,11 @@ def read_ps_folder(
     if not os.path.isdir(folder):
         raise DataError(folder, "not a folder")
     names = _list_images(folder)
+    # the lights first: a missing or malformed file is named before the images are decoded
+    lpath = (
+        os.fspath(lights) if lights is not None else os.path.join(folder, "light_directions.txt")
+    )
+    L = read_lights(lpath, len(names)) if (lights is not None or os.path.exists(lpath)) else None
     imgs = []
     shape = None
     for n in names:
@@ -221,10 +226,6 @@ def read_ps_folder(
         mask = m.max(axis=2) > 0.5
         if not mask.any():
             raise DataError(mpath, "mask marks no pixels (expected the object's pixels non-zero)")
-    lpath = (
-        os.fspath(lights) if lights is not None else os.path.join(folder, "light_directions.txt")
-    )
-    L = read_lights(lpath, len(names)) if (lights is not None or os.path.exists(lpath)) else None
     ipath = os.path.join(folder, "light_intensities.txt")
     intens = None
     if os.path.exists(ipath):
