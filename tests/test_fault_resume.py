@@ -239,3 +239,27 @@ def test_a_resume_keeps_its_own_automatic_tile_size(
     fit_capture(ds, out, FitSettings())
     assert saved == ["tile_00002.npz", "tile_00003.npz"], saved
     same_maps(out, synthetic_fit[0])
+
+
+def test_force_and_resume_leave_the_users_temporary_looking_files(ds, synthetic_fit, tmp_path):
+    """A killed fit's temporary files are removed (a map's ``mu.tmpPID.exr``, the summary's
+    ``summary.json.tmp``), but a file of the user's in the output folder that only looks
+    temporary is not the fit's: --force and a resume removed ``notes.tmp`` and
+    ``data.tmp2.csv`` too."""
+    out = tmp_path / "o"
+    shutil.copytree(synthetic_fit[0], out)
+    mine = {"notes.tmp": "mine", "data.tmp2.csv": "a,b"}
+    for name, text in mine.items():
+        (out / name).write_text(text)
+    ours = [out / "mu.tmp4242.exr", out / "summary.json.tmp", out / "heldout.tmp77.exr"]
+    for p in ours:
+        p.write_bytes(b"\0" * 100)
+    with pytest.raises(Kill):
+        fit_capture(ds, out, SETTINGS, force=True, checkpoint=kill_at("state"))
+    assert sorted(os.listdir(out)) == sorted([PARTIAL, *mine])
+    (out / "alpha.tmp99.exr").write_bytes(b"\0")  # as a kill in the maps stage leaves
+    with pytest.raises(Kill):  # the resume removes the fit's debris only
+        fit_capture(ds, out, SETTINGS, checkpoint=kill_at("calibrate"))
+    assert sorted(n for n in os.listdir(out) if ".tmp" in n) == sorted(mine)
+    for name, text in mine.items():
+        assert (out / name).read_text() == text

@@ -42,9 +42,31 @@ OUTPUTS = (
     "summary.json",
     "colours.csv",
     "previews",
+    "model.exr",
+    "params.exr",
+    "normal_std.exr",
+    "heldout.exr",
+    "fibre.exr",
 )
-"""Everything a fit writes into its output folder (besides ``.partial/``)."""
+"""Everything a fit writes into its output folder (besides ``.partial/``; the last five are
+the model family's maps, :data:`silkjax.pipeline.reflection.MAP_NAMES`)."""
 _DEBRIS = re.compile(r"(\.tmp\d+\.[A-Za-z0-9]+|\.tmp\.npz|\.tmp)$")
+
+
+def _debris_of_ours(name: str, top: bool) -> bool:
+    """Whether `name` is a temporary file a fit leaves when killed (``mu.tmpPID.exr``,
+    ``summary.json.tmp``, ``tile_00003.npz.tmp.npz``). In the output folder itself (`top`)
+    only those of the fit's own outputs (:data:`OUTPUTS`): a file of the user's that merely
+    looks temporary (``notes.tmp``, ``data.tmp2.csv``) is not the fit's to remove."""
+    m = _DEBRIS.search(name)
+    if m is None:
+        return False
+    if not top:
+        return True
+    stem, suffix = name[: m.start()], m.group(1)
+    if suffix in (".tmp", ".tmp.npz"):
+        return stem in OUTPUTS
+    return f"{stem}.{suffix.rsplit('.', 1)[1]}" in OUTPUTS
 
 
 class InputChanged(PipelineError):
@@ -90,14 +112,15 @@ def read_state(out: str, strict: bool = True) -> dict | None:
 
 def clean_debris(out: str) -> list[str]:
     """Remove temporary files a killed run left (``*.tmpPID.exr``, ``*.tmp.npz``, ``*.tmp``) in
-    the output folder, its previews and its partial state; returns their paths."""
+    the output folder (those of its :data:`OUTPUTS` only), its previews and its partial state;
+    returns their paths."""
     gone = []
     for d in (out, os.path.join(out, "previews"), os.path.join(out, PARTIAL), tiles_dir(out)):
         if not os.path.isdir(d):
             continue
         for name in os.listdir(d):
             p = os.path.join(d, name)
-            if _DEBRIS.search(name) and os.path.isfile(p):
+            if _debris_of_ours(name, d == out) and os.path.isfile(p):
                 os.unlink(p)
                 gone.append(p)
     return gone
