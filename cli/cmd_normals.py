@@ -68,7 +68,11 @@ def cmd_normals(args: argparse.Namespace) -> int:
             raise CLIError(
                 f"{args.ball}: needs a mask image marking the ball (e.g. chrome.mask.tga)"
             )
-        lights = photometric.lights_from_ball(ball.images.mean(axis=3), ball.mask)
+        try:
+            lights = photometric.lights_from_ball(ball.images.mean(axis=3), ball.mask)
+        except photometric.NotAMirrorBall as e:
+            path = os.path.join(args.ball, ball.names[e.index])
+            raise CLIError(f"{path}: {e.reason}") from None
         print(f"calibrated {K} light directions from the mirrored ball in {args.ball}")
     elif data.lights is not None:
         lights = data.lights

@@ -34,6 +34,8 @@ __all__ = [
     "PSResult",
     "normals",
     "lights_from_ball",
+    "NotAMirrorBall",
+    "BALL_HIGHLIGHT_MAX",
     "fit_circle",
     "relative_intensities",
     "height_from_normals",
@@ -1508,8 +1510,28 @@ def _box_blur(img: np.ndarray, k: int) -> np.ndarray:
     return (s[n:, n:] - s[:-n, n:] - s[n:, :-n] + s[:-n, :-n]) / (n * n)
 
 
-def _highlight(img: np.ndarray, mask: np.ndarray, radius: float) -> tuple[float, float]:
-    """Sub-pixel highlight position: intensity-weighted centroid of the brightest blob."""
+BALL_HIGHLIGHT_MAX = 0.1
+"""Largest fraction of the ball's pixels above the highlight's half level (halfway from the
+ball's median to the peak) that :func:`lights_from_ball` takes for a mirror's highlight.
+Measured: 0.20-0.31 % on a real chrome ball (tests' uw_psmImages_chrome, 12 lights), 0.02-0.13 %
+on DiLiGenT's glossy ball (its specular peak sits where a mirror's would, so it calibrates too);
+a matte sphere's shading puts ~27 % of the ball there whatever the light (and its brightest
+point is where n = l, not the mirror's n = h: the lights come out wrong by their own angle)."""
+
+
+class NotAMirrorBall(ValueError):
+    """:func:`lights_from_ball` was given an image (`index`) whose bright region is too large
+    for a mirror's highlight (:data:`BALL_HIGHLIGHT_MAX`); `reason` says so without naming the
+    image (callers that know its file name it)."""
+
+    def __init__(self, reason: str, index: int):
+        super().__init__(f"lights_from_ball: image {index}: {reason}")
+        self.reason, self.index = reason, index
+
+
+def _highlight(img: np.ndarray, mask: np.ndarray, radius: float) -> tuple[float, float, float]:
+    """Sub-pixel highlight position: intensity-weighted centroid of the brightest blob; and the
+    fraction of the ball's pixels above its half level."""
     k = max(1, int(round(radius / 60)))
     blurred = np.where(mask, _box_blur(img, k), -np.inf)  # a lone hot pixel cannot win
     y0, x0 = np.unravel_index(np.argmax(blurred), img.shape)
@@ -1523,10 +1545,11 @@ def _highlight(img: np.ndarray, mask: np.ndarray, radius: float) -> tuple[float,
     peak = win.max()
     floor = np.median(img[mask])
     level = floor + 0.5 * (peak - floor)
+    bright = float(np.mean(img[mask] > level))
     wt = np.clip(win - level, 0.0, None)
     if wt.sum() <= 0:
-        return float(x0), float(y0)
-    return float((wt * xs).sum() / wt.sum()), float((wt * ys).sum() / wt.sum())
+        return float(x0), float(y0), bright
+    return float((wt * xs).sum() / wt.sum()), float((wt * ys).sum() / wt.sum()), bright
 
 
 def lights_from_ball(images: ArrayLike, mask: ArrayLike) -> np.ndarray:
@@ -1542,6 +1565,10 @@ def lights_from_ball(images: ArrayLike, mask: ArrayLike) -> np.ndarray:
     ``(H, W)`` true on the ball.
 
     **Returns:** unit light directions ``(K, 3)``, x right, y up, z towards the camera.
+
+    **Raises:** :class:`NotAMirrorBall` (a ``ValueError``, with the image's `index`) where more
+    than :data:`BALL_HIGHLIGHT_MAX` of the ball is above the highlight's half level: a matte
+    sphere (whose lights would come out wrong by their own angle) or an overexposed frame.
     """
     imgs = np.asarray(images, dtype=np.float64)
     m = np.asarray(mask, bool)
@@ -1553,7 +1580,15 @@ def lights_from_ball(images: ArrayLike, mask: ArrayLike) -> np.ndarray:
     out = np.zeros((imgs.shape[0], 3))
     v = np.array([0.0, 0.0, 1.0])
     for i, img in enumerate(imgs):
-        hx, hy = _highlight(img, m, r)
+        hx, hy, bright = _highlight(img, m, r)
+        if bright > BALL_HIGHLIGHT_MAX:
+            raise NotAMirrorBall(
+                f"{100 * bright:.0f} % of the ball is above half its "
+                f"highlight's peak, where a mirrored ball's highlight covers under "
+                f"{100 * BALL_HIGHLIGHT_MAX:g} %: a matte sphere, or an overexposed frame? (the "
+                "lights need a chrome ball)",
+                i,
+            )
         nx, ny = (hx - cx) / r, -(hy - cy) / r
         s = nx * nx + ny * ny
         if s > 1:

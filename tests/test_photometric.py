@@ -435,7 +435,7 @@ def test_height_from_normals_recovers_a_smooth_surface():
     assert np.abs(zr - z).max() < 0.1 * np.abs(z).max()
 
 
-def test_cli_normals_with_ball_calibration(tmp_path):
+def test_cli_normals_with_ball_calibration(tmp_path, capsys):
     rng = np.random.default_rng(5)
     L = _lights(8, rng, np.radians(55))
     obj, ball = tmp_path / "obj", tmp_path / "ball"
@@ -490,6 +490,19 @@ def test_cli_normals_with_ball_calibration(tmp_path):
     assert (
         main(["normals", "--images", str(obj), "--ball", str(ball), "--out", str(out)]) == 1
     )  # no overwrite
+    # the object's own (matte) sphere given as the ball: refused naming its first image, not
+    # lights wrong by their own angle (the brightest point of a matte sphere is where n = l)
+    capsys.readouterr()
+    bad = ["normals", "--images", str(obj), "--ball", str(obj), "--out", str(tmp_path / "o2")]
+    assert main(bad) == 1
+    err = capsys.readouterr().err
+    assert f"{obj / '000.png'}: " in err and "a matte sphere" in err, err
+    assert not (tmp_path / "o2").exists()
+    # the check itself: every light of a matte sphere refused, a mirror's highlight taken
+    shade = np.stack([np.maximum(N @ l, 0) * inside for l in L]) + 0.02 * inside
+    with pytest.raises(ps.NotAMirrorBall) as e:
+        ps.lights_from_ball(shade[3:], inside)
+    assert e.value.index == 0 and "% of the ball is above half" in e.value.reason
 
 
 def test_ps_folder_errors(tmp_path):

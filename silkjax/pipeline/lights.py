@@ -124,7 +124,11 @@ def calibrate_lights(
         with ThreadPoolExecutor(READ_THREADS) as pool:
             read = dict(zip(frames, pool.map(grey, frames)))
         imgs = np.stack([read[balls[f.light_angles]] for f in ps])
-        L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
+        try:
+            L = photometric.lights_from_ball(imgs, m[y0:y1, x0:x1])
+        except photometric.NotAMirrorBall as e:
+            f = balls[ps[e.index].light_angles]
+            raise PipelineError(f"{f.path}: {e.reason}") from None
     dev = np.degrees(np.arccos(np.clip(np.sum(L * nominal, axis=1), -1, 1)))
     radius = photometric.fit_circle(m[y0:y1, x0:x1])[2]
     prec = ball_precision_deg(radius, nominal)
