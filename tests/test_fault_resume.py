@@ -263,3 +263,18 @@ def test_force_and_resume_leave_the_users_temporary_looking_files(ds, synthetic_
     assert sorted(n for n in os.listdir(out) if ".tmp" in n) == sorted(mine)
     for name, text in mine.items():
         assert (out / name).read_text() == text
+
+
+def test_a_file_system_without_flock_runs_unlocked(ds, tmp_path, monkeypatch):
+    """flock failing for another reason than a holder (ENOLCK on some network file systems)
+    is no second run: the fit goes on without the lock."""
+    import fcntl
+
+    def flock(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", flock)
+    out = tmp_path / "out"
+    with pytest.raises(Kill):
+        fit_capture(ds, out, SETTINGS, checkpoint=kill_at("state"))
+    assert (out / PARTIAL / "run.json").is_file()

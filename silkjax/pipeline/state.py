@@ -214,16 +214,22 @@ class OutputLock:
             import fcntl
         except ImportError:  # no flock (Windows): no lock
             return self
-        self.fd = os.open(self.out, os.O_RDONLY)
+        try:
+            self.fd = os.open(self.out, os.O_RDONLY)
+        except OSError:  # a folder that cannot be opened for reading: no lock
+            return self
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             os.close(self.fd)
             self.fd = None
             raise PipelineError(
                 f"{self.out}: another silkjax fit is writing into this folder now; wait for it "
                 "to finish (or stop it) and run the command again, or choose another folder"
             ) from None
+        except OSError:  # a file system without flock (ENOLCK, EOPNOTSUPP): no lock
+            os.close(self.fd)
+            self.fd = None
         return self
 
     def release(self) -> None:
