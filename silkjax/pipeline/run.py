@@ -85,8 +85,12 @@ def fit_capture(
     Resuming: the run's state is written before the first stage and keys on the content of
     every input (the small files' bytes, the frames' file bytes, hashed while the scan reads
     them: :data:`silkjax.pipeline.scan.FRAME_HASH`; a run started before keeps its own kind) and
-    on `settings`; a changed input stops the run naming it. An error before any tile
-    is fitted removes what the run created; after, the folder stays resumable.
+    on `settings`; a changed input stops the run naming it. A finished tile is reused only
+    where it is whole and this run's (:func:`silkjax.pipeline.state.tile_problem`: its pixel
+    count and run key); any other is named and fitted again. A state this silkjax cannot read
+    is refused, the folder kept. One run at a time writes into a folder
+    (:class:`silkjax.pipeline.state.OutputLock`). An error before any tile is fitted removes
+    what the run created; after, the folder stays resumable.
 
     **Returns:**
 
