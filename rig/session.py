@@ -644,6 +644,12 @@ class Session:
                         )
                         try:
                             self.camera.capture(tmp, exposure_s=f.exposure_s)
+                            if not os.path.isfile(tmp) or os.path.getsize(tmp) == 0:
+                                raise CameraError(
+                                    f"the camera returned without an image for {f.file} ("
+                                    + ("an empty file" if os.path.isfile(tmp) else "no file")
+                                    + ")"
+                                )
                             # the arms must still be where the frame says: an alarm, a reset
                             # or a move during the exposure discards it (retaken on resume)
                             self._still(f)

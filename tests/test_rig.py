@@ -694,3 +694,35 @@ def test_a_plan_file_edited_before_the_resume_reaches_the_dataset(small_plan, tm
         f.write("\n# edited\n")
     with pytest.raises(SessionError, match="another plan"):
         run_session(plan, out, resume=True)
+
+
+@pytest.mark.parametrize("writes", ["nothing", "empty"])
+def test_a_camera_that_returns_without_an_image(small_plan, tmp_path, writes):
+    """A camera that reports success but wrote no file (a FileNotFoundError traceback before)
+    or an empty one (journalled as a frame before): a stop naming the frame, the frames before
+    it kept, nothing of it left; the resume takes it."""
+    from silkjax_rig.camera import SimulatedCamera
+    from silkjax_rig.session import SessionError
+
+    real = SimulatedCamera.capture
+    n = {"k": 0}
+
+    def capture(self, path, *, exposure_s):
+        n["k"] += 1
+        if n["k"] != 3:
+            return real(self, path, exposure_s=exposure_s)
+        if writes == "empty":
+            open(path, "wb").close()
+
+    out = str(tmp_path / "c")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(SimulatedCamera, "capture", capture)
+    try:
+        with pytest.raises(SessionError, match=r"frame 3/.*without an image.*2 frames are") as e:
+            run_session(small_plan, out)
+    finally:
+        mp.undo()
+    assert ("an empty file" if writes == "empty" else "no file") in str(e.value)
+    assert len(journal(out)) == 2 and len(os.listdir(os.path.join(out, "images"))) == 2
+    summary, taken = run_session(small_plan, out, resume=True)
+    assert taken == summary["frames"] - 2
