@@ -704,6 +704,7 @@ class Session:
                     GrblPositionError,
                     GrblTravelError,
                     CameraError,
+                    OSError,  # the frame's write: a full disk, a folder gone read-only
                 ) as e:
                     self.grbl.abort()
                     raise SessionError(

@@ -726,3 +726,34 @@ def test_a_camera_that_returns_without_an_image(small_plan, tmp_path, writes):
     assert len(journal(out)) == 2 and len(os.listdir(os.path.join(out, "images"))) == 2
     summary, taken = run_session(small_plan, out, resume=True)
     assert taken == summary["frames"] - 2
+
+
+def test_a_full_disk_while_a_frame_is_written(small_plan, tmp_path):
+    """The camera's write fails (ENOSPC): the stop says at which frame and how many are kept
+    (an OSError traceback before, without either); the resume goes on from there."""
+    import errno
+
+    from silkjax_rig.camera import SimulatedCamera
+    from silkjax_rig.session import SessionError
+
+    real = SimulatedCamera.capture
+    n = {"k": 0}
+
+    def capture(self, path, *, exposure_s):
+        n["k"] += 1
+        if n["k"] == 4:
+            open(path, "wb").write(b"II*\0" + b"\0" * 100)  # half a frame, then the disk is full
+            raise OSError(errno.ENOSPC, "No space left on device", path)
+        return real(self, path, exposure_s=exposure_s)
+
+    out = str(tmp_path / "c")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(SimulatedCamera, "capture", capture)
+    try:
+        with pytest.raises(SessionError, match=r"frame 4/.*No space left.*3 frames are captured"):
+            run_session(small_plan, out)
+    finally:
+        mp.undo()
+    assert len(os.listdir(os.path.join(out, "images"))) == 3  # no half frame left
+    summary, taken = run_session(small_plan, out, resume=True)
+    assert taken == summary["frames"] - 3
