@@ -39,6 +39,13 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+try:  # a pty or USB serial gone under pyserial's flush/tcdrain raises termios.error (EIO),
+    import termios  # which is not an OSError
+
+    _TTY_ERRORS: tuple[type[Exception], ...] = (termios.error,)
+except ImportError:  # Windows
+    _TTY_ERRORS = ()
+
 __all__ = [
     "ERRORS",
     "ALARMS",
@@ -403,11 +410,11 @@ class Grbl:
         opener = self._serial_for_url or serial.serial_for_url
         try:
             self._ser = opener(self.port, baudrate=self.baudrate, timeout=0.02)
-        except (serial.SerialException, OSError, ValueError) as e:
+        except (serial.SerialException, OSError, ValueError, *_TTY_ERRORS) as e:
             raise GrblConnectionError(f"{self.port}: cannot open the serial port ({e})") from None
         try:
             self._ser.reset_input_buffer()  # nothing stale from before this connection
-        except (serial.SerialException, OSError):
+        except (serial.SerialException, OSError, *_TTY_ERRORS):
             pass
         self._lines = LineBuffer()
         self._rx.clear()
@@ -428,7 +435,7 @@ class Grbl:
         try:
             self._ser.write(data)
             self._ser.flush()
-        except (serial.SerialException, OSError) as e:
+        except (serial.SerialException, OSError, *_TTY_ERRORS) as e:
             raise self._link_lost("writing", e) from None
 
     def _read(self, until: float) -> bool:
@@ -440,7 +447,7 @@ class Grbl:
                 raise GrblConnectionError(f"{self.port}: not connected (call open())")
             try:
                 data = self._ser.read(self._ser.in_waiting or 1)
-            except (serial.SerialException, OSError, TypeError) as e:
+            except (serial.SerialException, OSError, TypeError, *_TTY_ERRORS) as e:
                 raise self._link_lost("reading", e) from None
             if data:
                 self._rx.extend(self._lines.feed(data))
@@ -453,7 +460,7 @@ class Grbl:
 
         try:
             return self._ser.in_waiting
-        except (serial.SerialException, OSError, TypeError) as e:
+        except (serial.SerialException, OSError, TypeError, *_TTY_ERRORS) as e:
             raise self._link_lost("reading", e) from None
 
     def _pump(self, until: float) -> bool:

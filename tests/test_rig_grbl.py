@@ -13,6 +13,7 @@ from silkjax_rig.grbl import (
     ALARMS,
     Grbl,
     GrblAlarm,
+    GrblConnectionError,
     GrblError,
     GrblPositionUnknown,
     GrblSettingsError,
@@ -425,3 +426,20 @@ def test_parse_line_kinds():
     assert parse_line(">G1X5:error:22").code == 22
     assert parse_line("[GC:G0 G54 G17 G21 G90 G94 M5 M9 T0 F0 S0]").kind == "msg"
     assert parse_line("ALARM:10").code == 10
+
+
+def test_a_tty_gone_under_flush_is_a_lost_link_not_a_termios_traceback():
+    """A USB serial unplugged (or a pty closed) while pyserial flushes raises termios.error
+    (EIO) from tcdrain, which is not an OSError: it escaped the driver as a traceback (seen
+    once in CI, where the simulator's link dropped mid-write). Now it is a lost link, as the
+    other serial failures are, which the capture session turns into its resumable stop."""
+    termios = pytest.importorskip("termios")
+    g, link = scripted({})
+
+    def gone() -> None:
+        raise termios.error(5, "Input/output error")
+
+    link.flush = gone
+    with pytest.raises(GrblConnectionError, match=r"link lost while writing .*Input/output"):
+        g.command("M5")
+    assert g._ser is None  # closed: a reconnect opens it anew
