@@ -446,6 +446,34 @@ def test_camera_json_is_a_hashed_input_a_changed_one_stops_the_resume(capture, t
         fit_capture(ds, out, checkpoint=kill)
 
 
+def test_a_damaged_rectified_frame_is_rectified_again_on_resume(capture, tmp_path):
+    """The rectify stage caches each rectified frame in .partial/rectified; one truncated by a
+    crash or a full disk was a BadZipFile traceback on every resume. Now the cache is dropped,
+    said so, and the frames rectified again."""
+    from silkjax.pipeline import fit_capture
+
+    class Kill(BaseException):
+        pass
+
+    def kill(point: str) -> None:
+        if point == "rectify":
+            raise Kill(point)
+
+    out, _ = capture
+    fit_dir = tmp_path / "fit"
+    with pytest.raises(Kill):
+        fit_capture(out, fit_dir, checkpoint=kill)
+    cache = sorted((fit_dir / ".partial" / "rectified").glob("*.npz"))
+    good = {k: v for k, v in np.load(cache[3]).items()}
+    cache[3].write_bytes(cache[3].read_bytes()[:100])
+    said: list[str] = []
+    with pytest.raises(Kill):
+        fit_capture(out, fit_dir, checkpoint=kill, echo=said.append)
+    assert any("are unreadable (BadZipFile" in m and "rectifying them again" in m for m in said)
+    again = np.load(cache[3])
+    assert set(again.files) == set(good) and all(np.array_equal(again[k], good[k]) for k in good)
+
+
 # --- The anisotropic sample through the perspective camera ------------------------------------
 
 ANISO_RIG = {"calibration_shots": 8, "frame_px": (360, 240), "marker_mm": 9.0}

@@ -28,6 +28,8 @@ import dataclasses
 import json
 import math
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -159,17 +161,29 @@ def rectify_stage(cap, out: str, settings, bars, *, echo, checkpoint) -> Rectifi
     frames = _fit_frames(cap)
     names = {f.path: f"{i:05d}.npz" for i, f in enumerate(frames)}
     cached = None
+    views: dict = {}
     if os.path.isfile(meta_path) and all(
         os.path.isfile(os.path.join(folder, n)) for n in names.values()
     ):
         # camera.json is among the capture's hashed inputs (Capture.inputs): a changed
         # calibration has already stopped the resume in prepare_out, naming it
-        with open(meta_path) as fh:
-            cached = json.load(fh)
+        try:
+            with open(meta_path) as fh:
+                cached = json.load(fh)
+            for f in frames:
+                with np.load(os.path.join(folder, names[f.path])) as z:
+                    views[f.path] = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+            # a cache damaged by a crash or a full disk: rectified again, not a traceback on
+            # every resume
+            echo(
+                f"resuming: the rectified frames in {folder} are unreadable "
+                f"({type(e).__name__}: {e}); rectifying them again"
+            )
+            cached, views = None, {}
     seconds: dict[str, float] = {}
     show = _report_frames(frames)
     detections, thumbs, scale = {}, {}, 1.0
-    views: dict = {}
     rect = Rectifier(cap, distant=distant)
     if cached is None:
         # 1. every frame's pose before anything is rectified (a bad frame stops the run here)
@@ -248,9 +262,6 @@ def rectify_stage(cap, out: str, settings, bars, *, echo, checkpoint) -> Rectifi
         _state.atomic_json(meta_path, doc)
     else:
         doc = cached
-        for f in frames:
-            with np.load(os.path.join(folder, names[f.path])) as z:
-                views[f.path] = {k: z[k] for k in z.files}
         echo(f"resuming: {len(frames)} rectified frames read back from {folder}")
     W, H = cap.rig.grid
     gcap = dataclasses.replace(cap, width=int(W), height=int(H))
