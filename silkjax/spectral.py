@@ -309,6 +309,12 @@ def estimate(calibration: SpectralCalibration, responses: ArrayLike) -> Array:
     **Returns:** reflectance spectra ``(..., 61)`` on :data:`WAVELENGTHS`, in the dtype of
     `responses`. The estimate is linear and not clipped (slightly negative values can appear on
     very dark, saturated colours).
+
+    Large images on a CPU: one call on a whole image returns a new ``(..., 61)`` array, 61
+    floats a pixel, and first touching that much fresh memory can cost more than the
+    arithmetic (2048² at once: 0.56 s, of which a fresh 1 GiB array alone is 0.29 s; see
+    benchmarks/README.md). Bands of ~65 536 pixels, each used as it comes (``silkjax spectra``
+    writes each to the file), take 0.18 s.
     """
     c = jnp.asarray(responses)
     if c.shape[-1] != calibration.n_bands:
