@@ -121,6 +121,21 @@ def no_figure_drawing():
         yield
 
 
+class Kill(BaseException):
+    """A kill at a pipeline checkpoint: not an Exception, so the run's own error cleanup does
+    not run (only what a real kill would skip is skipped)."""
+
+
+def kill_at(name: str):
+    """A ``fit_capture(checkpoint=...)`` hook raising :class:`Kill` at checkpoint `name`."""
+
+    def hook(point: str) -> None:
+        if point == name:
+            raise Kill(point)
+
+    return hook
+
+
 # --- Scheduling --------------------------------------------------------------------------------
 # `./dev test` runs `pytest -n N --dist loadfile`: xdist hands whole files to the workers. Its
 # default order is by number of tests, which is no guide to time here (test_pipeline_models'

@@ -14,6 +14,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import Kill, kill_at
 
 from silkjax.io.images import read_image
 from silkjax.pipeline import FitSettings, PipelineError, fit_capture
@@ -21,18 +22,6 @@ from silkjax.pipeline.state import PARTIAL
 
 SETTINGS = FitSettings(tile_rows=16)  # the suite's synthetic_fit: 4 tiles of 16 rows
 MAPS = ("diffuse.exr", "alpha.exr", "beta.exr", "mu.exr", "n.exr", "normals.exr", "valid.exr")
-
-
-class Kill(BaseException):
-    """A kill: not an Exception, so the run's own error cleanup does not run."""
-
-
-def kill_at(name: str):
-    def hook(point: str) -> None:
-        if point == name:
-            raise Kill(point)
-
-    return hook
 
 
 @pytest.fixture()

@@ -18,6 +18,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import Kill, kill_at
 
 from silkjax.io.images import read_image, write_exr, write_image
 from silkjax.pipeline import FitSettings, PipelineError, fit_capture
@@ -28,18 +29,6 @@ from silkjax_cli.main import main
 SIZE = 64
 SETTINGS = FitSettings(tile_rows=16)  # the suite's synthetic_fit: 4 tiles
 MAPS = ("diffuse.exr", "alpha.exr", "beta.exr", "mu.exr", "n.exr", "normals.exr", "valid.exr")
-
-
-class Kill(BaseException):
-    """A kill: not an Exception, so only cleanup a real kill would skip runs (see _debris)."""
-
-
-def kill_at(name: str):
-    def hook(point: str) -> None:
-        if point == name:
-            raise Kill(point)
-
-    return hook
 
 
 @pytest.fixture()
