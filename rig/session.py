@@ -610,6 +610,26 @@ class Session:
         done = {} if dry else self._check_out(resume)
         frames = self.plan.frames
         todo = [f for f in frames if f.index not in done]
+        if (
+            not dry
+            and not todo
+            and all(
+                os.path.isfile(os.path.join(self.out, n)) for n in ("capture.toml", "frames.csv")
+            )
+        ):
+            # finished before: its capture.toml and frames.csv (perhaps edited by hand since)
+            # are the user's now, and nothing moves
+            self.echo(
+                f"{self.out}: the capture is complete ({len(frames)} frames journalled, "
+                "capture.toml and frames.csv written): nothing to do, nothing rewritten"
+            )
+            return {
+                "frames": len(frames),
+                "taken": 0,
+                "moved": 0,
+                "resumed": len(frames),
+                "seconds": 0.0,
+            }
         if done:
             self.echo(f"resuming: {len(done)} of {len(frames)} frames already captured")
         t0 = time.monotonic()

@@ -291,6 +291,16 @@ def test_full_plan_then_dropped_link_and_resume_give_the_same_dataset(small_plan
         np.testing.assert_array_equal(
             read_image(f.path), read_image(os.path.join(b, f.file)), err_msg=f.file
         )
+    # --resume on the finished capture: nothing moves or is taken, and its frames.csv (here
+    # saved again by a spreadsheet, with CRLF line ends) is not rewritten from the journal
+    fpath = os.path.join(a, "frames.csv")
+    edited = open(fpath, newline="").read().replace("\n", "\r\n")
+    open(fpath, "w", newline="").write(edited)
+    said: list[str] = []
+    s3, taken3 = run_session(small_plan, a, resume=True, messages=said)
+    assert taken3 == 0 and s3["taken"] == 0 and run_session.sim.motions == []
+    assert any("the capture is complete" in m and "nothing rewritten" in m for m in said), said
+    assert open(fpath, newline="").read() == edited
 
 
 def test_a_plan_beyond_the_travel_is_refused_before_anything_moves(small_plan, tmp_path):
