@@ -113,7 +113,11 @@ def cmd_spectra(args: argparse.Namespace) -> int:
             )
         else:
             dark, white, t, t_white = (c[i] for c in corr)
-            img = _correct(img, dark, white, t, t_white, args.white_reflectance, path)
+            if integer:
+                _warn_saturated(path, img, "their spectra are too low")
+            img = _correct(
+                img, dark, white, t, t_white, args.white_reflectance, path, args.colorspace
+            )
             _check_reflectance(
                 path, img, "after the dark/white correction: check --exposure and --white-exposure"
             )
@@ -161,13 +165,10 @@ def _read_rgb(path: str, colorspace: str):
     """(H, W, 3) float32 pixels of an RGB image and whether the file stores integers."""
     import numpy as np
 
-    from silkjax.io.images import image_info, read_image
+    from silkjax.io.images import image_info, read_image, rgb_channels
 
     info = image_info(path)
-    if len(info.channels) < 3:
-        raise CLIError(f"{path}: expected an RGB image, got channels {list(info.channels)}")
-    rgb = ("R", "G", "B") if {"R", "G", "B"} <= set(info.channels) else info.channels[:3]
-    img = read_image(path, colorspace=colorspace, channels=rgb)
+    img = read_image(path, colorspace=colorspace, channels=rgb_channels(path, info.channels))
     bad = ~np.all(np.isfinite(img), axis=2)
     if bad.any():
         r, c = (int(v) for v in np.argwhere(bad)[0])
@@ -235,26 +236,81 @@ def _corrections(args, shots: list[str]):
     return dark, white, t, tw
 
 
-def _correct(img, dark_path, white_path, t, t_white, r_white, path):
-    """Dark-subtracted, white-normalised, exposure-scaled reflectance factors (silkjax.preprocess)."""
+SATURATION = 1.0 - 0.5 / 65535
+"""Fraction of full scale at or above which a pixel of an integer frame is taken as clipped:
+the file's top code (65535 of a 16-bit frame, 255 of an 8-bit one, a RAW file's white level),
+where the true value is unknown."""
+
+
+def _saturated(img):
+    """Per pixel, whether any channel of an integer frame (full scale 1) is clipped."""
+    import numpy as np
+
+    return np.any(img >= SATURATION, axis=2)
+
+
+def _first(mask) -> str:
+    import numpy as np
+
+    r, c = (int(v) for v in np.argwhere(mask)[0])
+    return f"{int(mask.sum())} pixel(s), the first at (row, col) ({r}, {c})"
+
+
+def _warn_saturated(path: str, img, consequence: str) -> None:
+    import sys
+
+    sat = _saturated(img)
+    if sat.any():
+        print(
+            f"warning: {path}: {_first(sat)} at full scale (clipped): {consequence}",
+            file=sys.stderr,
+        )
+
+
+def _correct(img, dark_path, white_path, t, t_white, r_white, path, colorspace="auto"):
+    """Dark-subtracted, white-normalised, exposure-scaled reflectance factors (silkjax.preprocess).
+
+    The dark and white frames are decoded like the image (`colorspace`): an 8-bit frame taken
+    as sRGB in one and as linear in another would give every pixel a wrong reflectance."""
+    import sys
+
     import numpy as np
 
     from silkjax import preprocess
 
-    dark, _ = _read_rgb(dark_path, "linear")
-    white, _ = _read_rgb(white_path, "linear")
+    dark, _ = _read_rgb(dark_path, colorspace)
+    white, white_integer = _read_rgb(white_path, colorspace)
     for p, a in ((dark_path, dark), (white_path, white)):
         if a.shape != img.shape:
             raise CLIError(f"{p}: size {a.shape[:2]} differs from {path} {img.shape[:2]}")
-    if np.any(white <= dark):
+    if white_integer:
+        # a clipped white under-states the level: every pixel there would read too bright
+        sat = _saturated(white)
+        if float(np.mean(sat)) > 0.001:
+            raise CLIError(
+                f"{white_path}: {_first(sat)} are saturated (at full scale, "
+                f"{100 * float(np.mean(sat)):.1f} % of the frame): shoot the white reference "
+                "with a shorter exposure (--white-exposure)"
+            )
+    else:
+        sat = np.zeros(white.shape[:2], bool)
+    dim = np.any(white <= dark, axis=2)
+    if dim.any():
         # a white frame no brighter than the dark: the wrong file, or a failed exposure
-        frac = float(np.mean(np.any(white <= dark, axis=2)))
+        frac = float(np.mean(dim))
         if frac > 0.001:
             raise CLIError(
                 f"{white_path}: not brighter than the dark frame {dark_path} in {100 * frac:.1f} % "
                 "of the pixels: the wrong file, or a failed white exposure"
             )
+    if (dim | sat).any():
+        print(
+            f"warning: {white_path}: {_first(dim | sat)} give no white level (saturated, or not "
+            f"brighter than {dark_path}): their reflectance is set to 0",
+            file=sys.stderr,
+        )
     level = preprocess.white_level(white, dark, t_white, 1.0, r_white)
+    level = np.where(sat[..., None], 0.0, np.asarray(level))  # normalise: 0 where not positive
     out = np.asarray(preprocess.normalise(img, dark, t, level), np.float32)
     return out
 

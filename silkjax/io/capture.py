@@ -24,7 +24,7 @@ import numpy as np
 
 from silkjax.io import rig as _rig
 from silkjax.io.errors import DataError
-from silkjax.io.images import image_info, read_image
+from silkjax.io.images import image_info, read_image, rgb_channels
 from silkjax.io.raw import DEMOSAIC, is_raw, raw_info
 from silkjax.io.text import read_text
 
@@ -391,10 +391,18 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             header = [h.strip() for h in next(reader)]
         except StopIteration:
             raise DataError(fpath, "empty file: expected a header line", line=1) from None
+        twice = sorted({c for c in header if header.count(c) > 1})
+        if twice:
+            # csv would read the first and ignore the other: which one the user meant is unknown
+            raise DataError(fpath, f"column(s) {twice} appear twice in the header", line=1)
         missing = [c for c in COLUMNS if c not in header]
         if missing:
+            semi = len(header) == 1 and ";" in header[0]
             raise DataError(
-                fpath, f"header lacks column(s) {missing}; expected {list(COLUMNS)}", line=1
+                fpath,
+                f"header lacks column(s) {missing}; expected {list(COLUMNS)}"
+                + (" separated by commas (this header is separated by semicolons)" if semi else ""),
+                line=1,
             )
         unknown = [c for c in header if c not in COLUMNS + OPTIONAL_COLUMNS]
         if unknown:
@@ -513,14 +521,10 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     for fr in frames:
         info = image_info(fr.path, demosaic=demosaic)
         formats[fr.path] = info.format
-        names = info.channels
-        channels[fr.path] = CHANNELS if set(CHANNELS) <= set(names) else tuple(names[:3])
-        if len(info.channels) < 3:
-            raise DataError(
-                fpath,
-                f"'{fr.file}' has channels {list(info.channels)}; expected an RGB image",
-                line=fr.line,
-            )
+        try:
+            channels[fr.path] = rgb_channels(fr.file, info.channels)
+        except DataError as e:
+            raise DataError(fpath, f"'{fr.file}': {e.detail}", line=fr.line) from None
         if W is None:
             W, H, first = info.width, info.height, fr
         elif (info.width, info.height) != (W, H):
@@ -545,6 +549,18 @@ def read_capture(folder: str | os.PathLike) -> Capture:
 
     # sample views: one frame per shot per geometry, no duplicates
     need(by("sample"), "no 'sample' frames: nothing to fit")
+    lit = [f for f in cap_frames if f.kind != "dark"]
+    thetas = [a for f in lit for a in (f.theta_l, f.theta_v) if not math.isnan(a)]
+    if thetas and 0 < max(thetas) <= math.pi / 2 + 1e-6:
+        # every light and view within 1.6 degrees of the normal: no goniometric capture is
+        # shot so; these are radians (pi/2 = 1.571), which would be read as near-normal views
+        top = max(lit, key=lambda f: max(f.theta_l, f.theta_v))
+        raise DataError(
+            fpath,
+            f"every theta_l and theta_v is at most {max(thetas):g} (the largest on this line): "
+            "these look like radians; frames.csv angles are in degrees (e.g. 30, not 0.5236)",
+            line=top.line,
+        )
     groups: dict[tuple, dict[str, Frame]] = {}
     for fr in by("sample"):
         g = groups.setdefault(fr.geometry_key, {})

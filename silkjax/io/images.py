@@ -26,6 +26,7 @@ __all__ = [
     "RowWriter",
     "image_info",
     "read_image",
+    "rgb_channels",
     "write_image",
     "write_exr",
     "EXR_COMPRESSIONS",
@@ -111,6 +112,38 @@ def image_info(path: str | os.PathLike, *, demosaic: str = "linear") -> ImageInf
         return ImageInfo(path, spec.width, spec.height, tuple(spec.channelnames), str(spec.format))
     finally:
         inp.close()
+
+
+def rgb_channels(path: str, names: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The channel names of an image's R, G and B, in that order, from its header's `names`.
+
+    ``R``, ``G``, ``B`` where the image has them (RGB, RGBA …); else the ``X.R``, ``X.G``,
+    ``X.B`` of its one layer ``X`` holding all three (an EXR written with layer names). Any
+    other channels (``X, Y, Z``, two layers, unnamed ones) are not guessed at: taking the first
+    three would read another quantity, another layer or another order as camera RGB.
+
+    **Raises:** :class:`DataError` naming `path` and its channels.
+    """
+    names = tuple(names)
+    if {"R", "G", "B"} <= set(names):
+        return ("R", "G", "B")
+    layers = sorted(
+        {
+            n[:-2]
+            for n in names
+            if n.endswith((".R", ".G", ".B")) and all(f"{n[:-2]}.{c}" in names for c in "RGB")
+        }
+    )
+    if len(layers) == 1:
+        return tuple(f"{layers[0]}.{c}" for c in "RGB")
+    why = (
+        f"layers {layers}: one is ambiguous"
+        if layers
+        else "no R, G, B (or one layer's X.R, X.G, X.B)"
+    )
+    raise DataError(
+        path, f"channels {list(names)}: expected an RGB image ({why}); re-export it as RGB"
+    )
 
 
 def _srgb_to_linear(v: np.ndarray) -> np.ndarray:

@@ -1,0 +1,225 @@
+"""Fault injection on the input side: readers and the commands that take users' files.
+
+Each test feeds one kind of damaged, mislabelled or implausible input and asserts a one-line
+error naming the file (and line or field), nothing written, or the right value where the input
+is legitimate but was misread before.
+"""
+
+import csv
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from silkjax.colorimetry import WAVELENGTHS
+from silkjax.io.errors import DataError
+from silkjax.io.images import read_image, write_exr, write_image
+from silkjax_cli.main import main
+
+
+def silk(*args) -> int:
+    return main([str(a) for a in args])
+
+
+# --- a tiny capture, copied per test and damaged -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_capture(tmp_path_factory):
+    from silkjax.io.synthetic import SimulationOptions, write_synthetic_capture
+
+    d = tmp_path_factory.mktemp("fault_inputs") / "satin"
+    write_synthetic_capture(d, SimulationOptions(16, 16, views=4))
+    return d
+
+
+@pytest.fixture()
+def capture(tiny_capture, tmp_path):
+    d = tmp_path / "cap"
+    shutil.copytree(tiny_capture, d)
+    return d
+
+
+def _rows(cap):
+    with open(cap / "frames.csv", newline="") as f:
+        return list(csv.reader(f))
+
+
+def _write_rows(cap, rows):
+    with open(cap / "frames.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+def test_tiny_capture_reads(capture):
+    from silkjax.io.capture import read_capture
+
+    assert len(read_capture(capture).sample_geometries()) == 4
+
+
+def test_frames_angles_in_radians_refused(capture):
+    """theta 0.5236 is a legal number of degrees, but a capture whose every light and view lies
+    within 1.6 degrees of the normal is one written in radians: read as degrees, every view
+    would be near-normal and the fit silently wrong."""
+    from silkjax.io.capture import read_capture
+
+    rows = _rows(capture)
+    head = rows[0]
+    for r in rows[1:]:
+        for c in ("theta_l", "phi_l", "theta_v", "phi_v"):
+            i = head.index(c)
+            if r[i]:
+                r[i] = f"{math.radians(float(r[i])):.4f}"
+    _write_rows(capture, rows)
+    with pytest.raises(DataError, match=r"frames\.csv:\d+: .*look like radians.*degrees"):
+        read_capture(capture)
+
+
+def test_frames_duplicate_column_refused(capture):
+    """Two 'theta_l' columns: csv.reader's first would be used and the second silently
+    ignored."""
+    from silkjax.io.capture import read_capture
+
+    rows = _rows(capture)
+    i = rows[0].index("theta_l")
+    rows = [r + [r[i] if k else "theta_l"] for k, r in enumerate(rows)]
+    for r in rows[1:]:
+        if r[-1]:
+            r[-1] = str(90 - float(r[-1]))  # the other column says something else
+    _write_rows(capture, rows)
+    with pytest.raises(DataError, match=r"frames\.csv:1: column\(s\) \['theta_l'\] appear twice"):
+        read_capture(capture)
+
+
+def test_frames_semicolon_header_named(capture):
+    from silkjax.io.capture import read_capture
+
+    text = (capture / "frames.csv").read_text().replace(",", ";")
+    (capture / "frames.csv").write_text(text)
+    with pytest.raises(DataError, match="separated by semicolons"):
+        read_capture(capture)
+
+
+def _swap_in_exr(capture, names):
+    """Replace the open-shot white frame by an EXR with channels `names` (its pixels)."""
+    rows = _rows(capture)
+    i = rows[0].index("file")
+    (row,) = [r for r in rows if r[i] == "images/white_open.tif"]
+    px = read_image(capture / row[i])
+    write_exr(capture / "images" / "white_open.exr", px, names)
+    row[i] = "images/white_open.exr"
+    _write_rows(capture, rows)
+    return capture / "images" / "white_open.exr"
+
+
+def test_frame_with_non_rgb_channels_refused(capture):
+    """An XYZ EXR (or any three channels not named R, G, B) was read as camera RGB in whatever
+    order its header listed them."""
+    from silkjax.io.capture import read_capture
+
+    _swap_in_exr(capture, ["X", "Y", "Z"])
+    with pytest.raises(DataError, match=r"frames\.csv:\d+: 'images/white_open\.exr'.*'X'"):
+        read_capture(capture)
+
+
+def test_frame_with_one_rgb_layer_reads_it(capture):
+    from silkjax.io.capture import read_capture
+
+    p = _swap_in_exr(capture, ["open.R", "open.G", "open.B"])
+    cap = read_capture(capture)
+    assert cap.channels[str(p)] == ("open.R", "open.G", "open.B")
+
+
+def test_rgb_channels_rules():
+    from silkjax.io.images import rgb_channels
+
+    assert rgb_channels("f", ("A", "B", "G", "R")) == ("R", "G", "B")
+    assert rgb_channels("f", ("x.B", "x.G", "x.R")) == ("x.R", "x.G", "x.B")
+    for bad in (("X", "Y", "Z"), ("a.R", "a.G", "a.B", "b.R", "b.G", "b.B"), ("Y", "A")):
+        with pytest.raises(DataError, match="^f: channels"):
+            rgb_channels("f", bad)
+
+
+# --- silkjax spectra: the dark/white/exposure correction ------------------------------------
+
+
+@pytest.fixture()
+def identity_calibration(tmp_path):
+    """A calibration whose every wavelength is the open.R response (3 bands): the written
+    spectra show the corrected reflectance factor itself."""
+    p = tmp_path / "identity.json"
+    doc = {
+        "schema": "silkjax.calibration/1",
+        "bands": ["open.R", "open.G", "open.B"],
+        "degree": 1,
+        "wavelengths_nm": WAVELENGTHS.tolist(),
+        "mean": [0.0] * 61,
+        "basis": [[1.0]] * 61,
+        "weights": [[1.0], [0.0], [0.0], [0.0]],
+        "noise_std": [0.0, 0.0, 0.0],
+        "ridge": 0.0,
+        "ridge_grid": [0.0],
+        "loo": {"rmse": 0.0, "gfc": 1.0, "delta_e00": 0.0, "rmse_noisy": 0.0, "table": [[0.0]]},
+    }
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def _srgb_decode(v):
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+
+
+def test_spectra_8bit_dark_and_white_decoded_like_the_image(tmp_path, identity_calibration):
+    """8-bit frames: the image was sRGB-decoded (colorspace auto) but the dark and white were
+    read as linear, so (raw − dark) / (white − dark) mixed two encodings."""
+    codes = {"dark": 12, "white": 230, "open": 150}
+    for name, code in codes.items():
+        write_image(tmp_path / f"{name}.png", np.full((4, 4, 3), code / 255.0), bits=8)
+    out = tmp_path / "s.exr"
+    args = ("spectra", "--calibration", identity_calibration, "--open", tmp_path / "open.png")
+    rc = silk(*args, "--dark", tmp_path / "dark.png", "--white", tmp_path / "white.png",
+              "--exposure", "0.01", "--out", out)  # fmt: skip
+    assert rc == 0
+    lin = {k: float(_srgb_decode(v / 255.0)) for k, v in codes.items()}
+    want = (lin["open"] - lin["dark"]) / (lin["white"] - lin["dark"])
+    got = read_image(out, channels=["S400"])
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_spectra_saturated_white_refused(tmp_path, identity_calibration, capsys):
+    """A clipped white frame under-states the white level: the sample read too bright, with
+    no word. Refused, nothing written."""
+    dark = np.full((8, 8, 3), 0.01)
+    white = np.full((8, 8, 3), 0.7)
+    white[2:6, 2:6, 1] = 1.0  # a clipped green highlight
+    for name, a in (("dark", dark), ("white", white), ("open", np.full((8, 8, 3), 0.3))):
+        write_image(tmp_path / f"{name}.tif", a, bits=16)
+    out = tmp_path / "s.exr"
+    rc = silk("spectra", "--calibration", identity_calibration, "--open", tmp_path / "open.tif",
+              "--dark", tmp_path / "dark.tif", "--white", tmp_path / "white.tif",
+              "--exposure", "0.01", "--out", out)  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "white.tif: 16 pixel(s), the first at (row, col) (2, 2) are saturated" in err
+    assert not out.exists()
+
+
+def test_spectra_few_bad_white_pixels_warned_and_zero(tmp_path, identity_calibration, capsys):
+    """Under 0.1 % of the white frame no brighter than the dark: accepted, but said, and those
+    pixels are 0 (never inf or NaN) in the spectra."""
+    dark = np.full((40, 40, 3), 0.01)
+    white = np.full((40, 40, 3), 0.7)
+    white[5, 7] = 0.01  # one dead pixel
+    for name, a in (("dark", dark), ("white", white), ("open", np.full((40, 40, 3), 0.3))):
+        write_image(tmp_path / f"{name}.tif", a, bits=16)
+    out = tmp_path / "s.exr"
+    rc = silk("spectra", "--calibration", identity_calibration, "--open", tmp_path / "open.tif",
+              "--dark", tmp_path / "dark.tif", "--white", tmp_path / "white.tif",
+              "--exposure", "0.01", "--out", out)  # fmt: skip
+    assert rc == 0
+    assert (
+        "1 pixel(s), the first at (row, col) (5, 7) give no white level" in capsys.readouterr().err
+    )
+    s = read_image(out, channels=["S400"])[..., 0]
+    assert np.isfinite(s).all() and s[5, 7] == 0 and s[0, 0] > 0.3
