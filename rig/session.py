@@ -313,6 +313,32 @@ def _fsync_write(path: str, text: str, mode: str = "w") -> None:
         os.fsync(f.fileno())
 
 
+def _lock_folder(path: str) -> int | None:
+    """An exclusive ``flock`` on the folder `path` itself (no file is added; the system drops
+    it when the process ends, however it ends): its descriptor, or None where the system has no
+    flock. Raises :class:`SessionError` while another process holds it."""
+    try:
+        import fcntl
+    except ImportError:  # Windows: no lock
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise SessionError(
+            f"{path}: another silkjax capture is writing into this folder now; wait for it to "
+            "finish (or stop it), or choose another folder"
+        ) from None
+    except OSError:  # a file system without flock (ENOLCK, EOPNOTSUPP): no lock
+        os.close(fd)
+        return None
+    return fd
+
+
 def _sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -352,6 +378,7 @@ class Session:
         self.position: dict[str, float] = {}
         self.filter_state: str | None = None
         self.taken = 0
+        self._lock: int | None = None  # the flock on the output folder while a capture runs
 
     # the simulated camera asks what it is looking at
     def camera_state(self):
@@ -463,6 +490,7 @@ class Session:
         """Create the folder, the journal's header and the copies of the plan's files."""
         out = self.out
         os.makedirs(os.path.join(out, "images"), exist_ok=True)
+        self._hold()  # a new folder: locked as soon as it exists
         jpath = os.path.join(out, JOURNAL)
         if os.path.exists(jpath):
             # a last line cut by a crash (no newline) is removed, else the next record would
@@ -593,7 +621,21 @@ class Session:
 
     def run(self, *, resume: bool = False) -> dict:
         """Capture every frame not yet journalled (or, without a camera, make and verify every
-        move); returns a summary."""
+        move); returns a summary. The output folder is locked meanwhile: a second capture into
+        it (another rig, a second --resume) is refused instead of interleaving its frames."""
+        try:
+            return self._run(resume)
+        finally:
+            if self._lock is not None:
+                os.close(self._lock)
+                self._lock = None
+
+    def _hold(self) -> None:
+        """Lock the output folder (once it exists) for this capture."""
+        if self._lock is None and self.out is not None and os.path.isdir(self.out):
+            self._lock = _lock_folder(self.out)
+
+    def _run(self, resume: bool) -> dict:
         from silkjax_rig.camera import CameraError
         from silkjax_rig.grbl import (
             GrblAlarm,
@@ -607,6 +649,8 @@ class Session:
         )
 
         dry = self.camera is None
+        if not dry:
+            self._hold()  # before the journal is read: another capture may be appending to it
         done = {} if dry else self._check_out(resume)
         frames = self.plan.frames
         todo = [f for f in frames if f.index not in done]

@@ -767,3 +767,28 @@ def test_a_full_disk_while_a_frame_is_written(small_plan, tmp_path):
     assert len(os.listdir(os.path.join(out, "images"))) == 3  # no half frame left
     summary, taken = run_session(small_plan, out, resume=True)
     assert taken == summary["frames"] - 3
+
+
+def test_a_second_capture_into_the_same_folder_is_refused(small_plan, tmp_path):
+    """Two captures into one folder (a second --resume, another rig with a copied --out) took
+    frames into the same journal. A capture now holds a flock on its folder: the second is
+    refused, naming it, and nothing of the first's is touched."""
+    import fcntl
+
+    from silkjax_rig.session import JOURNAL, SessionError
+
+    out = str(tmp_path / "c")
+    with pytest.raises(SessionError, match="link to the controller lost"):
+        run_session(small_plan, out, drop_after=8)
+    before = open(os.path.join(out, JOURNAL)).read()
+    fd = os.open(out, os.O_RDONLY)  # the first capture, still running
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(SessionError, match="another silkjax capture is writing into this"):
+            run_session(small_plan, out, resume=True)
+        assert run_session.sim.motions == []
+    finally:
+        os.close(fd)
+    assert open(os.path.join(out, JOURNAL)).read() == before
+    summary, _ = run_session(small_plan, out, resume=True)  # once the first is gone
+    assert summary["taken"] > 0
