@@ -13,7 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PatchStats", "extract_patches", "homography", "patch_pixels", "patch_stats"]
+__all__ = [
+    "PatchStats",
+    "extract_patches",
+    "homography",
+    "patch_pixels",
+    "patch_stats",
+    "quad_problem",
+]
 
 
 @dataclass(frozen=True)
@@ -45,10 +52,35 @@ def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return np.append(h, 1.0).reshape(3, 3)
 
 
+def quad_problem(corners: np.ndarray) -> str | None:
+    """Why four corners ``(4, 2)``, in order around the patch grid, do not bound a chart: they
+    repeat or lie on one line, or cross (listed out of order, e.g. top-left, top-right,
+    bottom-left, bottom-right), or are not finite; ``None`` when they form a convex
+    quadrilateral. (Through such corners the homography folds the grid: patches are sampled in
+    the wrong places, or not at all.)"""
+    c = np.asarray(corners, float)
+    if c.shape != (4, 2) or not np.all(np.isfinite(c)):
+        return "expected four finite [x, y] positions"
+    e = np.roll(c, -1, axis=0) - c  # the edges, corner k to corner k+1
+    turn = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+    scale = max(float(np.max(np.abs(e))), 1e-300) ** 2
+    if np.any(np.abs(turn) <= 1e-9 * scale):
+        return "three of them lie on one line (or two coincide)"
+    if not (np.all(turn > 0) or np.all(turn < 0)):
+        return (
+            "they do not go around a convex quadrilateral in order (top-left, top-right, "
+            "bottom-right, bottom-left): two are swapped"
+        )
+    return None
+
+
 def _check(corners, fraction: float, H: int, W: int, name: str) -> np.ndarray:
     c = np.asarray(corners, float)
     if c.shape != (4, 2):
         raise ValueError(f"{name}: `corners` must have shape (4, 2), got {c.shape}")
+    why = quad_problem(c)
+    if why is not None:
+        raise ValueError(f"{name}: corners {c.tolist()}: {why}")
     if not 0 < fraction <= 1:
         raise ValueError(f"{name}: `fraction` must be in (0, 1], got {fraction}")
     inside = (c[:, 0] >= -0.5) & (c[:, 0] <= W - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= H - 0.5)

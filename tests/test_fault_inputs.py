@@ -223,3 +223,117 @@ def test_spectra_few_bad_white_pixels_warned_and_zero(tmp_path, identity_calibra
     )
     s = read_image(out, channels=["S400"])[..., 0]
     assert np.isfinite(s).all() and s[5, 7] == 0 and s[0, 0] > 0.3
+
+
+# --- spectra, calibration and camera files edited by hand -------------------------------------
+
+
+@pytest.mark.parametrize("line", ["NUMBER_OF_FIELDS", "NUMBER_OF_FIELDS 3 4", "NUMBER_OF_SETS 2.5"])
+def test_cgats_count_without_a_number(tmp_path, line):
+    """'NUMBER_OF_FIELDS' with its value lost was an IndexError traceback."""
+    from silkjax.io.spectra import read_cgats
+
+    p = tmp_path / "chart.txt"
+    p.write_text(f"CGATS.17\n{line}\nBEGIN_DATA_FORMAT\nSAMPLE_NAME SPECTRAL_NM400\n")
+    with pytest.raises(DataError, match=r"chart\.txt:2: NUMBER_OF_\w+: expected one whole number"):
+        read_cgats(p)
+
+
+@pytest.mark.parametrize(
+    "edit, msg",
+    [
+        ({"bands": ["open.R", "open.R", "open.B"]}, r"\['open.R'\] given twice"),
+        ({"bands": ["Open.R", "open.G", "open.B"]}, r"unknown \['Open.R'\]"),
+        ({"degree": True}, "'degree' = True"),
+        ({"ridge": -1.0}, "'ridge' = -1.0, must be a finite number >= 0"),
+        (
+            {
+                "loo": {
+                    "rmse": float("nan"),
+                    "gfc": 1,
+                    "delta_e00": 0,
+                    "rmse_noisy": 0,
+                    "table": [[0.0]],
+                }
+            },
+            "'loo.rmse' = nan",
+        ),  # fmt: skip
+    ],
+)
+def test_calibration_json_edited_by_hand(identity_calibration, edit, msg):
+    """A hand-edited calibration: a band twice (or misspelt) was accepted and met only later
+    as a band mismatch or not at all; NaN leave-one-out figures were reported as nan."""
+    from silkjax.io.calibration import load_calibration
+
+    doc = json.loads(identity_calibration.read_text())
+    identity_calibration.write_text(json.dumps({**doc, **edit}))  # json writes NaN as NaN
+    with pytest.raises(DataError, match=r"identity\.json: .*" + msg):
+        load_calibration(identity_calibration)
+
+
+CAMERA = {
+    "schema": "silkjax.camera/1",
+    "image_size": [640, 480],
+    "camera_matrix": [[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]],
+    "distortion": [0.0, 0.0, 0.0, 0.0, 0.0],
+}
+
+
+def test_camera_json_with_bom_reads(tmp_path):
+    """A camera.json saved by Notepad (a UTF-8 byte-order mark) was 'not valid JSON'."""
+    from silkjax.io.camera_calibration import read_camera
+
+    p = tmp_path / "camera.json"
+    p.write_bytes(b"\xef\xbb\xbf" + json.dumps(CAMERA).encode())
+    assert (read_camera(p).width, read_camera(p).height) == (640, 480)
+
+
+@pytest.mark.parametrize(
+    "edit, msg",
+    [
+        (
+            {"camera_matrix": [[800.0, 0, 1280.0], [0, 800.0, 960.0], [0, 0, 1]]},
+            r"camera_matrix: principal point \(1280, 960\) px lies outside the 640x480",
+        ),  # fmt: skip
+        ({"image_size": [640.5, 480]}, "image_size must be"),
+        ({"image_size": [640, 480, 3]}, "image_size must be"),
+    ],
+)
+def test_camera_json_implausible(tmp_path, edit, msg):
+    """A camera matrix of another resolution (principal point outside the image) was used
+    as is; a fractional image_size was truncated."""
+    from silkjax.io.camera_calibration import read_camera
+
+    p = tmp_path / "camera.json"
+    p.write_text(json.dumps({**CAMERA, **edit}))
+    with pytest.raises(DataError, match=r"camera\.json: " + msg):
+        read_camera(p)
+
+
+@pytest.mark.parametrize(
+    "corners, why",
+    [
+        ([[10, 10], [90, 10], [10, 90], [90, 90]], "two are swapped"),
+        ([[10, 10], [10, 10], [90, 90], [10, 90]], "on one line"),
+        ([[10, 10], [50, 50], [90, 90], [10, 90]], "on one line"),
+    ],
+)
+def test_chart_corners_not_a_quadrilateral(corners, why):
+    """Crossed or degenerate corners gave a folded homography (patches sampled elsewhere) or
+    numpy's bare 'Singular matrix'."""
+    from silkjax.chart import extract_patches
+
+    with pytest.raises(ValueError, match=r"extract_patches: corners .*" + why):
+        extract_patches(np.random.default_rng(0).random((100, 100, 3)), corners, 4, 6)
+
+
+def test_chart_corners_in_capture_toml_checked(capture):
+    from silkjax.io.capture import read_capture
+
+    text = (capture / "capture.toml").read_text()
+    old = "corners = [[1.1, 1.9], [13.9, 1.9], [13.9, 13.1], [1.1, 13.1]]"
+    assert old in text
+    swapped = "corners = [[1.1, 1.9], [13.9, 1.9], [1.1, 13.1], [13.9, 13.1]]"
+    (capture / "capture.toml").write_text(text.replace(old, swapped))
+    with pytest.raises(DataError, match=r"capture\.toml: \[chart\] corners = .*two are swapped"):
+        read_capture(capture)

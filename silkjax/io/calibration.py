@@ -18,6 +18,7 @@ import numpy as np
 
 from silkjax.colorimetry import WAVELENGTHS
 from silkjax.io.errors import DataError, refuse_overwrite
+from silkjax.io.spectra import KNOWN_BANDS
 from silkjax.io.text import read_text
 
 SCHEMA = "silkjax.calibration/1"
@@ -102,8 +103,17 @@ def load_calibration(path: str | os.PathLike, *, dtype=None):
     bands = doc.get("bands")
     if not isinstance(bands, list) or not bands or not all(isinstance(b, str) for b in bands):
         raise DataError(path, "field 'bands' must be a non-empty list of band names")
+    unknown = [b for b in bands if b not in KNOWN_BANDS]
+    twice = sorted({b for b in bands if bands.count(b) > 1})
+    if unknown or twice:
+        raise DataError(
+            path,
+            f"field 'bands' = {bands}: "
+            + (f"unknown {unknown}" if unknown else f"{twice} given twice")
+            + f"; silkjax's bands are {', '.join(KNOWN_BANDS)}, each once",
+        )
     degree = doc.get("degree")
-    if degree not in (1, 2):
+    if isinstance(degree, bool) or degree not in (1, 2):
         raise DataError(path, f"field 'degree' = {degree!r}, must be 1 or 2")
     wl = _array(path, doc, "wavelengths_nm", (61,))
     if not np.allclose(wl, WAVELENGTHS):
@@ -116,14 +126,19 @@ def load_calibration(path: str | os.PathLike, *, dtype=None):
     weights = _array(path, doc, "weights", (F, N))
     noise = _array(path, doc, "noise_std", (B,))
     ridge = doc.get("ridge")
-    if not isinstance(ridge, (int, float)) or not math.isfinite(ridge):
-        raise DataError(path, f"field 'ridge' = {ridge!r}, must be a finite number")
+    if (
+        isinstance(ridge, bool)
+        or not isinstance(ridge, (int, float))
+        or not (math.isfinite(ridge) and ridge >= 0)
+    ):
+        raise DataError(path, f"field 'ridge' = {ridge!r}, must be a finite number >= 0")
     loo = doc.get("loo")
     if not isinstance(loo, dict):
         raise DataError(path, "field 'loo' (the leave-one-out metrics) is missing")
     for key in ("rmse", "gfc", "delta_e00", "rmse_noisy"):
-        if not isinstance(loo.get(key), (int, float)):
-            raise DataError(path, f"field 'loo.{key}' is missing or not a number")
+        v = loo.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise DataError(path, f"field 'loo.{key}' = {v!r}: missing or not a finite number")
     grid = _array(path, doc, "ridge_grid", (None,))
     table = _array(path, loo, "table", (None, grid.size))
     dt = dtype or jnp.asarray(0.0).dtype

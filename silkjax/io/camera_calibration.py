@@ -309,16 +309,22 @@ def read_camera(path: str | os.PathLike, *, dtype=None):
         raise DataError(
             path, "camera calibration file not found (make one with silkjax calibrate-camera)"
         )
+    from silkjax.io.text import read_text  # UTF-8, a byte-order mark dropped, read errors named
+
     try:
-        with open(path) as f:
-            doc = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(path, f"not valid JSON ({e}); expected a {SCHEMA} file") from None
+        doc = json.loads(read_text(path, "camera calibration JSON"))
+    except json.JSONDecodeError as e:
+        raise DataError(
+            path, f"not valid JSON ({e.msg}); expected a {SCHEMA} file", line=e.lineno
+        ) from None
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
         raise DataError(path, f"schema = {got!r}: expected {SCHEMA!r} (silkjax calibrate-camera)")
     try:
-        w, h = (int(x) for x in doc["image_size"])
+        size = [float(x) for x in doc["image_size"]]
+        if len(size) != 2 or not all(math.isfinite(x) and x == int(x) for x in size):
+            raise ValueError
+        w, h = (int(x) for x in size)
         K = np.asarray(doc["camera_matrix"], np.float64)
         d = np.asarray(doc["distortion"], np.float64).ravel()
     except KeyError as e:
@@ -334,6 +340,14 @@ def read_camera(path: str | os.PathLike, *, dtype=None):
     if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
         raise DataError(
             path, "camera_matrix: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
+        )
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        # a matrix from another resolution (or with cx, cy swapped): every ray would be wrong
+        raise DataError(
+            path,
+            f"camera_matrix: principal point ({cx:g}, {cy:g}) px lies outside the {w}x{h} "
+            "image_size (a calibration of another resolution?)",
         )
     if d.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(d)):
         raise DataError(path, f"distortion: expected 4 or 5 finite coefficients, got {d.size}")

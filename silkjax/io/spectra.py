@@ -171,6 +171,17 @@ def _cgats_tokens(text: str) -> list[str]:
     ]
 
 
+def _count(path, line: int, keyword: str, text: str) -> int:
+    """The count a CGATS ``NUMBER_OF_FIELDS 36`` / ``NUMBER_OF_SETS 24`` line declares."""
+    toks = _cgats_tokens(text)[1:]
+    v = _float(path, line, keyword, toks[0]) if len(toks) == 1 else math.nan
+    if not (v >= 0 and v == int(v)):
+        raise DataError(
+            path, f"{keyword}: expected one whole number, got {' '.join(toks)!r}", line=line
+        )
+    return int(v)
+
+
 def read_cgats(path: str | os.PathLike) -> SpectraTable:
     """Read spectral data from a CGATS.17 file (X-Rite i1Profiler / i1Pro exports, ArgyllCMS)."""
     path = os.fspath(path)
@@ -191,10 +202,12 @@ def read_cgats(path: str | os.PathLike) -> SpectraTable:
                 fields += _cgats_tokens(s)[1:]
             elif up == "BEGIN_DATA":
                 state = "data"
-            elif up == "NUMBER_OF_FIELDS":
-                declared_fields = int(_float(path, i, "NUMBER_OF_FIELDS", s.split()[1]))
-            elif up == "NUMBER_OF_SETS":
-                declared_sets = int(_float(path, i, "NUMBER_OF_SETS", s.split()[1]))
+            elif up in ("NUMBER_OF_FIELDS", "NUMBER_OF_SETS"):
+                n = _count(path, i, up, s)
+                if up == "NUMBER_OF_FIELDS":
+                    declared_fields = n
+                else:
+                    declared_sets = n
         elif state == "format":
             toks = _cgats_tokens(s)
             if toks and toks[-1].upper() == "END_DATA_FORMAT":
