@@ -337,3 +337,46 @@ def test_chart_corners_in_capture_toml_checked(capture):
     (capture / "capture.toml").write_text(text.replace(old, swapped))
     with pytest.raises(DataError, match=r"capture\.toml: \[chart\] corners = .*two are swapped"):
         read_capture(capture)
+
+
+# --- image files: alpha, file names ----------------------------------------------------------
+
+
+def test_rgba_colour_is_read_as_stored_not_multiplied_by_alpha(tmp_path):
+    """OpenImageIO multiplied an RGBA PNG's (or unassociated-alpha TIFF's) colour by its alpha
+    in read_image, but not in a RowReader of R, G, B: one frame, two values."""
+    import cv2
+
+    from silkjax.io.images import RowReader
+
+    bgra = np.zeros((4, 6, 4), np.uint16)
+    bgra[..., :3] = (30000, 20000, 10000)
+    bgra[..., 3] = 32768  # half transparent
+    p = tmp_path / "rgba16.png"
+    assert cv2.imwrite(str(p), bgra)
+    want = np.array([10000, 20000, 30000]) / 65535.0
+    np.testing.assert_allclose(read_image(p, channels=["R", "G", "B"])[1, 2], want, rtol=1e-6)
+    rr = RowReader(p, channels=["R", "G", "B"])
+    np.testing.assert_allclose(rr.read(0, 4)[1, 2], want, rtol=1e-6)
+    rr.close()
+
+
+def test_non_utf8_file_name(tmp_path):
+    """A file name that is not UTF-8 (Python holds it with surrogate escapes) was a TypeError
+    traceback from OpenImageIO's bindings and a bare codec error from rawpy's."""
+    import os
+
+    from silkjax.io.raw import read_raw, write_dng
+
+    name = os.fsdecode(b"caf\xe9.tif")
+    p = os.path.join(str(tmp_path), name)
+    with pytest.raises(DataError, match=r"caf\\xe9\.tif: the file name is not UTF-8"):
+        write_image(p, np.zeros((4, 4, 3)), bits=16)
+    assert os.listdir(tmp_path) == []
+    write_image(tmp_path / "ok.tif", np.zeros((4, 4, 3)), bits=16)
+    os.rename(tmp_path / "ok.tif", p)
+    with pytest.raises(DataError, match=r"caf\\xe9\.tif: the file name is not UTF-8"):
+        read_image(p)
+    dng = os.path.join(str(tmp_path), os.fsdecode(b"r\xe9.dng"))
+    write_dng(dng, np.full((24, 24), 3000))
+    assert read_raw(dng).rgb.shape == (24, 24, 3)  # rawpy given the bytes

@@ -79,14 +79,34 @@ class ImageInfo:
         )
 
 
+def _utf8_name(path: str) -> str:
+    """`path` itself where OpenImageIO can take it: its bindings take UTF-8 names only, and a
+    name with other bytes (a Latin-1 name from an old card or share, which Python holds with
+    surrogate escapes) was a TypeError traceback."""
+    try:
+        path.encode("utf-8")
+    except UnicodeEncodeError:
+        shown = os.fsencode(path).decode("utf-8", "backslashreplace")
+        raise DataError(
+            shown, "the file name is not UTF-8 (OpenImageIO cannot open it): rename the file"
+        ) from None
+    return path
+
+
 def _open(path: str):
     import OpenImageIO as oiio
 
+    _utf8_name(path)
     if not os.path.exists(path):
         raise DataError(path, "image file not found")
     if os.path.isdir(path):
         raise DataError(path, "is a folder, expected an image file")
-    inp = oiio.ImageInput.open(path)
+    # measurement data as stored: OpenImageIO would otherwise multiply the colour of a file
+    # with unassociated alpha (RGBA PNG, TIFF ExtraSamples = 2) by its alpha on reading, in
+    # read_image but not in a read of the colour channels alone
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(path, config)
     if inp is None:
         raise DataError(path, f"cannot open image: {oiio.geterror() or 'unknown format'}")
     return inp
@@ -245,6 +265,7 @@ def _write(
 
     compression = check_exr_compression(path, compression)
     refuse_overwrite(path, force)
+    _utf8_name(path)
     a = np.asarray(pixels)
     if a.ndim == 2:
         a = a[:, :, None]
@@ -340,6 +361,7 @@ class RowWriter:
         self.path = os.fspath(path)
         compression = check_exr_compression(self.path, compression)
         refuse_overwrite(self.path, force)
+        _utf8_name(self.path)
         self.width, self.height, self.channels = width, height, len(channel_names)
         spec = oiio.ImageSpec(width, height, self.channels, oiio.HALF if half else oiio.FLOAT)
         spec.channelnames = tuple(channel_names)

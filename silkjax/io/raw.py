@@ -89,6 +89,11 @@ def _open_raw(path: str, demosaic: str):
     if not os.path.isfile(path):
         raise DataError(path, "RAW file not found")
     try:
+        try:
+            path.encode("utf-8")
+        except UnicodeEncodeError:  # rawpy takes UTF-8 names only: give it the file's bytes
+            with open(path, "rb") as f:
+                return rawpy.imread(f)
         return rawpy.imread(path)
     except (rawpy.LibRawError, OSError) as e:
         raise DataError(path, f"not a RAW file LibRaw can read ({type(e).__name__}: {e})") from None
