@@ -94,6 +94,7 @@ def cmd_spectra(args: argparse.Namespace) -> int:
             f"{list(bands)}" + ("; add --comb" if len(cal.bands) == 6 and not args.comb else "")
         )
     corr = _corrections(args, [s for s, _ in shots])
+    _distinct_inputs(shots, corr)
     imgs = []
     for i, (_shot, path) in enumerate(shots):
         img, integer = _read_rgb(path, args.colorspace)
@@ -265,6 +266,26 @@ def _warn_saturated(path: str, img, consequence: str) -> None:
             f"warning: {path}: {_first(sat)} at full scale (clipped): {consequence}",
             file=sys.stderr,
         )
+
+
+def _distinct_inputs(shots, corr) -> None:
+    """The sample images are files of their own: the open image given as --comb (or as a
+    dark or white frame) would give plausible, wrong spectra."""
+    import os
+
+    seen = {os.path.realpath(p): f"--{s}" for s, p in reversed(shots)}
+    if len(seen) < len(shots):
+        raise CLIError(f"{shots[1][1]}: given as --open and as --comb; each shot is its own frame")
+    # (a dark given as the white is refused below: no brighter than the dark)
+    others = (
+        [] if corr is None else [("--dark", p) for p in corr[0]] + [("--white", p) for p in corr[1]]
+    )
+    for role, p in others:
+        if os.path.realpath(p) in seen:
+            raise CLIError(
+                f"{p}: given as {seen[os.path.realpath(p)]} and as {role}; a sample image is "
+                "not a reference frame"
+            )
 
 
 def _correct(img, dark_path, white_path, t, t_white, r_white, path, colorspace="auto"):

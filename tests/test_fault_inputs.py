@@ -144,26 +144,30 @@ def test_rgb_channels_rules():
 # --- silkjax spectra: the dark/white/exposure correction ------------------------------------
 
 
-@pytest.fixture()
-def identity_calibration(tmp_path):
-    """A calibration whose every wavelength is the open.R response (3 bands): the written
-    spectra show the corrected reflectance factor itself."""
-    p = tmp_path / "identity.json"
+def _identity_calibration(p, n_bands=3):
+    """A calibration whose every wavelength is the open.R response: the written spectra show
+    the corrected reflectance factor itself."""
+    bands = ["open.R", "open.G", "open.B", "comb.R", "comb.G", "comb.B"][:n_bands]
     doc = {
         "schema": "silkjax.calibration/1",
-        "bands": ["open.R", "open.G", "open.B"],
+        "bands": bands,
         "degree": 1,
         "wavelengths_nm": WAVELENGTHS.tolist(),
         "mean": [0.0] * 61,
         "basis": [[1.0]] * 61,
-        "weights": [[1.0], [0.0], [0.0], [0.0]],
-        "noise_std": [0.0, 0.0, 0.0],
+        "weights": [[1.0]] + [[0.0]] * n_bands,
+        "noise_std": [0.0] * n_bands,
         "ridge": 0.0,
         "ridge_grid": [0.0],
         "loo": {"rmse": 0.0, "gfc": 1.0, "delta_e00": 0.0, "rmse_noisy": 0.0, "table": [[0.0]]},
     }
     p.write_text(json.dumps(doc))
     return p
+
+
+@pytest.fixture()
+def identity_calibration(tmp_path):
+    return _identity_calibration(tmp_path / "identity.json")
 
 
 def _srgb_decode(v):
@@ -380,3 +384,42 @@ def test_non_utf8_file_name(tmp_path):
     dng = os.path.join(str(tmp_path), os.fsdecode(b"r\xe9.dng"))
     write_dng(dng, np.full((24, 24), 3000))
     assert read_raw(dng).rgb.shape == (24, 24, 3)  # rawpy given the bytes
+
+
+def test_npy_rows_of_objects_or_a_scalar(tmp_path):
+    """An object array was a bare 'cannot create an OBJECT array from memory buffer' at the
+    first read, a 0-d one an IndexError."""
+    from silkjax.io.arrays import NpyRows
+
+    np.save(tmp_path / "o.npy", np.array([[1, "a"]], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "s.npy", np.float32(3))
+    with pytest.raises(DataError, match=r"o\.npy: holds Python objects"):
+        NpyRows(tmp_path / "o.npy")
+    with pytest.raises(DataError, match=r"s\.npy: holds a single value"):
+        NpyRows(tmp_path / "s.npy")
+
+
+@pytest.mark.parametrize(
+    "extra, msg",
+    [
+        (("--comb", "{d}/open.tif"), "open.tif: given as --open and as --comb"),
+        (("--comb", "{d}/comb.tif", "--white", "{d}/open.tif"), "given as --open and as --white"),
+        (("--comb", "{d}/comb.tif", "--dark", "{d}/comb.tif"), "given as --comb and as --dark"),
+    ],
+)
+def test_spectra_one_file_in_two_roles(tmp_path, extra, msg, capsys):
+    """The open image given again as --comb (or as the white) gave plausible, wrong spectra."""
+    for name in ("open", "comb", "dark", "white"):
+        write_image(tmp_path / f"{name}.tif", np.full((4, 4, 3), 0.3), bits=16)
+    cal = _identity_calibration(tmp_path / "cal.json", 6)
+    args = [a.format(d=tmp_path) for a in extra]
+    if "--white" not in args:
+        args += ["--white", str(tmp_path / "white.tif")]
+    if "--dark" not in args:
+        args += ["--dark", str(tmp_path / "dark.tif")]
+    rc = silk("spectra", "--calibration", cal, "--open", tmp_path / "open.tif",
+              "--exposure", "0.01", *args,
+              "--out", tmp_path / "s.exr")  # fmt: skip
+    assert rc == 1
+    assert msg in capsys.readouterr().err
+    assert not (tmp_path / "s.exr").exists()

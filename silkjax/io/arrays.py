@@ -42,6 +42,10 @@ class NpyRows:
             raise DataError(
                 self.path, "Fortran-ordered arrays are not supported; save it C-ordered"
             )
+        if np.dtype(dtype).hasobject:
+            raise DataError(self.path, f"holds Python objects (dtype {dtype}); expected numbers")
+        if len(shape) == 0:
+            raise DataError(self.path, "holds a single value; expected an array of rows")
         self.shape, self.dtype = tuple(shape), np.dtype(dtype)
         self.ndim = len(self.shape)
         self._row = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
