@@ -27,21 +27,29 @@ def cmd_calibrate_camera(args: argparse.Namespace) -> int:
     check_out(out, args.force)  # a new file (or --force) in a folder this user can write
     if args.min_views < 3:
         raise CLIError(f"--min-views {args.min_views}: at least 3 views are needed")
+    from silkjax.io.raw import RAW_EXTENSIONS
+
+    extensions = tuple(dict.fromkeys(IMAGE_EXTENSIONS + RAW_EXTENSIONS))
     paths = []
     for p in args.images:  # a folder stands for the images in it
         if os.path.isdir(p):
             found = sorted(
                 os.path.join(p, f)
                 for f in os.listdir(p)
-                if os.path.splitext(f)[1].lower() in IMAGE_EXTENSIONS
+                if os.path.splitext(f)[1].lower() in extensions
             )
             if not found:
-                raise CLIError(
-                    f"{p}: a folder with no board images ({', '.join(IMAGE_EXTENSIONS)})"
-                )
+                raise CLIError(f"{p}: a folder with no board images ({', '.join(extensions)})")
             paths += found
         else:
             paths.append(p)
+    # one image named twice (a folder and a file in it) would be two views of one pose
+    unique = {}
+    for p in paths:
+        unique.setdefault(os.path.realpath(p), p)
+    if len(unique) < len(paths):
+        print(f"{len(paths) - len(unique)} image(s) given twice: each used once")
+    paths = list(unique.values())
     images = []
     for p in paths:
         try:

@@ -423,3 +423,30 @@ def test_spectra_one_file_in_two_roles(tmp_path, extra, msg, capsys):
     assert rc == 1
     assert msg in capsys.readouterr().err
     assert not (tmp_path / "s.exr").exists()
+
+
+def test_calibrate_camera_counts_an_image_named_twice_once(tmp_path, capsys):
+    """An image given twice (its folder and itself) counted as two views: 5 poses passed the
+    6-view minimum and wrote a camera.json."""
+    import cv2
+
+    from silkjax.io import camera_calibration as cc
+    from silkjax.io import perspective as pp
+    from silkjax.rectify import PinholeCamera
+
+    board = "9x6,square=20,marker=15"
+    spec = cc.parse_board(board)
+    cam = PinholeCamera.from_lens(8.0, (7.2, 5.4), (480, 360), np.zeros(5))
+    rays = pp.subpixel_rays(cam, 1)
+    d = tmp_path / "shots"
+    d.mkdir()
+    for i, (R, t) in enumerate(pp.calibration_poses(spec, cam, 5, seed=3, fill=0.55)):
+        im = cc.to_gray8(pp.render_board_shot(spec, cam, R, t, noise=0.003, seed=i, rays=rays))
+        cv2.imwrite(str(d / f"shot_{i}.png"), im)
+    out = tmp_path / "camera.json"
+    rc = main(["calibrate-camera", str(d), str(d / "shot_0.png"), "--board", board,
+               "--out", str(out)])  # fmt: skip
+    cap = capsys.readouterr()
+    assert rc == 1 and "5 of 5 images show the board" in cap.err
+    assert "1 image(s) given twice: each used once" in cap.out
+    assert not out.exists()
