@@ -450,3 +450,23 @@ def test_calibrate_camera_counts_an_image_named_twice_once(tmp_path, capsys):
     assert rc == 1 and "5 of 5 images show the board" in cap.err
     assert "1 image(s) given twice: each used once" in cap.out
     assert not out.exists()
+
+
+def test_planar_tiff_read_by_bands(tmp_path):
+    """A compressed TIFF with its channels in separate planes (Photoshop's "per channel"
+    order) passed read_capture's header checks, then failed at the first band of rows:
+    libtiff cannot read part of one ("does not support random access")."""
+    import tifffile
+
+    from silkjax.io.images import RowReader
+
+    a = np.random.default_rng(0).integers(0, 65536, (3, 37, 23), dtype=np.uint16)
+    p = tmp_path / "planar.tif"
+    tifffile.imwrite(p, a, photometric="rgb", planarconfig="separate", compression="zlib",
+                     predictor=2, rowsperstrip=7)  # fmt: skip
+    want = np.moveaxis(a, 0, -1) / np.float32(65535.0)
+    np.testing.assert_allclose(read_image(p, rows=(10, 20)), want[10:20], atol=1e-7)
+    r = RowReader(p, channels=["G", "B"])
+    got = np.concatenate([r.read(y, min(y + 5, 37)) for y in range(0, 37, 5)])
+    r.close()
+    np.testing.assert_allclose(got, want[..., 1:], atol=1e-7)

@@ -214,6 +214,9 @@ def read_image(
             px = inp.read_scanlines(
                 0, 0, spec.y + y0, spec.y + y1, 0, 0, spec.nchannels, oiio.FLOAT
             )
+            if px is None and _planar(spec):
+                px = _whole(inp, spec)
+                px = None if px is None else px[y0:y1]
         if px is None:
             raise DataError(path, f"cannot read pixels: {inp.geterror()}")
     finally:
@@ -228,6 +231,24 @@ def read_image(
     if colorspace == "srgb" or (colorspace == "auto" and eight_bit):
         px = _srgb_to_linear(px)
     return px
+
+
+def _planar(spec) -> bool:
+    """Whether a TIFF stores its channels in separate planes (PlanarConfiguration = 2, e.g.
+    Photoshop's "per channel" order): libtiff cannot read a band of rows of such a compressed
+    file ("does not support random access"), only the whole image."""
+    return spec.get_int_attribute("tiff:PlanarConfiguration", 1) == 2
+
+
+def _whole(inp, spec) -> np.ndarray | None:
+    """Every pixel of an open image as float32 ``(H, W, C)`` (``None`` where it does not
+    decode)."""
+    import OpenImageIO as oiio
+
+    px = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+    if px is None:
+        return None
+    return np.asarray(px, np.float32).reshape(spec.height, spec.width, spec.nchannels)
 
 
 def _pick(path: str, px: np.ndarray, names, channels) -> np.ndarray:
@@ -456,6 +477,7 @@ class RowReader:
         self._inp = None
         self._fast = None
         self._raw = None
+        self._planes = None
         self._tmp = None
         self._hasher = hasher
         self._hash_inline = False
@@ -525,13 +547,34 @@ class RowReader:
             return self._read_raw(y0, y1)
         else:
             c0, c1 = self._ch
-            px = self._inp.read_scanlines(0, 0, self._y + y0, self._y + y1, 0, c0, c1, oiio.FLOAT)
+            px = None
+            if self._planes is None:
+                px = self._inp.read_scanlines(
+                    0, 0, self._y + y0, self._y + y1, 0, c0, c1, oiio.FLOAT
+                )
+                if px is None and _planar(self._inp.spec()):
+                    self._decode_planes()
+            if self._planes is not None:
+                px = np.array(self._planes[y0:y1, :, c0:c1])
             if px is None:
                 raise DataError(self.path, f"cannot read pixels: {self._inp.geterror()}")
             px = np.asarray(px, dtype=np.float32).reshape(-1, self.width, c1 - c0)
         if self._index is not None:
             px = px[:, :, self._index]
         return _srgb_to_linear(px) if self._srgb else px
+
+    def _decode_planes(self) -> None:
+        """Decode a planar TIFF whole (its bands of rows cannot be read alone) into a float32
+        temporary file mapped in memory, from which rows are then served."""
+        import tempfile
+
+        spec = self._inp.spec()
+        px = _whole(self._inp, spec)
+        if px is None:
+            return
+        self._tmp = tempfile.TemporaryFile(prefix="silkjax-planes-")
+        self._planes = np.memmap(self._tmp, np.float32, "w+", shape=px.shape)
+        self._planes[:] = px
 
     def _read_raw(self, y0: int, y1: int) -> np.ndarray:
         if self._raw is None:
@@ -578,6 +621,9 @@ class RowReader:
         if self._raw is not None:
             del self._raw
             self._raw = None
+        if self._planes is not None:
+            del self._planes
+            self._planes = None
         if self._tmp is not None:
             self._tmp.close()
             self._tmp = None
