@@ -470,3 +470,14 @@ def test_planar_tiff_read_by_bands(tmp_path):
     got = np.concatenate([r.read(y, min(y + 5, 37)) for y in range(0, 37, 5)])
     r.close()
     np.testing.assert_allclose(got, want[..., 1:], atol=1e-7)
+
+
+def test_frames_csv_field_over_csv_limit(capture):
+    """csv.Error (here a field over csv's 131 072-character limit) is not a ValueError: it
+    escaped read_capture as a traceback."""
+    from silkjax.io.capture import read_capture
+
+    with open(capture / "frames.csv", "a") as f:
+        f.write("x" * 200_000 + ",sample,open,1,2,3,4,0.02\n")
+    with pytest.raises(DataError, match=r"frames\.csv:\d+: not a valid CSV \(field larger"):
+        read_capture(capture)

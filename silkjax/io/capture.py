@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import io
 import math
 import os
 import tomllib
@@ -276,7 +275,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     **Raises:** :class:`~silkjax.io.errors.DataError` naming the file, line and field.
     """
     from silkjax import datasets
-    from silkjax.io.spectra import read_spectra
+    from silkjax.io.spectra import _csv_rows, read_spectra
 
     root = os.path.abspath(os.fspath(folder))
     if not os.path.isdir(root):
@@ -385,118 +384,113 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         raise DataError(root, "no frames.csv (the list of images) in the dataset")
     frames: list[Frame] = []
     seen_files: dict[str, int] = {}
-    with io.StringIO(read_text(fpath, "frames list"), newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise DataError(fpath, "empty file: expected a header line", line=1) from None
-        twice = sorted({c for c in header if header.count(c) > 1})
-        if twice:
-            # csv would read the first and ignore the other: which one the user meant is unknown
-            raise DataError(fpath, f"column(s) {twice} appear twice in the header", line=1)
-        missing = [c for c in COLUMNS if c not in header]
-        if missing:
-            semi = len(header) == 1 and ";" in header[0]
+    # csv's own errors (a field over its size limit …) as a DataError naming the line
+    rows = _csv_rows(fpath, read_text(fpath, "frames list"))
+    if not rows:
+        raise DataError(fpath, "empty file: expected a header line", line=1)
+    hline, header = rows[0][0], [h.strip() for h in rows[0][1]]
+    twice = sorted({c for c in header if header.count(c) > 1})
+    if twice:
+        # csv would read the first and ignore the other: which one the user meant is unknown
+        raise DataError(fpath, f"column(s) {twice} appear twice in the header", line=hline)
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        semi = len(header) == 1 and ";" in header[0]
+        raise DataError(
+            fpath,
+            f"header lacks column(s) {missing}; expected {list(COLUMNS)}"
+            + (" separated by commas (this header is separated by semicolons)" if semi else ""),
+            line=hline,
+        )
+    unknown = [c for c in header if c not in COLUMNS + OPTIONAL_COLUMNS]
+    if unknown:
+        raise DataError(
+            fpath,
+            f"unknown column(s) {unknown}; expected {list(COLUMNS)} (optional: "
+            f"{', '.join(OPTIONAL_COLUMNS)})",
+            line=hline,
+        )
+    col = {c: header.index(c) for c in COLUMNS + OPTIONAL_COLUMNS if c in header}
+    for line, row in rows[1:]:
+        if len(row) != len(header):
+            raise DataError(fpath, f"{len(row)} fields, the header has {len(header)}", line=line)
+        get = lambda c, row=row: row[col[c]].strip() if c in col else ""
+        kind = get("kind")
+        if kind not in KINDS:
             raise DataError(
                 fpath,
-                f"header lacks column(s) {missing}; expected {list(COLUMNS)}"
-                + (" separated by commas (this header is separated by semicolons)" if semi else ""),
-                line=1,
+                f"column 'kind' = {kind!r}: expected one of {', '.join(KINDS)}",
+                line=line,
             )
-        unknown = [c for c in header if c not in COLUMNS + OPTIONAL_COLUMNS]
-        if unknown:
+        shot = get("shot")
+        if shot not in SHOTS:
             raise DataError(
                 fpath,
-                f"unknown column(s) {unknown}; expected {list(COLUMNS)} (optional: "
-                f"{', '.join(OPTIONAL_COLUMNS)})",
-                line=1,
+                f"column 'shot' = {shot!r}: expected one of {', '.join(SHOTS)}",
+                line=line,
             )
-        col = {c: header.index(c) for c in COLUMNS + OPTIONAL_COLUMNS if c in header}
-        for line, row in enumerate(reader, start=2):
-            if not row or all(not x.strip() for x in row):
-                continue
-            if len(row) != len(header):
-                raise DataError(
-                    fpath, f"{len(row)} fields, the header has {len(header)}", line=line
-                )
-            get = lambda c, row=row: row[col[c]].strip() if c in col else ""
-            kind = get("kind")
-            if kind not in KINDS:
-                raise DataError(
-                    fpath,
-                    f"column 'kind' = {kind!r}: expected one of {', '.join(KINDS)}",
-                    line=line,
-                )
-            shot = get("shot")
-            if shot not in SHOTS:
-                raise DataError(
-                    fpath,
-                    f"column 'shot' = {shot!r}: expected one of {', '.join(SHOTS)}",
-                    line=line,
-                )
-            if shot not in shots:
-                raise DataError(
-                    fpath,
-                    f"column 'shot' = {shot!r}, but [camera] bands has no {shot}.* bands",
-                    line=line,
-                )
-            rel = get("file")
-            full = _inside(root, rel, "column 'file'", line, fpath)
-            if full in seen_files:
-                raise DataError(
-                    fpath,
-                    f"file '{rel}' is listed twice (also on line {seen_files[full]})",
-                    line=line,
-                )
-            seen_files[full] = line
-            opt_l = kind == "dark"
-            opt_v = kind == "dark"
-            tl = _angle(get("theta_l"), "theta_l", 0, 90, fpath, line, opt_l)
-            pl = _angle(get("phi_l"), "phi_l", -360, 360, fpath, line, opt_l)
-            tv = _angle(get("theta_v"), "theta_v", 0, 90, fpath, line, opt_v)
-            pv = _angle(get("phi_v"), "phi_v", -360, 360, fpath, line, opt_v)
-            meta = (
-                raw_info(full, demosaic=demosaic)
-                if is_raw(full) and not (get("exposure_s") and get("iso"))
-                else None
-            )
-            if not get("exposure_s"):
-                # a RAW file carries its exposure time; other images need the column
-                if meta is None:
-                    raise DataError(
-                        fpath,
-                        f"column 'exposure_s' is empty and '{rel}' is not a RAW file (whose "
-                        "metadata would give it): give the exposure time in seconds",
-                        line=line,
-                    )
-                if meta.exposure_s is None:
-                    raise DataError(
-                        fpath,
-                        f"column 'exposure_s' is empty and the RAW file '{rel}' has no exposure "
-                        "time in its metadata: give it in seconds",
-                        line=line,
-                    )
-            iso = None
-            if get("iso"):
-                iso = _positive(get("iso"), "iso", "ISO speed", fpath, line)
-            elif meta is not None:
-                iso = meta.iso
-            t = _positive(
-                get("exposure_s") or meta.exposure_s,
-                "exposure_s",
-                "time in seconds",
+        if shot not in shots:
+            raise DataError(
                 fpath,
-                line,
+                f"column 'shot' = {shot!r}, but [camera] bands has no {shot}.* bands",
+                line=line,
             )
-            if not EXPOSURE_RANGE[0] <= t <= EXPOSURE_RANGE[1]:
+        rel = get("file")
+        full = _inside(root, rel, "column 'file'", line, fpath)
+        if full in seen_files:
+            raise DataError(
+                fpath,
+                f"file '{rel}' is listed twice (also on line {seen_files[full]})",
+                line=line,
+            )
+        seen_files[full] = line
+        opt_l = kind == "dark"
+        opt_v = kind == "dark"
+        tl = _angle(get("theta_l"), "theta_l", 0, 90, fpath, line, opt_l)
+        pl = _angle(get("phi_l"), "phi_l", -360, 360, fpath, line, opt_l)
+        tv = _angle(get("theta_v"), "theta_v", 0, 90, fpath, line, opt_v)
+        pv = _angle(get("phi_v"), "phi_v", -360, 360, fpath, line, opt_v)
+        meta = (
+            raw_info(full, demosaic=demosaic)
+            if is_raw(full) and not (get("exposure_s") and get("iso"))
+            else None
+        )
+        if not get("exposure_s"):
+            # a RAW file carries its exposure time; other images need the column
+            if meta is None:
                 raise DataError(
                     fpath,
-                    f"column 'exposure_s' = {t:g} s is not a plausible exposure (expected "
-                    f"{EXPOSURE_RANGE[0]:g} to {EXPOSURE_RANGE[1]:g} s)",
+                    f"column 'exposure_s' is empty and '{rel}' is not a RAW file (whose "
+                    "metadata would give it): give the exposure time in seconds",
                     line=line,
                 )
-            frames.append(Frame(line, rel, full, kind, shot, tl, pl, tv, pv, t, iso))
+            if meta.exposure_s is None:
+                raise DataError(
+                    fpath,
+                    f"column 'exposure_s' is empty and the RAW file '{rel}' has no exposure "
+                    "time in its metadata: give it in seconds",
+                    line=line,
+                )
+        iso = None
+        if get("iso"):
+            iso = _positive(get("iso"), "iso", "ISO speed", fpath, line)
+        elif meta is not None:
+            iso = meta.iso
+        t = _positive(
+            get("exposure_s") or meta.exposure_s,
+            "exposure_s",
+            "time in seconds",
+            fpath,
+            line,
+        )
+        if not EXPOSURE_RANGE[0] <= t <= EXPOSURE_RANGE[1]:
+            raise DataError(
+                fpath,
+                f"column 'exposure_s' = {t:g} s is not a plausible exposure (expected "
+                f"{EXPOSURE_RANGE[0]:g} to {EXPOSURE_RANGE[1]:g} s)",
+                line=line,
+            )
+        frames.append(Frame(line, rel, full, kind, shot, tl, pl, tv, pv, t, iso))
     if not frames:
         raise DataError(fpath, "lists no frames")
     # silkjax scales the frames by exposure time only: a gain that differs between them would
