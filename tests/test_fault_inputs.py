@@ -481,3 +481,30 @@ def test_frames_csv_field_over_csv_limit(capture):
         f.write("x" * 200_000 + ",sample,open,1,2,3,4,0.02\n")
     with pytest.raises(DataError, match=r"frames\.csv:\d+: not a valid CSV \(field larger"):
         read_capture(capture)
+
+
+def test_spectra_csv_from_a_decimal_comma_locale(tmp_path):
+    """A spreadsheet's export in a decimal-comma locale: semicolons between fields, or quoted
+    decimal commas; both named as such (were 'first column must be …' with the whole line
+    as one name, and a bare 'not a number')."""
+    from silkjax.io.spectra import read_responses_csv, read_spectra_csv
+
+    p = tmp_path / "semi.csv"
+    p.write_text("wavelength_nm;A;B\n400;0,5;0,25\n")
+    with pytest.raises(DataError, match=r"semi\.csv:1: fields are separated by semicolons"):
+        read_spectra_csv(p)
+    q = tmp_path / "quoted.csv"
+    q.write_text('patch,open.R,open.G,open.B\nA,"0,5",0.2,0.1\n')
+    with pytest.raises(
+        DataError, match=r"quoted\.csv:2: .*'0,5' is not a number \(a decimal comma"
+    ):
+        read_responses_csv(q)
+
+
+def test_utf16_text_named(tmp_path):
+    from silkjax.io.spectra import read_spectra_csv
+
+    p = tmp_path / "u16.csv"
+    p.write_bytes("wavelength_nm,A\n400,0.5\n".encode("utf-16"))
+    with pytest.raises(DataError, match=r"u16\.csv:1: spectra CSV is UTF-16 text"):
+        read_spectra_csv(p)

@@ -395,12 +395,8 @@ def read_capture(folder: str | os.PathLike) -> Capture:
         raise DataError(fpath, f"column(s) {twice} appear twice in the header", line=hline)
     missing = [c for c in COLUMNS if c not in header]
     if missing:
-        semi = len(header) == 1 and ";" in header[0]
         raise DataError(
-            fpath,
-            f"header lacks column(s) {missing}; expected {list(COLUMNS)}"
-            + (" separated by commas (this header is separated by semicolons)" if semi else ""),
-            line=hline,
+            fpath, f"header lacks column(s) {missing}; expected {list(COLUMNS)}", line=hline
         )
     unknown = [c for c in header if c not in COLUMNS + OPTIONAL_COLUMNS]
     if unknown:

@@ -77,7 +77,10 @@ class ResponsesTable:
 
 
 def _csv_rows(path: str, text: str) -> list[tuple[int, list[str]]]:
-    """The non-blank rows of a CSV text with their line numbers (1-based, as an editor shows)."""
+    """The non-blank rows of a CSV text with their line numbers (1-based, as an editor shows).
+
+    A file whose first row is one field holding semicolons (a spreadsheet's export in a
+    decimal-comma locale) is refused as such: read as commas, its header is one odd name."""
     rows = []
     reader = csv.reader(io.StringIO(text, newline=""))
     try:
@@ -86,6 +89,14 @@ def _csv_rows(path: str, text: str) -> list[tuple[int, list[str]]]:
                 rows.append((reader.line_num, r))
     except csv.Error as e:
         raise DataError(path, f"not a valid CSV ({e})", line=reader.line_num) from None
+    if rows and len(rows[0][1]) == 1 and ";" in rows[0][1][0]:
+        raise DataError(
+            path,
+            "fields are separated by semicolons; silkjax reads comma-separated CSV with "
+            "decimal points (export as 'CSV UTF-8 (comma delimited)', or replace ';' by ',' "
+            "and decimal commas by points)",
+            line=rows[0][0],
+        )
     return rows
 
 
@@ -93,7 +104,15 @@ def _float(path, line: int, column: str, text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise DataError(path, f"column {column!r} = {text!r} is not a number", line=line) from None
+        hint = ""
+        try:
+            float(text.strip().replace(",", ".", 1))
+            hint = " (a decimal comma? write decimals with a point: 0.52, not 0,52)"
+        except ValueError:
+            pass
+        raise DataError(
+            path, f"column {column!r} = {text!r} is not a number{hint}", line=line
+        ) from None
     if not math.isfinite(v):
         raise DataError(path, f"column {column!r} = {text!r} is not finite", line=line)
     return v

@@ -23,6 +23,13 @@ def decode_text(data: bytes, path: str | os.PathLike, what: str = "text file") -
     **Raises:** :class:`DataError` ``"PATH:LINE: <what> is not UTF-8 text (byte 0xNN at column
     C) …"`` naming the first undecodable byte.
     """
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):  # a UTF-16 byte-order mark
+        raise DataError(
+            path,
+            f"{what} is UTF-16 text (a spreadsheet's 'Unicode text'); save it as UTF-8 (e.g. "
+            "'CSV UTF-8' in a spreadsheet program)",
+            line=1,
+        )
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:
