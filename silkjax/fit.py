@@ -790,6 +790,38 @@ def _sharded_fit(mesh, options: FitOptions, pixel_args: tuple[bool | None, ...])
     )
 
 
+# A pixel's intensities (or weights) far from 1 are scaled by a power of two before the fit and
+# its values scaled back after: the model is linear in (d, β) and the weights enter only
+# relative to each other, and power-of-two scaling is exact, so this changes nothing but
+# over- and underflow. Without it, float32 cost sums and 3×3 determinants (~ (w y²)³) overflow
+# past y ~ 1e6 (an infinite rms reported as converged) and underflow below y ~ 1e-6 or weights
+# ~ 1e-13 (every block "singular": a silently wrong μ at the grid's edge). Pixels whose
+# largest finite |value| lies in [2^-20, 2^20] are left exactly as they are.
+_SCALE_LO, _SCALE_HI = 2.0**-20, 2.0**20
+
+
+def _pixel_exponent(a, xp=jnp):
+    """Per-pixel power-of-two exponent ``k`` (int32 ``(P,)``) such that ``a · 2^k`` has its
+    largest finite absolute value in ``[1, 2)``; 0 where that value is 0 or in range."""
+    m = xp.where(xp.isfinite(a), xp.abs(a), 0)
+    m = xp.max(m.reshape(m.shape[0], -1), axis=1) if m.size else xp.zeros(m.shape[:1], m.dtype)
+    _, e = xp.frexp(m)  # m = f 2^e, f in [0.5, 1)
+    need = (m > 0) & ((m < _SCALE_LO) | (m > _SCALE_HI))
+    return xp.where(need, 1 - e, 0).astype(xp.int32)
+
+
+def _times_pow2(a, k, xp=jnp):
+    """``a · 2^k`` (``k`` per pixel, broadcast over a's trailing axes) in two normal-range
+    factors (a single 2^k may be subnormal, which XLA:CPU flushes to zero); results beyond
+    the dtype's range are clipped to ``±finfo.max``."""
+    k = k.reshape(k.shape + (1,) * (a.ndim - 1))
+    one = xp.ones((), a.dtype)
+    h = k // 2
+    out = a * xp.ldexp(one, h).astype(a.dtype) * xp.ldexp(one, k - h).astype(a.dtype)
+    big = xp.finfo(a.dtype).max
+    return xp.where(xp.isnan(a), a, xp.clip(out, -big, big))
+
+
 def _fit(
     intensities, lights, views, normals, weights, refractive_index, saturation, grazing, options
 ):
@@ -803,6 +835,13 @@ def _fit(
     dt = y.dtype
     B = y.shape[2]
     nb, k = _sizes(B, opts)
+    ky = _pixel_exponent(y)
+    # a scaled pixel's saturated readings are dropped here, before the scaling (same weight 0)
+    y = jnp.where((ky != 0)[:, None, None] & (y >= jnp.asarray(saturation, dt)), jnp.nan, y)
+    y = _times_pow2(y, ky)
+    if weights is not None:
+        weights = jnp.asarray(weights, dt)
+        weights = _times_pow2(weights, _pixel_exponent(weights))
     if opts.method == "native":  # prepare, start, LM and covariance in C++ (silkjax.native)
         from silkjax.native import fit_raw
 
@@ -860,16 +899,19 @@ def _fit(
     n = p[:, -1] if opts.fit_refractive_index else n0
     n_std = std[:, -1] if opts.fit_refractive_index else jnp.zeros_like(n)
     shared = opts.specular == "shared"
+    back = lambda a: _times_pow2(a, -ky)  # the intensities' scale back on (d, β, rms)
+    beta = back(beta)
+    std_db = jnp.where(std[:, : B + nb] < big, back(std[:, : B + nb]), big)
     return FitResult(
-        diffuse=jnp.where(act, p[:, :B], 0.0),
+        diffuse=back(jnp.where(act, p[:, :B], 0.0)),
         specular=beta[:, 0] if shared else beta,
         roughness=p[:, B + nb],
         refractive_index=n,
-        diffuse_std=std[:, :B],
-        specular_std=std[:, B] if shared else std[:, B : B + nb],
+        diffuse_std=std_db[:, :B],
+        specular_std=std_db[:, B] if shared else std_db[:, B : B + nb],
         roughness_std=std[:, B + nb],
         refractive_index_std=n_std,
-        rms=jnp.where(active, rms, 0.0),
+        rms=back(jnp.where(active, rms, 0.0)),
         converged=(code == RESULTS.successful) | (code == RESULTS.no_highlight),
         num_steps=steps,
         num_used=used,
@@ -995,6 +1037,14 @@ def fit_torrance_sparrow(
 
     sat = np.asarray(np.inf if saturation is None else saturation, dtype)
     graz = np.asarray(grazing, dtype)
+    if sat.ndim != 0 or not sat > 0:  # NaN here dropped every observation silently
+        raise ValueError(
+            f"fit_torrance_sparrow: `saturation` must be a number > 0 (or None), got {saturation!r}"
+        )
+    if graz.ndim != 0 or not 0.0 <= graz < 1.0:
+        raise ValueError(
+            f"fit_torrance_sparrow: `grazing` must be a cosine in [0, 1), got {grazing!r}"
+        )
     per_pixel = lambda a: (
         a is not None and np.ndim(a) >= 1 and np.shape(a)[0] == P and np.ndim(a) == 3
     )
@@ -1023,13 +1073,45 @@ def fit_torrance_sparrow(
     for name, a in (("lights", lights), ("views", views)):
         if not per_pixel(a):
             check_units(name, a)
+    if P == 0:  # no pixels: empty arrays of the fields' shapes and dtypes
+        one = jax.eval_shape(
+            lambda: fit_chunk(
+                jnp.zeros((1, J, B), dtype), jnp.zeros((J, 3), dtype) + jnp.array([0, 0, 1], dtype),
+                jnp.zeros((J, 3), dtype) + jnp.array([0, 0, 1], dtype),
+                jnp.array([[0, 0, 1]], dtype), None, 1.5,
+                options=dataclasses.replace(opts, method="batched"),
+            )
+        )  # fmt: skip
+        return FitResult(
+            **{
+                f.name: np.empty((0,) + getattr(one, f.name).shape[1:], getattr(one, f.name).dtype)
+                for f in dataclasses.fields(one)
+            }
+        )
     if opts.method == "native":  # the C++ kernel on the host arrays directly, no XLA dispatch
         from silkjax import native
 
+        # the XLA path's power-of-two scaling of pixels far from 1 (see _fit), done on a copy
+        # only where some pixel needs it, so ordinary data is read in place as before
+        ky = _pixel_exponent(np.asarray(intensities), np)
+        if np.any(ky):
+            y = np.asarray(intensities, dtype)
+            y = np.where((ky != 0)[:, None, None] & (y >= sat), np.nan, y)  # saturated: weight 0
+            intensities = _times_pow2(y, ky, np)
+        if weights is not None:
+            kw = _pixel_exponent(np.asarray(weights), np)
+            if np.any(kw):
+                weights = _times_pow2(np.asarray(weights, dtype), kw, np)
         res = native.fit_arrays(
             intensities, lights, views, normals, weights, n_arr, sat, graz, opts, dtype,
             chunk_size, progress,
         )  # fmt: skip
+        if np.any(ky):
+            big = np.finfo(dtype).max
+            for name in ("diffuse", "specular", "rms", "diffuse_std", "specular_std"):
+                v = res[name]
+                with np.errstate(over="ignore"):  # finfo.max errors stay finfo.max
+                    res[name] = np.where(v < big, _times_pow2(v, -ky, np), big).astype(v.dtype)
         return FitResult(**res)
     L_full = None if per_pixel(lights) else jax.device_put(np.asarray(lights, dtype), replicated)
     V_full = None if per_pixel(views) else jax.device_put(np.asarray(views, dtype), replicated)

@@ -45,6 +45,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from silkjax.fit import RESULTS as _TS_RESULTS  # defined before silkjax.fit imports this
+from silkjax.fit import _pixel_exponent, _times_pow2
 from silkjax.models._base import Model
 from silkjax.models._solver import (
     SolveOptions,
@@ -351,7 +352,7 @@ def _params_of(model: Model, x, var_l, var_s, cost, dof, B, refine, dtype):
     def err(scale, var, s2b):
         with np.errstate(invalid="ignore", over="ignore"):
             e = np.abs(scale) * np.sqrt(var * s2b)
-        return np.where(np.isfinite(e), e, big).astype(dtype)
+        return np.where(np.isfinite(e) & (e < big), e, big).astype(dtype)  # f64 past f32: inf
 
     params, std = {}, {}
     for i, k in enumerate(model.band_terms):
@@ -468,6 +469,22 @@ def fit_reflectance(
     for name, a in (("lights", lights), ("views", views), ("normals", normals)):
         _check_units(where, name, a)
     opts = SolveOptions(loss, bool(refine_normals), method, int(max_steps), float(xtol))
+    if np.ndim(saturation) != 0 or not (saturation is None or saturation > 0):
+        raise ValueError(  # NaN dropped every observation silently
+            f"{where}: `saturation` must be a number > 0 (or None), got {saturation!r}"
+        )
+    if np.ndim(grazing) != 0 or not 0.0 <= grazing < 1.0:
+        raise ValueError(f"{where}: `grazing` must be a cosine in [0, 1), got {grazing!r}")
+    if P == 0:  # no pixels: one blank pixel's fit, every per-pixel array cut to length 0
+        z = np.tile(np.asarray([0.0, 0.0, 1.0], dtype), (J, 1))
+        one = fit_reflectance(
+            np.zeros((1, J, B), dtype), z, z, z[:1], model=model, loss=loss,
+            refine_normals=refine_normals, saturation=saturation, grazing=grazing,
+            method=method, max_steps=max_steps, xtol=xtol, folds=folds, cv=cv,
+            select_se=select_se, select_gain=select_gain, paper_fast_path=paper_fast_path,
+        )  # fmt: skip
+        cut = lambda a: a[:0] if isinstance(a, np.ndarray) and a.ndim else a
+        return jax.tree_util.tree_map(cut, one)
 
     if (
         len(cands) == 1
@@ -486,6 +503,7 @@ def fit_reflectance(
     M = len(cands)
     store: dict[str, dict[str, np.ndarray]] = {m.name: {} for m in cands}
     score = np.zeros((P, M), np.float64)  # 0 when one model is fitted
+    ky_all = np.zeros(P, np.int32)  # each pixel's power-of-two scale exponent (see below)
 
     def load(a, lo, hi, fill=0.0, vec=False):
         part = np.asarray(a[lo:hi], dtype)
@@ -514,9 +532,24 @@ def fit_reflectance(
             w = w[..., None] * jnp.ones((1, 1, B), dtype) if w.ndim == 2 else w
         pr = load(prior, lo, hi)
         y, w, fold = _prepare(y, L, V, N, w, sat, graz, nf, cv, bool(refine_normals))
+        # a pixel far from 1 is fitted scaled by a power of two (exact; the model is linear in
+        # its weights; the normal prior scaled with the cost), its weights (here), rms, peak and
+        # held-out errors (below) scaled back; the cost stays scaled (the standard errors are
+        # invariant): float32 sums overflowed past ~1e6 and the normal equations underflowed below
+        # ~1e-6 (silkjax.fit._fit does the same); pixels in [2^-20, 2^20] are untouched
+        ky = _pixel_exponent(y) if loss == "linear" else jnp.zeros((chunk,), jnp.int32)
+        y, pr = _times_pow2(y, ky), _times_pow2(pr, 2 * ky)
+        kyn = np.asarray(ky)[:n]
+        ky_all[lo:hi] = kyn
         for mod in cands:
             res = _solve_chunk(mod, opts, y, w, N, L, V, pr, graz)
             out = {k: np.asarray(v)[:n] for k, v in res.items()}
+            nlw = (
+                layout(mod, B, bool(refine_normals))[0] * B
+                + layout(mod, B, bool(refine_normals))[1]
+            )
+            out["x"] = out["x"].copy()
+            out["x"][:, :nlw] -= (kyn * np.log(2.0))[:, None].astype(out["x"].dtype)
             if M > 1 and mod.name in _DETERMINED_BY:  # can the rows determine it at all?
                 nl, nw, nt, *_ = layout(mod, B, bool(refine_normals))
                 theta = natural(mod, res["x"][:, nl * B + nw : nl * B + nw + nt])
@@ -553,6 +586,7 @@ def fit_reflectance(
         choice, score = _select(
             e2s, store[cands[0].name]["held"], active, size, select_se, select_gain
         )
+        score = np.ldexp(score, -2 * ky_all[:, None])  # the held-out errors were scaled
     else:
         choice = np.zeros(P, np.int8)
 
@@ -571,6 +605,7 @@ def fit_reflectance(
         active, done = st["active"], st["done"]
         hl = [t.name for t in mod.terms if t.name != "diffuse"]
         peak = np.max(np.stack([np.max(np.reshape(p[h], (P, -1)), axis=1) for h in hl]), axis=0)
+        peak = np.ldexp(peak.astype(np.float64), ky_all)  # relative to a scaled pixel's level
         code = np.where(
             ~active,
             RESULTS.too_few_observations,
@@ -581,6 +616,7 @@ def fit_reflectance(
         rms = np.where(
             active, np.sqrt(np.maximum(st["cost"], 0) / np.maximum(st["wsum"], 1e-30)), 0.0
         )
+        rms = np.ldexp(rms.astype(np.float64), -ky_all)  # "cost" is the scaled pixel's
         vals = dict(
             rms=rms.astype(dtype), converged=(code == 0) | (code == RESULTS.no_highlight),
             num_steps=st["steps"], num_used=st["used"], result=code, normal_std=nstd,
@@ -612,7 +648,7 @@ def fit_reflectance(
         num_steps=sel["num_steps"],
         num_used=sel["num_used"],
         result=sel["result"],
-        cv_error=np.where(np.isfinite(score), score, big).astype(dtype),
+        cv_error=np.where(np.isfinite(score), np.minimum(score, big), big).astype(dtype),
         state=state,
         state_normals=state_normals,
     )

@@ -1,0 +1,161 @@
+"""Fault injection on the numerical kernels: edge inputs that used to crash, leak non-finite
+values or give silently wrong results (one test per fixed bug)."""
+
+import numpy as np
+import pytest
+
+from silkjax import fit
+from silkjax import synthetic as syn
+
+J, B, P = 8, 3, 4
+LIGHTS, VIEWS = syn.configurations(J)
+METHODS = ["batched", "native"]
+
+
+def _native_or_skip(method):
+    if method == "native":
+        from silkjax import native
+
+        try:
+            native.require()
+        except Exception as e:  # no C++ compiler here
+            pytest.skip(f"native kernel unavailable: {e}")
+
+
+@pytest.fixture(scope="module")
+def data():
+    truth = syn.draw_truth(P, B, seed=1)
+    N = np.tile([0.0, 0.0, 1.0], (P, 1))
+    y = syn.observations(truth, LIGHTS, VIEWS, N, noise=0.01, seed=2).astype(np.float32)
+    return y, N
+
+
+def _fields_finite(r):
+    for f in ("diffuse", "specular", "roughness", "diffuse_std", "specular_std", "rms"):
+        assert np.all(np.isfinite(getattr(r, f))), f
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("scale", [1e30, 1e-30])
+def test_fit_is_scale_equivariant_far_from_one(data, method, scale):
+    """Intensities 1e30 overflowed the float32 cost (rms inf reported as converged) and 1e-30
+    underflowed the normal equations (fitted as no signal); the fit is linear in (d, β), so a
+    scaled pixel must give the scaled diffuse/specular and the same roughness."""
+    _native_or_skip(method)
+    y, N = data
+    ref = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, method=method)
+    r = fit.fit_torrance_sparrow(y * np.float32(scale), LIGHTS, VIEWS, N, method=method)
+    _fields_finite(r)
+    np.testing.assert_array_equal(r.result, ref.result)
+    np.testing.assert_allclose(r.roughness, ref.roughness, rtol=1e-3)
+    np.testing.assert_allclose(r.diffuse / scale, ref.diffuse, rtol=1e-3)
+    np.testing.assert_allclose(r.specular / scale, ref.specular, rtol=1e-3)
+    np.testing.assert_allclose(r.rms / scale, ref.rms, rtol=1e-2)
+    np.testing.assert_allclose(r.roughness_std, ref.roughness_std, rtol=1e-2)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("w", [1e30, 1e-30])
+def test_weights_only_count_relative_to_each_other(data, method, w):
+    """Uniform weights of 1e-30 gave μ at the grid's edge and a wrong β (every normal-equation
+    block underflowed to "singular"), 1e30 gave finfo.max standard errors, both "converged"."""
+    _native_or_skip(method)
+    y, N = data
+    ref = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, method=method)
+    r = fit.fit_torrance_sparrow(
+        y, LIGHTS, VIEWS, N, method=method, weights=np.full((P, J), w, np.float32)
+    )
+    _fields_finite(r)
+    np.testing.assert_allclose(r.roughness, ref.roughness, rtol=1e-3)
+    np.testing.assert_allclose(r.specular, ref.specular, rtol=1e-3)
+    np.testing.assert_allclose(r.roughness_std, ref.roughness_std, rtol=1e-2)
+
+
+def test_ordinary_pixels_are_bit_identical_to_unscaled(data):
+    """The scaling leaves pixels in range exactly as they were: a 1e30 pixel next to ordinary
+    ones does not change theirs."""
+    y, N = data
+    ref = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N)
+    y2 = y.copy()
+    y2[0] *= 1e30
+    r = fit.fit_torrance_sparrow(y2, LIGHTS, VIEWS, N)
+    for f in ("diffuse", "specular", "roughness", "roughness_std", "rms"):
+        np.testing.assert_array_equal(getattr(r, f)[1:], getattr(ref, f)[1:])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_no_pixels_gives_empty_result(data, method):
+    """P = 0 raised a TypeError (FitResult built from no chunks) on the batched path."""
+    _native_or_skip(method)
+    y, N = data
+    r = fit.fit_torrance_sparrow(y[:0], LIGHTS, VIEWS, N[:0], method=method)
+    assert r.diffuse.shape == (0, B) and r.specular.shape == (0,) and r.result.shape == (0,)
+    assert r.result.dtype == np.int8 and r.diffuse.dtype == np.float32
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        (dict(saturation=np.nan), "saturation"),
+        (dict(saturation=0.0), "saturation"),
+        (dict(grazing=np.nan), "grazing"),
+        (dict(grazing=-1.0), "grazing"),
+        (dict(grazing=1.0), "grazing"),
+    ],
+)
+def test_nan_or_out_of_range_thresholds_are_refused(data, kw, name):
+    """saturation=NaN or grazing=NaN dropped every observation: every pixel "too few
+    observations", silently."""
+    y, N = data
+    with pytest.raises(ValueError, match=f"`{name}`"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, **kw)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_scaled_pixel_keeps_its_saturation_test(data, method):
+    """The scaling of a pixel far from 1 happens after its saturated readings are dropped."""
+    _native_or_skip(method)
+    y, N = data
+    r = fit.fit_torrance_sparrow(
+        y * np.float32(1e30), LIGHTS, VIEWS, N, method=method, saturation=1.5
+    )
+    assert np.all(r.result == fit.RESULTS.too_few_observations)
+    assert np.all(r.num_used == 0)
+
+
+@pytest.mark.parametrize("scale", [1e30, 1e-30])
+def test_model_family_fit_is_scale_equivariant(data, scale):
+    """The generic solver (model="ggx"): 1e30 gave an infinite rms and diffuse 0.001 reported
+    as converged, 1e-30 "no highlight"; a scaled pixel must give the scaled band weights, the
+    same roughness and the same relative standard errors."""
+    from silkjax.models import fit_reflectance
+
+    y, N = data
+    ref = fit_reflectance(y, LIGHTS, VIEWS, N, model="ggx")
+    r = fit_reflectance(y * np.float32(scale), LIGHTS, VIEWS, N, model="ggx")
+    np.testing.assert_array_equal(r.result, ref.result)
+    p, p0 = r.params["ggx"], ref.params["ggx"]
+    s, s0 = r.std["ggx"], ref.std["ggx"]
+    # the scaled data round differently (1e30 is no power of two): the fits agree to a small
+    # fraction of their standard errors
+    assert np.all(np.abs(p["roughness"] - p0["roughness"]) <= 0.05 * s0["roughness"])
+    for name in ("diffuse", "specular"):
+        assert np.all(np.abs(p[name] / scale - p0[name]) <= 0.05 * s0[name]), name
+        np.testing.assert_allclose(s[name] / scale, s0[name], rtol=2e-2)
+    np.testing.assert_allclose(r.rms / scale, ref.rms, rtol=1e-2)
+    assert all(np.all(np.isfinite(v)) for v in s.values())
+
+
+@pytest.mark.parametrize("model", ["paper", "ggx"])
+def test_model_family_no_pixels_and_nan_thresholds(data, model):
+    """P = 0 raised KeyError 'x' (generic solver); NaN saturation/grazing dropped every
+    observation silently."""
+    from silkjax.models import fit_reflectance
+
+    y, N = data
+    r = fit_reflectance(y[:0], LIGHTS, VIEWS, N[:0], model=model)
+    assert r.result.shape == (0,) and r.rms.shape == (0,) and r.normals.shape == (0, 3)
+    assert r.params[model]["diffuse"].shape == (0, B)
+    for kw, name in ((dict(saturation=np.nan), "saturation"), (dict(grazing=np.nan), "grazing")):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            fit_reflectance(y, LIGHTS, VIEWS, N, model=model, **kw)
