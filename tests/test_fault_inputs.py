@@ -508,3 +508,18 @@ def test_utf16_text_named(tmp_path):
     p.write_bytes("wavelength_nm,A\n400,0.5\n".encode("utf-16"))
     with pytest.raises(DataError, match=r"u16\.csv:1: spectra CSV is UTF-16 text"):
         read_spectra_csv(p)
+
+
+def test_chart_patch_named_twice(capture):
+    """A [chart] patches list naming one patch twice (a typo for another) paired two chart
+    patches with one reference spectrum, silently."""
+    from silkjax.io.capture import read_capture
+
+    p = capture / "capture.toml"
+    text = p.read_text()
+    assert '"neutral 6.5 (.44 D)"' in text
+    p.write_text(text.replace('"neutral 6.5 (.44 D)"', '"neutral 8 (.23 D)"'))
+    with pytest.raises(
+        DataError, match=r"\[chart\] patches: \['neutral 8 \(.23 D\)'\] named twice"
+    ):
+        read_capture(capture)

@@ -756,6 +756,15 @@ def _chart_spec(doc, root, mpath, fpath, by, shots) -> ChartSpec:
                 mpath,
                 f"[chart] patches: expected {rows * cols} names (row-major), got {len(patches)}",
             )
+        twice = sorted({p for p in patches if patches.count(p) > 1})
+        if twice or not all(p.strip() for p in patches):
+            # two chart patches paired with one reference spectrum (a typo for another name)
+            raise DataError(
+                mpath,
+                f"[chart] patches: {twice} named twice"
+                if twice
+                else "[chart] patches: an empty name",
+            )
         patches = tuple(patches)
     return ChartSpec("frames", reference=ref, rows=rows, cols=cols, corners=c, patches=patches)
 
