@@ -523,3 +523,20 @@ def test_chart_patch_named_twice(capture):
         DataError, match=r"\[chart\] patches: \['neutral 8 \(.23 D\)'\] named twice"
     ):
         read_capture(capture)
+
+
+@pytest.mark.parametrize("key, value", [("camera_distance_mm", 0.15), ("lamp_distance_mm", 11.0)])
+def test_rig_distance_inside_the_sample_window(tmp_path, key, value):
+    """A camera or lamp distance in metres or centimetres (0.15 for 150 mm) was accepted:
+    a camera inside the sample window, every view direction wrong."""
+    from silkjax.io.rig import read_rig
+
+    (tmp_path / "camera.json").write_text(json.dumps(CAMERA))
+    geo = {"projection": "perspective", "grid": [64, 64], "mm_per_px": 0.6,
+           "camera_distance_mm": 150.0, "lamp_distance_mm": 110.0}  # fmt: skip
+    doc = {"geometry": {**geo, key: value}, "camera": {"calibration": "camera.json"}}
+    src = str(tmp_path / "capture.toml")
+    with pytest.raises(DataError, match=rf"capture\.toml: \[geometry\] {key} = {value:g}: closer"):
+        read_rig(doc, str(tmp_path), src, (640, 480))
+    doc["geometry"][key] = geo[key]
+    assert read_rig(doc, str(tmp_path), src, (640, 480)).camera_distance_mm == 150.0

@@ -154,6 +154,17 @@ def read_rig(doc: dict, root: str, src: str, frame_size: tuple[int, int]) -> Rig
                 "[geometry] lamp_distance_mm: missing; give the lamp's distance in mm or 'distant'",
             )
         lamp_d = _num(geo, "geometry", "lamp_distance_mm", src, required=True)
+    half = 0.5 * math.hypot(grid[0] * s, grid[1] * s)
+    for key, d in (("camera_distance_mm", D), ("lamp_distance_mm", lamp_d)):
+        if d <= half:
+            # closer to the origin than the grid's corners: inside the sample window (or a
+            # distance in metres or centimetres where millimetres are read)
+            raise DataError(
+                src,
+                f"[geometry] {key} = {d:g}: closer than the rectified grid's corners "
+                f"({half:.4g} mm from its centre, grid x mm_per_px); distances are in "
+                "millimetres",
+            )
     m = _num(geo, "geometry", "lamp_profile_exponent", src, required=False, default=0.0, lo=-1e-12)
     markers = None
     if mk is not None:
