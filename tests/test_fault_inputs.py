@@ -540,3 +540,15 @@ def test_rig_distance_inside_the_sample_window(tmp_path, key, value):
         read_rig(doc, str(tmp_path), src, (640, 480))
     doc["geometry"][key] = geo[key]
     assert read_rig(doc, str(tmp_path), src, (640, 480)).camera_distance_mm == 150.0
+
+
+def test_is_perspective_reads_a_manifest_with_a_bom(tmp_path):
+    """is_perspective parsed capture.toml's bytes: a byte-order mark (which read_capture
+    drops) made a perspective capture read as rectified."""
+    from silkjax.io.rig import is_perspective
+
+    (tmp_path / "capture.toml").write_bytes(
+        b'\xef\xbb\xbfschema = "silkjax.capture/1"\n[geometry]\nprojection = "perspective"\n'
+    )
+    assert is_perspective(tmp_path)
+    assert not is_perspective(tmp_path / "nowhere")

@@ -244,10 +244,11 @@ def is_perspective(dataset: str | os.PathLike) -> bool:
     then reports why)."""
     import tomllib
 
+    from silkjax.io.text import read_text  # a byte-order mark dropped, as read_capture does
+
     try:
-        with open(os.path.join(os.fspath(dataset), "capture.toml"), "rb") as f:
-            doc = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError):
+        doc = tomllib.loads(read_text(os.path.join(os.fspath(dataset), "capture.toml")))
+    except (DataError, tomllib.TOMLDecodeError):
         return False
     geo = doc.get("geometry")
     return isinstance(geo, dict) and geo.get("projection") == "perspective"
