@@ -552,3 +552,13 @@ def test_is_perspective_reads_a_manifest_with_a_bom(tmp_path):
     )
     assert is_perspective(tmp_path)
     assert not is_perspective(tmp_path / "nowhere")
+
+
+def test_frames_csv_file_with_a_nul(capture):
+    """A NUL in a file name (a damaged frames.csv) was os.path's bare 'embedded null byte'."""
+    from silkjax.io.capture import read_capture
+
+    text = (capture / "frames.csv").read_text()
+    (capture / "frames.csv").write_text(text.replace("images/white_open.tif", "images/wh\0ite.tif"))
+    with pytest.raises(DataError, match=r"frames\.csv:\d+: column 'file': .* holds a NUL"):
+        read_capture(capture)

@@ -200,6 +200,8 @@ def _inside(root: str, rel: str, where: str, line: int | None, src: str) -> str:
     """Resolve a manifest path; it must stay inside the dataset folder."""
     if not isinstance(rel, str) or not rel.strip():
         raise DataError(src, f"{where}: expected a file path relative to the dataset", line=line)
+    if "\0" in rel:  # os.path would raise a bare "embedded null byte"
+        raise DataError(src, f"{where}: {rel!r} holds a NUL character", line=line)
     if os.path.isabs(rel):
         raise DataError(
             src, f"{where}: '{rel}' is absolute; paths must be relative to the dataset", line=line
