@@ -67,6 +67,12 @@ def cmd_spectra(args: argparse.Namespace) -> int:
 
     cal = load_calibration(args.calibration)
     if args.responses:
+        images = [f"--{o.replace('_', '-')}" for o in ("open", "comb", "dark", "white",
+                  "exposure", "white_exposure") if getattr(args, o) is not None]  # fmt: skip
+        if images:
+            raise CLIError(
+                f"{' '.join(images)}: apply to images, not to --responses (give one or the other)"
+            )
         if args.compression is not None:
             raise CLIError("--compression: applies to an EXR of images (--open), not a CSV")
         resp = read_responses_csv(args.responses, cal.bands)

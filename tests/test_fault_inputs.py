@@ -562,3 +562,15 @@ def test_frames_csv_file_with_a_nul(capture):
     (capture / "frames.csv").write_text(text.replace("images/white_open.tif", "images/wh\0ite.tif"))
     with pytest.raises(DataError, match=r"frames\.csv:\d+: column 'file': .* holds a NUL"):
         read_capture(capture)
+
+
+def test_spectra_responses_and_images_together_refused(tmp_path, identity_calibration, capsys):
+    """--responses with --open: the images were ignored without a word."""
+    resp = tmp_path / "r.csv"
+    resp.write_text("patch,open.R,open.G,open.B\nA,0.5,0.4,0.3\n")
+    write_image(tmp_path / "open.tif", np.full((4, 4, 3), 0.3), bits=16)
+    out = tmp_path / "s.csv"
+    rc = silk("spectra", "--calibration", identity_calibration, "--responses", resp,
+              "--open", tmp_path / "open.tif", "--out", out)  # fmt: skip
+    assert rc == 1 and "--open: apply to images, not to --responses" in capsys.readouterr().err
+    assert not out.exists()
