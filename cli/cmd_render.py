@@ -6,6 +6,8 @@ import argparse
 import json
 import os
 
+import numpy as np
+
 from silkjax_cli.common import CLIError, check_out, direction_arg
 
 
@@ -20,6 +22,7 @@ def read_render_maps(folder: str) -> dict:
     from silkjax.io.maps import read_maps
 
     m = read_maps(folder)
+    check_render_maps(m, folder)
     with open(os.path.join(folder, "maps.json")) as f:
         doc = json.load(f)
     beta = doc["maps"].get("beta.exr", {}).get("channels", [])
@@ -36,6 +39,71 @@ def read_render_maps(folder: str) -> dict:
         except DataError as e:
             m["calibration_note"] = str(e)
     return m
+
+
+# (key of read_maps, file, what a valid pixel must hold, its test)
+_MAP_RULES = (
+    ("coefficients", "diffuse.exr", "finite values", lambda a: np.all(np.isfinite(a), axis=-1)),
+    ("beta", "beta.exr", "beta >= 0", lambda a: a >= 0),
+    ("mu", "mu.exr", "mu > 0", lambda a: a > 0),
+    ("n", "n.exr", "n >= 1", lambda a: a >= 1),
+    (
+        "normals",
+        "normals.exr",
+        "unit vectors",
+        lambda a: np.abs(np.linalg.norm(a, axis=-1) - 1.0) <= 1e-2,
+    ),
+)
+# what an invalid pixel is given before rendering (it is then drawn black)
+_BLANK = {"coefficients": 0.0, "beta": 0.0, "mu": 1.0, "n": 1.5}
+
+
+def check_render_maps(m: dict, folder: str) -> None:
+    """Check the maps of :func:`silkjax.io.maps.read_maps` for rendering, in place: every map
+    the size of ``valid.exr``; at valid pixels finite, β >= 0, μ > 0, n >= 1 and unit
+    normals, else a one-line error naming the file and the first pixel (x right, y down);
+    invalid pixels (``valid.exr`` 0: not fitted, or outside the physical bounds) are given
+    blank finite values and listed in ``m["invalid"]`` ``(H, W)`` bool, to be drawn black.
+    NaN maps rendered to NaN (EXR) or silently black (PNG) images."""
+    valid = np.asarray(m["valid"], bool)
+    H, W = valid.shape
+    for key, name, _, _ in _MAP_RULES:
+        if np.shape(m[key])[:2] != (H, W):
+            raise CLIError(
+                f"{os.path.join(folder, name)}: {np.shape(m[key])[1]}x{np.shape(m[key])[0]} "
+                f"pixels, expected {W}x{H} as valid.exr"
+            )
+    if "beta_bands" in m and np.shape(m["beta_bands"])[:2] != (H, W):
+        raise CLIError(f"{os.path.join(folder, 'beta.exr')}: size differs from valid.exr")
+    for key, name, what, ok in _MAP_RULES:
+        with np.errstate(invalid="ignore"):
+            bad = valid & ~ok(np.asarray(m[key], np.float64))
+        if np.any(bad):
+            y, x = np.argwhere(bad)[0]
+            raise CLIError(
+                f"{os.path.join(folder, name)}: {int(bad.sum())} valid pixel(s) without "
+                f"{what}, the first at x={x}, y={y} (mark them 0 in valid.exr, or refit)"
+            )
+    inv = ~valid
+    m["invalid"] = inv
+    if np.any(inv):
+        for key, v in _BLANK.items():
+            m[key] = np.where(inv[..., None] if m[key].ndim == 3 else inv, v, m[key])
+        m["normals"] = np.where(inv[..., None], np.float32([0, 0, 1]), m["normals"])
+        if "beta_bands" in m:
+            m["beta_bands"] = np.where(inv[..., None], 0.0, m["beta_bands"]).astype(np.float32)
+        for key in ("coefficients", "beta", "mu", "n", "normals"):
+            m[key] = np.asarray(m[key], np.float32)
+
+
+def check_illuminant(E, cmfs, name: str) -> None:
+    """An illuminant spectrum must be finite, non-negative and not black (an all-zero one
+    rendered a NaN image: the white is normalised to Y = 1)."""
+    E = np.asarray(E, np.float64)
+    if not np.all(np.isfinite(E)) or np.any(E < 0):
+        raise CLIError(f"{name}: the illuminant has negative or non-finite values, expected >= 0")
+    if not np.sum(E * np.asarray(cmfs, np.float64)[:, 1]) > 0:
+        raise CLIError(f"{name}: the illuminant has no power in the visible (Y = 0)")
 
 
 def check_image_out(path: str) -> None:
@@ -106,6 +174,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     note = render.tint_note(m)
     L, V = (np.asarray(direction(*np.radians(a))) for a in (args.light, args.view))
     cm = datasets.cmfs()
+    check_illuminant(E, cm, args.illuminant)
     linear = args.space == "linear" or args.out.lower().endswith(".exr")
     space = "srgb" if args.space == "linear" else args.space
     if args.gpu:
@@ -126,6 +195,12 @@ def cmd_render(args: argparse.Namespace) -> int:
                 adaptation=args.adaptation,
                 encode=not linear,
             )
+        )
+    inv = m["invalid"]
+    if np.any(inv):  # not fitted (valid.exr 0): black, never the blank values' colour
+        img = np.where(inv[..., None], 0.0, img).astype(img.dtype)
+        note = "; ".join(
+            v for v in (note, f"{int(inv.sum())} invalid pixel(s) (valid.exr) drawn black") if v
         )
     meta = {
         "silkjax:illuminant": args.illuminant,

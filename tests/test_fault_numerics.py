@@ -159,3 +159,107 @@ def test_model_family_no_pixels_and_nan_thresholds(data, model):
     for kw, name in ((dict(saturation=np.nan), "saturation"), (dict(grazing=np.nan), "grazing")):
         with pytest.raises(ValueError, match=f"`{name}`"):
             fit_reflectance(y, LIGHTS, VIEWS, N, model=model, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# silkjax render on hand-made maps folders (4x4, no fit needed)
+
+
+def _maps_folder(path, **over):
+    """A minimal fit output folder of 4x4 maps (grey diffuse, a gloss, flat normals); `over`
+    replaces maps by name (coefficients, beta, mu, n, normals, valid)."""
+    import json
+
+    from silkjax import datasets
+    from silkjax.io.images import write_exr
+
+    H = W = 4
+    maps = dict(
+        coefficients=np.zeros((H, W, 1), np.float32),
+        beta=np.full((H, W, 1), 0.3, np.float32),
+        mu=np.full((H, W, 1), 0.2, np.float32),
+        n=np.full((H, W, 1), 1.55, np.float32),
+        normals=np.tile(np.float32([0, 0, 1]), (H, W, 1)),
+        valid=np.ones((H, W, 1), np.float32),
+    )
+    maps.update(over)
+    files = dict(
+        coefficients=("diffuse.exr", ["c0"]),
+        beta=("beta.exr", ["beta"]),
+        mu=("mu.exr", ["mu"]),
+        n=("n.exr", ["n"]),
+        normals=("normals.exr", ["N.x", "N.y", "N.z"]),
+        valid=("valid.exr", ["valid"]),
+    )
+    path.mkdir()
+    for key, (name, ch) in files.items():
+        write_exr(path / name, maps[key], ch)
+    wl = np.asarray(
+        datasets.WAVELENGTHS if hasattr(datasets, "WAVELENGTHS") else range(400, 701, 5)
+    )
+    rows = np.stack([wl, np.full(61, 0.5), np.full(61, 0.1)], axis=1)
+    np.savetxt(
+        path / "basis.csv", rows, delimiter=",", header="wavelength_nm,mean,basis0", comments=""
+    )
+    doc = {"schema": "silkjax.maps/1", "distribution": "gaussian", "illuminant": "D65"}
+    doc["maps"] = {name: {"channels": ch} for name, ch in files.values()}
+    (path / "maps.json").write_text(json.dumps(doc))
+    return path
+
+
+def _render(folder, out, *extra):
+    from silkjax_cli.main import main
+
+    return main(["render", str(folder), "--light", "30,0", "--out", str(out), *extra])
+
+
+def test_render_draws_invalid_pixels_black_and_never_writes_nan(tmp_path, capsys):
+    """NaN maps at pixels valid.exr marks invalid rendered a NaN EXR (a black PNG silently)."""
+    from silkjax.io.images import read_image
+
+    mu = np.full((4, 4, 1), 0.2, np.float32)
+    mu[1, 2] = np.nan
+    valid = np.ones((4, 4, 1), np.float32)
+    valid[1, 2] = 0.0
+    f = _maps_folder(tmp_path / "m", mu=mu, valid=valid)
+    assert _render(f, tmp_path / "r.exr") == 0
+    img = read_image(tmp_path / "r.exr", channels=["R", "G", "B"])
+    assert np.all(np.isfinite(img))
+    assert np.all(img[1, 2] == 0) and np.all(img[0, 0] > 0)
+    assert "1 invalid pixel(s) (valid.exr) drawn black" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "over, file, what",
+    [
+        (dict(mu=np.zeros((4, 4, 1), np.float32)), "mu.exr", "mu > 0"),
+        (dict(beta=np.full((4, 4, 1), np.nan, np.float32)), "beta.exr", "beta >= 0"),
+        (dict(normals=np.zeros((4, 4, 3), np.float32)), "normals.exr", "unit vectors"),
+        (dict(n=np.full((4, 4, 1), 0.5, np.float32)), "n.exr", "n >= 1"),
+        (dict(mu=np.full((2, 4, 1), 0.2, np.float32)), "mu.exr", "expected 4x4"),
+    ],
+)
+def test_render_refuses_bad_maps_at_valid_pixels(tmp_path, capsys, over, file, what):
+    """μ = 0, NaN β, zero normals or n < 1 where valid.exr says valid rendered NaN images; a
+    map of another size broadcast or raised a traceback."""
+    f = _maps_folder(tmp_path / "m", **over)
+    assert _render(f, tmp_path / "r.exr") == 1
+    err = capsys.readouterr().err
+    assert file in err and what in err
+    assert not (tmp_path / "r.exr").exists()
+
+
+@pytest.mark.parametrize("scale, what", [(0.0, "no power"), (-1.0, "negative or non-finite")])
+def test_render_refuses_a_black_or_negative_illuminant(tmp_path, capsys, scale, what):
+    """An all-zero illuminant CSV rendered a NaN image (the white normalised to Y = 1)."""
+    from silkjax import datasets
+
+    f = _maps_folder(tmp_path / "m")
+    ill = tmp_path / "lamp.csv"
+    E = np.asarray(datasets.illuminant("D65")) * scale
+    rows = np.stack([np.arange(400, 701, 5), E], axis=1)
+    np.savetxt(ill, rows, delimiter=",", header="wavelength_nm,lamp", comments="")
+    assert _render(f, tmp_path / "r.png", "--illuminant", str(ill)) == 1
+    err = capsys.readouterr().err
+    assert str(ill) in err and what in err
+    assert not (tmp_path / "r.png").exists()
