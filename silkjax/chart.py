@@ -165,12 +165,21 @@ def patch_stats(
                 f"extract_patches: patch {k} (row {k // cols}, column {k % cols}) covers "
                 f"{len(vals)} pixels, fewer than {min_pixels}: check the corners and rows×cols"
             )
-        keep = np.ones(len(vals), bool)
+        # a NaN or inf pixel (a dead pixel of a float image) is rejected like a speck: kept,
+        # it would make the patch's median, mean and spread NaN
+        finite = np.all(np.isfinite(vals), axis=1)
+        if finite.sum() < min_pixels:
+            raise ValueError(
+                f"extract_patches: patch {k} (row {k // cols}, column {k % cols}) has "
+                f"{int(finite.sum())} finite pixels of {len(vals)}, fewer than {min_pixels}"
+            )
+        keep = finite
         for _ in range(3):
             med = np.median(vals[keep], axis=0)
             mad = 1.4826 * np.median(np.abs(vals[keep] - med), axis=0)
             scale = np.maximum(mad, 1e-6 * np.maximum(np.abs(med), 1e-3))
-            new = np.all(np.abs(vals - med) <= clip_sigma * scale, axis=1)
+            with np.errstate(invalid="ignore"):
+                new = finite & np.all(np.abs(vals - med) <= clip_sigma * scale, axis=1)
             if new.sum() < min_pixels or np.array_equal(new, keep):
                 break
             keep = new

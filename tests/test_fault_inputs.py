@@ -574,3 +574,20 @@ def test_spectra_responses_and_images_together_refused(tmp_path, identity_calibr
               "--open", tmp_path / "open.tif", "--out", out)  # fmt: skip
     assert rc == 1 and "--open: apply to images, not to --responses" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_chart_patch_with_a_nan_pixel(tmp_path):
+    """One NaN pixel in a patch (a dead pixel of a float image) made the patch's median, and
+    so its mean and spread, NaN: the calibration then failed far from the cause."""
+    from silkjax.chart import extract_patches, patch_pixels
+
+    img = np.full((40, 60, 3), 0.5)
+    corners = [[0, 0], [59, 0], [59, 39], [0, 39]]
+    ys, xs = patch_pixels(corners, 4, 6, img.shape[:2])[7]
+    img[ys[3], xs[3]] = np.nan
+    s = extract_patches(img, corners, 4, 6)
+    assert np.all(np.isfinite(s.means)) and np.allclose(s.means, 0.5)
+    assert s.rejected[7] == 1 and s.rejected.sum() == 1
+    img[ys, xs] = np.inf
+    with pytest.raises(ValueError, match=r"patch 7 \(row 1, column 1\) has 0 finite pixels"):
+        extract_patches(img, corners, 4, 6)
