@@ -591,3 +591,14 @@ def test_chart_patch_with_a_nan_pixel(tmp_path):
     img[ys, xs] = np.inf
     with pytest.raises(ValueError, match=r"patch 7 \(row 1, column 1\) has 0 finite pixels"):
         extract_patches(img, corners, 4, 6)
+
+
+def test_patch_names_differing_in_case_or_spacing_named(tmp_path):
+    from silkjax.io.spectra import match_patches, read_responses_csv, read_spectra_csv
+
+    r = tmp_path / "r.csv"
+    r.write_text("patch,open.R,open.G,open.B\nDark  Skin,0.5,0.4,0.3\nwhite,0.9,0.9,0.9\n")
+    s = tmp_path / "s.csv"
+    s.write_text("wavelength_nm,dark skin,white\n" + "".join(f"{w},0.3,0.9\n" for w in WAVELENGTHS))
+    with pytest.raises(DataError, match="differ only in case or spacing, e.g. 'Dark  Skin' and"):
+        match_patches(read_responses_csv(r), read_spectra_csv(s))

@@ -423,10 +423,19 @@ def match_patches(
     missing = [n for n in responses.names if n not in ref]
     unused = [n for n in reference.names if n not in set(responses.names)]
     if missing:
+        fold = lambda n: " ".join(n.casefold().split())  # noqa: E731
+        near = {fold(n): n for n in unused}
+        close = [(m, near[fold(m)]) for m in missing if fold(m) in near]
+        hint = (
+            f"; names differ only in case or spacing, e.g. {close[0][0]!r} and {close[0][1]!r}: "
+            "names must match exactly"
+            if close
+            else ""
+        )
         raise DataError(
             responses.path,
             f"patches {missing[:8]}{' …' if len(missing) > 8 else ''} have no reference spectrum in "
-            f"{reference.path}" + (f" (it has {unused[:8]} unmatched)" if unused else ""),
+            f"{reference.path}" + (f" (it has {unused[:8]} unmatched)" if unused else "") + hint,
         )
     if unused:
         raise DataError(
