@@ -111,6 +111,19 @@ def _atan2_deg(y: Array, x: Array) -> Array:
     return jnp.where(h < 0.0, h + 360.0, h)
 
 
+def _sqrt0(x: Array) -> Array:
+    """``sqrt(max(x, 0))`` with a finite (zero) gradient at and below 0 (jnp.sqrt's is inf
+    there, and inf · 0 = NaN in a chain rule)."""
+    pos = x > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _hypot0(a: Array, b: Array) -> Array:
+    """``hypot(a, b)`` with a zero gradient at ``a = b = 0`` (NaN from jnp.hypot)."""
+    z = (a == 0.0) & (b == 0.0)
+    return jnp.where(z, 0.0, jnp.hypot(jnp.where(z, 1.0, a), jnp.where(z, 1.0, b)))
+
+
 def delta_e00(lab1: ArrayLike, lab2: ArrayLike) -> Array:
     """CIEDE2000 colour difference (kL = kC = kH = 1) between CIELAB arrays ``(..., 3)``.
 
@@ -124,22 +137,24 @@ def delta_e00(lab1: ArrayLike, lab2: ArrayLike) -> Array:
     lab1, lab2 = jnp.asarray(lab1), jnp.asarray(lab2)
     L1, a1, b1 = lab1[..., 0], lab1[..., 1], lab1[..., 2]
     L2, a2, b2 = lab2[..., 0], lab2[..., 1], lab2[..., 2]
-    C1 = jnp.hypot(a1, b1)
-    C2 = jnp.hypot(a2, b2)
+    # (the where-guarded sqrt, hypot and atan2 keep the gradient finite for identical or
+    # neutral colours, where jnp's are NaN; the values are the same)
+    C1 = _hypot0(a1, b1)
+    C2 = _hypot0(a2, b2)
     Cbar7 = ((C1 + C2) / 2.0) ** 7
-    G = 0.5 * (1.0 - jnp.sqrt(Cbar7 / (Cbar7 + 25.0**7)))
+    G = 0.5 * (1.0 - _sqrt0(Cbar7 / (Cbar7 + 25.0**7)))
     a1p, a2p = (1.0 + G) * a1, (1.0 + G) * a2
-    C1p, C2p = jnp.hypot(a1p, b1), jnp.hypot(a2p, b2)
+    C1p, C2p = _hypot0(a1p, b1), _hypot0(a2p, b2)
     zero1, zero2 = C1p == 0.0, C2p == 0.0
-    h1p = jnp.where(zero1, 0.0, _atan2_deg(b1, a1p))
-    h2p = jnp.where(zero2, 0.0, _atan2_deg(b2, a2p))
+    h1p = jnp.where(zero1, 0.0, _atan2_deg(jnp.where(zero1, 1.0, b1), jnp.where(zero1, 1.0, a1p)))
+    h2p = jnp.where(zero2, 0.0, _atan2_deg(jnp.where(zero2, 1.0, b2), jnp.where(zero2, 1.0, a2p)))
 
     dLp = L2 - L1
     dCp = C2p - C1p
     dh = h2p - h1p
     dh = jnp.where(dh > 180.0, dh - 360.0, jnp.where(dh < -180.0, dh + 360.0, dh))
     dh = jnp.where(zero1 | zero2, 0.0, dh)
-    dHp = 2.0 * jnp.sqrt(C1p * C2p) * jnp.sin(jnp.radians(dh) / 2.0)
+    dHp = 2.0 * _sqrt0(C1p * C2p) * jnp.sin(jnp.radians(dh) / 2.0)
 
     Lbp = (L1 + L2) / 2.0
     Cbp = (C1p + C2p) / 2.0
@@ -159,14 +174,14 @@ def delta_e00(lab1: ArrayLike, lab2: ArrayLike) -> Array:
     )
     dtheta = 30.0 * jnp.exp(-(((hbar - 275.0) / 25.0) ** 2))
     Cbp7 = Cbp**7
-    Rc = 2.0 * jnp.sqrt(Cbp7 / (Cbp7 + 25.0**7))
+    Rc = 2.0 * _sqrt0(Cbp7 / (Cbp7 + 25.0**7))
     Lm = (Lbp - 50.0) ** 2
     Sl = 1.0 + 0.015 * Lm / jnp.sqrt(20.0 + Lm)
     Sc = 1.0 + 0.045 * Cbp
     Sh = 1.0 + 0.015 * Cbp * T
     Rt = -jnp.sin(jnp.radians(2.0 * dtheta)) * Rc
     tL, tC, tH = dLp / Sl, dCp / Sc, dHp / Sh
-    return jnp.sqrt(jnp.maximum(tL**2 + tC**2 + tH**2 + Rt * tC * tH, 0.0))
+    return _sqrt0(tL**2 + tC**2 + tH**2 + Rt * tC * tH)
 
 
 def chromatic_adaptation_matrix(

@@ -263,3 +263,27 @@ def test_render_refuses_a_black_or_negative_illuminant(tmp_path, capsys, scale, 
     err = capsys.readouterr().err
     assert str(ill) in err and what in err
     assert not (tmp_path / "r.png").exists()
+
+
+def test_delta_e00_gradient_is_finite_for_identical_and_neutral_colours():
+    """jax.grad of delta_e00 was NaN where the colours are identical (sqrt at 0) or one is
+    neutral (hypot and atan2 at a* = b* = 0), so no optimisation could use it there."""
+    import jax
+    import jax.numpy as jnp
+
+    from silkjax.colorimetry import delta_e00
+
+    grad = jax.grad(lambda a, b: delta_e00(a, b))
+    same = jnp.asarray([50.0, 10.0, -10.0])
+    grey, grey2 = jnp.asarray([50.0, 0.0, 0.0]), jnp.asarray([52.0, 0.0, 0.0])
+    np.testing.assert_array_equal(grad(same, same), 0.0)
+    g = np.asarray(grad(grey, grey2))
+    assert np.all(np.isfinite(g)) and g[0] < 0  # darker than its partner: lighter lowers dE
+    h = 1e-2  # the L* derivative by central differences (a*, b* are at a kink for greys)
+    fd = (
+        delta_e00(grey + jnp.asarray([h, 0, 0]), grey2)
+        - delta_e00(grey - jnp.asarray([h, 0, 0]), grey2)
+    ) / (2 * h)
+    np.testing.assert_allclose(g[0], float(fd), rtol=1e-3)
+    g = np.asarray(grad(grey + jnp.asarray([0.0, 1e-3, 0.0]), grey))
+    assert np.all(np.isfinite(g))
