@@ -250,6 +250,7 @@ def test_cgats_count_without_a_number(tmp_path, line):
         ({"bands": ["Open.R", "open.G", "open.B"]}, r"unknown \['Open.R'\]"),
         ({"degree": True}, "'degree' = True"),
         ({"ridge": -1.0}, "'ridge' = -1.0, must be a finite number >= 0"),
+        ({"basis": [[]] * 61, "weights": [[]] * 4}, r"'basis' has no basis vectors"),
         (
             {
                 "loo": {
@@ -602,3 +603,16 @@ def test_patch_names_differing_in_case_or_spacing_named(tmp_path):
     s.write_text("wavelength_nm,dark skin,white\n" + "".join(f"{w},0.3,0.9\n" for w in WAVELENGTHS))
     with pytest.raises(DataError, match="differ only in case or spacing, e.g. 'Dark  Skin' and"):
         match_patches(read_responses_csv(r), read_spectra_csv(s))
+
+
+def test_spectra_csv_transposed_named(tmp_path):
+    from silkjax.io.spectra import read_spectra_csv
+
+    p = tmp_path / "t.csv"
+    p.write_text(
+        "name," + ",".join(f"{w:g}" for w in WAVELENGTHS) + "\nA," + ",".join(["0.5"] * 61)
+    )
+    with pytest.raises(
+        DataError, match=r"t\.csv:1: .*the header holds wavelengths, one sample per"
+    ):
+        read_spectra_csv(p)

@@ -123,6 +123,8 @@ def load_calibration(path: str | os.PathLike, *, dtype=None):
     mean = _array(path, doc, "mean", (61,))
     basis = _array(path, doc, "basis", (61, None))
     N = basis.shape[1]
+    if N < 1:
+        raise DataError(path, "field 'basis' has no basis vectors: shape (61, 0)")
     weights = _array(path, doc, "weights", (F, N))
     noise = _array(path, doc, "noise_std", (B,))
     ridge = doc.get("ridge")

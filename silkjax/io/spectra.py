@@ -161,8 +161,18 @@ def read_spectra_csv(path: str | os.PathLike) -> SpectraTable:
     hline, header = rows[0]
     header = [h.strip() for h in header]
     if header[0].lower() not in ("wavelength_nm", "wavelength", "nm"):
+        try:  # wavelengths along the header: one sample per row (a transposed export)
+            transposed = len(header) > 2 and all(300 <= float(h) <= 1000 for h in header[1:])
+        except ValueError:
+            transposed = False
+        hint = (
+            "; the header holds wavelengths, one sample per row: transpose it (one row per "
+            "wavelength, one column per sample)"
+            if transposed
+            else ""
+        )
         raise DataError(
-            path, f"first column must be 'wavelength_nm', got {header[0]!r}", line=hline
+            path, f"first column must be 'wavelength_nm', got {header[0]!r}{hint}", line=hline
         )
     names = header[1:]
     if not names:
