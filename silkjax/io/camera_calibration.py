@@ -315,7 +315,7 @@ def read_camera(path: str | os.PathLike, *, dtype=None):
         doc = json.loads(read_text(path, "camera calibration JSON"))
     except json.JSONDecodeError as e:
         raise DataError(
-            path, f"not valid JSON ({e.msg}); expected a {SCHEMA} file", line=e.lineno
+            path, f"not valid JSON ({e.msg} at line {e.lineno}); expected a {SCHEMA} file"
         ) from None
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
