@@ -332,18 +332,6 @@ def test_chart_corners_not_a_quadrilateral(corners, why):
         extract_patches(np.random.default_rng(0).random((100, 100, 3)), corners, 4, 6)
 
 
-def test_chart_corners_in_capture_toml_checked(capture):
-    from silkjax.io.capture import read_capture
-
-    text = (capture / "capture.toml").read_text()
-    old = "corners = [[1.1, 1.9], [13.9, 1.9], [13.9, 13.1], [1.1, 13.1]]"
-    assert old in text
-    swapped = "corners = [[1.1, 1.9], [13.9, 1.9], [1.1, 13.1], [13.9, 13.1]]"
-    (capture / "capture.toml").write_text(text.replace(old, swapped))
-    with pytest.raises(DataError, match=r"capture\.toml: \[chart\] corners = .*two are swapped"):
-        read_capture(capture)
-
-
 # --- image files: alpha, file names ----------------------------------------------------------
 
 

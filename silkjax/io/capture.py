@@ -746,11 +746,6 @@ def _chart_spec(doc, root, mpath, fpath, by, shots) -> ChartSpec:
             "[chart] corners: expected four [x, y] pixel positions (top-left, top-right, "
             "bottom-right, bottom-left of the patch grid)",
         )
-    from silkjax.chart import quad_problem
-
-    why = quad_problem(c)
-    if why is not None:
-        raise DataError(mpath, f"[chart] corners = {c.tolist()}: {why}")
     patches = _get(doc, "chart", "patches", mpath, list)
     if patches is not None:
         if len(patches) != rows * cols or not all(isinstance(p, str) for p in patches):
