@@ -677,10 +677,21 @@ struct RawInputs {
   int64_t s_n = 1, s_sat = 1, s_graz = 1;  // per-pixel stride of nidx, sat, graz (0 or 1)
 };
 
+// The exponent k with |m| 2^k in [1, 2) where m > 0 lies outside [2^-20, 2^20]; 0 otherwise
+// (fit.py's _SCALE_LO, _SCALE_HI and _pixel_exponent).
+template <typename T>
+inline int pow2_exponent(T m) {
+  if (!(m > T(0)) || (m >= std::ldexp(T(1), -20) && m <= std::ldexp(T(1), 20))) return 0;
+  int e;
+  std::frexp(m, &e);  // m = f 2^e, f in [0.5, 1)
+  return 1 - e;
+}
+
 template <typename T, int Dist>
 struct RawWork {
   std::vector<T> y, w, ci, t, s;  // (B, J), (B, J), (J,), (J,), (J,)
   std::vector<T> wt;              // (J,) user weights (B = 1 of wmode 1)
+  int scale = 0;                  // the pixel's intensities were fitted times 2^scale
   void resize(int J, int B) {
     y.assign(size_t(B) * J, T(0));
     w.assign(size_t(B) * J, T(0));
@@ -750,7 +761,7 @@ T prepare_pixel(int64_t p, const RawInputs& in, const In* Y, const In* Wt, const
     f = cos_nh > T(0) ? f : T(0);
     ss[j] = lit ? F * gcr * f : T(0);
   }
-  T sumw = 0;
+  T sumw = 0, ymax = 0, wmax = 0;
   for (int b = 0; b < B; ++b) {
     T* __restrict yb = rw.y.data() + size_t(b) * J;
     T* __restrict wb = rw.w.data() + size_t(b) * J;
@@ -765,13 +776,35 @@ T prepare_pixel(int64_t p, const RawInputs& in, const In* Y, const In* Wt, const
       if (wp) {
         const T u = T(wp[j * ws]);
         wv = std::isfinite(u) ? std::max(u, T(0)) : T(0);
+        wmax = std::max(wmax, std::isfinite(u) ? std::fabs(u) : T(0));
       }
+      ymax = std::max(ymax, finite ? std::fabs(yv) : T(0));
       wv = (finite && us[j] > T(0) && yv < sa) ? wv : T(0);
       wb[j] = wv;
       yb[j] = finite ? yv : T(0);
       acc += wv;
     }
     sumw += acc;
+  }
+  // fit.py's power-of-two scaling of a pixel far from 1 (_pixel_exponent): its intensities,
+  // and separately its weights, brought to a largest |value| in [1, 2) where that lies outside
+  // [2^-20, 2^20]. Exact (the model is linear in d and beta, the weights enter relatively);
+  // without it float32 sums overflow (1e30) or underflow (1e-30). Saturation was tested above
+  // on the values as given; emit scales d, beta, rms and their errors back.
+  rw.scale = pow2_exponent(ymax);
+  const int kw = pow2_exponent(wmax);
+  if (rw.scale != 0 || kw != 0) {
+    sumw = 0;
+    for (int b = 0; b < B; ++b) {  // the same summation order as above
+      T acc = 0;
+      for (int j = 0; j < J; ++j) {
+        const size_t i = size_t(b) * J + j;
+        rw.y[i] = std::ldexp(rw.y[i], rw.scale);
+        rw.w[i] = std::ldexp(rw.w[i], kw);
+        acc += rw.w[i];
+      }
+      sumw += acc;
+    }
   }
   return sumw;
 }
@@ -803,7 +836,7 @@ void fit_range(const RawInputs& in, const In* Y, const In* Wt, const T* L, const
       int32_t steps, conv;
       const int used = fit_pixel<T, Dist>(px, wk, a, b, grid, G, o, buf, xv.data(),
                                           xv.data() + k, &cost, &steps, &conv);
-      emit(p, xv.data(), xv.data() + k, cost, steps, conv, used, sumw);
+      emit(p, xv.data(), xv.data() + k, cost, steps, conv, used, sumw, rw.scale);
     }
   }
 }
@@ -901,10 +934,20 @@ ffi::Error FitRawImpl(ffi::Buffer<DT> y, ffi::Buffer<DT> w, ffi::Buffer<DT> L, f
   T* swp = sumw->typed_data();
   int32_t *stp = steps->typed_data(), *cvp = conv->typed_data(), *up = used->typed_data();
   const int64_t k = B + 2;
+  const T big = std::numeric_limits<T>::max();
   auto emit = [&](int64_t p, const T* xs, const T* vs, T c, int32_t st, int32_t cv, int us,
-                  T sw) {
+                  T sw, int scale) {
     std::copy(xs, xs + k, xp + p * k);
     std::copy(vs, vs + k, vp + p * k);
+    if (scale != 0) {  // fitted times 2^scale (prepare_pixel): log d, log beta, cost, var back
+      const T shift = T(scale) * T(0.69314718055994530942);
+      for (int i = 0; i <= B; ++i) {
+        xp[p * k + i] -= shift;
+        const T v = vp[p * k + i];
+        vp[p * k + i] = v < big ? std::min(std::ldexp(v, 2 * scale), big) : big;
+      }
+      c = std::min(std::ldexp(c, -2 * scale), big);
+    }
     cp[p] = c;
     stp[p] = st;
     cvp[p] = cv;
@@ -965,7 +1008,7 @@ int64_t fit_np(NpCall* c) {
   const int k = B + 2;
   const T big = std::numeric_limits<T>::max(), tiny = std::numeric_limits<T>::min();
   auto emit = [&](int64_t p, const T* x, const T* var, T cost, int32_t steps, int32_t conv,
-                  int used, T sumw) {
+                  int used, T sumw, int scale) {
     const double nn = double(Np[3 * p]) * Np[3 * p] + double(Np[3 * p + 1]) * Np[3 * p + 1] +
                       double(Np[3 * p + 2]) * Np[3 * p + 2];
     if (!(std::fabs(std::sqrt(nn) - 1.0) <= 1e-3)) {
@@ -984,16 +1027,20 @@ int64_t fit_np(NpCall* c) {
     const T beta = pe[B];
     const int8_t code = !active ? kTooFew
                                 : (!conv ? kMaxSteps : (beta <= T(1e-5) ? kNoHighlight : kSuccessful));
+    // a pixel fitted times 2^scale (prepare_pixel): d, beta, rms and their errors scaled back
+    // (fit.py's _times_pow2, clipped at the dtype's max; an error at max stays there)
+    const auto back = [&](T v) { return scale ? std::min(std::ldexp(v, -scale), big) : v; };
+    const auto back_sd = [&](T v) { return v < big ? back(v) : big; };
     for (int b = 0; b < B; ++b) {
-      dif[p * B + b] = active ? pe[b] : T(0);
-      dsd[p * B + b] = sd[b];
+      dif[p * B + b] = active ? back(pe[b]) : T(0);
+      dsd[p * B + b] = back_sd(sd[b]);
     }
-    spe[p] = active ? beta : T(0);
+    spe[p] = active ? back(beta) : T(0);
     rou[p] = pe[B + 1];
     ri[p] = np_[p * c->s_n];
-    ssd[p] = sd[B];
+    ssd[p] = back_sd(sd[B]);
     rsd[p] = sd[B + 1];
-    rms[p] = active ? std::sqrt(cost / std::max(sumw, tiny)) : T(0);
+    rms[p] = active ? back(std::sqrt(cost / std::max(sumw, tiny))) : T(0);
     c->converged[p] = (code == kSuccessful || code == kNoHighlight) ? 1 : 0;
     c->num_steps[p] = steps;
     c->num_used[p] = used;
