@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
@@ -71,9 +72,16 @@ def fresnel(cos_lh: ArrayLike, refractive_index: ArrayLike) -> Array:
 def _dist_arg(cos_nh: Array, kind: str) -> Array:
     """The parameter-free argument ``t`` of D: φ² (gaussian), tan²φ (beckmann), cos²φ (ggx).
     Computed once per observation by the fit."""
-    c = jnp.clip(cos_nh, 1e-6, 1.0)
+    # (clip's gradient at a tie is 1/2: at N·H = 1 exactly that halved dD/dcos φ)
+    c = jnp.where(cos_nh > 1.0, 1.0, jnp.maximum(cos_nh, 1e-6))
     if kind == "gaussian":
-        return jnp.arccos(c) ** 2
+        # arccos' gradient is -inf at c = 1 (the exact mirror direction, common on a
+        # goniometer) and 0 · inf = NaN: there φ² takes its one-sided slope -2 (value 0 as
+        # before); elsewhere arccos(c)² unchanged
+        below = c < 1.0
+        lin = 2.0 * (1.0 - cos_nh)
+        at_one = lin - jax.lax.stop_gradient(lin)  # 0, slope -2 in cos φ
+        return jnp.where(below, jnp.arccos(jnp.where(below, c, 0.0)) ** 2, at_one)
     if kind == "beckmann":
         return (1.0 - c * c) / (c * c)
     return c * c
@@ -82,7 +90,7 @@ def _dist_arg(cos_nh: Array, kind: str) -> Array:
 def _dist_factor(cos_nh: Array, kind: str) -> Array:
     """The parameter-free factor of D (1/cos⁴φ for Beckmann, else 1); 0 where ``N·H <= 0``."""
     if kind == "beckmann":
-        c = jnp.clip(cos_nh, 1e-6, 1.0)
+        c = jnp.where(cos_nh > 1.0, 1.0, jnp.maximum(cos_nh, 1e-6))  # full slope at 1
         f = 1.0 / (c * c * c * c)
     else:
         f = jnp.ones_like(cos_nh)
@@ -144,9 +152,12 @@ def smith_g1(cos_v: ArrayLike, cos_vh: ArrayLike, roughness: ArrayLike, kind: st
     """Smith's masking of one direction ``v`` (``cos_v = N·v``, ``cos_vh = v·H``) for the
     Beckmann (Walter et al.'s rational approximation, exact to about 0.35 %) or GGX (exact)
     distribution of roughness α = μ; 0 where ``v`` sees the back of the facet."""
-    c = jnp.clip(jnp.asarray(cos_v), 1e-6, 1.0)
+    cv = jnp.asarray(cos_v)
+    c = jnp.where(cv > 1.0, 1.0, jnp.maximum(cv, 1e-6))
     mu = jnp.asarray(roughness, c.dtype)
-    tan = jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0)) / c
+    s2 = 1.0 - c * c
+    # sqrt's slope is inf at 0 (a view along the normal): NaN gradients; G1 is flat there
+    tan = jnp.where(s2 > 0, jnp.sqrt(jnp.where(s2 > 0, s2, 1.0)), 0.0) / c
     if kind == "beckmann":
         a = 1.0 / jnp.maximum(mu * tan, 1e-12)
         g = jnp.where(

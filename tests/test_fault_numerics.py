@@ -287,3 +287,33 @@ def test_delta_e00_gradient_is_finite_for_identical_and_neutral_colours():
     np.testing.assert_allclose(g[0], float(fd), rtol=1e-3)
     g = np.asarray(grad(grey + jnp.asarray([0.0, 1e-3, 0.0]), grey))
     assert np.all(np.isfinite(g))
+
+
+def test_gaussian_distribution_gradient_at_the_mirror_direction():
+    """d D/d cos φ of the paper's Gaussian D was NaN at N·H = 1 (arccos' infinite slope times
+    φ = 0): the exact mirror configuration broke any gradient through the reflectance."""
+    import jax
+    import jax.numpy as jnp
+
+    from silkjax import reflectance
+
+    mu = 0.2
+    g = float(jax.grad(lambda c: reflectance.distribution(c, mu))(jnp.float32(1.0)))
+    assert np.isfinite(g)
+    np.testing.assert_allclose(g, 2.0 / mu**2, rtol=1e-3)  # D = exp(-φ²/μ²), φ² ≈ 2(1 - c)
+    # Beckmann and GGX at N·H = 1: the full one-sided slope (clip's tie halved it)
+    m2 = mu * mu
+    slopes = {"ggx": 4 * (1 - m2) / (np.pi * m2 * m2), "beckmann": (2 / m2 - 4) / (np.pi * m2)}
+    for kind, want in slopes.items():
+        g = float(jax.grad(lambda c, k=kind: reflectance.distribution(c, mu, k))(jnp.float32(1.0)))
+        np.testing.assert_allclose(g, want, rtol=1e-3)
+    # Smith's G1 seen along the normal: finite (zero) slope, was NaN (sqrt at 0)
+    for kind in ("ggx", "beckmann"):
+        g = jax.grad(lambda c, k=kind: reflectance.smith_g1(c, 1.0, mu, k))(jnp.float32(1.0))
+        assert np.isfinite(float(g)), kind
+    c = np.float32([0.5, 0.9, 0.999, 1.0])  # values as before: exp(-arccos(c)²/μ²)
+    np.testing.assert_allclose(
+        reflectance.distribution(c, mu),
+        np.exp(-(np.arccos(c.astype(np.float64)) ** 2) / mu**2),
+        rtol=1e-5,
+    )
