@@ -145,10 +145,12 @@ def cmd_render(args: argparse.Namespace) -> int:
     check_image_out(args.out)
     if args.gpu and args.appearance != "none":
         raise CLIError("--appearance runs in the JAX reference renderer; drop --gpu")
+    for opt, v in (("--scene-luminance", args.scene_luminance), ("--display-luminance", args.display_luminance)):  # fmt: skip
+        if not (np.isfinite(v) and v > 0):  # 0 gave a NaN image through the appearance model
+            raise CLIError(f"{opt} {v:g}: expected an adapting luminance > 0 (cd/m^2)")
     ctx = gl_context() if args.gpu else None  # before the maps are read
 
     import jax.numpy as jnp
-    import numpy as np
 
     from silkjax import datasets, render
     from silkjax.geometry import direction
@@ -184,6 +186,15 @@ def cmd_render(args: argparse.Namespace) -> int:
         img = g.render(L, V, E, cm, space=space, adaptation=args.adaptation, encode=not linear)
     else:
         maps = render.RenderMaps.from_maps(m)
+        viewing, model = None, "cam16"
+        if args.appearance != "none":  # the options were parsed and ignored: no mapping at all
+            from silkjax.appearance import Viewing
+
+            viewing = (
+                Viewing(adapting_luminance=float(args.scene_luminance)),
+                Viewing(adapting_luminance=float(args.display_luminance), surround=args.surround),
+            )
+            model = args.appearance
         img = np.asarray(
             render.render(
                 maps,
@@ -194,6 +205,8 @@ def cmd_render(args: argparse.Namespace) -> int:
                 space=space,
                 adaptation=args.adaptation,
                 encode=not linear,
+                viewing=viewing,
+                appearance_model=model,
             )
         )
     inv = m["invalid"]
@@ -228,7 +241,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     models = f", models {'/'.join(mm['models'])}" if mm else ""
     print(
         f"rendered {img.shape[1]}x{img.shape[0]} under {args.illuminant} ({space}{models}, "
-        f"{'linear' if linear else 'encoded'}, {'GPU' if args.gpu else 'JAX reference'}) -> {args.out}"
+        f"{'linear' if linear else 'encoded'}, {'GPU' if args.gpu else 'JAX reference'}"
+        f"{'' if args.appearance == 'none' else ', ' + args.appearance + ' viewing conditions'}) -> {args.out}"
         + (f"; {note}" if note else "")
     )
     return 0

@@ -317,3 +317,20 @@ def test_gaussian_distribution_gradient_at_the_mirror_direction():
         np.exp(-(np.arccos(c.astype(np.float64)) ** 2) / mu**2),
         rtol=1e-5,
     )
+
+
+def test_render_appearance_options_are_applied(tmp_path, capsys):
+    """--appearance, --scene-luminance, --display-luminance and --surround were parsed and
+    ignored: the image was the plain one whatever they said."""
+    from silkjax.io.images import read_image
+
+    f = _maps_folder(tmp_path / "m")
+    assert _render(f, tmp_path / "plain.exr") == 0
+    argv = ["--appearance", "cam16", "--scene-luminance", "2000", "--surround", "dark"]
+    assert _render(f, tmp_path / "cam.exr", *argv) == 0
+    assert "cam16 viewing conditions" in capsys.readouterr().out
+    a = read_image(tmp_path / "plain.exr", channels=["R", "G", "B"])
+    b = read_image(tmp_path / "cam.exr", channels=["R", "G", "B"])
+    assert np.all(np.isfinite(b)) and np.abs(a - b).max() > 1e-3
+    assert _render(f, tmp_path / "x.png", "--appearance", "cam16", "--scene-luminance", "0") == 1
+    assert "--scene-luminance 0: expected an adapting luminance > 0" in capsys.readouterr().err
