@@ -204,11 +204,19 @@ def cmd_render(args: argparse.Namespace) -> int:
                 jnp.asarray(cm, jnp.float32),
                 space=space,
                 adaptation=args.adaptation,
-                encode=not linear,
+                encode=False,  # encoded below, once the clipped pixels are counted
                 viewing=viewing,
                 appearance_model=model,
             )
         )
+        if not linear:
+            from silkjax.colorimetry import srgb_encode
+
+            out = np.any((img < 0.0) | (img > 1.0), axis=-1) & ~m["invalid"]
+            img = np.asarray(srgb_encode(img))
+            if np.any(out):  # the display cannot show them: said, not clipped silently
+                clip = f"{int(out.sum())} pixel(s) ({100.0 * out.mean():.1f} %) outside the display's gamut or above its white, clipped"
+                note = f"{note}; {clip}" if note else clip
     inv = m["invalid"]
     if np.any(inv):  # not fitted (valid.exr 0): black, never the blank values' colour
         img = np.where(inv[..., None], 0.0, img).astype(img.dtype)

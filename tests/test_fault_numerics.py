@@ -334,3 +334,18 @@ def test_render_appearance_options_are_applied(tmp_path, capsys):
     assert np.all(np.isfinite(b)) and np.abs(a - b).max() > 1e-3
     assert _render(f, tmp_path / "x.png", "--appearance", "cam16", "--scene-luminance", "0") == 1
     assert "--scene-luminance 0: expected an adapting luminance > 0" in capsys.readouterr().err
+
+
+def test_render_says_how_many_pixels_it_clipped(tmp_path, capsys):
+    """An encoded image clips what the display cannot show (a highlight above white, colours
+    outside its gamut) silently; the summary line now counts them."""
+    from silkjax.io.images import read_image
+
+    f = _maps_folder(tmp_path / "m", beta=np.full((4, 4, 1), 50.0, np.float32))
+    assert _render(f, tmp_path / "r.png", "--view", "30,180") == 0  # the mirror direction
+    out = capsys.readouterr().out
+    assert "16 pixel(s) (100.0 %) outside the display's gamut or above its white, clipped" in out
+    assert read_image(tmp_path / "r.png").max() == 1.0
+    f2 = _maps_folder(tmp_path / "m2", beta=np.zeros((4, 4, 1), np.float32))
+    assert _render(f2, tmp_path / "r2.png") == 0
+    assert "clipped" not in capsys.readouterr().out  # a mid grey fits
