@@ -604,3 +604,22 @@ def test_spectra_csv_transposed_named(tmp_path):
         DataError, match=r"t\.csv:1: .*the header holds wavelengths, one sample per"
     ):
         read_spectra_csv(p)
+
+
+def test_write_capture_round_trips_any_text(capture):
+    """A manifest string with a newline (a plan's multi-line TOML description) or a DEL was
+    written raw into capture.toml: the finished capture's manifest could not be read."""
+    import tomllib
+
+    from silkjax.io.capture import read_capture, write_capture
+
+    text = 'satin, lot 7\nwarp: silk "A"\tweft: C:\\dyes\x7f é'
+    doc = tomllib.loads((capture / "capture.toml").read_text())
+    del doc["schema"]
+    doc["sample"]["description"] = text
+    with open(capture / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    (capture / "capture.toml").unlink()
+    (capture / "frames.csv").unlink()
+    write_capture(capture, doc, rows, comment="written\nagain")
+    assert read_capture(capture).manifest["sample"]["description"] == text

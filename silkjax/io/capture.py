@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 import math
 import os
 import tomllib
@@ -775,7 +776,10 @@ def _toml(v) -> str:
     if isinstance(v, int | float | np.floating | np.integer):
         return repr(float(v)) if isinstance(v, float | np.floating) else str(int(v))
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        # a TOML basic string: JSON's escapes are TOML's (\n, \t, \", \\, \uXXXX); DEL, which
+        # JSON leaves as is, must be escaped too (a plan's multi-line description made the
+        # capture's manifest unreadable)
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(v, list | tuple | np.ndarray):
         return "[" + ", ".join(_toml(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
@@ -797,14 +801,14 @@ def write_capture(
         lines.append(f"[{table}]")
         lines += [f"{k} = {_toml(v)}" for k, v in kv.items()]
         lines.append("")
-    with open(mpath, "w") as f:
+    with open(mpath, "w", encoding="utf-8") as f:  # read_capture reads UTF-8, whatever the locale
         f.write("\n".join(lines))
     fmt = lambda v: (
         ""
         if isinstance(v, float) and math.isnan(v)
         else (f"{v:.6g}" if isinstance(v, float) else str(v))
     )
-    with open(fpath, "w", newline="") as f:
+    with open(fpath, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(COLUMNS)
         for fr in frames:
