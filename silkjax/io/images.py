@@ -161,9 +161,8 @@ def rgb_channels(path: str, names: tuple[str, ...] | list[str]) -> tuple[str, ..
         if layers
         else "no R, G, B (or one layer's X.R, X.G, X.B)"
     )
-    raise DataError(
-        path, f"channels {list(names)}: expected an RGB image ({why}); re-export it as RGB"
-    )
+    shown = list(names[:8]) + ([f"… {len(names)} in all"] if len(names) > 8 else [])
+    raise DataError(path, f"channels {shown}: expected an RGB image ({why}); re-export it as RGB")
 
 
 def _srgb_to_linear(v: np.ndarray) -> np.ndarray:

@@ -465,7 +465,7 @@ def write_spectra_csv(path: str | os.PathLike, names, spectra, *, force: bool = 
     refuse_overwrite(path, force)
     spectra = np.asarray(spectra, float)
     tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(["wavelength_nm", *names])
         for j, wl in enumerate(WAVELENGTHS):
@@ -481,7 +481,7 @@ def write_responses_csv(
     refuse_overwrite(path, force)
     responses = np.asarray(responses, float)
     tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(["patch", *bands])
         for n, row in zip(names, responses):
