@@ -623,3 +623,12 @@ def test_write_capture_round_trips_any_text(capture):
     (capture / "frames.csv").unlink()
     write_capture(capture, doc, rows, comment="written\nagain")
     assert read_capture(capture).manifest["sample"]["description"] == text
+
+
+def test_frames_csv_windows_paths_named(capture):
+    from silkjax.io.capture import read_capture
+
+    text = (capture / "frames.csv").read_text()
+    (capture / "frames.csv").write_text(text.replace("images/", "images\\"))
+    with pytest.raises(DataError, match=r"frames\.csv:2: .*not found .*write paths with '/'"):
+        read_capture(capture)

@@ -211,7 +211,9 @@ def _inside(root: str, rel: str, where: str, line: int | None, src: str) -> str:
     if os.path.commonpath([full, os.path.realpath(root)]) != os.path.realpath(root):
         raise DataError(src, f"{where}: '{rel}' leads outside the dataset folder {root}", line=line)
     if not os.path.isfile(full):
-        raise DataError(src, f"{where}: file '{rel}' not found in {root}", line=line)
+        slash = "\\" in rel and os.path.isfile(os.path.join(root, *rel.split("\\")))
+        hint = "; write paths with '/' (a Windows '\\' is part of a name here)" if slash else ""
+        raise DataError(src, f"{where}: file '{rel}' not found in {root}{hint}", line=line)
     return full
 
 
