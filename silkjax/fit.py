@@ -924,6 +924,10 @@ def _check_shapes(y_shape, lights, views, normals, weights) -> None:
     if len(y_shape) != 3:
         raise ValueError(f"{where}: `intensities` must have shape (P, J, B), got {tuple(y_shape)}")
     P, J, B = y_shape
+    if B < 1:
+        raise ValueError(
+            f"{where}: `intensities` has no bands (shape {tuple(y_shape)}), expected B >= 1"
+        )
     for name, a in (("lights", lights), ("views", views)):
         if tuple(a.shape) not in ((J, 3), (P, J, 3)):
             raise ValueError(
@@ -1073,6 +1077,9 @@ def fit_torrance_sparrow(
     for name, a in (("lights", lights), ("views", views)):
         if not per_pixel(a):
             check_units(name, a)
+        elif opts.method == "native":  # the XLA path checks each chunk as it loads it
+            for lo in range(0, P, chunk):  # per-pixel ones were not checked: a length-2
+                check_units(name, a[lo : lo + chunk], lo)  # light halved d silently
     if P == 0:  # no pixels: empty arrays of the fields' shapes and dtypes
         one = jax.eval_shape(
             lambda: fit_chunk(
@@ -1145,6 +1152,9 @@ def fit_torrance_sparrow(
     for lo in range(0, P, chunk):
         hi = min(lo + chunk, P)
         check_units("normals", normals[lo:hi], lo)
+        for name, a in (("lights", lights), ("views", views)):
+            if per_pixel(a):
+                check_units(name, a[lo:hi], lo)
         args = [
             load(intensities, lo, hi, sharding, fill=np.nan),  # padded pixels: no observations
             L_full if L_full is not None else load(lights, lo, hi, sharding),

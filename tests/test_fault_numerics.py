@@ -159,6 +159,8 @@ def test_model_family_no_pixels_and_nan_thresholds(data, model):
     for kw, name in ((dict(saturation=np.nan), "saturation"), (dict(grazing=np.nan), "grazing")):
         with pytest.raises(ValueError, match=f"`{name}`"):
             fit_reflectance(y, LIGHTS, VIEWS, N, model=model, **kw)
+    with pytest.raises(ValueError, match="no bands"):  # was a NumPy reduction error
+        fit_reflectance(y[:, :, :0], LIGHTS, VIEWS, N, model=model)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,3 +351,23 @@ def test_render_says_how_many_pixels_it_clipped(tmp_path, capsys):
     f2 = _maps_folder(tmp_path / "m2", beta=np.zeros((4, 4, 1), np.float32))
     assert _render(f2, tmp_path / "r2.png") == 0
     assert "clipped" not in capsys.readouterr().out  # a mid grey fits
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_per_pixel_directions_must_be_unit_vectors(data, method):
+    """Per-pixel lights/views (P, J, 3) were never checked: a length-2 light halved the diffuse
+    silently, NaN ones made every pixel "too few observations"; a band-less input was an
+    IndexError."""
+    _native_or_skip(method)
+    y, N = data
+    Lp = np.broadcast_to(LIGHTS, (P, J, 3)).copy()
+    Vp = np.broadcast_to(VIEWS, (P, J, 3)).copy()
+    fit.fit_torrance_sparrow(y, Lp, Vp, N, method=method)  # unit: fine
+    Lp[2, 5] *= 2.0
+    with pytest.raises(ValueError, match=r"`lights`\[2, 5\] has length 2"):
+        fit.fit_torrance_sparrow(y, Lp, Vp, N, method=method)
+    Vp[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"`views`\[1, 0\] has length nan"):
+        fit.fit_torrance_sparrow(y, LIGHTS, Vp, N, method=method)
+    with pytest.raises(ValueError, match="no bands"):
+        fit.fit_torrance_sparrow(y[:, :, :0], LIGHTS, VIEWS, N, method=method)

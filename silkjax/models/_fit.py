@@ -244,6 +244,10 @@ def _check(y_shape, lights, views, normals, weights, where="fit_reflectance") ->
     if len(y_shape) != 3:
         raise ValueError(f"{where}: `intensities` must have shape (P, J, B), got {tuple(y_shape)}")
     P, J, B = y_shape
+    if B < 1:
+        raise ValueError(
+            f"{where}: `intensities` has no bands (shape {tuple(y_shape)}), expected B >= 1"
+        )
     for name, a in (("lights", lights), ("views", views)):
         if tuple(np.shape(a)) not in ((J, 3), (P, J, 3)):
             raise ValueError(
