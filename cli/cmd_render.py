@@ -84,6 +84,21 @@ def check_render_maps(m: dict, folder: str) -> None:
                 f"{os.path.join(folder, name)}: {int(bad.sum())} valid pixel(s) without "
                 f"{what}, the first at x={x}, y={y} (mark them 0 in valid.exr, or refit)"
             )
+    mm = m.get("model_maps")
+    if mm is not None:  # the model family: each valid pixel's chosen model's params.exr channels
+        p, idx = np.asarray(mm["params"]), np.asarray(mm["model"])
+        for k, model in enumerate(mm["models"]):
+            for c, ch in enumerate(mm["channels"]):
+                if not ch.startswith(model + "."):
+                    continue
+                bad = valid & (idx == k) & ~np.isfinite(p[..., c])
+                if np.any(bad):  # was replaced silently by the parameter's lower bound
+                    y, x = np.argwhere(bad)[0]
+                    raise CLIError(
+                        f"{os.path.join(folder, 'params.exr')}: channel {ch} is not finite at "
+                        f"{int(bad.sum())} valid pixel(s) of model {model}, the first at x={x}, "
+                        f"y={y} (mark them 0 in valid.exr, or refit)"
+                    )
     inv = ~valid
     m["invalid"] = inv
     if np.any(inv):

@@ -371,3 +371,44 @@ def test_per_pixel_directions_must_be_unit_vectors(data, method):
         fit.fit_torrance_sparrow(y, LIGHTS, Vp, N, method=method)
     with pytest.raises(ValueError, match="no bands"):
         fit.fit_torrance_sparrow(y[:, :, :0], LIGHTS, VIEWS, N, method=method)
+
+
+def _family_folder(path, roughness, valid):
+    """_maps_folder plus a model-family fit's model.exr/params.exr (one candidate, ggx)."""
+    import json
+
+    from silkjax.io.images import write_exr
+
+    f = _maps_folder(path, valid=valid)
+    chans = ["ggx.diffuse.b0", "ggx.specular.b0", "ggx.roughness"]
+    params = np.concatenate(
+        [np.full((4, 4, 1), 0.4, np.float32), np.full((4, 4, 1), 0.2, np.float32), roughness],
+        axis=2,
+    )
+    write_exr(f / "model.exr", np.zeros((4, 4, 1), np.float32), ["model"])
+    write_exr(f / "params.exr", params, chans)
+    doc = json.loads((f / "maps.json").read_text())
+    doc["models"] = ["ggx"]
+    doc["maps"]["model.exr"] = {"channels": ["model"]}
+    doc["maps"]["params.exr"] = {"channels": chans}
+    (f / "maps.json").write_text(json.dumps(doc))
+    return f
+
+
+def test_render_refuses_nan_family_parameters_at_valid_pixels(tmp_path, capsys):
+    """A NaN in a --model fit's params.exr at a valid pixel was replaced silently by the
+    parameter's lower bound (a mirror-sharp GGX lobe); at an invalid pixel it is drawn black."""
+    from silkjax.io.images import read_image
+
+    r = np.full((4, 4, 1), 0.3, np.float32)
+    r[3, 1] = np.nan
+    ok = np.ones((4, 4, 1), np.float32)
+    f = _family_folder(tmp_path / "m", r, ok)
+    assert _render(f, tmp_path / "r.exr") == 1
+    err = capsys.readouterr().err
+    assert "params.exr" in err and "ggx.roughness" in err and "x=1, y=3" in err
+    ok[3, 1] = 0.0
+    f = _family_folder(tmp_path / "m2", r, ok)
+    assert _render(f, tmp_path / "r.exr") == 0
+    img = read_image(tmp_path / "r.exr", channels=["R", "G", "B"])
+    assert np.all(np.isfinite(img)) and np.all(img[3, 1] == 0) and np.all(img[0, 0] > 0)
