@@ -742,9 +742,9 @@ def _check_options(opts: FitOptions) -> None:
 
         native.check_options(opts.distribution, opts.specular, opts.fit_refractive_index)
         native.require()
-    if len(opts.roughness_grid) < 1 or min(opts.roughness_grid) <= 0:
+    if len(opts.roughness_grid) < 1 or not all(0 < v < np.inf for v in opts.roughness_grid):
         raise ValueError(
-            f"fit_torrance_sparrow: `roughness_grid` must hold positive values, got {opts.roughness_grid}"
+            f"fit_torrance_sparrow: `roughness_grid` must hold finite positive values, got {opts.roughness_grid}"
         )
     if opts.max_steps < 1:
         raise ValueError(f"fit_torrance_sparrow: `max_steps` must be >= 1, got {opts.max_steps}")
@@ -1022,8 +1022,8 @@ def fit_torrance_sparrow(
         raise ValueError(
             f"fit_torrance_sparrow: `refractive_index` must be a scalar or shape ({P},), got {n_arr.shape}"
         )
-    if np.any(~(n_arr > 1.0)):
-        raise ValueError("fit_torrance_sparrow: `refractive_index` must be > 1")
+    if np.any(~((n_arr > 1.0) & (n_arr <= 1e6))):  # inf or 1e30: an overflowing Fresnel, NaN
+        raise ValueError("fit_torrance_sparrow: `refractive_index` must be > 1 and finite (<= 1e6)")
     devices = list(devices) if devices is not None else jax.devices()
     nd = len(devices)
     chunk = max(1, min(int(chunk_size), P))

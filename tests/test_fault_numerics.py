@@ -412,3 +412,20 @@ def test_render_refuses_nan_family_parameters_at_valid_pixels(tmp_path, capsys):
     assert _render(f, tmp_path / "r.exr") == 0
     img = read_image(tmp_path / "r.exr", channels=["R", "G", "B"])
     assert np.all(np.isfinite(img)) and np.all(img[3, 1] == 0) and np.all(img[0, 0] > 0)
+
+
+@pytest.mark.parametrize(
+    "kw, what",
+    [
+        (dict(roughness_grid=[np.inf]), "roughness_grid"),
+        (dict(roughness_grid=[0.1, np.nan]), "roughness_grid"),
+        (dict(refractive_index=np.inf), "refractive_index"),
+        (dict(refractive_index=1e30), "refractive_index"),
+    ],
+)
+def test_non_finite_grid_or_index_is_refused(data, kw, what):
+    """An infinite or NaN roughness_grid value gave inf/NaN roughness maps reported as
+    converged; n = inf or 1e30 an infinite rms (Fresnel overflow)."""
+    y, N = data
+    with pytest.raises(ValueError, match=f"`{what}` must"):
+        fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, **kw)
