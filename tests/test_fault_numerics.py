@@ -429,3 +429,16 @@ def test_non_finite_grid_or_index_is_refused(data, kw, what):
     y, N = data
     with pytest.raises(ValueError, match=f"`{what}` must"):
         fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, **kw)
+
+
+def test_predict_refuses_non_unit_directions(data):
+    """predict took NaN directions (predicting 0) and length-2 ones silently."""
+    from silkjax.models import fit_reflectance, predict
+
+    y, N = data
+    r = fit_reflectance(y, LIGHTS, VIEWS, N, model="ggx")
+    assert np.all(np.isfinite(predict(r, LIGHTS, VIEWS)))
+    with pytest.raises(ValueError, match=r"predict: `lights`\[0\] has length nan"):
+        predict(r, LIGHTS * np.nan, VIEWS)
+    with pytest.raises(ValueError, match=r"predict: `views`\[3\] has length 2"):
+        predict(r, LIGHTS, np.concatenate([VIEWS[:3], 2 * VIEWS[3:]]))

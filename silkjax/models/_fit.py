@@ -718,6 +718,10 @@ def predict(
         raise ValueError(
             f"predict: `normals` must have shape ({P}, 3), got {tuple(np.shape(normals))}"
         )
+    # as the fit checks them: NaN directions predicted 0 and long ones a scaled ρ, silently
+    for name, a in (("lights", lights), ("views", views), ("normals", normals)):
+        if a is not None:
+            _check_units("predict", name, a)
     out = None
     idx = np.asarray(result.model_index)
     chunk = max(1, min(chunk_size, P))
