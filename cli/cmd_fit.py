@@ -69,6 +69,34 @@ def _accept_arg(text: str) -> tuple[str, ...]:
     return names
 
 
+def _int_at_least(low: int):
+    """argparse type: a whole number >= `low` (0 or negative views, steps or tile rows were
+    accepted and failed later, after work, or left a half-written dataset)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = None
+        if v is None or v < low:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}")
+        return v
+
+    return parse
+
+
+def _noise_arg(text: str) -> float:
+    """argparse type: a finite noise level >= 0 (NaN or negative noise was accepted and made a
+    NaN or noiseless dataset silently)."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (0.0 <= v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite noise level >= 0, got {text!r}")
+    return v
+
+
 def _settings(args: argparse.Namespace):
     from silkjax.pipeline import FitSettings
 
@@ -210,13 +238,19 @@ def simulation_options(p: argparse.ArgumentParser, size: str = "256") -> None:
         "--weave", choices=("satin", "twill"), default="satin", help="weave (default satin)"
     )
     p.add_argument(
-        "--views", type=int, default=32, help="goniometric views (default 32), 2 shots each"
+        "--views",
+        type=_int_at_least(2),
+        default=32,
+        help="goniometric views (default 32), 2 shots each",
     )
     p.add_argument(
-        "--ps-lights", type=int, default=12, help="photometric-stereo lights (default 12)"
+        "--ps-lights",
+        type=_int_at_least(3),
+        default=12,
+        help="photometric-stereo lights (default 12)",
     )
     p.add_argument(
-        "--noise", type=float, default=0.005, help="shot noise at full scale (default 0.005)"
+        "--noise", type=_noise_arg, default=0.005, help="shot noise at full scale (default 0.005)"
     )
     p.add_argument(
         "--camera", default="nikon5100", help="sensitivities: nikon5100, sigma_sdmerill, canon5dmk2"
@@ -306,10 +340,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "or plain least squares",
     )
     f.add_argument(
-        "--max-steps", type=int, default=50, help="Levenberg-Marquardt iteration limit (default 50)"
+        "--max-steps",
+        type=_int_at_least(1),
+        default=50,
+        help="Levenberg-Marquardt iteration limit (default 50)",
     )
     f.add_argument(
-        "--tile-rows", type=int, help="rows per tile (default: sized by memory, ~512 MiB a tile)"
+        "--tile-rows",
+        type=_int_at_least(1),
+        help="rows per tile (default: sized by memory, ~512 MiB a tile)",
     )
     f.add_argument(
         "--full-spectra", action="store_true", help="also write spectra.exr with 61 channels"

@@ -442,3 +442,27 @@ def test_predict_refuses_non_unit_directions(data):
         predict(r, LIGHTS * np.nan, VIEWS)
     with pytest.raises(ValueError, match=r"predict: `views`\[3\] has length 2"):
         predict(r, LIGHTS, np.concatenate([VIEWS[:3], 2 * VIEWS[3:]]))
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["simulate", "sim", "--views", "0"], ["--views", ">= 2"]),  # left a half-written dataset
+        (["simulate", "sim", "--noise", "nan"], ["--noise", "finite noise level"]),  # NaN images
+        (["simulate", "sim", "--noise", "-1"], ["--noise", "finite noise level"]),
+        (["fit", "ds", "--out", "o", "--max-steps", "0"], ["--max-steps", ">= 1"]),
+        (["fit", "ds", "--out", "o", "--tile-rows", "-5"], ["--tile-rows", ">= 1"]),
+    ],
+)
+def test_fit_and_simulate_refuse_meaningless_numbers(tmp_path, monkeypatch, capsys, argv, words):
+    """Such numbers were accepted: --views 0 failed after writing part of the dataset, --noise
+    nan or -1 wrote a dataset silently, --max-steps 0 failed inside the fit."""
+    from silkjax_cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words), err
+    assert not any(tmp_path.iterdir())
