@@ -58,6 +58,9 @@ def _setup(white, v: Viewing, model: str, dt):
         )
     if model not in ("cam16", "ciecam02"):
         raise ValueError(f"appearance: `model` must be 'cam16' or 'ciecam02', got {model!r}")
+    for name, val in (("adapting_luminance", v.adapting_luminance), ("background", v.background)):
+        if isinstance(val, (int, float)) and not 0.0 < val < float("inf"):  # NaN output
+            raise ValueError(f"Viewing: `{name}` must be finite and > 0, got {val!r}")
     F, c, Nc = SURROUNDS[v.surround]
     w = jnp.asarray(white, dt) * 100.0
     M = jnp.asarray(_M16 if model == "cam16" else _CAT02, dt)

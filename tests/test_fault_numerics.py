@@ -466,3 +466,26 @@ def test_fit_and_simulate_refuse_meaningless_numbers(tmp_path, monkeypatch, caps
     err = capsys.readouterr().err
     assert all(w in err for w in words), err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        (dict(adapting_luminance=0.0), "adapting_luminance"),
+        (dict(adapting_luminance=-5.0), "adapting_luminance"),
+        (dict(background=0.0), "background"),
+    ],
+)
+def test_viewing_conditions_that_make_nan_are_refused(kw, name):
+    """L_A <= 0 or a background of 0 made every colour NaN through the appearance model."""
+    import jax.numpy as jnp
+
+    from silkjax import appearance
+
+    white = jnp.asarray([0.9505, 1.0, 1.089])
+    xyz = jnp.asarray([[0.2, 0.3, 0.1]])
+    assert np.all(
+        np.isfinite(appearance.match(xyz, white, appearance.Viewing(), white, appearance.Viewing()))
+    )
+    with pytest.raises(ValueError, match=f"`{name}` must be finite and > 0"):
+        appearance.match(xyz, white, appearance.Viewing(**kw), white, appearance.Viewing())
