@@ -810,37 +810,6 @@ def _pixel_exponent(a, xp=jnp):
     return xp.where(need, 1 - e, 0).astype(xp.int32)
 
 
-def _pixel_exponent_host(a, rows: int = 65536) -> np.ndarray:
-    """:func:`_pixel_exponent` of a host array-like ``(P, ...)`` read `rows` rows at a time
-    (a memmap streams), for the native path. A chunk whose values are finite with their
-    largest magnitude in ``[2^-20, 2^20]`` costs two whole-chunk reductions (~4 % of the native
-    fit's CPU time, measured) and is taken as needing no scaling, so a pixel whose readings
-    are all below 2^-20 amid ordinary ones is fitted unscaled here (the XLA path scales it);
-    other chunks are scanned per pixel (~13 %)."""
-    P = np.shape(a)[0]
-    out = np.zeros(P, np.int32)
-    for lo in range(0, P, rows):
-        c = np.asarray(a[lo : lo + rows])
-        c = c.reshape(c.shape[0], -1)
-        if c.shape[1] == 0:
-            continue
-        if not np.issubdtype(c.dtype, np.floating):
-            c = c.astype(np.float64)
-        g = max(abs(float(np.max(c))), abs(float(np.min(c))))
-        if _SCALE_LO <= g <= _SCALE_HI:  # finite (NaN and inf fail), no pixel above range
-            continue
-        with np.errstate(invalid="ignore"):
-            m = np.maximum(np.abs(np.max(c, axis=1)), np.abs(np.min(c, axis=1)))
-        bad = ~np.isfinite(m)
-        if np.any(bad):
-            sub = c[bad]
-            m[bad] = np.max(np.where(np.isfinite(sub), np.abs(sub), 0), axis=1)
-        _, e = np.frexp(m)
-        need = (m > 0) & ((m < _SCALE_LO) | (m > _SCALE_HI))
-        out[lo : lo + len(m)] = np.where(need, 1 - e, 0)
-    return out
-
-
 def _times_pow2(a, k, xp=jnp):
     """``a · 2^k`` (``k`` per pixel, broadcast over a's trailing axes) in two normal-range
     factors (a single 2^k may be subnormal, which XLA:CPU flushes to zero); results beyond
@@ -1129,27 +1098,11 @@ def fit_torrance_sparrow(
     if opts.method == "native":  # the C++ kernel on the host arrays directly, no XLA dispatch
         from silkjax import native
 
-        # the XLA path's power-of-two scaling of pixels far from 1 (see _fit), done on a copy
-        # only where some pixel needs it, so ordinary data is read in place as before
-        ky = _pixel_exponent_host(intensities)
-        if np.any(ky):
-            y = np.asarray(intensities, dtype)
-            y = np.where((ky != 0)[:, None, None] & (y >= sat), np.nan, y)  # saturated: weight 0
-            intensities = _times_pow2(y, ky, np)
-        if weights is not None:
-            kw = _pixel_exponent_host(weights)
-            if np.any(kw):
-                weights = _times_pow2(np.asarray(weights, dtype), kw, np)
+        # (the kernel scales a pixel far from 1 by a power of two itself, as _fit does)
         res = native.fit_arrays(
             intensities, lights, views, normals, weights, n_arr, sat, graz, opts, dtype,
             chunk_size, progress,
         )  # fmt: skip
-        if np.any(ky):
-            big = np.finfo(dtype).max
-            for name in ("diffuse", "specular", "rms", "diffuse_std", "specular_std"):
-                v = res[name]
-                with np.errstate(over="ignore"):  # finfo.max errors stay finfo.max
-                    res[name] = np.where(v < big, _times_pow2(v, -ky, np), big).astype(v.dtype)
         return FitResult(**res)
     L_full = None if per_pixel(lights) else jax.device_put(np.asarray(lights, dtype), replicated)
     V_full = None if per_pixel(views) else jax.device_put(np.asarray(views, dtype), replicated)

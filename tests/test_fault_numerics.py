@@ -71,16 +71,22 @@ def test_weights_only_count_relative_to_each_other(data, method, w):
     np.testing.assert_allclose(r.roughness_std, ref.roughness_std, rtol=1e-2)
 
 
-def test_ordinary_pixels_are_bit_identical_to_unscaled(data):
-    """The scaling leaves pixels in range exactly as they were: a 1e30 pixel next to ordinary
-    ones does not change theirs."""
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("scale", [1e30, 1e-30])
+def test_ordinary_pixels_are_bit_identical_to_unscaled(data, method, scale):
+    """The scaling is per pixel and leaves pixels in range exactly as they were: a 1e30 or
+    1e-30 pixel next to ordinary ones is fitted scaled and does not change theirs."""
+    _native_or_skip(method)
     y, N = data
-    ref = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N)
+    ref = fit.fit_torrance_sparrow(y, LIGHTS, VIEWS, N, method=method)
     y2 = y.copy()
-    y2[0] *= 1e30
-    r = fit.fit_torrance_sparrow(y2, LIGHTS, VIEWS, N)
+    y2[0] *= np.float32(scale)
+    r = fit.fit_torrance_sparrow(y2, LIGHTS, VIEWS, N, method=method)
     for f in ("diffuse", "specular", "roughness", "roughness_std", "rms"):
         np.testing.assert_array_equal(getattr(r, f)[1:], getattr(ref, f)[1:])
+    assert r.result[0] == ref.result[0]
+    np.testing.assert_allclose(r.diffuse[0] / scale, ref.diffuse[0], rtol=1e-3)
+    np.testing.assert_allclose(r.roughness[0], ref.roughness[0], rtol=1e-3)
 
 
 @pytest.mark.parametrize("method", METHODS)
