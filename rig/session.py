@@ -313,32 +313,6 @@ def _fsync_write(path: str, text: str, mode: str = "w") -> None:
         os.fsync(f.fileno())
 
 
-def _lock_folder(path: str) -> int | None:
-    """An exclusive ``flock`` on the folder `path` itself (no file is added; the system drops
-    it when the process ends, however it ends): its descriptor, or None where the system has no
-    flock. Raises :class:`SessionError` while another process holds it."""
-    try:
-        import fcntl
-    except ImportError:  # Windows: no lock
-        return None
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        raise SessionError(
-            f"{path}: another silkjax capture is writing into this folder now; wait for it to "
-            "finish (or stop it), or choose another folder"
-        ) from None
-    except OSError:  # a file system without flock (ENOLCK, EOPNOTSUPP): no lock
-        os.close(fd)
-        return None
-    return fd
-
-
 def _sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -632,8 +606,16 @@ class Session:
 
     def _hold(self) -> None:
         """Lock the output folder (once it exists) for this capture."""
+        from silkjax.io.lock import lock_folder
+
         if self._lock is None and self.out is not None and os.path.isdir(self.out):
-            self._lock = _lock_folder(self.out)
+            try:
+                self._lock = lock_folder(self.out)
+            except BlockingIOError:
+                raise SessionError(
+                    f"{self.out}: another silkjax capture is writing into this folder now; wait "
+                    "for it to finish (or stop it), or choose another folder"
+                ) from None
 
     def _run(self, resume: bool) -> dict:
         from silkjax_rig.camera import CameraError

@@ -210,26 +210,15 @@ class OutputLock:
             self.created = True
         except FileExistsError:
             pass
+        from silkjax.io.lock import lock_folder
+
         try:
-            import fcntl
-        except ImportError:  # no flock (Windows): no lock
-            return self
-        try:
-            self.fd = os.open(self.out, os.O_RDONLY)
-        except OSError:  # a folder that cannot be opened for reading: no lock
-            return self
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self.fd = lock_folder(self.out)
         except BlockingIOError:
-            os.close(self.fd)
-            self.fd = None
             raise PipelineError(
                 f"{self.out}: another silkjax fit is writing into this folder now; wait for it "
                 "to finish (or stop it) and run the command again, or choose another folder"
             ) from None
-        except OSError:  # a file system without flock (ENOLCK, EOPNOTSUPP): no lock
-            os.close(self.fd)
-            self.fd = None
         return self
 
     def release(self) -> None:
