@@ -1543,9 +1543,10 @@ def _highlight(img: np.ndarray, mask: np.ndarray, radius: float) -> tuple[float,
     ]
     win = img[ys, xs] * mask[ys, xs]
     peak = win.max()
-    floor = np.median(img[mask])
+    on_ball = img[mask]  # once: ~2 M pixels on a 2048² frame's ball
+    floor = np.median(on_ball)
     level = floor + 0.5 * (peak - floor)
-    bright = float(np.mean(img[mask] > level))
+    bright = float(np.mean(on_ball > level))
     wt = np.clip(win - level, 0.0, None)
     if wt.sum() <= 0:
         return float(x0), float(y0), bright
