@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,6 +120,14 @@ def no_figure_drawing():
     """:func:`figures_not_drawn` for one test."""
     with figures_not_drawn():
         yield
+
+
+@pytest.fixture()
+def ds(synthetic_capture, tmp_path):
+    """A copy of :func:`synthetic_capture` without its truth, to edit or fit into."""
+    d = tmp_path / "ds"
+    shutil.copytree(synthetic_capture, d, ignore=shutil.ignore_patterns("truth"))
+    return d
 
 
 class Kill(BaseException):

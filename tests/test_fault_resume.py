@@ -24,13 +24,6 @@ SETTINGS = FitSettings(tile_rows=16)  # the suite's synthetic_fit: 4 tiles of 16
 MAPS = ("diffuse.exr", "alpha.exr", "beta.exr", "mu.exr", "n.exr", "normals.exr", "valid.exr")
 
 
-@pytest.fixture()
-def ds(synthetic_capture, tmp_path):
-    d = tmp_path / "ds"
-    shutil.copytree(synthetic_capture, d, ignore=shutil.ignore_patterns("truth"))
-    return d
-
-
 def same_maps(out, ref):
     for name in MAPS:
         np.testing.assert_array_equal(read_image(out / name), read_image(ref / name), err_msg=name)

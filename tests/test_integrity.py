@@ -31,13 +31,6 @@ SETTINGS = FitSettings(tile_rows=16)  # the suite's synthetic_fit: 4 tiles
 MAPS = ("diffuse.exr", "alpha.exr", "beta.exr", "mu.exr", "n.exr", "normals.exr", "valid.exr")
 
 
-@pytest.fixture()
-def ds(synthetic_capture, tmp_path):
-    d = tmp_path / "ds"
-    shutil.copytree(synthetic_capture, d, ignore=shutil.ignore_patterns("truth"))
-    return d
-
-
 def rows(d):
     with open(d / "frames.csv", newline="") as f:
         return list(csv.reader(f))
