@@ -800,26 +800,26 @@ def _sharded_fit(mesh, options: FitOptions, pixel_args: tuple[bool | None, ...])
 _SCALE_LO, _SCALE_HI = 2.0**-20, 2.0**20
 
 
-def _pixel_exponent(a, xp=jnp):
+def _pixel_exponent(a):
     """Per-pixel power-of-two exponent ``k`` (int32 ``(P,)``) such that ``a · 2^k`` has its
     largest finite absolute value in ``[1, 2)``; 0 where that value is 0 or in range."""
-    m = xp.where(xp.isfinite(a), xp.abs(a), 0)
-    m = xp.max(m.reshape(m.shape[0], -1), axis=1) if m.size else xp.zeros(m.shape[:1], m.dtype)
-    _, e = xp.frexp(m)  # m = f 2^e, f in [0.5, 1)
+    m = jnp.where(jnp.isfinite(a), jnp.abs(a), 0)
+    m = jnp.max(m.reshape(m.shape[0], -1), axis=1) if m.size else jnp.zeros(m.shape[:1], m.dtype)
+    _, e = jnp.frexp(m)  # m = f 2^e, f in [0.5, 1)
     need = (m > 0) & ((m < _SCALE_LO) | (m > _SCALE_HI))
-    return xp.where(need, 1 - e, 0).astype(xp.int32)
+    return jnp.where(need, 1 - e, 0).astype(jnp.int32)
 
 
-def _times_pow2(a, k, xp=jnp):
+def _times_pow2(a, k):
     """``a · 2^k`` (``k`` per pixel, broadcast over a's trailing axes) in two normal-range
     factors (a single 2^k may be subnormal, which XLA:CPU flushes to zero); results beyond
     the dtype's range are clipped to ``±finfo.max``."""
     k = k.reshape(k.shape + (1,) * (a.ndim - 1))
-    one = xp.ones((), a.dtype)
+    one = jnp.ones((), a.dtype)
     h = k // 2
-    out = a * xp.ldexp(one, h).astype(a.dtype) * xp.ldexp(one, k - h).astype(a.dtype)
-    big = xp.finfo(a.dtype).max
-    return xp.where(xp.isnan(a), a, xp.clip(out, -big, big))
+    out = a * jnp.ldexp(one, h).astype(a.dtype) * jnp.ldexp(one, k - h).astype(a.dtype)
+    big = jnp.finfo(a.dtype).max
+    return jnp.where(jnp.isnan(a), a, jnp.clip(out, -big, big))
 
 
 def _fit(
