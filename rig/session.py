@@ -546,13 +546,13 @@ class Session:
         st = self.grbl.status()
         self.grbl._check_state(st, f"during the exposure of {f.file}")
         if not self.grbl.position_verified:  # a reset or a lost-position alarm meanwhile
-            why = getattr(self.grbl, "_lost", None) or "the position is no longer verified"
+            why = self.grbl._lost or "the position is no longer verified"
             raise GrblPositionUnknown(
                 f"during the exposure of {f.file}: {why}; the frame is not kept. Home the axes "
                 "([rig] home = true) or confirm the position to continue"
             )
         now = self.grbl.rig_position(st)
-        tol = getattr(self.grbl, "tolerance", 1e-3)
+        tol = self.grbl.tolerance
         moved = [
             f"{ax} {self.position[ax]:g} -> {v:g} deg"
             for ax, v in now.items()
